@@ -1,0 +1,1 @@
+"""risk_control: risk-averse stochastic optimal control by gradient descent–ascent."""

@@ -1,0 +1,59 @@
+"""Gradient oracles for the descent step: E[w ∇J] over a fixed scenario set, chunk by chunk.
+
+``reverse`` differentiates through the Euler–Maruyama scheme with autograd (the
+default). ``pathwise`` evaluates the paper's fundamental-matrix formula
+(:mod:`risk_control.pathwise`); both give the same number to rounding.
+Chunking bounds memory: the objective is a mean over paths, so chunk gradients add.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .policy import Policy
+from .sde import Rollout, simulate
+from .systems.base import System
+
+ENGINES = ("reverse", "pathwise")
+
+
+def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
+                      scheme: str = "euler", chunk_size: int | None = None,
+                      engine: str = "reverse") -> Rollout:
+    """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into ``policy``'s ``.grad``.
+
+    noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
+    (costs and collision flags; states are not kept).
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r}; expected one of {ENGINES}")
+    n_paths = noise.shape[1]
+    if weights.shape != (n_paths,):
+        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
+    chunk = n_paths if chunk_size is None else int(chunk_size)
+    if chunk <= 0:
+        raise ValueError(f"chunk_size={chunk_size} must be > 0")
+    params = (policy.feedforward, policy.gain)
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    parts = []
+    for start in range(0, n_paths, chunk):
+        sl = slice(start, min(start + chunk, n_paths))
+        if engine == "reverse":
+            rollout = simulate(system, policy, noise[:, sl], scheme=scheme)
+            loss = (weights[sl] * rollout.costs).sum() / n_paths
+            grads = torch.autograd.grad(loss, params)
+        else:
+            from .pathwise import pathwise_gradient
+
+            rollout, grads = pathwise_gradient(system, policy, noise[:, sl], weights[sl] / n_paths, scheme=scheme)
+        for p, g in zip(params, grads):
+            p.grad.add_(g)
+        parts.append(rollout.detach())
+    return Rollout(
+        costs=torch.cat([r.costs for r in parts]),
+        running=torch.cat([r.running for r in parts]),
+        terminal=torch.cat([r.terminal for r in parts]),
+        collided=torch.cat([r.collided for r in parts]),
+    )

@@ -1,0 +1,179 @@
+"""Base classes for controlled SDEs: Setting A (general drift) and Setting B (control-affine).
+
+A system is an ``nn.Module``: its constants are buffers, so ``system.to(dtype, device)``
+moves it. It declares its structure as class attributes, as torchsde does:
+``noise_type`` is one of
+
+- ``"additive"``: σ depends on t only; ``diffusion(t, x)`` returns (n, d) and ignores x;
+- ``"diagonal"``: d = n and σ_i depends on x_i only; ``diffusion(t, x)`` returns (N, n);
+- ``"general"``: ``diffusion(t, x)`` returns (N, n, d).
+
+Costs follow SPEC §1/§5: the stochastic problem uses the running cost
+``f = |x − x_ref|²_Q + w_obs P(p)`` and ``g = 0``; the deterministic reference
+solve uses ``w_obs P(p)`` and ``w_goal |x(T) − x_goal|²_G``. The control
+penalties ``c_v ∫|v|² + c_λ |λ|²`` act on the policy parameters, not on paths.
+"""
+from __future__ import annotations
+
+import copy
+from abc import ABC, abstractmethod
+from typing import ClassVar, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .obstacles import Obstacles
+
+NOISE_TYPES = ("additive", "diagonal", "general")
+
+
+def _vector(name: str, values, size: int) -> Tensor:
+    t = torch.as_tensor(values, dtype=torch.float64).flatten()
+    if t.numel() == 1 and size > 1:
+        t = t.expand(size).clone()
+    if t.numel() != size:
+        raise ValueError(f"{name} must have {size} entries, got {t.numel()}")
+    return t
+
+
+class System(nn.Module, ABC):
+    """Setting A: ``dX = b(t, X, u) dt + σ(t, X) dW``, ``X(0) = x0``; σ never depends on u.
+
+    Subclasses set ``state_dim``, ``control_dim``, ``noise_dim``, ``noise_type`` and
+    implement :meth:`drift` and :meth:`diffusion`. Shapes: x (N, n), u (N, m); t is a float.
+    """
+
+    name: ClassVar[str] = "system"
+    state_dim: ClassVar[int]
+    control_dim: ClassVar[int]
+    noise_dim: ClassVar[int]
+    noise_type: ClassVar[str] = "general"
+    position_indices: ClassVar[tuple[int, int]] = (0, 1)
+
+    def __init__(
+        self,
+        *,
+        horizon: float,
+        steps: int,
+        x0: Sequence[float],
+        goal: Sequence[float],
+        obstacles: Obstacles,
+        obstacle_weight: float,
+        goal_weight: float,
+        goal_metric: Sequence[float] | float = 1.0,
+        tracking_weight: Sequence[float] | float = 1.0,
+        feedforward_weight: float = 1.0,
+        gain_weight: float = 1.0,
+    ):
+        super().__init__()
+        if self.noise_type not in NOISE_TYPES:
+            raise ValueError(f"{type(self).__name__}.noise_type={self.noise_type!r}; expected one of {NOISE_TYPES}")
+        if not horizon > 0:
+            raise ValueError(f"horizon={horizon} must be > 0")
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+            raise ValueError(f"steps={steps!r} must be a positive integer")
+        for key, value in (("obstacle_weight", obstacle_weight), ("goal_weight", goal_weight),
+                           ("feedforward_weight", feedforward_weight), ("gain_weight", gain_weight)):
+            if not value >= 0:
+                raise ValueError(f"{key}={value} must be >= 0")
+        n = self.state_dim
+        self.horizon = float(horizon)
+        self.steps = steps
+        self.register_buffer("x0", _vector("x0", x0, n))
+        # goal may name only the position: pad so that it is a full state.
+        goal_t = torch.as_tensor(goal, dtype=torch.float64).flatten()
+        self.register_buffer("goal", torch.cat([goal_t, torch.zeros(n - goal_t.numel(), dtype=torch.float64)]))
+        self.register_buffer("goal_metric", _vector("goal_metric", goal_metric, n))
+        self.register_buffer("tracking_weight", _vector("tracking_weight", tracking_weight, n))
+        if (self.goal_metric < 0).any() or (self.tracking_weight < 0).any():
+            raise ValueError("goal_metric and tracking_weight must be >= 0")
+        self.obstacles = obstacles
+        self.obstacle_weight = float(obstacle_weight)
+        self.goal_weight = float(goal_weight)
+        self.feedforward_weight = float(feedforward_weight)
+        self.gain_weight = float(gain_weight)
+
+    # ----- grid -------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.horizon / self.steps
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.x0.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.x0.device
+
+    # ----- dynamics ---------------------------------------------------------
+    @abstractmethod
+    def drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        """b(t, x, u), shape (N, n)."""
+
+    @abstractmethod
+    def diffusion(self, t: float, x: Tensor) -> Tensor:
+        """σ(t, x): (n, d) if additive, (N, n) if diagonal, (N, n, d) if general."""
+
+    # ----- geometry ---------------------------------------------------------
+    def position(self, x: Tensor) -> Tensor:
+        i, j = self.position_indices
+        return torch.stack([x[..., i], x[..., j]], dim=-1)
+
+    def collides(self, x: Tensor) -> Tensor:
+        """Bool (...,) for states (..., n)."""
+        return self.obstacles.collides(self.position(x))
+
+    def with_obstacles(self, obstacles: Obstacles) -> "System":
+        """A shallow copy of this system facing other obstacles (e.g. inflated ones)."""
+        clone = copy.copy(self)
+        clone._modules = dict(self._modules)  # copy.copy shares the dict; never mutate the original
+        clone.obstacles = obstacles
+        return clone
+
+    # ----- costs ------------------------------------------------------------
+    def obstacle_cost(self, x: Tensor) -> Tensor:
+        """w_obs P(p), shape (...,)."""
+        return self.obstacle_weight * self.obstacles.potential(self.position(x))
+
+    def running_cost(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor) -> Tensor:
+        """f(t, x, u) = |x − x_ref|²_Q + w_obs P(p), shape (N,). x_ref is (n,)."""
+        err = x - x_ref
+        return (err * err * self.tracking_weight).sum(-1) + self.obstacle_cost(x)
+
+    def terminal_cost(self, x: Tensor, x_ref: Tensor) -> Tensor:
+        """g(X(T)) = 0 by default, shape (N,)."""
+        return x.new_zeros(x.shape[:-1])
+
+    def reference_running_cost(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        """Running cost of the deterministic reference problem: w_obs P(p)."""
+        return self.obstacle_cost(x)
+
+    def reference_terminal_cost(self, x: Tensor) -> Tensor:
+        """w_goal |x(T) − x_goal|²_G."""
+        err = x - self.goal
+        return self.goal_weight * (err * err * self.goal_metric).sum(-1)
+
+    def extra_repr(self) -> str:
+        return (f"n={self.state_dim}, m={self.control_dim}, d={self.noise_dim}, noise={self.noise_type}, "
+                f"T={self.horizon}, S={self.steps}")
+
+
+class ControlAffineSystem(System):
+    """Setting B: ``b(t, x, u) = b0(t, x) + Σ_i u_i b_i(t, x)``.
+
+    Subclasses implement :meth:`b0` (N, n) and :meth:`control_fields` (N, n, m),
+    whose column i is b_i; the drift follows.
+    """
+
+    @abstractmethod
+    def b0(self, t: float, x: Tensor) -> Tensor:
+        """Uncontrolled drift b0(t, x), shape (N, n)."""
+
+    @abstractmethod
+    def control_fields(self, t: float, x: Tensor) -> Tensor:
+        """Control vector fields stacked as columns [b_1 … b_m], shape (N, n, m)."""
+
+    def drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        fields = self.control_fields(t, x)
+        return self.b0(t, x) + (fields @ u.unsqueeze(-1)).squeeze(-1)
