@@ -25,7 +25,7 @@ class Reference:
     feedforward: Tensor
     states: Tensor
     cost: float
-    miss_distance: float      # |p(T) − p_goal|
+    miss_distance: float      # |p(T) − p_goal| (the whole state without obstacles)
     min_clearance: float      # min over time and discs of distance / radius (> 1: no contact)
     min_wall_gap: float       # min over time of y_max − |p_y| (> 0: inside the corridor)
     collision_free: bool
@@ -50,15 +50,14 @@ def reference_cost(system: System, feedforward: Tensor, obstacle_scale: float = 
     """(cost, states) of the reference problem, with the obstacle term scaled by ``obstacle_scale``."""
     states = deterministic_states(system, feedforward)
     dt = system.dt
-    running = torch.stack([system.reference_running_cost(k * dt, states[k], feedforward[k])
-                           for k in range(system.steps)]).sum() * dt
+    running = system.reference_running_cost(states[:-1]).sum() * dt
     cost = (system.feedforward_weight * dt * feedforward.square().sum()
             + obstacle_scale * running + system.reference_terminal_cost(states[-1]))
     return cost, states
 
 
 def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1, 1.0),
-                    iterations: int = 200, initial_feedforward: Tensor | None = None,
+                    iterations: int = 100, initial_feedforward: Tensor | None = None,
                     tolerance: float = 1e-10) -> Reference:
     """Solve the reference problem in the system's dtype; returns v_ref, x_ref and its quality."""
     if not continuation or continuation[-1] != 1.0:
@@ -79,10 +78,14 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         opt.step(closure)
     with torch.no_grad():
         cost, states = reference_cost(system, v)
-        pos = system.position(states)
-        miss = float((pos[-1] - system.goal[list(system.position_indices)]).norm())
-        clearance = float(system.obstacles.clearance(pos).min())
-        wall = float(system.obstacles.wall_gap(pos).min())
+        if system.obstacles is None:
+            miss = float((states[-1] - system.goal).norm())
+            clearance = wall = math.inf
+        else:
+            pos = system.position(states)
+            miss = float((pos[-1] - system.goal[list(system.position_indices)]).norm())
+            clearance = float(system.obstacles.clearance(pos).min())
+            wall = float(system.obstacles.wall_gap(pos).min())
         free = not bool(system.collides(states).any())
     if not math.isfinite(float(cost)):
         raise RuntimeError(f"reference solve diverged: cost {float(cost)}")

@@ -56,10 +56,10 @@ class System(nn.Module, ABC):
         horizon: float,
         steps: int,
         x0: Sequence[float],
-        goal: Sequence[float],
-        obstacles: Obstacles,
-        obstacle_weight: float,
-        goal_weight: float,
+        goal: Sequence[float] | None = None,
+        obstacles: Obstacles | None = None,
+        obstacle_weight: float = 0.0,
+        goal_weight: float = 0.0,
         goal_metric: Sequence[float] | float = 1.0,
         tracking_weight: Sequence[float] | float = 1.0,
         feedforward_weight: float = 1.0,
@@ -81,7 +81,9 @@ class System(nn.Module, ABC):
         self.steps = steps
         self.register_buffer("x0", _vector("x0", x0, n))
         # goal may name only the position: pad so that it is a full state.
-        goal_t = torch.as_tensor(goal, dtype=torch.float64).flatten()
+        goal_t = torch.as_tensor(() if goal is None else goal, dtype=torch.float64).flatten()
+        if goal_t.numel() > n:
+            raise ValueError(f"goal has {goal_t.numel()} entries; the state has {n}")
         self.register_buffer("goal", torch.cat([goal_t, torch.zeros(n - goal_t.numel(), dtype=torch.float64)]))
         self.register_buffer("goal_metric", _vector("goal_metric", goal_metric, n))
         self.register_buffer("tracking_weight", _vector("tracking_weight", tracking_weight, n))
@@ -121,7 +123,9 @@ class System(nn.Module, ABC):
         return torch.stack([x[..., i], x[..., j]], dim=-1)
 
     def collides(self, x: Tensor) -> Tensor:
-        """Bool (...,) for states (..., n)."""
+        """Bool (...,) for states (..., n); never true for a system without obstacles."""
+        if self.obstacles is None:
+            return torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device)
         return self.obstacles.collides(self.position(x))
 
     def with_obstacles(self, obstacles: Obstacles) -> "System":
@@ -133,7 +137,9 @@ class System(nn.Module, ABC):
 
     # ----- costs ------------------------------------------------------------
     def obstacle_cost(self, x: Tensor) -> Tensor:
-        """w_obs P(p), shape (...,)."""
+        """w_obs P(p), shape (...,); zero without obstacles."""
+        if self.obstacles is None:
+            return x.new_zeros(x.shape[:-1])
         return self.obstacle_weight * self.obstacles.potential(self.position(x))
 
     def running_cost(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor) -> Tensor:
@@ -145,8 +151,12 @@ class System(nn.Module, ABC):
         """g(X(T)) = 0 by default, shape (N,)."""
         return x.new_zeros(x.shape[:-1])
 
-    def reference_running_cost(self, t: float, x: Tensor, u: Tensor) -> Tensor:
-        """Running cost of the deterministic reference problem: w_obs P(p)."""
+    def reference_running_cost(self, x: Tensor) -> Tensor:
+        """Running cost of the deterministic reference problem, w_obs P(p), shape (...,).
+
+        Time- and control-free so that the reference solve evaluates it on the
+        whole trajectory (S, n) at once.
+        """
         return self.obstacle_cost(x)
 
     def reference_terminal_cost(self, x: Tensor) -> Tensor:
