@@ -30,9 +30,11 @@ The paper's Riesz gradient in U is ``∂J/∂v_k / Δt``; this module returns th
 Euclidean derivatives, like autograd, and :meth:`Policy.riesz` converts.
 
 The Jacobians ∂_x b, ∂_u b, ∂_x f, ∂_u f, ∂_x g, ∂_x σ come from ``torch.func``
-(``vmap`` over paths of ``jacrev``/``jacfwd``) applied to the system's own
-functions: a new system needs no hand-derived derivative. Each path is passed to
-the system as a batch of one, so it sees its documented (N, n) shapes.
+(``vmap`` over paths of ``jacrev``) applied to the system's own functions: a new
+system needs no hand-derived derivative. Reverse mode, because no Jacobian has
+more rows than columns, and forward AD makes torch 2.13 load TorchScript
+decompositions, which warns. Each path is passed to the system as a batch of
+one, so it sees its documented (N, n) shapes.
 
 Cost: memory O(S N n²) for φ and the A_k, against O(S N n) for reverse mode.
 It is a verification and alternative engine, not the default; chunk the paths
@@ -42,7 +44,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch.func import jacfwd, jacrev, vmap
+from torch.func import jacrev, vmap
 
 from .policy import Policy
 from .sde import Rollout, _diffusion_term, check_inputs, simulate
@@ -65,7 +67,7 @@ def _step_jacobians(system: System, policy: Policy, k: int, x: Tensor, u: Tensor
     if system.noise_type == "additive":
         return b_x, b_u, f_x, f_u, None
     shock = lambda xi, dwi: _diffusion_term(system, t, xi[None], dwi[None], "euler", system.dt)[0]  # noqa: E731
-    sigma_x = vmap(jacfwd(shock, argnums=0))(x, dw)
+    sigma_x = vmap(jacrev(shock, argnums=0))(x, dw)
     return b_x, b_u, f_x, f_u, sigma_x
 
 

@@ -40,8 +40,8 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
                         title: str = "") -> Figure:
     """Paths (S+1, N, n) over the corridor and the obstacles, in the plane of ``system.position``.
 
-    Draws up to ``MAX_PATHS`` paths, thin and transparent; those that collide at a
-    grid time (``system.collides``) are red and drawn last, so they show. Discs at
+    Draws the first ``MAX_PATHS`` paths, thin and transparent; those that collide at
+    a grid time (``system.collides``) are red and drawn on top, so they show. Discs at
     their true radius (filled) and, if ``system.obstacles.inflation`` > 0, at the
     inflated radius (dashed); the corridor walls; the reference (S+1, n) thick;
     start and goal markers; equal aspect.
@@ -65,7 +65,8 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
                 alpha=0.9 if hit[i] else 0.3, zorder=3 if hit[i] else 2)
     if reference is not None:
         ref = system.position(reference.detach()).cpu().double().numpy()
-        ax.plot(ref[:, 0], ref[:, 1], color=REFERENCE, lw=2.0, zorder=4)
+        # above the safe paths, below the colliding ones, which must stay visible
+        ax.plot(ref[:, 0], ref[:, 1], color=REFERENCE, lw=2.0, zorder=2.5)
     start = system.position(system.x0).tolist()
     goal = system.position(system.goal).tolist()
     ax.plot(*start, marker="o", color="tab:green", ms=8, ls="none", zorder=5)

@@ -124,12 +124,14 @@ def simulate(system: System, policy: Policy, noise: Tensor, *, scheme: str = "eu
     """Simulate the paths whose Brownian increments are ``noise`` (S, N, d).
 
     Differentiable in the policy parameters; call under ``torch.no_grad()`` for
-    evaluation, where memory then stays O(N) per step.
+    evaluation. Memory without ``keep_states`` is the noise itself plus, for
+    additive noise, σΔW of the same size (S, N, n); chunk the paths to bound it.
     """
     check_inputs(system, policy, noise, scheme)
     steps, n_paths, _ = noise.shape
     dt = system.dt
-    x = system.x0.expand(n_paths, system.state_dim)
+    # A real copy: a zero-stride expand breaks forward-mode AD in the Milstein term.
+    x = system.x0.expand(n_paths, system.state_dim).clone()
     additive = system.noise_type == "additive"
     if additive:
         # σ(t) ΔW for every step in one batched matmul: no per-step diffusion work.

@@ -17,9 +17,9 @@ from risk_control.systems import Astrobee, ControlAffineSystem, Obstacles, Unicy
 
 F64 = torch.float64
 STEPS = 30  # short grid: the checks are per step, so 30 steps exercise the same code as 200
-N_PATHS = 16
+N_PATHS = 16  # enough paths for non-uniform weights to matter; 5 below does not divide it
 ENGINE_RTOL = 1e-8  # SPEC §3: the two engines agree to 1e-8 relative in float64
-FD_H = 1e-6  # central-difference step in float64: truncation O(h²) ~ 1e-12 beside rounding
+FD_H = 1e-6  # relative central-difference step in float64: rounding ~1e-16/h and truncation ~h² balance near 1e-6
 
 
 # ----- test systems ----------------------------------------------------------
@@ -53,6 +53,7 @@ class _Pendulum(ControlAffineSystem):
 
     def __init__(self, steps: int = STEPS):
         obstacles = Obstacles([(0.5, 0.5, 0.3)], y_max=5.0, margin=1.5)  # disc on the swing of (x1, x2)
+        # 3 s is about half a swing from x0 = (1, 0); small weights keep every term O(1).
         super().__init__(horizon=3.0, steps=steps, x0=(1.0, 0.0), goal=(0.0, 0.0), obstacles=obstacles,
                          obstacle_weight=10.0, goal_weight=5.0, feedforward_weight=0.5, gain_weight=0.2)
 
@@ -215,18 +216,45 @@ def test_weighted_gradient_pathwise_engine_with_chunks():
 
 # ----- finite differences ----------------------------------------------------
 def _fd_tolerance(value: float, exact: float) -> float:
-    """Central differences: each simulate sums O(S·N) terms, so its rounding is ≲ 1e-13 |F|
-    (≈ 500 ulp, generous); divided by 2h that is 5e-8 |F| here. Truncation is h²|F'''|,
-    and the C¹ obstacle penalty can add O(h) where a path sits on a kink: 1e-6 relative covers both."""
-    return 1e-13 * abs(value) / (2 * FD_H) + 1e-6 * abs(exact)
+    """Bound on |central difference − derivative| for F = Σ w J of size |value|.
+
+    Rounding: each simulate sums O(S·N) terms; measured ≈ 3 ulp of |F|, bounded here by
+    1e-14 |F| (≈ 45 ulp), divided by 2h. Truncation: h² F''' / 6 along relative directions,
+    measured ≤ 6e-8 relative; the C¹ obstacle penalty adds O(h) where a path sits on a kink.
+    1e-6 relative covers both with margin."""
+    return 1e-14 * abs(value) / (2 * FD_H) + 1e-6 * abs(exact)
 
 
 def _central_difference(problem, direction: tuple[Tensor, Tensor]) -> tuple[float, float]:
+    """((F(θ + h d) − F(θ − h d)) / 2h, F(θ)) with the same noise on both sides."""
     system, policy, noise, weights = problem
     v, gain = policy.flat_parameters()
     plus = _objective(system, policy, noise, weights, v + FD_H * direction[0], gain + FD_H * direction[1])
     minus = _objective(system, policy, noise, weights, v - FD_H * direction[0], gain - FD_H * direction[1])
     return (plus - minus) / (2 * FD_H), _objective(system, policy, noise, weights, v, gain)
+
+
+def _directions(policy: Policy) -> list[tuple[Tensor, Tensor]]:
+    """3 random directions and 4 coordinates (first and middle v, first and last Λ entry).
+
+    Each entry is scaled by |θ_i| (a relative perturbation θ_i(1 + h ξ_i)): Astrobee's
+    parameters span 1e-4 (torque gain) to 6e-2 N, and an absolute step of 1e-6 on the
+    torque gain is already far outside its quadratic regime (truncation 1e-5 measured).
+    """
+    v, gain = (p.abs() for p in policy.flat_parameters())
+    g = torch.Generator().manual_seed(7)
+    out = []
+    for _ in range(3):
+        xi_v = torch.randn(v.shape, generator=g, dtype=F64)
+        xi_l = torch.randn(gain.shape, generator=g, dtype=F64)
+        scale = math.sqrt(float(xi_v.square().sum() + xi_l.square().sum()))
+        out.append((xi_v * v / scale, xi_l * gain / scale))
+    for kind, index in (("v", (0, 0)), ("v", (STEPS // 2, -1)), ("gain", (0, 0)), ("gain", (-1, -1))):
+        dv, dl = torch.zeros_like(v), torch.zeros_like(gain)
+        target, source = (dv, v) if kind == "v" else (dl, gain)
+        target[index] = source[index]
+        out.append((dv, dl))
+    return out
 
 
 ALL = {**{f"preset-{k}": f for k, f in PRESETS.items()}, **{f"ucost-{k}": f for k, f in CONTROL_COST.items()},
@@ -235,27 +263,17 @@ ALL = {**{f"preset-{k}": f for k, f in PRESETS.items()}, **{f"ucost-{k}": f for 
 
 @pytest.mark.parametrize("name", sorted(ALL))
 def test_both_engines_match_central_differences(name):
-    """Directional derivatives along 3 random unit directions in (v, Λ), and 4 single coordinates
-    (first and middle v entries, two Λ entries), match same-noise central differences."""
+    """Directional derivatives of Σ w J, from both engines, along 3 random directions in (v, Λ)
+    and along 4 single coordinates, match same-noise central differences."""
     problem = ALL[name]()
     system, policy, noise, weights = problem
     _, pathwise = pathwise_gradient(system, policy, noise, weights)
     reverse = _reverse(system, policy, noise, weights)
-    g = torch.Generator().manual_seed(7)
-    directions = []
-    for _ in range(3):
-        dv = torch.randn(policy.feedforward.shape, generator=g, dtype=F64)
-        dl = torch.randn(policy.gain.shape, generator=g, dtype=F64)
-        scale = math.sqrt(float(dv.square().sum() + dl.square().sum()))
-        directions.append((dv / scale, dl / scale))
-    for kind, index in (("v", (0, 0)), ("v", (STEPS // 2, -1)), ("gain", (0, 0)), ("gain", (-1, -1))):
-        dv, dl = torch.zeros_like(policy.feedforward.detach()), torch.zeros_like(policy.gain.detach())
-        (dv if kind == "v" else dl)[index] = 1.0
-        directions.append((dv, dl))
-    for dv, dl in directions:
+    for dv, dl in _directions(policy):
         fd, value = _central_difference(problem, (dv, dl))
         for grads in (pathwise, reverse):
             exact = float((grads[0] * dv).sum() + (grads[1] * dl).sum())
+            assert exact != 0.0  # every direction moves F: the comparison is not vacuous
             assert abs(fd - exact) <= _fd_tolerance(value, exact), (fd, exact)
 
 
