@@ -1,0 +1,7 @@
+# The γ-modified gradient descent–ascent of SPEC §3 (γ = 0: the plain rule).
+eta: 0.02             # η, descent step (the optimizer's lr); >= 0
+beta: 1.0             # β, ascent step on ζ; >= 0
+gamma: 0.0            # γ; >= 0
+iterations: 150       # GDA iterations
+engine: reverse       # gradient of J: reverse (autograd through the scheme) | pathwise (the paper's formula)
+chunk_size: null      # paths per backward pass (bounds memory); null: all at once

@@ -1,0 +1,33 @@
+# Evaluation on fresh paths: python scripts/evaluate.py checkpoint=<file or run dir>
+#   several: python scripts/evaluate.py 'checkpoints=[runA,runB,runC]' "labels=['α=1','α=0.2','α=0.05']"
+defaults:
+  - _self_
+  - system: null         # optional check: system=astrobee errors on a unicycle checkpoint
+
+checkpoint: null         # a checkpoint file or a training run directory
+checkpoints: []          # or several, evaluated on the same fresh paths
+labels: []               # column names for `checkpoints` (default: the training risk measure)
+
+n_paths: 1000000         # fresh evaluation paths
+seed: null               # null: the training seed + 1000003; the training seed itself is refused
+chunk_size: 32768        # paths simulated at once (bounds memory)
+scheme: null             # null: the training scheme
+dtype: null              # null: the training dtype (float32 | float64)
+device: auto             # cpu | cuda | auto
+num_threads: 1           # torch CPU threads (1: see conf/logging/default.yaml); null: torch's default
+progress: true           # tqdm progress bars
+
+inflations: [0.0, 0.05, 0.10, 0.15, 0.20]   # obstacle inflation sweep (SPEC §6); [] skips it
+inflation_n_paths: 100000                   # fresh paths per inflation level
+n_trajectories: 100      # sample trajectories drawn per checkpoint
+
+output_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}_${unique:}
+  sweep:
+    dir: outputs/multirun_evaluate/${now:%Y-%m-%d_%H-%M-%S}_${unique:}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

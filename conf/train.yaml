@@ -1,0 +1,34 @@
+# Training: python scripts/train.py [group=option ...] [key=value ...]
+#   groups: system, risk, optimizer, algorithm, scenarios, logging, experiment
+#   e.g.   python scripts/train.py system=astrobee risk=cvar risk.alpha=0.05 algorithm.gamma=1e-8
+#          python scripts/train.py -m risk.alpha=1,0.2,0.05
+defaults:
+  - _self_
+  - system: unicycle
+  - risk: cvar
+  - optimizer: adam
+  - algorithm: gda
+  - scenarios: default
+  - logging: default
+  - experiment: null     # a preset from conf/experiment/, applied last
+
+# The deterministic reference solve (σ = 0, λ = 0) that gives v_ref and x_ref:
+# L-BFGS per continuation stage on the obstacle weight (obstacles off first).
+reference:
+  iterations: 100
+  continuation: [0.0, 0.1, 1.0]
+
+# Continue from a checkpoint (a file or a run directory) up to algorithm.iterations.
+resume: null
+
+# Where this run writes tb/, checkpoints/ and the Hydra logs.
+output_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}_${hydra.runtime.choices.system}_${hydra.runtime.choices.risk}${oc.select:risk.alpha,""}_${unique:}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${unique:}
+    subdir: ${hydra.job.num}_${hydra.runtime.choices.system}_${hydra.runtime.choices.risk}${oc.select:risk.alpha,""}
+  job:
+    chdir: false
