@@ -112,7 +112,7 @@ def test_gda_reaches_known_optimal_gain_and_cvar_tightens_the_tail():
 def test_cvar_policy_collides_less_than_risk_neutral_on_unicycle():
     """Unicycle preset: trained on 3000 scenarios, the CVaR_0.05 policy collides less
     than the α = 1 policy on 2·10^5 fresh paths, with non-overlapping 95% Wilson intervals."""
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # one thread is faster than two on a shared 2-core machine
     reference = solve_reference(Unicycle())
     system = Unicycle().to(torch.float32)
     n_train, n_eval = 3000, 200_000
