@@ -18,11 +18,18 @@ reference:
   iterations: 100
   continuation: [0.0, 0.1, 1.0]
 
-# Continue from a checkpoint (a file or a run directory) up to algorithm.iterations.
+# Continue from a checkpoint (a file or a run directory) up to algorithm.iterations, in the
+# checkpoint's own run directory unless output_dir is given: its tb/ and checkpoints/ go on,
+# and TensorBoard steps logged after the checkpoint are dropped. algorithm.iterations,
+# algorithm.chunk_size, logging.* and scenarios.device may change; any other difference from
+# the checkpoint's config is refused (listed as key: old → new) unless allow_config_change=true.
+# system.steps, scenarios.n_paths and the system class fix the saved shapes: never changeable.
 resume: null
+allow_config_change: false
 
-# Where this run writes tb/, checkpoints/ and the Hydra logs.
-output_dir: ${hydra:runtime.output_dir}
+# Where this run writes tb/ and checkpoints/: Hydra's run directory (with its .hydra/ logs),
+# or the resumed run's own directory.
+output_dir: ${resume_dir:${resume},${hydra:runtime.output_dir}}
 
 hydra:
   run:

@@ -1,15 +1,28 @@
-"""Checkpoint files: the format, atomic writes and safe loading.
+"""Checkpoint files: the format, crash-safe writes and safe, verified loading.
 
 A training run writes ``<run>/checkpoints/last.pt`` every ``logging.checkpoint_every``
-iterations (and on Ctrl-C) and ``<run>/checkpoints/final.pt`` at the end. A
-checkpoint is a ``torch.save``'d dict of tensors and plain Python values only
-(str, int, float, bool, None, lists, tuples, dicts), so it loads with
-``torch.load(path, weights_only=True)`` and no code from the file ever runs.
+iterations (and when stopped by a signal) and ``<run>/checkpoints/final.pt`` at the end.
 
-Format version 1 — keys:
+File layout (format version 2), all of it covered by the digest::
+
+    bytes 0..7      MAGIC  b"RCCKPT2\n"
+    bytes 8..15     L, the payload's length, unsigned little-endian
+    bytes 16..16+L  the payload: ``torch.save`` of the record below
+    last 32 bytes   SHA-256 of bytes 0..16+L
+
+:func:`load_checkpoint` checks the magic, that the file is exactly 16 + L + 32 bytes
+long and the digest, before it unpickles anything: a file with any byte flipped,
+or cut at any length, is refused with one :class:`CheckpointError` naming the file,
+and never loads with wrong values. The payload is then read with
+``torch.load(weights_only=True)``, which only rebuilds tensors and plain values
+(str, int, float, bool, None, lists, tuples, dicts): no code from the file ever
+runs, even in a file whose digest is right. Format 1 files (a bare ``torch.save``
+archive, no digest) cannot be verified and are refused.
+
+The record — keys:
 
 ==================  ===========================================================
-``format_version``  int, 1
+``format_version``  int, 2
 ``kind``            ``"risk_control.checkpoint"``
 ``config``          str, the resolved training config as YAML (every group)
 ``system``          str, the system's name (``"unicycle"``, ``"astrobee"``)
@@ -33,43 +46,55 @@ Format version 1 — keys:
                     zeta_at_upper), index i = iteration i
 ``metrics``         dict str → float: the last figures logged (for a final
                     checkpoint, the final policy on the training paths)
-``interrupted``     bool, true when written on Ctrl-C
+``interrupted``     bool, true when written because of a signal or Ctrl-C
 ==================  ===========================================================
 
 Training draws no global random numbers (the noise is keyed by (seed, path)),
 so the RNG states are a record; :func:`restore_rng_state` puts them back.
 
-Writes are atomic: the file is written to a temporary file in the same
-directory, flushed and fsync'ed, moved into place with ``os.replace`` and the
-directory is fsync'ed, so a crash leaves either the old file or the new one.
+Writes are crash-safe: the bytes go to a temporary file ``.<name>.<pid>.<random>.tmp``
+in the same directory, are flushed and fsync'ed, then ``os.replace`` moves the file
+into place and the directory is fsync'ed, so a crash (even SIGKILL) at any moment
+leaves the old file or the new one, never a mix. A temporary file left by a killed
+writer is removed by the next write to that directory (:func:`remove_stale_temporaries`):
+it is stale once the process named in it no longer runs.
 """
 from __future__ import annotations
 
+import hashlib
+import io
+import math
 import os
 import pickle
 import random
-import tempfile
-import zipfile
+import re
+import secrets
 from pathlib import Path
 from typing import Any, Callable, IO
 
 import numpy as np
 import torch
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 KIND = "risk_control.checkpoint"
 REQUIRED_KEYS = ("config", "system", "iteration", "policy")
+MAGIC = b"RCCKPT2\n"
+_LENGTH_BYTES, _DIGEST_BYTES = 8, 32
+HEADER_BYTES = len(MAGIC) + _LENGTH_BYTES
+_ZIP_MAGIC = b"PK\x03\x04"  # what a bare torch.save archive (format 1) starts with
+# .<target name>.<pid>.<random>.tmp, see atomic_write
+_TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)\.[0-9a-f]+\.tmp$")
 
 
 class CheckpointError(Exception):
-    """A missing, unreadable or foreign checkpoint file; the message is one line naming the file."""
+    """A missing, unreadable, corrupted or foreign checkpoint file; the message is one line naming the file."""
 
     def __init__(self, path: str | os.PathLike, reason: str):
         self.path, self.reason = str(path), reason
         super().__init__(f"checkpoint {self.path}: {reason}")
 
 
-# ----------------------------------------------------------------- atomic writes
+# ----------------------------------------------------------------- crash-safe writes
 def _fsync_directory(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -83,13 +108,49 @@ def _fsync_directory(directory: Path) -> None:
         os.close(fd)
 
 
+def _process_runs(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: it runs
+        return True
+    return True
+
+
+def remove_stale_temporaries(directory: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files in ``directory`` whose writer no longer runs; return them.
+
+    A temporary file is ``.<name>.<pid>.<random>.tmp`` (see :func:`atomic_write`); one whose
+    process still runs may be mid-write and is left alone.
+    """
+    directory, removed = Path(directory), []
+    try:
+        names = os.listdir(directory)
+    except FileNotFoundError:
+        return removed
+    for name in names:
+        match = _TEMPORARY.match(name)
+        if match and not _process_runs(int(match.group("pid"))):
+            try:
+                os.unlink(directory / name)
+                removed.append(directory / name)
+            except FileNotFoundError:  # another process cleaned it first
+                pass
+    return removed
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, then move it into place atomically."""
+    """Call ``write(file)`` on a temporary file beside ``path``, then move it into place atomically.
+
+    Stale temporary files in the directory (from killed writers) are removed first.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    remove_stale_temporaries(path.parent)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     try:
-        with os.fdopen(fd, "wb") as handle:
+        with open(tmp, "xb") as handle:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
@@ -107,14 +168,60 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
+# ----------------------------------------------------------------- framing
+def seal(payload: bytes) -> bytes:
+    """MAGIC + length + payload + SHA-256 of all before it: the file layout of the module docstring."""
+    head = MAGIC + len(payload).to_bytes(_LENGTH_BYTES, "little")
+    return head + payload + hashlib.sha256(head + payload).digest()
+
+
+def unseal(data: bytes, file: str | os.PathLike) -> bytes:
+    """The payload of a sealed file's bytes, after checking magic, length and digest; else CheckpointError."""
+    if data.startswith(_ZIP_MAGIC):
+        raise CheckpointError(file, "a bare torch.save archive without a digest (format 1 or a foreign file); "
+                                    "it cannot be verified, so it is refused")
+    if len(data) < HEADER_BYTES + _DIGEST_BYTES:
+        if MAGIC.startswith(data[:len(MAGIC)]):
+            raise CheckpointError(file, f"truncated: {len(data)} bytes, shorter than any checkpoint")
+        raise CheckpointError(file, "not a checkpoint: no risk_control header")
+    if data[:len(MAGIC)] != MAGIC:
+        raise CheckpointError(file, "not a checkpoint or corrupted: no risk_control header")
+    length = int.from_bytes(data[len(MAGIC):HEADER_BYTES], "little")
+    expected = HEADER_BYTES + length + _DIGEST_BYTES
+    if len(data) != expected:
+        raise CheckpointError(file, f"truncated or corrupted: {len(data)} bytes on disk, its header "
+                                    f"promises {expected}")
+    body = data[:HEADER_BYTES + length]
+    if hashlib.sha256(body).digest() != data[HEADER_BYTES + length:]:
+        raise CheckpointError(file, "corrupted: its SHA-256 digest does not match its contents")
+    return body[HEADER_BYTES:]
+
+
+def non_finite_entries(value: Any, prefix: str = "") -> list[str]:
+    """The keys (``policy.gain``, ``optimizer.state.0.exp_avg``...) of every tensor or float
+    under ``value`` that holds a NaN or an infinity."""
+    if isinstance(value, torch.Tensor):
+        finite = not value.is_floating_point() or bool(torch.isfinite(value).all())
+        return [] if finite else [prefix.rstrip(".")]
+    if isinstance(value, float):
+        return [] if math.isfinite(value) else [prefix.rstrip(".")]
+    if isinstance(value, dict):
+        return [k for key, item in value.items() for k in non_finite_entries(item, f"{prefix}{key}.")]
+    if isinstance(value, (list, tuple)):
+        return [k for i, item in enumerate(value) for k in non_finite_entries(item, f"{prefix}{i}.")]
+    return []
+
+
 # ----------------------------------------------------------------- save / load
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
-    """Write ``payload`` (tensors and plain values; see the module docstring) atomically to ``path``."""
+    """Write ``payload`` (tensors and plain values; see the module docstring) crash-safely to ``path``."""
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise ValueError(f"save_checkpoint: payload lacks the keys {missing}")
-    record = {"format_version": FORMAT_VERSION, "kind": KIND, **payload}
-    atomic_write(path, lambda handle: torch.save(record, handle))
+    buffer = io.BytesIO()
+    torch.save({"format_version": FORMAT_VERSION, "kind": KIND, **payload}, buffer)
+    sealed = seal(buffer.getvalue())
+    atomic_write(path, lambda handle: handle.write(sealed))
 
 
 def resolve_checkpoint_path(path: str | os.PathLike) -> Path:
@@ -131,19 +238,26 @@ def resolve_checkpoint_path(path: str | os.PathLike) -> Path:
     raise CheckpointError(path, "a directory without checkpoints/final.pt or checkpoints/last.pt")
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
-    """Load a checkpoint file or a run directory's checkpoint with ``weights_only=True``.
+def run_directory(checkpoint: str | os.PathLike) -> Path | None:
+    """The run directory a checkpoint file lives in (``<run>/checkpoints/<file>``), else None."""
+    file = Path(checkpoint)
+    return file.parent.parent if file.parent.name == "checkpoints" else None
 
-    Raises :class:`CheckpointError` for a missing, unreadable or foreign file.
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint file or a run directory's checkpoint, verified, with ``weights_only=True``.
+
+    Raises :class:`CheckpointError` for a missing, unreadable, corrupted or foreign file.
     The returned dict also carries ``"path"``: the file actually read.
     """
     file = resolve_checkpoint_path(path)
     try:
-        if not zipfile.is_zipfile(file):  # torch.save writes a zip archive; anything else is foreign or torn
-            raise CheckpointError(file, "not a checkpoint: not a torch.save archive (a torn write or another file)")
-        record = torch.load(file, map_location=map_location, weights_only=True)
-    except CheckpointError:
-        raise
+        data = file.read_bytes()
+    except OSError as error:
+        raise CheckpointError(file, f"unreadable ({type(error).__name__}: {error.strerror or error})") from None
+    payload = unseal(data, file)
+    try:
+        record = torch.load(io.BytesIO(payload), map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:
         raise CheckpointError(file, "not a checkpoint: it holds objects other than tensors and plain values "
                                     "(the weights_only loader refused it)") from None

@@ -5,39 +5,50 @@ the optimizer partial are built here from their ``_target_`` nodes, so that
 library constructors only ever see plain numbers, tensors and modules.
 
 :func:`validate` checks a training config and :func:`validate_evaluation` an
-evaluation config before any simulation; both raise :class:`ConfigError` with a
-one-line message that names the key and the expected range, e.g.
-``scenarios.n_paths=-3 must be a positive integer``.
+evaluation config before any simulation, against the schemas below
+(:data:`TRAIN_SCHEMA`, :data:`EVALUATE_SCHEMA`: every key with its type and range,
+see :mod:`risk_control.schema`). Both raise :class:`ConfigError` with a one-line
+message that names the full key, the value and the bound, e.g.
+``scenarios.n_paths=-3 must be a positive integer`` or
+``algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, ...``.
+
+:func:`resume_changes` lists what a resumed run's config changes relative to its
+checkpoint's (``key: old → new``); the trainer refuses those that change the
+problem unless ``allow_config_change=true``.
 """
 from __future__ import annotations
 
 import functools
-import math
-import numbers
 import os
 import uuid
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable
 
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from .gradients import ENGINES
 from .policy import Policy
 from .risk import RiskMeasure
+from .schema import (Bool, Choice, ConfigError, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts,
+                     Texts, Variants, check, show)
 from .sde import SCHEMES
 from .systems.base import System
+
+__all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
+           "check_resume_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
+           "FREE_ON_RESUME", "FIXED_ON_RESUME", "build_parts", "build_system", "build_risk", "build_optimizer",
+           "checkpoint_parts", "checkpoint_paths", "register_resolvers", "run_token", "resolve_device",
+           "resolve_dtype", "Parts", "CheckpointParts"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda", "auto")
 # evaluate_policy's ρ interval cuts the paths into 20 sections (its default ``batches``).
 MIN_EVALUATION_PATHS = 20
+# NoiseSource keys its streams by the seed's low 64 bits; larger seeds would alias smaller ones.
+MAX_SEED = 2**63 - 1
 OptimizerFactory = Callable[[Iterable[torch.Tensor]], torch.optim.Optimizer]
-
-
-class ConfigError(ValueError):
-    """A bad configuration value; the message is one line naming the key and what was expected."""
 
 
 # ----------------------------------------------------------------- resolvers
@@ -48,101 +59,139 @@ def run_token() -> str:
     return f"{os.getpid():x}{uuid.uuid4().hex[:4]}"
 
 
+def resume_directory(resume: str | None, default: str) -> str:
+    """The run directory a resumed run writes to: that of its checkpoint (``<run>/checkpoints/*.pt``
+    or ``<run>``), so that it continues the run's TensorBoard logs and checkpoints; ``default``
+    when not resuming, or when the checkpoint is not inside a run directory (or missing: the
+    trainer's load then says so)."""
+    if not resume:
+        return default
+    from .checkpoint import CheckpointError, resolve_checkpoint_path, run_directory
+
+    try:
+        found = run_directory(resolve_checkpoint_path(resume))
+    except CheckpointError:
+        return default
+    return str(found) if found is not None else default
+
+
 def register_resolvers() -> None:
-    """Register ``${unique:}`` (see :func:`run_token`) for the run directories in conf/."""
+    """Register ``${unique:}`` (see :func:`run_token`) and ``${resume_dir:resume,default}`` (see
+    :func:`resume_directory`) for the run directories in conf/."""
     if not OmegaConf.has_resolver("unique"):
         OmegaConf.register_new_resolver("unique", run_token)
+    if not OmegaConf.has_resolver("resume_dir"):
+        OmegaConf.register_new_resolver("resume_dir", resume_directory)
+
+
+# ----------------------------------------------------------------- schemas
+POSITIVE = dict(lo=0.0, lo_open=True)   # (0, inf)
+NON_NEGATIVE = dict(lo=0.0)             # [0, inf)
+
+
+def _obstacle_fields() -> dict:
+    return {"discs": Discs(), "y_max": Real(**POSITIVE), "margin": Real(1.0, lo_open=True),
+            "wall_weight": Real(**NON_NEGATIVE), "wall_offset": Real(**NON_NEGATIVE),
+            "inflation": Real(-1.0, lo_open=True)}
+
+
+def _system_fields(state_dim: int) -> dict:
+    """The keyword arguments every preset System passes on to the base class (state dimension n)."""
+    return {"horizon": Real(**POSITIVE), "steps": Int(1), "x0": RealOrReals(state_dim),
+            "goal": Reals(min_length=1, max_length=state_dim), **_obstacle_fields(),
+            "obstacle_weight": Real(**NON_NEGATIVE), "goal_weight": Real(**NON_NEGATIVE),
+            "goal_metric": RealOrReals(state_dim, **NON_NEGATIVE),
+            "tracking_weight": RealOrReals(state_dim, **NON_NEGATIVE),
+            "feedforward_weight": Real(**NON_NEGATIVE), "gain_weight": Real(**NON_NEGATIVE)}
+
+
+SYSTEM_SCHEMA = Variants({
+    "risk_control.systems.Unicycle": Node({
+        "speed": Real(**POSITIVE), "max_turn_rate": Real(**POSITIVE), "noise_scale": Reals(3, **NON_NEGATIVE),
+        **_system_fields(3)}),
+    "risk_control.systems.Astrobee": Node({
+        "mass": Real(**POSITIVE), "inertia": Real(**POSITIVE), "velocity_noise": Real(**NON_NEGATIVE),
+        "rate_noise": Real(**NON_NEGATIVE), **_system_fields(6)}),
+})
+_ALPHA = Real(0.0, 1.0, lo_open=True)
+RISK_SCHEMA = Variants({
+    "risk_control.risk.Expectation": Node({}),
+    "risk_control.risk.CVaR": Node({"alpha": _ALPHA}),
+    "risk_control.risk.WorstCase": Node({}),
+    "risk_control.risk.MeanCVaR": Node({"weight": Real(0.0, 1.0), "alpha": _ALPHA}),
+    "risk_control.risk.MeanUpperSemideviation": Node({"c": Real(0.0, 1.0)}),
+})
+_OPTIONAL_DECAY = Real(**NON_NEGATIVE, required=False)
+OPTIMIZER_SCHEMA = Variants({
+    "torch.optim.SGD": Node({
+        "_partial_": Bool(only=True), "lr": Real(**NON_NEGATIVE), "momentum": Real(0.0, 1.0, hi_open=True),
+        "dampening": Real(0.0, 1.0, required=False), "weight_decay": _OPTIONAL_DECAY,
+        "nesterov": Bool(required=False)}),
+    "torch.optim.Adam": Node({
+        "_partial_": Bool(only=True), "lr": Real(**NON_NEGATIVE), "betas": Reals(2, 0.0, 1.0, hi_open=True),
+        "eps": Real(**POSITIVE), "weight_decay": _OPTIONAL_DECAY, "amsgrad": Bool(required=False)}),
+})
+_DEVICE = Choice(DEVICES, prefixes=("cuda:",))
+
+# Checked in this order: the plain groups first, so that a bad algorithm.eta is named as
+# such rather than as the optimizer.lr that interpolates it.
+TRAIN_SCHEMA = Node({
+    "algorithm": Node({"eta": Real(**NON_NEGATIVE), "beta": Real(**NON_NEGATIVE), "gamma": Real(**NON_NEGATIVE),
+                       "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True)}),
+    "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
+                       "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
+    "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
+                     "n_trajectories": Int(0), "progress": Bool(), "num_threads": Int(1, nullable=True)}),
+    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0)}),
+    "system": SYSTEM_SCHEMA,
+    "risk": RISK_SCHEMA,
+    "optimizer": OPTIMIZER_SCHEMA,
+    "resume": Text(nullable=True),
+    "allow_config_change": Bool(),
+    "output_dir": Text(),
+    # torchrun only; absent from conf/ (added with +distributed.timeout_s=...)
+    "distributed": Node({"timeout_s": Real(**POSITIVE, required=False)}, required=False),
+})
+
+EVALUATE_SCHEMA = Node({
+    "system": Variants(SYSTEM_SCHEMA.schemas, required=False, nullable=True),
+    "checkpoint": TextOrTexts(nullable=True),
+    "checkpoints": Texts(),
+    "labels": Texts(names=True),
+    "n_paths": Int(MIN_EVALUATION_PATHS),
+    "seed": Int(0, MAX_SEED, hi_name="2^63 - 1", nullable=True),
+    "chunk_size": Int(1),
+    "scheme": Choice(SCHEMES, nullable=True),
+    "dtype": Choice(tuple(DTYPES), nullable=True),
+    "device": _DEVICE,
+    "num_threads": Int(1, nullable=True),
+    "progress": Bool(),
+    "inflations": Reals(**NON_NEGATIVE),
+    "inflation_n_paths": Int(MIN_EVALUATION_PATHS),
+    "n_trajectories": Int(0),
+    "output_dir": Text(),
+    "distributed": Node({"timeout_s": Real(**POSITIVE, required=False)}, required=False),  # as for training
+})
 
 
 # ----------------------------------------------------------------- checks
-_MISSING = object()
-
-
-def _get(cfg: DictConfig, key: str) -> Any:
-    value = OmegaConf.select(cfg, key, default=_MISSING)  # an absent key and '???' both give the default
-    if value is _MISSING:
-        raise ConfigError(f"{key} is missing from the config")
-    return value
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
-
-
-def _int(cfg: DictConfig, key: str, *, minimum: int, optional: bool = False) -> None:
-    value = _get(cfg, key)
-    if optional and value is None:
-        return
-    if not _is_int(value) or value < minimum:
-        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
-        raise ConfigError(f"{key}={value!r} must be {what}{' or null' if optional else ''}")
-
-
-def _real(cfg: DictConfig, key: str, lo: float, hi: float = math.inf, *, lo_open: bool = False) -> None:
-    value = _get(cfg, key)
-    rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{']' if math.isfinite(hi) else ')'}"
-    if not _is_real(value) or not ((lo < value if lo_open else lo <= value) and value <= hi):
-        raise ConfigError(f"{key}={value!r} must be a number in {rng}")
-
-
-def _choice(cfg: DictConfig, key: str, options: Sequence[str], *, optional: bool = False) -> None:
-    value = _get(cfg, key)
-    if optional and value is None:
-        return
-    if value not in options:
-        raise ConfigError(f"{key}={value!r} must be one of {', '.join(options)}{' or null' if optional else ''}")
-
-
-def _device_name(cfg: DictConfig, key: str) -> None:
-    value = _get(cfg, key)
-    if not isinstance(value, str) or not (value in DEVICES or value.startswith("cuda:")):
-        raise ConfigError(f"{key}={value!r} must be one of {', '.join(DEVICES)} (or cuda:<index>)")
-    if value.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"{key}={value} but CUDA is not available here; expected cpu or auto")
-
-
 def _one_line(error: BaseException) -> str:
     # Hydra wraps constructor errors in InstantiationException; the cause says what is wrong.
     cause = error.__cause__ or error
     return " ".join(str(cause).split())
 
 
+def _cuda_present(key: str, value: str) -> None:
+    if value.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"{key}={value} but CUDA is not available here; expected cpu or auto")
+
+
 def validate(cfg: DictConfig) -> None:
     """Check a training config (conf/train.yaml) before any simulation; raise :class:`ConfigError`."""
-    _int(cfg, "scenarios.n_paths", minimum=1)
-    _int(cfg, "scenarios.seed", minimum=0)
-    _choice(cfg, "scenarios.scheme", SCHEMES)
-    _choice(cfg, "scenarios.dtype", tuple(DTYPES))
-    _device_name(cfg, "scenarios.device")
-    _int(cfg, "system.steps", minimum=1)
-    _real(cfg, "system.horizon", 0.0, lo_open=True)
-    for key in ("eta", "beta", "gamma"):
-        _real(cfg, f"algorithm.{key}", 0.0)
-    _int(cfg, "algorithm.iterations", minimum=0)
-    _choice(cfg, "algorithm.engine", ENGINES)
-    _int(cfg, "algorithm.chunk_size", minimum=1, optional=True)
-    risk = _get(cfg, "risk")
-    if "alpha" in risk:
-        _real(cfg, "risk.alpha", 0.0, 1.0, lo_open=True)
-    for key in ("weight", "c"):
-        if key in risk:
-            _real(cfg, f"risk.{key}", 0.0, 1.0)
-    _int(cfg, "logging.interval", minimum=1)
-    _int(cfg, "logging.figure_every", minimum=0)
-    _int(cfg, "logging.checkpoint_every", minimum=0)
-    _int(cfg, "logging.n_trajectories", minimum=0)
-    _int(cfg, "logging.num_threads", minimum=1, optional=True)
-    _int(cfg, "reference.iterations", minimum=1)
-    continuation = _get(cfg, "reference.continuation")
-    if (not isinstance(continuation, ListConfig) or len(continuation) == 0
-            or not all(_is_real(s) and s >= 0 for s in continuation) or continuation[-1] != 1.0):
-        raise ConfigError(f"reference.continuation={_plain(continuation)!r} must be a list of numbers >= 0 "
-                          "ending at 1.0")
-    # Whatever the explicit checks above miss, the constructors catch; name the group.
+    check(cfg, TRAIN_SCHEMA)
+    _cuda_present("scenarios.device", cfg.scenarios.device)
+    # What the schema cannot see (a user's own System class, cross-key constraints), the
+    # constructors catch; name the group.
     for group, build in (("system", build_system), ("risk", build_risk)):
         try:
             build(cfg[group])
@@ -156,31 +205,13 @@ def validate(cfg: DictConfig) -> None:
 
 def validate_evaluation(cfg: DictConfig) -> None:
     """Check an evaluation config (conf/evaluate.yaml); the checkpoint's own checks come after loading."""
-    single, several = _get(cfg, "checkpoint"), _get(cfg, "checkpoints")
-    if single is not None and not isinstance(single, (str, ListConfig)):
-        raise ConfigError(f"checkpoint={single!r} must be a path to a checkpoint file or a run directory")
-    if not isinstance(several, ListConfig) or not all(isinstance(p, str) for p in several):
-        raise ConfigError(f"checkpoints={_plain(several)!r} must be a list of paths")
-    if single is None and len(several) == 0:
+    check(cfg, EVALUATE_SCHEMA)
+    if cfg.checkpoint is None and len(cfg.checkpoints) == 0:
         raise ConfigError("checkpoint is missing: pass checkpoint=<file or run dir> or checkpoints=[a,b,...]")
-    labels = _get(cfg, "labels")
-    if not isinstance(labels, ListConfig):
-        raise ConfigError(f"labels={_plain(labels)!r} must be a list of names")
     n_checkpoints = len(checkpoint_paths(cfg))
-    if len(labels) not in (0, n_checkpoints):
-        raise ConfigError(f"labels has {len(labels)} entries; expected one per checkpoint ({n_checkpoints})")
-    _int(cfg, "n_paths", minimum=MIN_EVALUATION_PATHS)
-    _int(cfg, "seed", minimum=0, optional=True)
-    _int(cfg, "chunk_size", minimum=1)
-    _choice(cfg, "scheme", SCHEMES, optional=True)
-    _choice(cfg, "dtype", tuple(DTYPES), optional=True)
-    _device_name(cfg, "device")
-    _int(cfg, "num_threads", minimum=1, optional=True)
-    _int(cfg, "inflation_n_paths", minimum=MIN_EVALUATION_PATHS)
-    _int(cfg, "n_trajectories", minimum=0)
-    inflations = _get(cfg, "inflations")
-    if not isinstance(inflations, ListConfig) or not all(_is_real(p) and p >= 0 for p in inflations):
-        raise ConfigError(f"inflations={_plain(inflations)!r} must be a list of numbers >= 0 (0.1 is +10%)")
+    if len(cfg.labels) not in (0, n_checkpoints):
+        raise ConfigError(f"labels has {len(cfg.labels)} entries; expected one per checkpoint ({n_checkpoints})")
+    _cuda_present("device", cfg.device)
 
 
 def checkpoint_paths(cfg: DictConfig) -> list[str]:
@@ -190,8 +221,60 @@ def checkpoint_paths(cfg: DictConfig) -> list[str]:
     return [str(p) for p in paths] + [str(p) for p in cfg.get("checkpoints") or []]
 
 
-def _plain(value: Any) -> Any:
-    return OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value
+# ----------------------------------------------------------------- resume
+# Keys a resumed run may change freely: how long it runs, how it logs, where and in what
+# pieces it computes. A prefix covers its whole group.
+FREE_ON_RESUME = ("algorithm.iterations", "algorithm.chunk_size", "logging", "scenarios.device", "resume",
+                  "allow_config_change", "output_dir", "distributed", "hydra")
+# Keys that fix the shapes of what a checkpoint holds (ζ (N,), v (S, m)): never changeable.
+FIXED_ON_RESUME = ("system._target_", "system.steps", "scenarios.n_paths")
+ABSENT = "(absent)"
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flatten(item, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: value}
+
+
+def _covered(key: str, prefixes: Iterable[str]) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+def resume_changes(saved: DictConfig | str, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, old, new)`` for every leaf where ``cfg`` differs from a checkpoint's saved config,
+    leaving out :data:`FREE_ON_RESUME`; a key present on one side only shows :data:`ABSENT`."""
+    old_cfg = OmegaConf.create(saved) if isinstance(saved, str) else saved
+    old = _flatten(OmegaConf.to_container(old_cfg, resolve=True))
+    new = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    changes = []
+    for key in sorted(set(old) | set(new)):
+        before, after = old.get(key, ABSENT), new.get(key, ABSENT)
+        if before != after and not _covered(key, FREE_ON_RESUME):
+            changes.append((key, before, after))
+    return changes
+
+
+def describe_changes(changes: list[tuple[str, Any, Any]]) -> str:
+    """``a.b: 1 → 2; c: 'x' → 'y'`` (one line)."""
+    text = lambda v: v if v is ABSENT else show(v)  # noqa: E731
+    return "; ".join(f"{key}: {text(before)} → {text(after)}" for key, before, after in changes)
+
+
+def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
+    """Refuse a resume whose config changes the problem (see :func:`resume_changes`), listing every
+    change, unless ``cfg.allow_config_change``; a change of :data:`FIXED_ON_RESUME` always."""
+    changes = resume_changes(saved, cfg)
+    for key, before, after in changes:
+        if _covered(key, FIXED_ON_RESUME):
+            raise ConfigError(f"{where}: {key}={show(after)} differs from the checkpoint's {show(before)}; the "
+                              "saved policy and ζ have its shape, so a resumed run keeps it")
+    if changes and not cfg.get("allow_config_change", False):
+        raise ConfigError(f"{where}: the config changes the problem ({describe_changes(changes)}); resume with "
+                          "the checkpoint's values, or pass allow_config_change=true to go on with these")
 
 
 # ----------------------------------------------------------------- builders

@@ -6,6 +6,11 @@
 Both players read (u_n, ζ_n): a simultaneous step. γ = 0 is the plain rule.
 The gradient is taken in the U inner product, so SGD(lr=η) is the paper's
 constant step whatever the number of grid steps.
+
+Sharded over K processes (``communicator`` with world_size K > 1, see
+:mod:`risk_control.distributed`), each rank holds its n_r of the N paths and their ζ;
+the gradient is all-reduced, the projection and every reported statistic are global,
+so every rank takes the same step as one process over all N paths would.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .distributed import Communicator, DistributedRisk
 from .policy import Policy
 from .risk import RiskMeasure
 from .sde import Rollout
@@ -37,8 +43,8 @@ class GDAStep:
     collision_rate: float
     zeta_max: float
     zeta_at_upper: int        # how many ζ_n sit at the dual set's upper bound
-    costs: Tensor             # J_n (N,), detached
-    zeta: Tensor              # ζ_n (N,)
+    costs: Tensor             # J_n (N,), detached; sharded: this rank's (n_r,)
+    zeta: Tensor              # ζ_n (N,); sharded: this rank's (n_r,)
 
     def scalars(self) -> dict[str, float]:
         keys = ("grad_norm", "step_norm", "risk", "objective", "mean_cost", "collision_rate",
@@ -53,12 +59,21 @@ def _check_rate(name: str, value: float) -> float:
 
 
 class GDA:
-    """Holds the descent player (policy + optimizer) and the ascent player (ζ)."""
+    """Holds the descent player (policy + optimizer) and the ascent player (ζ).
+
+    With a ``communicator`` of world_size > 1, ``n_paths`` and ``zeta`` are this rank's
+    shard (n_r,), the oracle's gradient is a mean over the rank's paths, and ``risk``
+    is wrapped in :class:`~risk_control.distributed.DistributedRisk` (unless it already is).
+    """
 
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int,
-                 beta: float, gamma: float = 0.0, zeta: Tensor | None = None):
+                 beta: float, gamma: float = 0.0, zeta: Tensor | None = None,
+                 communicator: Communicator | None = None):
         if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths <= 0:
             raise ValueError(f"n_paths={n_paths!r} must be a positive integer")
+        self.communicator = communicator if communicator is not None and communicator.distributed else None
+        if self.communicator is not None and not isinstance(risk, DistributedRisk):
+            risk = DistributedRisk(risk, self.communicator)
         self.policy, self.optimizer, self.risk = policy, optimizer, risk
         self.beta = _check_rate("beta", beta)
         self.gamma = _check_rate("gamma", gamma)
@@ -68,6 +83,8 @@ class GDA:
         if self.zeta.shape != (n_paths,):
             raise ValueError(f"zeta must have shape ({n_paths},), got {tuple(self.zeta.shape)}")
         self.iteration = 0
+        self.n_total = n_paths if self.communicator is None else \
+            int(self.communicator.all_reduce_sum_(torch.tensor([n_paths], device=ref.device)))
 
     def step(self, gradient_oracle: GradientOracle) -> GDAStep:
         """One simultaneous descent–ascent step; returns the quantities at (u_n, ζ_n)."""
@@ -77,6 +94,8 @@ class GDA:
         rollout = gradient_oracle(weights)
         costs = rollout.costs.detach()
         params = (policy.feedforward, policy.gain)
+        if self.communicator is not None:
+            self._reduce_gradients(params)
         riesz = policy.riesz([p.grad for p in params])
         for p, g in zip(params, riesz):
             p.grad.copy_(g)
@@ -85,6 +104,8 @@ class GDA:
         step_norm = policy.norm([p.detach() - b for p, b in zip(params, before)])
         self.zeta = self.risk.project(zeta + self.beta * (1.0 - 2.0 * gamma * zeta) * costs)
         upper = self.risk.upper_bound
+        if self.communicator is not None:
+            return self._global_record(policy.norm(riesz), step_norm, weights, costs, rollout.collided, zeta)
         record = GDAStep(
             iteration=self.iteration,
             grad_norm=float(policy.norm(riesz)),
@@ -95,6 +116,38 @@ class GDA:
             collision_rate=float(rollout.collided.double().mean()),
             zeta_max=float(zeta.max()),
             zeta_at_upper=int((zeta >= upper * (1 - 1e-9)).sum()) if math.isfinite(upper) else 0,
+            costs=costs,
+            zeta=zeta,
+        )
+        self.iteration += 1
+        return record
+
+    def _reduce_gradients(self, params: tuple[Tensor, ...]) -> None:
+        """Σ_r (n_r/N) · (rank r's mean gradient) = the gradient of the mean over all N paths:
+        one all-reduce of O(parameters)."""
+        flat = torch.cat([p.grad.reshape(-1) for p in params]) * (self.zeta.numel() / self.n_total)
+        self.communicator.all_reduce_sum_(flat)
+        for p, g in zip(params, flat.split([p.numel() for p in params])):
+            p.grad.copy_(g.view_as(p))
+
+    def _global_record(self, grad_norm: Tensor, step_norm: Tensor, weights: Tensor, costs: Tensor,
+                       collided: Tensor, zeta: Tensor) -> GDAStep:
+        """The GDAStep of the sharded iteration: every figure over all N paths."""
+        comm, upper = self.communicator, self.risk.upper_bound
+        at_upper = (zeta >= upper * (1 - 1e-9)).sum() if math.isfinite(upper) else zeta.new_zeros(())
+        local = ((weights * costs).sum(), costs.sum(), collided.sum(), at_upper)
+        sums = comm.all_reduce_sum_(torch.stack([x.double() for x in local]))
+        objective, total_cost, hits, n_upper = sums.tolist()
+        record = GDAStep(
+            iteration=self.iteration,
+            grad_norm=float(grad_norm),
+            step_norm=float(step_norm),
+            risk=float(self.risk.value(costs)),
+            objective=objective / self.n_total,
+            mean_cost=total_cost / self.n_total,
+            collision_rate=hits / self.n_total,
+            zeta_max=float(comm.all_reduce_max(zeta.max())),
+            zeta_at_upper=int(n_upper),
             costs=costs,
             zeta=zeta,
         )

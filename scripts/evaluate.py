@@ -7,12 +7,21 @@
 Writes, under outputs/evaluate/<timestamp>_<unique>/: results.json, results.md (one
 column per checkpoint, like the paper's Tables 1-2), cost_density.png (densities
 overlaid) and trajectories_<label>.png (100 sample paths over the obstacles).
-Exit codes: 0 done, 1 bad configuration or checkpoint (one line on stderr), 130 interrupted.
+Exit codes: 0 done; 1 a bad configuration or checkpoint (one line on stderr, also for a
+misspelled key); 130 / 143 stopped by SIGINT / SIGTERM. results.json and the other files are
+written atomically, at the end: a stopped evaluation leaves none half-written, and run
+again (the fresh paths are keyed by seed and path index) it gives the same result.
+
+Under ``torchrun --nproc_per_node=K scripts/evaluate.py ...`` each process simulates a
+contiguous shard of the fresh paths; collision counts are all-reduced (exactly the
+single-process counts) and the costs gathered for the statistics; rank 0 writes.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
+import signal
 import sys
 from pathlib import Path
 
@@ -22,11 +31,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from risk_control import plots
 from risk_control.checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
-from risk_control.config import (ConfigError, build_system, checkpoint_parts, checkpoint_paths, register_resolvers,
-                                 resolve_device, resolve_dtype, validate_evaluation)
-from risk_control.evaluation import evaluate_policy, inflation_sweep, inflation_table, markdown_table, sample_trajectories
+from risk_control.cli import GracefulStop, StartupErrors, signal_exit_code
+from risk_control.config import (EVALUATE_SCHEMA, MIN_EVALUATION_PATHS, ConfigError, build_system, checkpoint_parts,
+                                 checkpoint_paths, register_resolvers, resolve_device, resolve_dtype,
+                                 validate_evaluation)
+from risk_control.distributed import DEFAULT_TIMEOUT_S, Communicator
+from risk_control.evaluation import (_quantiles, collision_interval, evaluate_policy, inflation_table, markdown_table,
+                                     mean_interval, risk_interval, sample_trajectories)
+from risk_control.risk import CVaR
 
 register_resolvers()
+STARTUP = StartupErrors(EVALUATE_SCHEMA)
 SEED_OFFSET = 1_000_003  # default evaluation seed = training seed + this: fresh paths, reproducibly
 
 
@@ -68,36 +83,76 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
              record, parts) for label, record, parts in loaded]
 
 
+def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_costs: bool = True, **common):
+    """``evaluate_policy`` over paths 0..n_paths-1; under torchrun each rank simulates its shard.
+
+    The collision count is all-reduced and the costs gathered, so every statistic is over all
+    n_paths. The gathered costs are evaluate_policy's float32 copies: exact for a float32 run,
+    rounded to float32 (the statistics to ~1e-7 relative) for a float64 one.
+    """
+    if not comm.distributed:
+        return evaluate_policy(system, policy, n_paths=n_paths, keep_costs=keep_costs, **common)
+    start, stop = comm.shard(n_paths)
+    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, **common)
+    collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
+    costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
+    wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
+    level = local.collision_rate.confidence
+    return dataclasses.replace(
+        local, n_paths=n_paths, start=0, collisions=collisions, wall_time_s=wall,
+        collision_rate=collision_interval(collisions, n_paths, level), mean_cost=mean_interval(costs, level),
+        risk=risk_interval(costs, common["risk"], level), cvar_05=risk_interval(costs, CVaR(0.05), level),
+        quantiles=_quantiles(torch.sort(costs).values), costs=costs.float() if keep_costs else None)
+
+
 def evaluate(cfg: DictConfig) -> dict:
-    """Evaluate every checkpoint the config names; write and return the results."""
+    """Evaluate every checkpoint the config names; write (rank 0) and return the results."""
     validate_evaluation(cfg)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
+    # before _load: under torchrun with CUDA it makes "cuda" mean this rank's GPU
+    with Communicator.from_env(timeout_s=float(OmegaConf.select(cfg, "distributed.timeout_s",
+                                                                default=DEFAULT_TIMEOUT_S)),
+                               device=str(cfg.device)) as comm:
+        return _evaluate_all(cfg, comm)
+
+
+def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
+    for key in ("n_paths", "inflation_n_paths"):
+        if int(cfg[key]) // comm.world_size < MIN_EVALUATION_PATHS:
+            raise ConfigError(f"{key}={cfg[key]} gives {int(cfg[key]) // comm.world_size} paths to some of the "
+                              f"{comm.world_size} processes; expected at least {MIN_EVALUATION_PATHS} each")
     out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if comm.is_main:
+        out.mkdir(parents=True, exist_ok=True)
     entries = _load(cfg)
     results, sweeps, report, slugs = {}, {}, {}, set()
     for label, record, parts in entries:
         seed = int(cfg.seed) if cfg.seed is not None else parts.training_seed + SEED_OFFSET
         scheme = cfg.scheme or parts.scheme
         common = dict(seed=seed, chunk_size=int(cfg.chunk_size), risk=parts.risk, scheme=scheme,
-                      progress=bool(cfg.progress))
-        print(f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}",
-              file=sys.stderr)
-        result = evaluate_policy(parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
-        sweep = (inflation_sweep(parts.system, parts.policy, [float(p) for p in cfg.inflations],
-                                 n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)
-                 if len(cfg.inflations) else [])
+                      progress=bool(cfg.progress) and comm.is_main)
+        if comm.is_main:
+            print(f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}",
+                  file=sys.stderr)
+        result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
+        # as inflation_sweep, shard by shard: the same noise at every inflation
+        sweep = [_evaluate_paths(comm, parts.system.with_obstacles(parts.system.obstacles.inflated(float(p))),
+                                 parts.policy, n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)
+                 for p in cfg.inflations]
         results[label], sweeps[label] = result, sweep
         report[label] = {"checkpoint": record["path"], "system": record["system"],
                          "training_iterations": int(record["iteration"]), "training_seed": parts.training_seed,
                          "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
-        if int(cfg.n_trajectories) > 0:
+        if int(cfg.n_trajectories) > 0 and comm.is_main:
             states = sample_trajectories(parts.system, parts.policy, n=int(cfg.n_trajectories), seed=seed,
                                          scheme=scheme)
             _save_figure(out / f"trajectories_{_slug(label, slugs)}.png", plots.trajectories_figure(
                 parts.plot_system, states.cpu().double(), reference=parts.policy.reference.cpu().double(),
                 title=f"{record['system']}, {label}: {states.shape[1]} fresh paths"))
+    payload = {"config": OmegaConf.to_container(cfg, resolve=True), "results": report}
+    if not comm.is_main:
+        return payload
     costs = {label: r.costs for label, r in results.items()}
     positive = all(bool((c > 0).all()) for c in costs.values())
     _save_figure(out / "cost_density.png", plots.cost_density_figure(
@@ -106,7 +161,6 @@ def evaluate(cfg: DictConfig) -> dict:
     markdown = f"# Evaluation on fresh paths\n\n{table}"
     if any(sweeps.values()):
         markdown += f"\n## Collision rate as the obstacles grow\n\n{inflation_table(sweeps)}"
-    payload = {"config": OmegaConf.to_container(cfg, resolve=True), "results": report}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)
@@ -114,17 +168,27 @@ def evaluate(cfg: DictConfig) -> dict:
     return payload
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signum)
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    STARTUP.release()
+    # SIGTERM stops like Ctrl-C; SIGINT too when a background launch set it to "ignore".
+    for signum in GracefulStop.SIGNALS:
+        signal.signal(signum, _interrupt)
     try:
         evaluate(cfg)
     except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:
-        print("interrupted: nothing written for the unfinished evaluation", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as stop:
+        print("interrupted: nothing written for the unfinished evaluation; run it again for the same result",
+              file=sys.stderr)
+        sys.exit(signal_exit_code(stop.args[0] if stop.args else signal.SIGINT))
 
 
 if __name__ == "__main__":
-    main()
+    with STARTUP:
+        main()

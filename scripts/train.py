@@ -4,9 +4,12 @@
     python scripts/train.py system=astrobee risk=cvar risk.alpha=0.05 algorithm.gamma=1e-8
     python scripts/train.py -m risk.alpha=1,0.2,0.05           # a sweep, one run per α
     python scripts/train.py experiment=unicycle_cvar           # the paper's setting
+    python scripts/train.py resume=outputs/train/<day>/<run> algorithm.iterations=600   # go on
 
-A thin wrapper: the work is risk_control.training.train(cfg). Exit codes: 0 done,
-1 bad configuration or checkpoint, or a diverged run (one line on stderr), 130 interrupted (last.pt written).
+A thin wrapper: the work is risk_control.training.train(cfg). Exit codes: 0 done;
+1 a bad configuration or checkpoint, or a diverged run (one line on stderr, also for a
+misspelled key); 130 / 143 stopped by SIGINT / SIGTERM (last.pt written when the
+iterations had begun: resume= goes on from it).
 """
 from __future__ import annotations
 
@@ -17,22 +20,25 @@ import hydra
 from omegaconf import DictConfig
 
 from risk_control.checkpoint import CheckpointError
-from risk_control.config import ConfigError, register_resolvers
+from risk_control.cli import GracefulStop, StartupErrors, signal_exit_code
+from risk_control.config import TRAIN_SCHEMA, ConfigError, register_resolvers
 from risk_control.training import TrainingDiverged, train
 
 register_resolvers()
+STARTUP = StartupErrors(TRAIN_SCHEMA)
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+def _stop_now(signum, frame):
+    # Until train() installs its graceful stop (after validation), a signal just ends the process.
+    raise SystemExit(signal_exit_code(signum))
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def main(cfg: DictConfig) -> float:
-    # SIGTERM (a scheduler's pre-emption) stops like Ctrl-C. SIGINT too, even when the shell
-    # that launched us in the background set it to "ignore" (Python then installs no handler).
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _interrupt)
+    STARTUP.release()
+    # SIGINT too, even when the shell that launched us in the background set it to "ignore".
+    for signum in GracefulStop.SIGNALS:
+        signal.signal(signum, _stop_now)
     try:
         result = train(cfg)
     except (ConfigError, CheckpointError, TrainingDiverged) as error:
@@ -40,9 +46,10 @@ def main(cfg: DictConfig) -> float:
         sys.exit(1)
     print(result.summary())
     if result.interrupted:
-        sys.exit(130)
+        sys.exit(signal_exit_code(result.stop_signal or signal.SIGINT))
     return result.final["risk"]  # the objective a Hydra sweeper (e.g. Optuna) minimises
 
 
 if __name__ == "__main__":
-    main()
+    with STARTUP:
+        main()

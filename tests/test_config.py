@@ -16,7 +16,8 @@ from omegaconf import OmegaConf
 
 from risk_control import risk as risk_module
 from risk_control.config import (ConfigError, build_optimizer, build_parts, build_risk, build_system,
-                                 register_resolvers, run_token, validate, validate_evaluation)
+                                 describe_changes, register_resolvers, resume_changes, run_token, validate,
+                                 validate_evaluation)
 from risk_control.systems import SYSTEMS, System
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -143,10 +144,10 @@ BAD_TRAIN = [
     ("scenarios.dtype=float16", "scenarios.dtype='float16'", "float32, float64"),
     ("scenarios.device=tpu", "scenarios.device='tpu'", "cpu, cuda, auto"),
     ("scenarios.scheme=rk4", "scenarios.scheme='rk4'", "euler, milstein"),
-    ("scenarios.seed=-1", "scenarios.seed=-1", ">= 0"),
+    ("scenarios.seed=-1", "scenarios.seed=-1", "[0, 2^63 - 1]"),
     ("logging.interval=0", "logging.interval=0", "positive integer"),
     ("reference.continuation=[0,0.5]", "reference.continuation=[0, 0.5]", "ending at 1.0"),
-    ("system.noise_scale=[1,2]", "system:", "noise_scale"),  # caught by the constructor, group named
+    ("system.noise_scale=[1,2]", "system.noise_scale=[1, 2]", "a list of 3 numbers in [0, inf)"),
     ("risk=mean_cvar risk.weight=2", "risk.weight=2", "[0, 1]"),
     ("risk=semideviation risk.c=-0.5", "risk.c=-0.5", "[0, 1]"),
 ]
@@ -192,3 +193,153 @@ def test_validate_evaluation_rejects_bad_values(overrides, expected):
 def test_config_error_is_a_value_error():
     """Callers that catch ValueError (the library's convention for bad input) also catch ConfigError."""
     assert issubclass(ConfigError, ValueError)
+
+
+# ----------------------------------------------------------------------- the schema
+def _leaves(value, prefix=""):
+    """(full key, value) of every leaf of a plain config container."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield from _leaves(item, f"{prefix}{key}.")
+    else:
+        yield prefix[:-1], value
+
+
+def _wrong_type(value):
+    """A value of another type than ``value``: a number for a string, a list of mixed types for null
+    (neither a string nor a number), else a string."""
+    return 12345 if isinstance(value, str) else [1, "x"] if value is None else "oops"
+
+
+TRAIN_VARIANTS = [["system=unicycle"], ["system=astrobee"], *[[f"risk={r}"] for r in _options("risk")],
+                  ["optimizer=sgd"], ["optimizer=adam"]]
+
+
+@pytest.mark.parametrize("overrides", TRAIN_VARIANTS, ids=[v[0] for v in TRAIN_VARIANTS])
+def test_every_training_key_is_type_checked_naming_the_full_key(overrides):
+    """Each option composes to a config the schema accepts (so it lists every key), and every
+    leaf key set to a value of the wrong type is refused in one line that starts with the full
+    key and the value: no key goes unchecked."""
+    cfg = _compose(overrides)
+    validate(cfg)
+    for key, value in _leaves(OmegaConf.to_container(cfg, resolve=True)):
+        if key.split(".")[-1] in ("_target_",):  # a class name: a wrong one is refused by import, below
+            continue
+        bad = cfg.copy()
+        OmegaConf.update(bad, key, _wrong_type(value), merge=False)
+        with pytest.raises(ConfigError) as info:
+            validate(bad)
+        message = str(info.value)
+        assert message.startswith(f"{key}=") and "\n" not in message, (key, message)
+
+
+def test_every_evaluation_key_is_type_checked_naming_the_full_key():
+    """The same for conf/evaluate.yaml, with the optional system group filled in."""
+    cfg = _compose(["checkpoint=run", "system=astrobee"], name="evaluate")
+    validate_evaluation(cfg)
+    for key, value in _leaves(OmegaConf.to_container(cfg, resolve=True)):
+        if key.endswith("_target_"):
+            continue
+        bad = cfg.copy()
+        OmegaConf.update(bad, key, _wrong_type(value), merge=False)
+        with pytest.raises(ConfigError) as info:
+            validate_evaluation(bad)
+        assert str(info.value).startswith(f"{key}="), (key, str(info.value))
+
+
+# Keys the schema does not know (added with +, which Hydra lets through), and what the message names.
+UNKNOWN = [
+    (["+algorithm.etaa=1"], "algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, engine, eta,"),
+    (["+system.foo.bar=2"], "system.foo.bar=2 is not a config key; system (Unicycle) has discs,"),
+    (["+logging.intervall=3"], "logging.intervall=3 is not a config key; logging has checkpoint_every,"),
+    (["risk=expectation", "+risk.alpha=0.1"], "risk.alpha=0.1 is not a config key; risk (Expectation) has no keys"),
+    (["+seed=3"], "seed=3 is not a config key; the config has algorithm,"),
+]
+
+
+@pytest.mark.parametrize("overrides,expected", UNKNOWN, ids=[u[0][-1] for u in UNKNOWN])
+def test_unknown_keys_are_refused_naming_the_full_key_and_the_known_ones(overrides, expected):
+    """A misspelled key, also nested, is refused in one line naming its full key, its value and
+    the keys that node does have."""
+    with pytest.raises(ConfigError) as info:
+        validate(_compose(overrides))
+    assert str(info.value).startswith(expected) and "\n" not in str(info.value), str(info.value)
+
+
+BAD_RANGES = [
+    ("system=astrobee system.mass=0", "system.mass=0 must be a number in (0, inf)"),
+    ("system.margin=1", "system.margin=1 must be a number in (1, inf)"),
+    ("system.discs=[[1,2,-0.5]]", "system.discs=[[1, 2, -0.5]] must be a list of discs [c_x, c_y, r] with r > 0"),
+    ("system.goal=[1,2,3,4]", "system.goal=[1, 2, 3, 4] must be a list of 1 to 3 numbers"),
+    ("system.steps=2.5", "system.steps=2.5 must be a positive integer"),
+    ("optimizer=sgd optimizer.momentum=1", "optimizer.momentum=1 must be a number in [0, 1)"),
+    ("optimizer.betas=[0.9,1.0]", "optimizer.betas=[0.9, 1.0] must be a list of 2 numbers in [0, 1)"),
+    ("optimizer._partial_=false", "optimizer._partial_=false must be true"),
+    ("logging.progress=maybe", "logging.progress='maybe' must be true or false"),
+    ("algorithm.eta=nan", "algorithm.eta=nan must be a number in [0, inf)"),
+    ("scenarios.n_paths=1e3", "scenarios.n_paths=1000.0 must be a positive integer"),
+    ("+distributed.timeout_s=0", "distributed.timeout_s=0 must be a number in (0, inf)"),
+    ("allow_config_change=1", "allow_config_change=1 must be true or false"),
+    ("system._target_=risk_control.systems.Nope", "system._target_='risk_control.systems.Nope' must name an "
+                                                  "importable class"),
+]
+
+
+@pytest.mark.parametrize("override,expected", BAD_RANGES, ids=[b[0] for b in BAD_RANGES])
+def test_out_of_range_values_name_key_value_and_bound(override, expected):
+    """Values of the right type but out of range, in every group, give the exact one-line message."""
+    with pytest.raises(ConfigError) as info:
+        validate(_compose(override.split()))
+    assert str(info.value) == expected
+
+
+def test_an_interpolated_value_names_its_source():
+    """A bad value that comes from an interpolation is reported with the interpolation, so the
+    user sees which key to fix (here lr = x0[0] = -1, valid as a position, not as a step)."""
+    cfg = _compose(["system.x0=[-1,0,0]"])
+    cfg.optimizer.lr = "${system.x0[0]}"
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    assert str(info.value) == "optimizer.lr=-1 must be a number in [0, inf) (it is ${system.x0[0]})"
+
+
+def test_resume_changes_lists_problem_keys_but_not_free_ones():
+    """A resumed config that changes α and η but also the iteration count, the logging and the
+    output directory: only α and η are listed, each as (key, old, new)."""
+    saved = OmegaConf.to_yaml(_compose(), resolve=True)
+    cfg = _compose(["risk.alpha=0.2", "algorithm.eta=0.01", "algorithm.iterations=999", "logging.interval=3",
+                    "output_dir=/elsewhere"])
+    changes = resume_changes(saved, cfg)
+    assert [key for key, _, _ in changes] == ["algorithm.eta", "optimizer.lr", "risk.alpha"]
+    assert ("risk.alpha", 0.05, 0.2) in changes
+    assert describe_changes(changes[-1:]) == "risk.alpha: 0.05 → 0.2"
+    assert resume_changes(saved, _compose(["algorithm.iterations=5"])) == []
+
+
+def test_a_class_the_schema_does_not_list_gets_its_keys_from_its_signature():
+    """A _target_ outside the schema (a user's own class) may take exactly its constructor's
+    keyword arguments: a misspelled one is refused naming the ones that exist."""
+    from risk_control.config import TRAIN_SCHEMA
+    from risk_control.schema import check
+
+    node = OmegaConf.create({"system": {"_target_": "torch.nn.Linear", "in_features": 2, "out_featurs": 3}})
+    with pytest.raises(ConfigError) as info:
+        check(node, type(TRAIN_SCHEMA)({"system": TRAIN_SCHEMA.fields["system"]}))
+    assert str(info.value) == ("system.out_featurs=3 is not a config key; system (Linear) has bias, device, "
+                               "dtype, in_features, out_features")
+
+
+def test_a_resumed_run_writes_into_its_checkpoints_run_directory(tmp_path):
+    """${resume_dir:...} (conf/train.yaml's output_dir) gives the resumed checkpoint's run directory
+    for a run dir or a file in its checkpoints/, and the default otherwise."""
+    from risk_control.config import resume_directory
+
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "last.pt").write_bytes(b"")
+    (tmp_path / "loose.pt").write_bytes(b"")
+    assert resume_directory(str(tmp_path / "run"), "new") == str(tmp_path / "run")
+    assert resume_directory(str(tmp_path / "run" / "checkpoints" / "last.pt"), "new") == str(tmp_path / "run")
+    assert resume_directory(str(tmp_path / "loose.pt"), "new") == "new"  # not inside a run directory
+    assert resume_directory(str(tmp_path / "missing"), "new") == "new"   # the trainer's load reports it
+    assert resume_directory(None, "new") == "new"
+    assert OmegaConf.has_resolver("resume_dir")

@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .base import ControlAffineSystem
+from .base import ControlAffineSystem, stack_components
 from .obstacles import Obstacles
 
 DISCS = ((1.5, 0.25, 0.45), (3.0, -0.3, 0.45), (4.5, 0.25, 0.45))
@@ -79,3 +79,25 @@ class Astrobee(ControlAffineSystem):
 
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         return self.sigma
+
+    # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
+    def fast_drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        """:meth:`drift` = b0 + Σ u_i b_i (N, 6) without the (N, 6, 3) fields, stored component-major."""
+        theta = x[..., 2]
+        c, s = torch.cos(theta) / self.mass, torch.sin(theta) / self.mass
+        force_x, force_y = u[..., 0], u[..., 1]
+        return stack_components(x[..., 3], x[..., 4], x[..., 5], c * force_x - s * force_y,
+                                s * force_x + c * force_y, u[..., 2] * (1.0 / self.inertia))
+
+    def drift_vjp(self, t: float, x: Tensor, u: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+        """``(p ∂_x b (N, 6), p ∂_u b (N, 3))`` for row vectors p (N, 6)."""
+        theta = x[..., 2]
+        c, s = torch.cos(theta) / self.mass, torch.sin(theta) / self.mass
+        force_x, force_y = u[..., 0], u[..., 1]
+        p_vx, p_vy = p[..., 3], p[..., 4]
+        # the body-to-world rotation is the only x-dependence of the control fields
+        turn = p_vy * (c * force_x - s * force_y) - p_vx * (s * force_x + c * force_y)
+        zero = torch.zeros_like(turn)
+        grad_x = stack_components(zero, zero, turn, p[..., 0], p[..., 1], p[..., 2])
+        grad_u = stack_components(p_vx * c + p_vy * s, p_vy * c - p_vx * s, p[..., 5] * (1.0 / self.inertia))
+        return grad_x, grad_u

@@ -36,6 +36,11 @@ def _vector(name: str, values, size: int) -> Tensor:
     return t
 
 
+def stack_components(*columns: Tensor) -> Tensor:
+    """Stack k tensors (...,) into (..., k) stored component-major: each component stays contiguous."""
+    return torch.stack(columns).movedim(0, -1)
+
+
 class System(nn.Module, ABC):
     """Setting A: ``dX = b(t, X, u) dt + σ(t, X) dW``, ``X(0) = x0``; σ never depends on u.
 
@@ -163,6 +168,50 @@ class System(nn.Module, ABC):
         """w_goal |x(T) − x_goal|²_G."""
         err = x - self.goal
         return self.goal_weight * (err * err * self.goal_metric).sum(-1)
+
+    # ----- optional fast paths (used by risk_control.adjoint) ---------------
+    # A system may implement any of ``fast_drift``, ``drift_vjp``,
+    # ``running_cost_terms``, ``running_cost_grad`` and
+    # ``terminal_cost_grad``; shapes follow the methods they stand for, and the
+    # returned tensors may have any strides. The engine uses one only while no
+    # subclass below its defining class overrides a method it reproduces
+    # (``risk_control.adjoint.fast_method``), so a user system that changes a
+    # cost falls back to autograd instead of getting a stale derivative.
+    def _position_view(self, x: Tensor) -> Tensor:
+        """:meth:`position` as a view when the two indices are adjacent (no copy), (..., 2)."""
+        i, j = self.position_indices
+        return x[..., i:i + 2] if j == i + 1 else self.position(x)
+
+    def running_cost_terms(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor, with_grad: bool = False
+                           ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """``(running_cost, collides(x), ∂_x f, ∂_u f)``: (N,), (N,), (N, n) or None, (N, m) or None.
+
+        One pass shares the obstacle distances between the cost, the collision
+        test and (``with_grad``) the gradient; ∂_u f is None: this f ignores u.
+        """
+        err = x - x_ref
+        if with_grad:  # f = ½ (2Q e)·e: the gradient first, then the cost from it
+            grad = (2.0 * self.tracking_weight) * err
+            cost = (grad * err) @ err.new_full((err.shape[-1],), 0.5)
+        else:
+            grad, cost = None, (err * err) @ self.tracking_weight
+        if self.obstacles is None:
+            return cost, torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device), grad, None
+        potential, hit, slope = self.obstacles.potential_terms(self._position_view(x), with_grad)
+        if with_grad:
+            i, j = self.position_indices
+            grad[..., i].add_(slope[..., 0], alpha=self.obstacle_weight)
+            grad[..., j].add_(slope[..., 1], alpha=self.obstacle_weight)
+        return cost + self.obstacle_weight * potential, hit, grad, None
+
+    def running_cost_grad(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``(∂_x f (N, n), ∂_u f (N, m) or None)`` of :meth:`running_cost`; see :meth:`running_cost_terms`."""
+        _, _, grad_x, grad_u = self.running_cost_terms(t, x, u, x_ref, with_grad=True)
+        return grad_x, grad_u
+
+    def terminal_cost_grad(self, x: Tensor, x_ref: Tensor) -> Tensor:
+        """∂_x g (N, n) of :meth:`terminal_cost`: zero, as g is."""
+        return torch.zeros_like(x)
 
     def extra_repr(self) -> str:
         return (f"n={self.state_dim}, m={self.control_dim}, d={self.noise_dim}, noise={self.noise_type}, "

@@ -1,6 +1,7 @@
 """Disc obstacles in a straight corridor: the smooth penalty P and the collision test (SPEC §5)."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -72,6 +73,69 @@ class Obstacles(nn.Module):
         """Bool (...,): inside a disc (distance < radius) or outside the corridor."""
         inside = (self._normalised_sq_distance(position) < 1.0).any(-1)
         return inside | (position[..., 1].abs() > self.y_max)
+
+    # ----- fast paths for risk_control.adjoint: the same values, fewer and larger ops ----
+    # A Python loop over the few discs on (...,) vectors: far cheaper than the
+    # (..., J, 2) broadcast, whose reductions run over tiny trailing dimensions.
+    # Each |p − c_j|²/r_j² is formed with the same float operations as
+    # _normalised_sq_distance, so collision flags agree bit for bit. A disc whose
+    # margin circle misses the bounding box of all the points, or a wall that no
+    # point nears, adds exactly 0 and is skipped: a bundle of paths is near one
+    # disc at a time.
+    def _culled(self, px: Tensor, py: Tensor) -> tuple[list[tuple[float, float, float]], bool, bool]:
+        """The discs (c_x, c_y, r²) that may touch a point, and whether the wall penalty or the
+        corridor test may be nonzero, from the points' bounding box."""
+        discs = list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(),
+                         (self.effective_radii**2).tolist()))
+        if px.numel() == 0:
+            return discs, True, True
+        x_lo, x_hi, y_lo, y_hi = torch.stack([*torch.aminmax(px), *torch.aminmax(py)]).tolist()
+        if not all(map(math.isfinite, (x_lo, x_hi, y_lo, y_hi))):
+            return discs, True, True
+        # slack for the rounding of the computed d² and of the thresholds cast to the
+        # points' dtype: skip only what is provably zero
+        eps = 1024 * torch.finfo(px.dtype).eps
+        near = [(cx, cy, r2) for cx, cy, r2 in discs
+                if max(x_lo - cx, 0.0, cx - x_hi) ** 2 + max(y_lo - cy, 0.0, cy - y_hi) ** 2
+                < self.margin * r2 * (1.0 + eps)]
+        height, tol = max(-y_lo, y_hi), eps * max(1.0, abs(self.y_max), abs(self.wall_offset))
+        return near, height > self.y_max - self.wall_offset - tol, height > self.y_max - tol
+
+    def potential_terms(self, position: Tensor, with_grad: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``(potential(p), collides(p), ∇P(p) or None)``: (...,), (...,), (..., 2), one distance pass.
+
+        ∇P takes relu'(0) = 0 and |·|'(0) = 0, as autograd does; it is stored
+        component-major, so each component stays a contiguous vector downstream.
+        """
+        px, py = position[..., 0], position[..., 1]
+        near, wall_near, wall_hit = self._culled(px, py)
+        potential, inside = torch.zeros_like(px), torch.zeros_like(px, dtype=torch.bool)
+        grad_x, grad_y = (torch.zeros_like(px), torch.zeros_like(py)) if with_grad else (None, None)
+        for cx, cy, r2 in near:
+            dx, dy = px - cx, py - cy
+            d2 = (dx * dx + dy * dy) / r2
+            excess = torch.relu(self.margin - d2)
+            potential.addcmul_(excess, excess)
+            inside |= d2 < 1.0
+            if with_grad:
+                # d/dp relu(m − d²/r²)² = −2 relu(m − d²/r²) · 2 (p − c)/r²
+                grad_x.addcmul_(excess, dx, value=-4.0 / r2)
+                grad_y.addcmul_(excess, dy, value=-4.0 / r2)
+        if wall_near:
+            height = py.abs()
+            wall = torch.relu(height - (self.y_max - self.wall_offset))
+            potential.addcmul_(wall, wall, value=self.wall_weight)
+            if wall_hit:
+                inside |= height > self.y_max
+            if with_grad:
+                grad_y.add_(torch.copysign(wall, py), alpha=2.0 * self.wall_weight)
+        if not with_grad:
+            return potential, inside, None
+        return potential, inside, torch.stack([grad_x, grad_y]).movedim(0, -1)
+
+    def potential_grad(self, position: Tensor) -> Tensor:
+        """∇P(p) of shape (..., 2) for positions (..., 2); see :meth:`potential_terms`."""
+        return self.potential_terms(position, with_grad=True)[2]
 
     def clearance(self, position: Tensor) -> Tensor:
         """Smallest ``distance / radius`` over the discs, shape (...,): > 1 is collision-free."""

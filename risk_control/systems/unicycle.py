@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .base import System
+from .base import System, stack_components
 from .obstacles import Obstacles
 
 DISCS = ((2.5, -0.15, 0.5), (5.5, 0.3, 0.5), (8.0, -0.25, 0.45))
@@ -65,3 +65,19 @@ class Unicycle(System):
 
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         return self.sigma
+
+    # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
+    def fast_drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        """:meth:`drift` (N, 3), stored component-major."""
+        theta = x[..., 2]
+        turn = self.max_turn_rate * torch.tanh(u[..., 0] / self.max_turn_rate)
+        return stack_components(self.speed * torch.cos(theta), self.speed * torch.sin(theta), turn)
+
+    def drift_vjp(self, t: float, x: Tensor, u: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+        """``(p ∂_x b (N, 3), p ∂_u b (N, 1))`` for row vectors p (N, 3)."""
+        theta = x[..., 2]
+        heading = self.speed * (p[..., 1] * torch.cos(theta) - p[..., 0] * torch.sin(theta))
+        zero = torch.zeros_like(heading)
+        # d/du ω_max tanh(u/ω_max) = 1 − tanh²(u/ω_max)
+        slope = 1.0 - torch.tanh(u[..., 0] / self.max_turn_rate).square()
+        return stack_components(zero, zero, heading), (p[..., 2] * slope)[..., None]

@@ -1,0 +1,275 @@
+"""The paper's study in one call (conf/reproduce.yaml; ``python scripts/reproduce.py``).
+
+For each system: solve the reference; train GDA for every α with γ = 0 and for α =
+``gamma_alpha`` with every γ; train the two baselines (:mod:`risk_control.baselines`)
+at ``baselines.alpha`` on the same scenarios and budget; evaluate every policy and the
+open loop on the same fresh paths; sweep the obstacle inflation for each α, fixed and
+after a warm-started retraining. Then write, under the run directory::
+
+    config.yaml                    the resolved study config
+    <system>/...                   stage files (see risk_control.reproduce_stages)
+    tables/table1.{md,csv,json}    collision % by α, both systems
+    tables/table2.{md,csv,json}    collision % by inflation and α
+    tables/baselines.{md,csv,json}
+    checks.json                    every pass/fail check with its numbers
+    figures/fig{1,2,3}_*_<system>.png
+    results.md                     all of it, with machine, versions, commit and command
+
+``publish=true`` copies results.md and the figures to ``docs_dir``. ``resume=true`` (the
+latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .checkpoint import atomic_write, atomic_write_text
+from .config import (DTYPES, MAX_SEED, MIN_EVALUATION_PATHS, OPTIMIZER_SCHEMA, SYSTEM_SCHEMA, ConfigError,
+                     resolve_dtype)
+from .evaluation import sample_trajectories
+from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, checks, csv_text, environment,
+                               figures, results_markdown, settings_lines, table1, table2)
+from .reproduce_stages import Common, Settings, Stages, SystemRun, gamma_values, key_of, resolve_engine
+from .schema import Bool, Choice, Field, Int, Node, Real, Reals, Text, Texts, check
+from .sde import SCHEMES
+
+# Keys that may differ between a run and its resumption: they change no number.
+FREE_ON_RESUME = ("resume", "publish", "docs_dir", "progress", "num_threads", "jobs", "strict", "run_dir", "command")
+
+
+class Gammas(Field):
+    """A non-empty list of numbers >= 0 or the word ``eps`` (the dtype's machine epsilon)."""
+
+    def accepts(self, value):
+        if not (isinstance(value, (list, tuple)) or OmegaConf.is_list(value)) or len(value) == 0:
+            return False
+        return all(v == "eps" or (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < math.inf)
+                   for v in value)
+
+    def bound(self):
+        return "a non-empty list of numbers >= 0 or eps"
+
+
+_POS = dict(lo=0.0, lo_open=True)
+SYSTEM_BLOCK = Node({
+    "system": SYSTEM_SCHEMA, "optimizer": OPTIMIZER_SCHEMA,
+    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0)}),
+    "n_paths": Int(1), "iterations": Int(1), "lr_feedforward": Real(0.0, nullable=True),
+    "lr_gain": Real(0.0, nullable=True), "beta": Real(0.0), "gammas": Gammas(), "retrain_iterations": Int(1),
+    "retrain_lr_feedforward": Real(0.0, nullable=True), "retrain_lr_gain": Real(0.0, nullable=True),
+    "ru_threshold_lr": Real(**_POS), "n_eval": Int(MIN_EVALUATION_PATHS), "inflation_n_eval": Int(MIN_EVALUATION_PATHS),
+})
+SCHEMA = Node({
+    "size": Text(), "systems": Texts(), "alphas": Reals(min_length=2, lo=0.0, hi=1.0, lo_open=True),
+    "gamma_alpha": Real(0.0, 1.0, lo_open=True), "inflations": Reals(min_length=1, lo=0.0),
+    "dtype": Choice(tuple(DTYPES)), "scheme": Choice(SCHEMES), "engine": Text(), "chunk_size": Int(1, nullable=True),
+    "training_seed": Int(0, MAX_SEED),
+    "evaluation": Node({"seed": Int(0, MAX_SEED), "chunk_size": Int(1), "n_trajectories": Int(1),
+                        "engine": Text(nullable=True)}),
+    "baselines": Node({"alpha": Real(0.0, 1.0, lo_open=True, hi_open=True)}),
+    "num_threads": Int(1, nullable=True), "jobs": Int(1), "progress": Bool(), "publish": Bool(),
+    "docs_dir": Text(), "strict": Bool(), "run_dir": Text(), "command": Text(nullable=True),
+})  # and resume and the per-system blocks, see _validate
+
+
+def _validate(cfg: DictConfig) -> None:
+    blocks = [str(k) for k in cfg if OmegaConf.is_dict(cfg[k]) and "system" in cfg[k]]  # unicycle, astrobee, ...
+    check(cfg, Node(SCHEMA.fields, extra=("resume", *blocks)))
+    if not (cfg.resume is None or isinstance(cfg.resume, (bool, str))):
+        raise ConfigError(f"resume={cfg.resume!r} must be false, true or a run directory")
+    for name in cfg.systems:
+        if name not in cfg:
+            raise ConfigError(f"systems lists {name!r} but the config has no {name} block")
+        check(cfg[name], SYSTEM_BLOCK, f"{name}.")
+    alphas = list(cfg.alphas)
+    if alphas != sorted(alphas, reverse=True) or len(set(alphas)) != len(alphas):
+        raise ConfigError(f"alphas={alphas} must be distinct and in decreasing order (the first is risk-neutral)")
+    if 1.0 not in alphas:
+        raise ConfigError(f"alphas={alphas} must contain 1 (the risk-neutral baseline)")
+    if cfg.gamma_alpha not in alphas:
+        raise ConfigError(f"gamma_alpha={cfg.gamma_alpha} must be one of alphas={alphas}")
+    if cfg.baselines.alpha not in alphas:
+        raise ConfigError(f"baselines.alpha={cfg.baselines.alpha} must be one of alphas={alphas}")
+    if cfg.training_seed == cfg.evaluation.seed:
+        raise ConfigError(f"evaluation.seed={cfg.evaluation.seed} is the training seed; evaluation needs fresh paths")
+    resolve_engine(cfg.engine)
+
+
+def _settings(cfg: DictConfig, name: str) -> Settings:
+    b = cfg[name]
+    container = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
+    return Settings(name=name, system=container(b.system), optimizer=container(b.optimizer),
+                    reference_iterations=int(b.reference.iterations), continuation=list(b.reference.continuation),
+                    n_paths=int(b.n_paths), iterations=int(b.iterations), lr_feedforward=b.lr_feedforward,
+                    lr_gain=b.lr_gain, beta=float(b.beta),
+                    gammas=gamma_values(list(b.gammas), resolve_dtype(cfg.dtype)),
+                    retrain_iterations=int(b.retrain_iterations), retrain_lr_feedforward=b.retrain_lr_feedforward,
+                    retrain_lr_gain=b.retrain_lr_gain, threshold_lr=float(b.ru_threshold_lr),
+                    n_eval=int(b.n_eval), inflation_n_eval=int(b.inflation_n_eval))
+
+
+def _common(cfg: DictConfig) -> Common:
+    return Common(alphas=[float(a) for a in cfg.alphas], gamma_alpha=float(cfg.gamma_alpha),
+                  baseline_alpha=float(cfg.baselines.alpha), inflations=[float(p) for p in cfg.inflations],
+                  dtype=resolve_dtype(cfg.dtype), scheme=cfg.scheme, engine=resolve_engine(cfg.engine),
+                  chunk_size=cfg.chunk_size, training_seed=int(cfg.training_seed), eval_seed=int(cfg.evaluation.seed),
+                  eval_chunk=int(cfg.evaluation.chunk_size), eval_engine=cfg.evaluation.engine,
+                  n_trajectories=int(cfg.evaluation.n_trajectories), progress=bool(cfg.progress))
+
+
+def _flat(value, prefix: str = "") -> dict:
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
+    return {prefix.rstrip("."): value}
+
+
+def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
+    """The run directory and whether it resumes; a resumed run must have the same config."""
+    here = Path(cfg.run_dir)
+    if cfg.resume in (False, None):
+        return here, False
+    if cfg.resume is True:
+        runs = sorted((p for p in here.parent.glob("*") if p != here and (p / "config.yaml").is_file()
+                       and OmegaConf.load(p / "config.yaml").get("size") == cfg.size), key=lambda p: p.stat().st_mtime)
+        if not runs:
+            raise ConfigError(f"resume=true: no earlier run of size {cfg.size} under {here.parent}")
+        target = runs[-1]
+    else:
+        target = Path(str(cfg.resume))
+        if not (target / "config.yaml").is_file():
+            raise ConfigError(f"resume={cfg.resume}: not a study run directory (no config.yaml)")
+    old = _flat(OmegaConf.to_container(OmegaConf.load(target / "config.yaml"), resolve=True))
+    new = _flat(OmegaConf.to_container(cfg, resolve=True))
+    changed = [f"{k}: {old.get(k)} → {new.get(k)}" for k in sorted(set(old) | set(new))
+               if old.get(k) != new.get(k) and k.split(".")[0] not in FREE_ON_RESUME]
+    if changed:
+        raise ConfigError(f"resume={cfg.resume}: the config differs from {target}'s ({'; '.join(changed)})")
+    if here.is_dir() and here != target and not any(here.iterdir()):
+        here.rmdir()  # Hydra's fresh, still empty run directory: the work goes on in the old one
+    return target, True
+
+
+def study_system(run: SystemRun) -> SystemOutcome:
+    """Every stage of one system, in order of importance (Table 1 first)."""
+    c, s = run.c, run.s
+    o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
+                      reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
+                      reference_states=run.reference["states"],
+                      settings={"n_paths": s.n_paths, "iterations": s.iterations, "gamma_alpha": c.gamma_alpha,
+                                "retrain_iterations": s.retrain_iterations, "beta": s.beta})
+    o.labels["open_loop"] = "open loop"
+    o.evaluations["open_loop"] = run.evaluate("open_loop", run.open_loop(), None)
+    policies = {}
+    jobs = [("gda", a, 0.0) for a in c.alphas] + [("gda", c.gamma_alpha, g) for g in s.gammas if g != 0] + \
+           [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
+    for method, alpha, gamma in jobs:
+        key = key_of(method, alpha, gamma)
+        policies[key], o.trainings[key] = run.train(method, alpha, gamma)
+        o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
+            (f" γ={gamma:.3g}" if gamma else "")
+        o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
+    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in s.gammas}
+    for alpha in c.alphas:
+        key, label = key_of("gda", alpha), alpha_label(alpha)
+        o.fixed[label] = run.sweep(key, policies[key], alpha)
+        o.retrained[label] = []
+        for p in c.inflations:
+            rkey = key_of("gda", alpha, inflation=p)
+            retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=run.warm_state(key))
+            o.retrained[label].append(run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=s.inflation_n_eval))
+    o.trajectories = sample_trajectories(run.system, policies[key_of("gda", c.alphas[-1])], n=c.n_trajectories,
+                                         seed=c.eval_seed, scheme=c.scheme)
+    return o
+
+
+def _system_job(config_yaml: str, name: str, root: str, resumed: bool, began: float) -> None:
+    """One system's stages in a worker process (``jobs`` > 1); everything it makes goes to disk."""
+    cfg = OmegaConf.create(config_yaml)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    common = _common(cfg)
+    common.progress = False  # the workers' bars would overwrite each other; the one-line logs remain
+    study_system(SystemRun(_settings(cfg, name), common, Stages(Path(root), resumed, began)))
+
+
+def run_study(cfg: DictConfig) -> dict:
+    """Run (or resume) the study the config describes and write its outputs; returns a summary.
+
+    With ``jobs`` > 1 the systems run in that many worker processes (spawned, one torch thread
+    each by default); this process then reads their stage files and writes the report.
+    """
+    _validate(cfg)
+    began = time.time()
+    threads = torch.get_num_threads()
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    try:
+        root, resumed = _run_directory(cfg)
+        root.mkdir(parents=True, exist_ok=True)
+        if not resumed:
+            atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        stages = Stages(root, resumed, began)
+        stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}")
+        common = _common(cfg)
+        settings = [_settings(cfg, name) for name in cfg.systems]
+        jobs = min(int(cfg.jobs), len(settings))
+        if jobs > 1:
+            config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(_system_job, config_yaml, s.name, str(root), resumed, began) for s in settings]
+                for future in futures:
+                    future.result()  # a worker's error is raised here
+            stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
+        outcomes = [study_system(SystemRun(s, common, stages)) for s in settings]
+        return _write(cfg, root, stages, common, settings, outcomes, time.time() - began)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _write(cfg, root: Path, stages: Stages, common: Common, settings: list[Settings], outcomes: list[SystemOutcome],
+           wall_s: float) -> dict:
+    all_checks: list[Check] = [c for o in outcomes for c in checks(o)]
+    (root / "tables").mkdir(exist_ok=True)
+    t1_md, t1_rows = table1(outcomes)
+    tables, t2_rows, b_rows = {"table1": t1_md}, [], []
+    for o in outcomes:
+        tables[f"table2_{o.name}"], rows = table2(o)
+        t2_rows += rows
+        tables[f"baselines_{o.name}"], rows = baseline_table(o)
+        b_rows += rows
+    per_system = lambda kind: "\n".join(f"### {o.name}\n\n{tables[f'{kind}_{o.name}']}" for o in outcomes)  # noqa: E731
+    for name, md, rows in (("table1", t1_md, t1_rows), ("table2", per_system("table2"), t2_rows),
+                           ("baselines", per_system("baselines"), b_rows)):
+        atomic_write_text(root / "tables" / f"{name}.md", md)
+        atomic_write_text(root / "tables" / f"{name}.csv", csv_text(rows))
+        atomic_write_text(root / "tables" / f"{name}.json", json.dumps(rows, indent=1) + "\n")
+    atomic_write_text(root / "checks.json", json.dumps([c.__dict__ for c in all_checks], indent=1) + "\n")
+    names = []
+    for o in outcomes:
+        for name, figure in figures(o).items():
+            atomic_write(root / "figures" / name, lambda handle, f=figure: f.savefig(handle, format="png", dpi=80))
+            names.append(name)
+    command = cfg.command or "python scripts/reproduce.py"
+    markdown = results_markdown(outcomes, all_checks, environment(Path(__file__).resolve().parent), command, wall_s,
+                                tables, settings_lines(common, settings), OmegaConf.to_yaml(cfg, resolve=True))
+    atomic_write_text(root / "results.md", markdown)
+    for c in all_checks:
+        stages.log(c.line())
+    if cfg.publish:
+        docs = Path(cfg.docs_dir)
+        (docs / "figures").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(root / "results.md", docs / "results.md")
+        for name in names:
+            shutil.copyfile(root / "figures" / name, docs / "figures" / name)
+        stages.log(f"published results.md and {len(names)} figures to {docs}")
+    passed = sum(c.passed for c in all_checks)
+    stages.log(f"done: {passed} of {len(all_checks)} checks pass; results in {root / 'results.md'}")
+    return {"run_dir": str(root), "checks": all_checks, "passed": passed, "wall_time_s": wall_s}

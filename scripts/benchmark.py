@@ -1,0 +1,381 @@
+"""Throughput and memory of risk_control against torchsde and a plain autograd loop (System B, float32).
+
+    python scripts/benchmark.py --out results.json          # the full run (minutes on 2 cores)
+    python scripts/benchmark.py --quick                     # a smoke run (well under a minute)
+
+One run measures, interleaved on the same machine and the same work (Astrobee,
+S = 200, a tracking policy with a nonzero gain, non-uniform weights):
+
+- training: forward + backward sample-steps/s of (a) the project's adjoint
+  engine and its autograd ``simulate``; (b) ``torchsde.sdeint(method="euler")``
+  fed our pre-drawn increments, costs from its returned states, backward through
+  its output; (c) a per-step autograd loop written the obvious way;
+- evaluation: forward-only sample-steps/s over 10^6 fresh paths in chunks,
+  noise generation, costs and collision checks included;
+- memory: peak RSS per sample-step of one training step, each in a fresh process.
+
+The baselines (b) and (c) share one set of straightforward formulas (drift by
+``torch.stack``, obstacle potential by the (N, J, 2) broadcast), so their gap is
+the framework alone. Timings are medians over repeats after a warm-up; every
+method's costs are checked against the adjoint engine's first.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+# OpenMP reads its wait policy once, at start-up: set it before torch loads. On a shared
+# machine libgomp's default spin-waiting lets idle worker threads steal the cores (every
+# method then runs several times slower); "passive" makes them sleep.
+for _i, _arg in enumerate(sys.argv[1:], 1):
+    if _arg.startswith("--omp-wait="):
+        os.environ["OMP_WAIT_POLICY"] = _arg.split("=", 1)[1].upper()
+    elif _arg == "--omp-wait" and _i + 1 < len(sys.argv):
+        os.environ["OMP_WAIT_POLICY"] = sys.argv[_i + 1].upper()
+
+import torch  # noqa: E402
+
+from risk_control import gradients  # noqa: E402
+from risk_control.adjoint import adjoint_gradient, fast_rollout  # noqa: E402
+from risk_control.gradients import weighted_gradient  # noqa: E402
+from risk_control.policy import Policy  # noqa: E402
+from risk_control.sde import NoiseSource, simulate  # noqa: E402
+from risk_control.systems import Astrobee  # noqa: E402
+
+DTYPE = torch.float32
+TRAIN_SEED, EVAL_SEED = 0, 1
+
+
+# ----- the problem ------------------------------------------------------------
+def make_problem(steps: int) -> tuple[Astrobee, Policy]:
+    """System B and a tracking policy: a dynamically consistent reference that weaves
+    between the discs, its feedforward force, and a PD gain (nonzero, slightly perturbed)."""
+    system = Astrobee(steps=steps).to(DTYPE)
+    s = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64)
+    px = 6.0 * (3 * s**2 - 2 * s**3)  # rest to rest
+    py = -0.5 * torch.cos(2 * torch.pi * (px - 1.5) / 3.0) * torch.sin(torch.pi * px / 6.0)
+    dt, mass = system.dt, system.mass
+    pos = torch.stack([px, py], -1)
+    vel = torch.cat([(pos[1:] - pos[:-1]) / dt, torch.zeros(1, 2, dtype=torch.float64)])
+    reference = torch.zeros(steps + 1, 6, dtype=torch.float64)
+    reference[:, :2], reference[:, 3:5] = pos, vel
+    feedforward = torch.zeros(steps, 3, dtype=torch.float64)
+    feedforward[:, :2] = mass * (vel[1:] - vel[:-1]) / dt  # θ stays 0: body = world frame
+    gain = torch.zeros(3, 6, dtype=torch.float64)
+    gain[0, 0] = gain[1, 1] = -0.1  # N/m: a 0.1 rad/s loop on 9.58 kg
+    gain[0, 3] = gain[1, 4] = -2.0  # N s/m: damping ratio ≈ 1
+    gain[2, 2], gain[2, 5] = -1.6e-3, -3.2e-2  # the same loop on the 0.162 kg m² inertia
+    gain += 1e-4 * torch.randn(3, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    return system, Policy(feedforward.to(DTYPE), reference.to(DTYPE), system.horizon, gain=gain.to(DTYPE))
+
+
+def make_weights(n_paths: int) -> torch.Tensor:
+    """Non-uniform ζ-like weights with mean ≈ 1."""
+    return 2.0 * torch.rand(n_paths, generator=torch.Generator().manual_seed(2), dtype=DTYPE)
+
+
+# ----- (c) the plain loop, and the formulas both baselines share ---------------
+class Plain:
+    """System B's drift and costs written the obvious way, independent of the library."""
+
+    def __init__(self, system: Astrobee):
+        ob = system.obstacles
+        self.dt, self.steps, self.x0, self.sigma = system.dt, system.steps, system.x0, system.sigma
+        self.q, self.w_obs = system.tracking_weight, system.obstacle_weight
+        self.c_v, self.c_gain = system.feedforward_weight, system.gain_weight
+        self.mass, self.inertia = system.mass, system.inertia
+        self.centers, self.radii, self.margin = ob.centers, ob.effective_radii, ob.margin
+        self.y_max, self.wall_weight, self.wall_offset = ob.y_max, ob.wall_weight, ob.wall_offset
+
+    def drift(self, x, u):
+        c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
+        return torch.stack([x[..., 3], x[..., 4], x[..., 5], (c * u[..., 0] - s * u[..., 1]) / self.mass,
+                            (s * u[..., 0] + c * u[..., 1]) / self.mass, u[..., 2] / self.inertia], dim=-1)
+
+    def _d2(self, p):
+        return ((p[..., None, :] - self.centers) ** 2).sum(-1) / self.radii**2
+
+    def potential(self, p):
+        wall = torch.relu(p[..., 1].abs() - (self.y_max - self.wall_offset)) ** 2
+        return (torch.relu(self.margin - self._d2(p)) ** 2).sum(-1) + self.wall_weight * wall
+
+    def collides(self, p):
+        return (self._d2(p) < 1.0).any(-1) | (p[..., 1].abs() > self.y_max)
+
+    def running_cost(self, x, x_ref):
+        return ((x - x_ref) ** 2 * self.q).sum(-1) + self.w_obs * self.potential(x[..., :2])
+
+    def penalty(self, feedforward, gain):
+        return self.c_v * self.dt * (feedforward**2).sum() + self.c_gain * (gain**2).sum()
+
+    def rollout(self, feedforward, gain, reference, noise):
+        """Costs (N,) and collision flags (N,) by the per-step loop."""
+        x = self.x0.expand(noise.shape[1], -1)
+        running, collided = 0.0, self.collides(x[:, :2])
+        for k in range(self.steps):
+            u = feedforward[k] + (x - reference[k]) @ gain.T
+            running = running + self.running_cost(x, reference[k]) * self.dt
+            x = x + self.drift(x, u) * self.dt + noise[k] @ self.sigma.T
+            collided = collided | self.collides(x[:, :2])
+        return running + self.penalty(feedforward, gain), collided
+
+
+# ----- (b) torchsde -------------------------------------------------------------
+def torchsde_rollout(plain: Plain, policy: Policy, noise: torch.Tensor):
+    """Costs (N,) and collisions (N,) from ``torchsde.sdeint`` states (S+1, N, n).
+
+    Time is the step index (dt = 1, the drift scaled by Δt), so torchsde steps exactly on
+    the grid; the increments are ours, served by a BrownianMotion-like object.
+    """
+    import torchsde
+
+    class PreDrawn(torchsde.BaseBrownian):
+        def __init__(self, increments):
+            self.increments = increments
+
+        def __call__(self, ta, tb=None, return_U=False, return_A=False):
+            k = int(ta)
+            if tb is None or int(tb) != k + 1 or float(ta) != k:
+                raise ValueError(f"pre-drawn increments serve grid steps only, got ({ta}, {tb})")
+            return self.increments[k]
+
+        def __repr__(self):
+            return f"PreDrawn{tuple(self.increments.shape)}"
+
+        dtype = property(lambda self: self.increments.dtype)
+        device = property(lambda self: self.increments.device)
+        shape = property(lambda self: self.increments.shape[1:])
+        levy_area_approximation = "none"
+
+    class Model(torch.nn.Module):
+        noise_type, sde_type = "additive", "ito"
+
+        def f(self, t, y):
+            return plain.drift(y, policy(int(t), y)) * plain.dt
+
+        def g(self, t, y):
+            return plain.sigma.expand(y.shape[0], -1, -1)
+
+        def g_prod(self, t, y, v):  # torchsde's hook for additive noise: no (N, n, d) bmm
+            return v @ plain.sigma.T
+
+    steps, n_paths, _ = noise.shape
+    y0 = plain.x0.expand(n_paths, -1)
+    ts = torch.arange(steps + 1, dtype=noise.dtype)
+    ys = torchsde.sdeint(Model(), y0, ts, method="euler", dt=1.0, bm=PreDrawn(noise))
+    running = plain.running_cost(ys[:-1], policy.reference[:-1, None, :]).sum(0) * plain.dt
+    collided = plain.collides(ys[..., :2]).any(0)
+    return running + plain.penalty(policy.feedforward, policy.gain), collided
+
+
+# ----- the methods, each one training step on (noise, weights) -----------------
+def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
+    """One forward + backward; returns the costs (N,) for the agreement check."""
+    params = (policy.feedforward, policy.gain)
+    n_paths = noise.shape[1]
+    if method == "adjoint":
+        if "adjoint" in gradients.ENGINES:  # the registered engine, once gradients.py knows it
+            policy.zero_grad(set_to_none=False)
+            return weighted_gradient(system, policy, noise, weights, engine="adjoint").costs
+        rollout, _ = adjoint_gradient(system, policy, noise, weights / n_paths)
+        return rollout.costs
+    if method == "autograd":
+        policy.zero_grad(set_to_none=False)
+        return weighted_gradient(system, policy, noise, weights).costs
+    if method == "torchsde":
+        costs, _ = torchsde_rollout(Plain(system), policy, noise)
+    elif method == "plain":
+        costs, _ = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, noise)
+    else:
+        raise ValueError(f"method={method!r}")
+    torch.autograd.grad((weights * costs).sum() / n_paths, params)
+    return costs.detach()
+
+
+def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk: int) -> float:
+    """Fresh noise, costs and collisions over n_paths in chunks; returns the collision rate."""
+    source, hits = NoiseSource.for_system(system, EVAL_SEED), 0
+    with torch.no_grad():
+        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE):
+            if method == "adjoint":
+                collided = fast_rollout(system, policy, dw).collided
+            elif method == "autograd":
+                collided = simulate(system, policy, dw).collided
+            else:
+                collided = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, dw)[1]
+            hits += int(collided.sum())
+    return hits / n_paths
+
+
+def interleaved(calls: dict, repeats: int, warmups: dict | None = None) -> dict[str, dict[str, list[float]]]:
+    """Wall and process-CPU times of each call: a warm-up (the call itself, or ``warmups``),
+    then ``repeats`` interleaved rounds. CPU time is a cross-check on a shared machine."""
+    for call in (warmups or calls).values():
+        call()
+    times = {name: {"wall": [], "cpu": []} for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            call()
+            times[name]["cpu"].append(time.process_time() - cpu)
+            times[name]["wall"].append(time.perf_counter() - wall)
+    return times
+
+
+def _summary(times: dict[str, list[float]], sample_steps: int) -> dict:
+    wall = statistics.median(times["wall"])
+    return {"seconds": wall, "rate": sample_steps / wall, "cpu_seconds": statistics.median(times["cpu"]),
+            "all_seconds": times["wall"]}
+
+
+# ----- memory: one training step in a fresh process -----------------------------
+def _rss_kib(key: str) -> int:
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(key))
+
+
+def memory_probe(method: str, n_paths: int, steps: int) -> dict:
+    """Peak RSS growth of one training step, setup (noise, weights) excluded."""
+    system, policy = make_problem(steps)
+    noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
+    weights = make_weights(n_paths)
+    try:  # reset the high-water mark (Linux ≥ 4.0) so setup transients do not count
+        with open("/proc/self/clear_refs", "w") as refs:
+            refs.write("5")
+        before = _rss_kib("VmRSS:")
+    except OSError:
+        import resource
+
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    train_step(method, system, policy, noise, weights)
+    peak = _rss_kib("VmHWM:")
+    return {"bytes_per_sample_step": (peak - before) * 1024 / (n_paths * steps), "peak_growth_mib": (peak - before) / 1024}
+
+
+def measure_memory(method: str, n_paths: int, steps: int, threads: int) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--memory-probe", method, "--probe-paths", str(n_paths),
+                          "--steps", str(steps), "--threads", str(threads)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# ----- report ---------------------------------------------------------------------
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as info:
+            cpu = next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _ratio(value: float, base: float | None, higher_is_better: bool = True) -> str:
+    if base is None or value is None or base == 0:
+        return "—"
+    return f"{(value / base if higher_is_better else base / value):.1f}×"
+
+
+def table(results: dict) -> str:
+    names = {"adjoint": "project: adjoint engine", "autograd": "project: simulate + autograd",
+             "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop"}
+    eval_names = {"adjoint": "project: fast_rollout", "autograd": "project: simulate, no_grad",
+                  "plain": "(c) plain loop, no_grad"}
+    lines = [f"{results['machine']['cpu']}, {results['machine']['cores']} cores, {results['threads']} threads, "
+             f"OMP_WAIT_POLICY {results['omp_wait_policy']}, torch {results['torch']}, {results['date']}, "
+             f"load average {results['load_average_start'][0]:.1f} at start",
+             f"{'figure':<48}{'value':>14}{'vs (b)':>9}{'vs (c)':>9}"]
+    for n_paths, rows in results["training"].items():
+        lines.append(f"training, N = {n_paths} (M sample-steps/s, forward + backward)")
+        for method, row in rows.items():
+            b, c = rows.get("torchsde", {}).get("rate"), rows.get("plain", {}).get("rate")
+            lines.append(f"  {names[method]:<46}{row['rate'] / 1e6:>14.2f}{_ratio(row['rate'], b):>9}"
+                         f"{_ratio(row['rate'], c):>9}")
+    ev = results["evaluation"]
+    lines.append(f"evaluation, N = {ev['paths']} in chunks of {ev['chunk']} (M sample-steps/s, noise included)")
+    for method, row in ev["methods"].items():
+        c = ev["methods"].get("plain", {}).get("rate")
+        lines.append(f"  {eval_names[method]:<46}{row['rate'] / 1e6:>14.2f}{'—':>9}{_ratio(row['rate'], c):>9}")
+    mem = results["memory"]
+    lines.append(f"training memory, N = {mem['paths']} (peak bytes per sample-step; ratio = saving)")
+    for method, row in mem["methods"].items():
+        b, c = mem["methods"].get("torchsde", {}).get("bytes_per_sample_step"), \
+            mem["methods"].get("plain", {}).get("bytes_per_sample_step")
+        v = row["bytes_per_sample_step"]
+        lines.append(f"  {names[method]:<46}{v:>14.1f}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes and few repeats: a smoke run")
+    parser.add_argument("--out", default=None, help="write the results as JSON here")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=None, help="timed rounds per figure (default 5, quick 2)")
+    parser.add_argument("--eval-paths", type=int, default=None, help="default 10^6 (quick 65536)")
+    parser.add_argument("--eval-chunk", type=int, default=65536)
+    parser.add_argument("--omp-wait", choices=("active", "passive"), default=None,
+                        help="OMP_WAIT_POLICY for this run and its memory probes (default: the environment's)")
+    parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--probe-paths", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.memory_probe:
+        print(json.dumps(memory_probe(args.memory_probe, args.probe_paths, args.steps)))
+        return 0
+    sizes = (1024, 4096) if args.quick else (4096, 32768)
+    repeats = args.repeats or (2 if args.quick else 5)
+    eval_paths = args.eval_paths or (65536 if args.quick else 10**6)
+    methods = ("adjoint", "autograd", "torchsde", "plain")
+    system, policy = make_problem(args.steps)
+    results = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+               "machine": machine(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+               "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset (libgomp spins)"),
+               "load_average_start": os.getloadavg(), "steps": args.steps, "dtype": str(DTYPE),
+               "repeats": repeats, "training": {}, "agreement": {}}
+    for n_paths in sizes:
+        noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
+        weights = make_weights(n_paths)
+        reference = train_step("adjoint", system, policy, noise, weights)
+        for method in methods[1:]:  # the same work: every method's costs against the adjoint engine's
+            costs = train_step(method, system, policy, noise, weights)
+            results["agreement"][f"{method}@{n_paths}"] = float(((costs - reference).abs() / reference.abs()).max())
+        times = interleaved({m: (lambda m=m: train_step(m, system, policy, noise, weights)) for m in methods}, repeats)
+        results["training"][n_paths] = {m: _summary(t, n_paths * args.steps) for m, t in times.items()}
+        print(f"training N={n_paths}: " + ", ".join(f"{m} {r['seconds']:.3f}s (cpu {r['cpu_seconds']:.3f}s)"
+                                                    for m, r in results["training"][n_paths].items()), flush=True)
+    del noise
+    eval_methods = ("adjoint", "autograd", "plain")
+    rates = {}
+    times = interleaved({m: (lambda m=m: rates.__setitem__(m, eval_pass(m, system, policy, eval_paths,
+                                                                         args.eval_chunk)))
+                         for m in eval_methods}, 2 if args.quick else 3,
+                        warmups={m: (lambda m=m: eval_pass(m, system, policy, 4096, 4096)) for m in eval_methods})
+    results["evaluation"] = {"paths": eval_paths, "chunk": args.eval_chunk, "collision_rate": rates,
+                             "methods": {m: _summary(t, eval_paths * args.steps) for m, t in times.items()}}
+    print("evaluation: " + ", ".join(f"{m} {r['seconds']:.2f}s (cpu {r['cpu_seconds']:.2f}s)"
+                                     for m, r in results["evaluation"]["methods"].items()), flush=True)
+    mem_paths = sizes[-1]
+    results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads)
+                                                         for m in methods}}
+    results["load_average_end"] = os.getloadavg()
+    results["table"] = table(results)
+    print(results["table"])
+    print("cost agreement with the adjoint engine (max relative):",
+          ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()))
+    if args.out:
+        with open(args.out, "w") as out:
+            json.dump(results, out, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

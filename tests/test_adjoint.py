@@ -1,0 +1,391 @@
+"""Tests of risk_control.adjoint: the hand-derived discrete adjoint and the forward-only
+fast path give the numbers of the straightforward implementation (``simulate`` +
+autograd) on both presets, on user systems without analytic derivatives (the
+autograd fallback, state-dependent noise and Milstein included), and the presets'
+analytic derivatives equal autograd's at random points. Known answers besides:
+a closed-form Milstein recursion and central finite differences.
+"""
+import pytest
+import torch
+
+from risk_control.adjoint import _Methods, adjoint_gradient, fast_method, fast_rollout
+from risk_control.policy import Policy
+from risk_control.sde import NoiseSource, simulate
+from risk_control.systems import Astrobee, Obstacles, System, Unicycle
+
+F64 = torch.float64
+STEPS = 40  # short grid: the recursion is per step, so 40 steps exercise the code that 200 do
+N_PATHS = 128
+# the required agreement with simulate + autograd; observed: ~3e-7 in float32 (the forward repeats
+# simulate's float operations, the backward sums in another order) and ~1e-15 in float64
+RTOL = {torch.float32: 1e-5, torch.float64: 1e-10}
+
+
+# ----- problems ----------------------------------------------------------------
+def _preset_problem(name: str, dtype, seed: int = 0) -> tuple[System, Policy]:
+    """A preset on a short grid, and a policy whose reference (its noise-free path) grazes the
+    first disc, so that some noisy paths collide and some do not; the gain is a perturbed
+    stabilising one (nonzero in every entry)."""
+    gen = torch.Generator().manual_seed(seed)
+    if name == "unicycle":
+        # 4 s at 1 m/s: up to the first disc (2.5, −0.15, r 0.5) only, 0.1 m above it
+        system = Unicycle(steps=STEPS, horizon=4.0, x0=(0.0, 0.45, 0.0), noise_scale=(0.05, 0.1, 0.1))
+        gain = torch.tensor([[0.0, -0.5, -1.0]], dtype=F64)  # steer back to y_ref, θ_ref
+        feedforward = 0.05 * torch.randn(STEPS, 1, generator=gen, dtype=F64)  # rad/s
+    else:
+        # 0.05 m/s for 60 s: past the first disc (1.5, 0.25, r 0.45), grazing its top
+        system = Astrobee(steps=STEPS, x0=(0.0, 0.735, 0.0, 0.05, 0.0, 0.0), velocity_noise=5e-4)
+        gain = torch.zeros(3, 6, dtype=F64)
+        gain[0, 0] = gain[1, 1] = -0.1  # N/m and N s/m: a damped 0.1 rad/s loop on 9.58 kg
+        gain[0, 3] = gain[1, 4] = -2.0
+        gain[2, 2], gain[2, 5] = -1.6e-3, -3.2e-2  # the same loop on 0.162 kg m²
+        feedforward = torch.randn(STEPS, 3, generator=gen, dtype=F64) * torch.tensor([2e-3, 2e-3, 1e-5],
+                                                                                     dtype=F64)  # N, N m
+    system = system.to(dtype)
+    gain = (gain + 0.01 * torch.randn(gain.shape, generator=gen, dtype=F64)).to(dtype)
+    feedforward = feedforward.to(dtype)
+    free = Policy(feedforward, torch.zeros(STEPS + 1, system.state_dim, dtype=dtype), system.horizon)
+    with torch.no_grad():
+        states = simulate(system, free, torch.zeros(STEPS, 1, system.noise_dim, dtype=dtype), keep_states=True).states
+    return system, Policy(feedforward, states[:, 0], system.horizon, gain=gain)
+
+
+def _weights(n_paths: int, dtype) -> torch.Tensor:
+    """Non-uniform weights in [0, 2): as ζ of a risk measure."""
+    return 2.0 * torch.rand(n_paths, generator=torch.Generator().manual_seed(7), dtype=torch.float64).to(dtype)
+
+
+def _reference(system, policy, noise, weights, scheme="euler"):
+    """simulate + autograd: the straightforward implementation."""
+    rollout = simulate(system, policy, noise, scheme=scheme)
+    grads = torch.autograd.grad((weights * rollout.costs).sum(), (policy.feedforward, policy.gain))
+    return rollout.detach(), grads
+
+
+def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm())
+
+
+def _assert_same(system, policy, noise, weights, scheme="euler"):
+    """The adjoint engine's rollout and gradients against simulate + autograd; returns the latter's rollout."""
+    dtype = noise.dtype
+    expected, (grad_v, grad_gain) = _reference(system, policy, noise, weights, scheme)
+    rollout, (adj_v, adj_gain) = adjoint_gradient(system, policy, noise, weights, scheme=scheme)
+    torch.testing.assert_close(rollout.costs, expected.costs, rtol=RTOL[dtype], atol=0)
+    torch.testing.assert_close(rollout.running, expected.running, rtol=RTOL[dtype], atol=0)
+    torch.testing.assert_close(rollout.terminal, expected.terminal, rtol=RTOL[dtype], atol=RTOL[dtype])
+    assert torch.equal(rollout.collided, expected.collided)
+    assert _relative(adj_v, grad_v) < RTOL[dtype]
+    assert _relative(adj_gain, grad_gain) < RTOL[dtype]
+    return expected
+
+
+# ----- the presets: adjoint and fast path against simulate + autograd ------------
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+def test_adjoint_equals_autograd_on_presets(name, dtype):
+    """Costs, collision flags and ∂/∂(v, Λ) of Σ w J equal simulate + autograd (1e-5 f32, 1e-10 f64)."""
+    system, policy = _preset_problem(name, dtype)
+    assert policy.gain.abs().min() > 0
+    methods = _Methods.of(system)
+    assert None not in (methods.cost_terms, methods.drift_vjp, methods.cost_grad, methods.terminal_grad)
+    noise = NoiseSource.for_system(system, 1).increments(0, N_PATHS, dtype=dtype)
+    expected = _assert_same(system, policy, noise, _weights(N_PATHS, dtype))
+    assert 0 < expected.collided.float().mean() < 1  # both branches of the collision test are exercised
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+def test_fast_rollout_equals_simulate(name, dtype):
+    """The forward-only path gives simulate's costs (1e-5 f32, 1e-10 f64) and the very same collision flags."""
+    system, policy = _preset_problem(name, dtype, seed=3)
+    noise = NoiseSource.for_system(system, 2).increments(0, 4 * N_PATHS, dtype=dtype)
+    with torch.no_grad():
+        expected = simulate(system, policy, noise)
+    rollout = fast_rollout(system, policy, noise)
+    torch.testing.assert_close(rollout.costs, expected.costs, rtol=RTOL[dtype], atol=0)
+    assert torch.equal(rollout.collided, expected.collided)
+    assert 0 < expected.collided.float().mean() < 1
+    assert rollout.states is None and not rollout.costs.requires_grad
+
+
+def test_blocks_of_paths_add_up():
+    """Blocks of 50 paths (the last one short) give the whole batch's costs and gradients (1e-12, float64)."""
+    system, policy = _preset_problem("astrobee", F64, seed=6)
+    noise = NoiseSource.for_system(system, 3).increments(0, N_PATHS, dtype=F64)
+    weights = _weights(N_PATHS, F64)
+    whole, (whole_v, whole_gain) = adjoint_gradient(system, policy, noise, weights)
+    blocks, (block_v, block_gain) = adjoint_gradient(system, policy, noise, weights, chunk_size=50)
+    torch.testing.assert_close(blocks.costs, whole.costs, rtol=1e-12, atol=0)  # per-path work: rounding only
+    assert torch.equal(blocks.collided, whole.collided)
+    assert _relative(block_v, whole_v) < 1e-12 and _relative(block_gain, whole_gain) < 1e-12
+    torch.testing.assert_close(fast_rollout(system, policy, noise, chunk_size=50).costs, whole.costs,
+                               rtol=1e-12, atol=0)
+
+
+def test_inflated_obstacles_are_seen():
+    """A system facing inflated obstacles (with_obstacles) collides where simulate says, through the fast path."""
+    system, policy = _preset_problem("astrobee", F64, seed=4)
+    bigger = system.with_obstacles(system.obstacles.inflated(0.2))  # +20 %: a figure SPEC §6 asks for
+    noise = NoiseSource.for_system(system, 5).increments(0, N_PATHS, dtype=F64)
+    with torch.no_grad():
+        expected = simulate(bigger, policy, noise)
+    assert torch.equal(fast_rollout(bigger, policy, noise).collided, expected.collided)
+    assert expected.collided.sum() > fast_rollout(system, policy, noise).collided.sum()
+
+
+# ----- user systems: the autograd fallback ----------------------------------------
+class Pendulum(System):
+    """A user system with drift and diffusion only: a damped pendulum with a saturating torque,
+    a u-dependent running cost and a goal cost, so that every derivative comes from the fallback."""
+
+    state_dim, control_dim, noise_dim, noise_type = 2, 1, 2, "additive"
+
+    def __init__(self, steps: int = STEPS):
+        obstacles = Obstacles([(0.3, -0.5, 0.4)], y_max=3.0, margin=1.5)  # a disc on the swing of (θ, ω)
+        super().__init__(horizon=2.0, steps=steps, x0=(1.0, 0.0), goal=(0.0, 0.0), obstacles=obstacles,
+                         obstacle_weight=5.0, goal_weight=3.0, feedforward_weight=0.5, gain_weight=0.2)
+        self.register_buffer("sigma", 0.2 * torch.eye(2, dtype=torch.float64))
+
+    def drift(self, t, x, u):
+        return torch.stack([x[..., 1], -torch.sin(x[..., 0]) - 0.3 * x[..., 1] + torch.tanh(u[..., 0])], dim=-1)
+
+    def diffusion(self, t, x):
+        return self.sigma
+
+    def running_cost(self, t, x, u, x_ref):
+        return super().running_cost(t, x, u, x_ref) + 0.5 * (u * u).sum(-1)
+
+    def terminal_cost(self, x, x_ref):
+        return self.reference_terminal_cost(x)
+
+
+class DiagonalPendulum(Pendulum):
+    """σ(x) = 0.3 x elementwise: state-dependent diagonal noise; f and g stay the base ones."""
+
+    noise_type = "diagonal"
+    running_cost = System.running_cost
+    terminal_cost = System.terminal_cost
+
+    def diffusion(self, t, x):
+        return 0.3 * x
+
+
+class GeneralPendulum(Pendulum):
+    """σ(x) of shape (N, 2, 3), mixing both coordinates: general noise, d ≠ n."""
+
+    noise_dim, noise_type = 3, "general"
+
+    def diffusion(self, t, x):
+        a, b = x[..., 0], x[..., 1]
+        one = torch.ones_like(a)
+        return 0.1 * torch.stack([torch.stack([one, a, b * a], -1), torch.stack([b, one, torch.cos(a)], -1)], -2)
+
+
+def _user_problem(system, seed=0, n_paths=32):
+    gen = torch.Generator().manual_seed(seed)
+    steps = system.steps
+    policy = Policy(0.5 * torch.randn(steps, 1, generator=gen, dtype=F64),
+                    0.1 * torch.randn(steps + 1, 2, generator=gen, dtype=F64), system.horizon,
+                    gain=torch.tensor([[-0.8, -0.4]], dtype=F64))
+    noise = NoiseSource.for_system(system, seed).increments(0, n_paths, dtype=F64)
+    return policy, noise, _weights(n_paths, F64)
+
+
+@pytest.mark.parametrize("system_class", [Pendulum, DiagonalPendulum, GeneralPendulum])
+def test_adjoint_equals_autograd_without_analytic_derivatives(system_class):
+    """A user system with no fast methods (or stale ones) still gets simulate + autograd's numbers (1e-10)."""
+    system = system_class()
+    methods = _Methods.of(system)
+    assert methods.drift_vjp is None and methods.drift == system.drift
+    if system_class is Pendulum:  # its own f and g make the base fast cost methods stale
+        assert (methods.cost_terms, methods.cost_grad, methods.terminal_grad) == (None, None, None)
+    _assert_same(system, *_user_problem(system))
+
+
+def test_milstein_on_diagonal_noise():
+    """Milstein (diagonal, state-dependent noise) through the fallback equals simulate + autograd (1e-10)."""
+    system = DiagonalPendulum()
+    _assert_same(system, *_user_problem(system, seed=1), scheme="milstein")
+
+
+class ControlledGBM(System):
+    """dX = (μX + u) dt + sX dW, f = X², g = X_T: its Milstein recursion has a closed form."""
+
+    state_dim = control_dim = noise_dim = 1
+    noise_type = "diagonal"
+    mu, s = 0.3, 0.5  # any values; s = 0.5 makes the Milstein correction visible
+
+    def __init__(self, steps: int):
+        super().__init__(horizon=1.0, steps=steps, x0=(1.0,), feedforward_weight=0.1, gain_weight=0.1)
+
+    def drift(self, t, x, u):
+        return self.mu * x + u
+
+    def diffusion(self, t, x):
+        return self.s * x
+
+    def running_cost(self, t, x, u, x_ref):
+        return (x * x).sum(-1)
+
+    def terminal_cost(self, x, x_ref):
+        return x[..., 0]
+
+
+def test_milstein_known_answer_and_finite_differences():
+    """fast_rollout's Milstein X_T equals X + (μX+u)Δt + sXΔW + ½s²X(ΔW²−Δt) stepped by hand (1e-13),
+    and the adjoint ∂/∂v_3, ∂/∂Λ equal central differences with the same noise (1e-7 relative)."""
+    steps, n_paths = 20, 8
+    system = ControlledGBM(steps)
+    gen = torch.Generator().manual_seed(0)
+    policy = Policy(0.1 * torch.randn(steps, 1, generator=gen, dtype=F64), torch.zeros(steps + 1, 1, dtype=F64),
+                    1.0, gain=torch.tensor([[-0.2]], dtype=F64))
+    noise = NoiseSource.for_system(system, 0).increments(0, n_paths)
+    weights = _weights(n_paths, F64)
+    x, dt, s = torch.ones(n_paths, dtype=F64), system.dt, system.s
+    v, gain = policy.feedforward.detach()[:, 0], policy.gain.detach()[0, 0]
+    for k in range(steps):
+        dw = noise[k, :, 0]
+        x = x + (system.mu * x + v[k] + gain * x) * dt + s * x * dw + 0.5 * s * s * x * (dw * dw - dt)
+    torch.testing.assert_close(fast_rollout(system, policy, noise, scheme="milstein").terminal, x,
+                               rtol=1e-13, atol=0)  # the same operations up to ordering: rounding only
+
+    _, (grad_v, grad_gain) = adjoint_gradient(system, policy, noise, weights, scheme="milstein")
+
+    def objective(dv: float, dgain: float) -> float:
+        shifted_v = policy.feedforward.detach().clone()
+        shifted_v[3, 0] += dv
+        shifted = Policy(shifted_v, policy.reference, 1.0, gain=policy.gain.detach() + dgain)
+        return float((weights * fast_rollout(system, shifted, noise, scheme="milstein").costs).sum())
+
+    h = 1e-6  # central differences in float64: O(h²) truncation ~1e-12 beside rounding ~1e-10
+    fd_v = (objective(h, 0.0) - objective(-h, 0.0)) / (2 * h)
+    fd_gain = (objective(0.0, h) - objective(0.0, -h)) / (2 * h)
+    assert abs(grad_v[3, 0] - fd_v) < 1e-7 * abs(fd_v)
+    assert abs(grad_gain[0, 0] - fd_gain) < 1e-7 * abs(fd_gain)
+
+
+def test_stale_fast_methods_are_ignored():
+    """A preset subclass that changes f or g gets autograd for them, not the preset's now-wrong derivative."""
+
+    class UnicycleWithControlCost(Unicycle):
+        def running_cost(self, t, x, u, x_ref):
+            return super().running_cost(t, x, u, x_ref) + 0.7 * (u * u).sum(-1)
+
+        def terminal_cost(self, x, x_ref):
+            return self.reference_terminal_cost(x)
+
+    _, policy = _preset_problem("unicycle", F64)
+    system = UnicycleWithControlCost(steps=STEPS, horizon=4.0, x0=(0.0, 0.45, 0.0)).to(F64)
+    for name in ("running_cost_terms", "running_cost_grad", "terminal_cost_grad"):
+        assert fast_method(system, name) is None
+    assert fast_method(system, "drift_vjp") is not None  # the drift is still Unicycle's
+    noise = NoiseSource.for_system(system, 1).increments(0, 32, dtype=F64)
+    _assert_same(system, policy, noise, _weights(32, F64))
+
+
+def test_stale_obstacle_methods_are_ignored():
+    """Obstacles whose potential is changed by a subclass disable the fast cost methods that rely on it."""
+
+    class SofterObstacles(Obstacles):
+        def potential(self, position):
+            return 0.5 * super().potential(position)
+
+    system = Unicycle(steps=STEPS)
+    system = system.with_obstacles(SofterObstacles([(2.5, -0.15, 0.5)], y_max=1.5))
+    assert fast_method(system, "running_cost_terms") is None and fast_method(system, "running_cost_grad") is None
+
+
+# ----- analytic derivatives against autograd at random points ------------------------
+def _random_states(system: System, n_points: int, gen) -> tuple[torch.Tensor, torch.Tensor]:
+    """States spread over the corridor (inside discs, near and beyond the walls too) and controls."""
+    x = torch.randn(n_points, system.state_dim, generator=gen, dtype=F64)
+    x[:, 0] = 10.0 * torch.rand(n_points, generator=gen, dtype=F64)  # along both corridors
+    x[:, 1] = 2.0 * torch.rand(n_points, generator=gen, dtype=F64) - 1.0  # |p_y| ≤ 1: beyond Astrobee's 0.85 wall
+    u = torch.randn(n_points, system.control_dim, generator=gen, dtype=F64)
+    return x, u
+
+
+@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+def test_analytic_derivatives_equal_autograd(name):
+    """fast_drift = drift, and drift_vjp, running_cost_grad, terminal_cost_grad equal autograd (1e-12 relative)."""
+    system = (Unicycle() if name == "unicycle" else Astrobee()).to(F64)
+    gen = torch.Generator().manual_seed(11)
+    x, u = _random_states(system, 500, gen)
+    p = torch.randn(x.shape, generator=gen, dtype=F64)
+    x_ref = torch.randn(system.state_dim, generator=gen, dtype=F64)
+    xg, ug = x.clone().requires_grad_(), u.clone().requires_grad_()
+    drift = system.drift(0.0, xg, ug)
+    torch.testing.assert_close(system.fast_drift(0.0, x, u), drift.detach(), rtol=1e-15, atol=1e-15)
+    want_x, want_u = torch.autograd.grad(drift, (xg, ug), p)
+    got_x, got_u = system.drift_vjp(0.0, x, u, p)
+    assert _relative(got_x, want_x) < 1e-12 and _relative(got_u, want_u) < 1e-12
+    cost = system.running_cost(0.0, xg, ug, x_ref)
+    want_fx, = torch.autograd.grad(cost.sum(), xg)
+    got_fx, got_fu = system.running_cost_grad(0.0, x, u, x_ref)
+    assert got_fu is None and _relative(got_fx, want_fx) < 1e-12
+    value, hit, grad_x, _ = system.running_cost_terms(0.0, x, u, x_ref, with_grad=True)
+    torch.testing.assert_close(value, cost.detach(), rtol=1e-13, atol=0)
+    assert torch.equal(hit, system.collides(x)) and 0 < hit.float().mean() < 1
+    assert torch.equal(grad_x, got_fx)
+    assert torch.equal(system.terminal_cost_grad(x, x_ref), torch.zeros_like(x))  # g = 0 in the stochastic problem
+
+
+def test_potential_grad_equals_autograd():
+    """Obstacles.potential_grad equals autograd of potential (1e-12), potential_terms equals potential
+    and collides exactly on collision flags; points lie inside discs, in the margins and past the walls."""
+    obstacles = Unicycle().obstacles.to(F64).inflated(0.1)
+    gen = torch.Generator().manual_seed(5)
+    points = torch.stack([10.0 * torch.rand(2000, generator=gen, dtype=F64),
+                          3.4 * torch.rand(2000, generator=gen, dtype=F64) - 1.7], -1)  # |p_y| up to 1.7 > 1.5
+    pg = points.clone().requires_grad_()
+    potential = obstacles.potential(pg)
+    want, = torch.autograd.grad(potential.sum(), pg)
+    assert _relative(obstacles.potential_grad(points), want) < 1e-12
+    value, hit, grad = obstacles.potential_terms(points, with_grad=True)
+    torch.testing.assert_close(value, potential.detach(), rtol=1e-14, atol=0)
+    assert torch.equal(hit, obstacles.collides(points))
+    assert torch.equal(grad, obstacles.potential_grad(points))
+    active = (want.abs().sum(-1) > 0).float().mean()
+    assert 0.05 < active < 0.95  # the penalty is active at some points and flat at others
+
+
+def test_skipped_discs_and_walls_change_nothing():
+    """Bundles that skip discs or the wall (bounding-box culling) get bit for bit the values of the same
+    points computed with nothing skipped, in float32, also on the margin circle and the wall threshold."""
+    obstacles = Astrobee().obstacles.to(torch.float32)
+    (cx, cy), r = obstacles.centers[1].tolist(), obstacles.effective_radii[1].item()
+    gen = torch.Generator().manual_seed(9)
+    angle = 0.01 * torch.rand(200, generator=gen) - 0.005  # an arc of the margin circle, its box just inside
+    ring = (r * obstacles.margin**0.5) * (1 + 1e-6 * torch.randn(200, generator=gen))
+    threshold = obstacles.y_max - obstacles.wall_offset
+    bundles = [torch.stack([cx + ring * torch.cos(angle), cy + ring * torch.sin(angle)], -1),
+               torch.stack([5.5 + 0.01 * torch.randn(200, generator=gen),  # at the wall threshold, between discs
+                            threshold * (1 + 1e-6 * torch.randn(200, generator=gen))], -1),
+               torch.tensor([[5.8, 0.0], [5.9, 0.1]])]  # near nothing at all
+    # anchors widen the bounding box over every disc and past both walls: nothing is skipped
+    anchors = torch.tensor([[0.0, -1.0], [6.0, 1.0]])
+    for bundle in bundles:
+        culled = obstacles.potential_terms(bundle, with_grad=True)
+        full = obstacles.potential_terms(torch.cat([bundle, anchors]), with_grad=True)
+        for got, want in zip(culled, full):
+            assert torch.equal(got, want[:len(bundle)])
+    assert (culled[0] == 0).all() and not culled[1].any()  # the last bundle: a case where all is skipped
+
+
+# ----- contract ---------------------------------------------------------------------
+def test_bad_inputs_are_refused():
+    """Wrong weights, scheme, chunk size or fast-method name raise a one-line ValueError naming the value."""
+    system = Unicycle(steps=STEPS)
+    policy = Policy.zeros(STEPS, 1, 3, system.horizon)
+    noise = NoiseSource.for_system(system, 0).increments(0, 4)
+    with pytest.raises(ValueError, match=r"weights must have shape \(4,\)"):
+        adjoint_gradient(system, policy, noise, torch.ones(5, dtype=F64))
+    with pytest.raises(ValueError, match="scheme='rk4'"):
+        adjoint_gradient(system, policy, noise, torch.ones(4, dtype=F64), scheme="rk4")
+    with pytest.raises(ValueError, match="scheme='rk4'"):
+        fast_rollout(system, policy, noise, scheme="rk4")
+    with pytest.raises(ValueError, match="chunk_size=0"):
+        fast_rollout(system, policy, noise, chunk_size=0)
+    with pytest.raises(ValueError, match="fast method 'drift_jvp'"):
+        fast_method(system, "drift_jvp")

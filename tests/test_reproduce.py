@@ -1,0 +1,203 @@
+"""scripts/reproduce.py end to end at a tiny size (conf/reproduce/test.yaml), its resume, and the
+report's checks and timings on numbers whose answers are known."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from risk_control.checkpoint import load_checkpoint
+from risk_control.config import ConfigError, checkpoint_parts
+from risk_control.evaluation import EvaluationResult, Interval, collision_interval
+from risk_control.reproduce import _validate
+from risk_control.reproduce_report import SystemOutcome, checks, settling
+from risk_control.reproduce_stages import gamma_values, key_of
+
+ROOT = Path(__file__).resolve().parents[1]
+SYSTEMS = ("unicycle", "astrobee")
+FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
+           for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"))]
+TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
+
+
+def _run(*overrides: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", *overrides],
+                          cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT, env=env)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """One tiny study, published to a temporary docs folder."""
+    base = tmp_path_factory.mktemp("reproduce")
+    run_dir, docs = base / "run", base / "docs"
+    proc = _run(f"hydra.run.dir={run_dir}", "publish=true", f"docs_dir={docs}", "jobs=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir, docs, proc
+
+
+def test_every_output_file_exists_and_parses(study):
+    """Tables as markdown, CSV and JSON (the same rows), checks.json, six PNG figures that decode,
+    config.yaml, and results.md naming the machine, versions, command and every figure."""
+    run_dir, _, _ = study
+    config = OmegaConf.load(run_dir / "config.yaml")
+    assert config.size == "test"
+    for name in ("table1", "table2", "baselines"):
+        md = (run_dir / "tables" / f"{name}.md").read_text()
+        assert md.count("|---") >= 1
+        rows = json.loads((run_dir / "tables" / f"{name}.json").read_text())
+        with open(run_dir / "tables" / f"{name}.csv", newline="") as handle:
+            csv_rows = list(csv.DictReader(handle))
+        assert len(rows) == len(csv_rows) > 0
+        assert [r["policy"] for r in rows] == [r["policy"] for r in csv_rows]
+    table1 = json.loads((run_dir / "tables" / "table1.json").read_text())
+    assert len(table1) == 2 * 4  # two systems x (open loop + three α)
+    table2 = json.loads((run_dir / "tables" / "table2.json").read_text())
+    assert len(table2) == 2 * 3 * 2 * 2  # systems x α x (fixed, retrained) x the test preset's 2 inflations
+    baselines = json.loads((run_dir / "tables" / "baselines.json").read_text())
+    assert len(baselines) == 2 * 5  # open loop, α = 1, GDA, RU, exact max per system
+    found = json.loads((run_dir / "checks.json").read_text())
+    assert len(found) == 2 * 7 and all(isinstance(c["passed"], bool) for c in found)
+    for name in FIGURES:
+        image = matplotlib.image.imread(run_dir / "figures" / name)
+        assert image.ndim == 3 and min(image.shape[:2]) > 50
+    md = (run_dir / "results.md").read_text()
+    for text in ("machine:", "cores", "python", "torch", "risk_control", "git commit",
+                 "python scripts/reproduce.py reproduce=test", "## Table 1", "## Table 2", "## Baselines"):
+        assert text in md, text
+    for c in found:
+        assert ("[PASS]" if c["passed"] else "[FAIL]") + f" {c['system']}: {c['name']}" in md
+    for name in FIGURES:
+        assert f"(figures/{name})" in md
+
+
+def test_table_numbers_are_the_stage_files_numbers(study):
+    """Each Table 1 cell is the collision rate stored in that policy's evaluation file."""
+    run_dir, _, _ = study
+    for row in json.loads((run_dir / "tables" / "table1.json").read_text()):
+        stored = json.loads((run_dir / row["system"] / "evaluations" / f"{row['key']}.json").read_text())
+        assert row["collisions"] == stored["collisions"]
+        assert row["collision_pct"] == pytest.approx(100 * stored["collision_rate"]["estimate"], rel=1e-12)
+
+
+def test_publish_copies_results_and_figures(study):
+    """publish=true puts the same results.md and the figures under docs_dir."""
+    run_dir, docs, _ = study
+    assert (docs / "results.md").read_text() == (run_dir / "results.md").read_text()
+    for name in FIGURES:
+        assert (docs / "figures" / name).read_bytes() == (run_dir / "figures" / name).read_bytes()
+
+
+def test_policies_are_checkpoints_that_rebuild_for_evaluation(study):
+    """Every trained policy is a verified checkpoint whose config rebuilds its system and policy
+    (so scripts/evaluate.py reads it), with the number of iterations the preset asks."""
+    run_dir, _, _ = study
+    files = sorted((run_dir / "unicycle" / "policies").glob("*.pt"))
+    assert len(files) == 3 + 2 + 2 + 3 * 2  # α runs, γ > 0 runs, baselines, retrainings (3 α x 2 inflations)
+    for file in files:
+        record = load_checkpoint(file)
+        parts = checkpoint_parts(record)
+        assert parts.system.name == "unicycle"
+        expected = 2 if file.name.startswith("retrain_") else 6  # retrain_iterations, iterations in test.yaml
+        assert record["iteration"] == expected == len(record["history"]["grad_norm"])
+    retrained = load_checkpoint(run_dir / "unicycle" / "policies" / f"{key_of('gda', 0.2, inflation=0.1)}.pt")
+    assert checkpoint_parts(retrained).system.obstacles.inflation == pytest.approx(0.1)
+
+
+def test_resume_skips_finished_stages_and_refuses_a_changed_config(study):
+    """resume=<run> recomputes nothing (the policy files stay untouched) and rewrites the same
+    tables; a resumed run whose config changes a number is refused with one line."""
+    run_dir, _, _ = study
+    policy = run_dir / "astrobee" / "policies" / "gda_a0.05.pt"
+    stamp = policy.stat().st_mtime_ns
+    before = (run_dir / "tables" / "table1.json").read_text()
+    proc = _run(f"resume={run_dir}", f"hydra.run.dir={run_dir.parent / 'unused'}", "jobs=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert policy.stat().st_mtime_ns == stamp
+    assert (run_dir / "tables" / "table1.json").read_text() == before
+    assert not (run_dir.parent / "unused").exists()  # Hydra's fresh empty directory is removed
+    proc = _run(f"resume={run_dir}", "unicycle.n_paths=65", f"hydra.run.dir={run_dir.parent / 'unused2'}")
+    assert proc.returncode == 1
+    assert "unicycle.n_paths: 64 → 65" in proc.stderr.strip().splitlines()[-1]
+
+
+# ---------------------------------------------------------------- configuration
+def _compose(*overrides: str):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("reproduce", overrides=["run_dir=/tmp/unused", *overrides])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("alphas=[0.05,0.2,1.0]", "decreasing order"),
+    ("alphas=[0.5,0.2]", "must contain 1"),
+    ("gamma_alpha=0.1", "gamma_alpha=0.1 must be one of"),
+    ("unicycle.gammas=[0,-1]", "unicycle.gammas"),
+    ("evaluation.seed=0", "training seed"),
+    ("astrobee.n_eval=5", "astrobee.n_eval=5"),
+])
+def test_bad_settings_are_refused_with_one_line(override, message):
+    """Each bad setting raises ConfigError naming the key before anything runs."""
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+        _validate(_compose(override))
+
+
+def test_the_full_and_quick_presets_validate():
+    """The shipped presets are valid configurations (eps is read as the dtype's machine epsilon)."""
+    for preset in ("full", "quick", "test"):
+        _validate(_compose(f"reproduce={preset}"))
+    assert gamma_values([0, "eps", 1e-3], torch.float32) == [0.0, torch.finfo(torch.float32).eps, 1e-3]
+
+
+# ---------------------------------------------------------------- checks on known numbers
+def _result(hits: int, n: int, mean: float, cvar: float, half: float = 0.01) -> EvaluationResult:
+    iv = lambda x: Interval(x, x - half, x + half)  # noqa: E731
+    return EvaluationResult(n_paths=n, seed=1, inflation=0.0, collisions=hits,
+                            collision_rate=collision_interval(hits, n), mean_cost=iv(mean), risk_name="CVaR",
+                            risk=iv(cvar), cvar_05=iv(cvar), quantiles={}, costs=None, wall_time_s=0.0)
+
+
+def _outcome(rates: list[int], means: list[float], cvars: list[float], open_hits: int, free: bool = True):
+    n = 1_000_000
+    o = SystemOutcome(name="toy", plot_system=None, reference={"collision_free": free, "min_clearance": 1.1,
+                                                               "min_wall_gap": 0.1},
+                      reference_states=None, alphas=[1.0, 0.2, 0.05], baseline_alpha=0.05)
+    o.evaluations["open_loop"] = _result(open_hits, n, 10.0, 40.0)
+    for a, hits, m, c in zip(o.alphas, rates, means, cvars):
+        o.evaluations[f"gda_a{a:g}"] = _result(hits, n, m, c)
+    return o
+
+
+def test_checks_pass_on_the_papers_pattern():
+    """Unicycle-like numbers (3.96 % / 1.16 % / 0.341 %, open loop 88 %, rising means, the smallest
+    CVaR_0.05 at α = 0.05) pass all seven checks."""
+    found = checks(_outcome([39_600, 11_600, 3_410], [0.873, 0.958, 1.087], [1.745, 1.385, 1.367], 882_000))
+    assert [c.passed for c in found] == [True] * 7, [c.line() for c in found if not c.passed]
+
+
+def test_checks_fail_where_the_numbers_say_so():
+    """A colliding reference, a 10 % open loop, α = 1 at 6 %, overlapping α = 0.2/0.05 intervals
+    (10000 vs 9900 hits in 10^6: Wilson half-widths ≈ 0.02 %), falling means, a 6x ratio and
+    α = 0.2 with the lowest CVaR fail exactly their checks."""
+    found = checks(_outcome([60_000, 10_000, 9_900], [1.0, 0.9, 1.2], [2.0, 1.3, 1.4], 100_000, free=False))
+    assert [c.passed for c in found] == [False] * 7
+    ratio = checks(_outcome([39_600, 11_600, 6_600], [0.8, 0.9, 1.0], [1.7, 1.4, 1.3], 882_000))
+    assert [c.passed for c in ratio] == [True] * 5 + [False, True]  # 39600 / 6600 = 6 < 10
+
+
+def test_settling_is_the_first_iteration_after_which_the_risk_stays_within_one_percent():
+    """Risks 10, 5, 2, 1.02, 0.995, 1.008 with final 1.0: within 1 % from iteration 4 on (1.02 is
+    2 % off), reached when iteration 3 ended (its time 0.4 s)."""
+    record = {"history": {"risk": [10, 5, 2, 1.02, 0.995, 1.008], "time_s": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]},
+              "final": {"risk": 1.0}}
+    assert settling(record) == (4, 0.4)
+    record["final"]["risk"] = 2.0  # nothing is within 1 % of it but the final policy itself
+    assert settling(record) == (6, 0.6)
