@@ -1,6 +1,6 @@
 # The paper's study on both systems, in one command (issue 4):
-#   python scripts/reproduce.py                      # the full study (≈ 30 min on 2 cores)
-#   python scripts/reproduce.py reproduce=quick      # the same pipeline, small (≈ 3 min)
+#   python scripts/reproduce.py                      # the full study (see the report for its time)
+#   python scripts/reproduce.py reproduce=quick      # the same pipeline, small (2.4 min on 2 cores)
 #   python scripts/reproduce.py resume=true          # go on with the latest run of the same size
 #   python scripts/reproduce.py publish=true         # also copy results.md and the figures to docs/
 # Per-system settings live in the `unicycle:` and `astrobee:` blocks below, e.g.
@@ -52,7 +52,7 @@ unicycle:
   lr_feedforward: null       # null: optimizer.lr
   lr_gain: null
   beta: 0.1                  # ζ ascent step
-  gammas: [0.0, eps, 1.0e-2, 2.0e-2]   # at gamma_alpha; eps = machine epsilon of dtype; keep γ < α/2 (1 − 2γζ ≥ 0)
+  gammas: [0.0, eps, 2.0e-2]   # at gamma_alpha; eps: the dtype's machine epsilon; γ ≤ α/2 keeps 1 − 2γζ ≥ 0
   retrain_iterations: 30     # warm-started retraining on each inflated system
   retrain_lr_feedforward: null   # null: the training step sizes (the loaded optimizer state's)
   retrain_lr_gain: null
@@ -64,18 +64,18 @@ astrobee:
   # The defaults do not train with Adam at lr >= 1e-3 (the gain destabilises): a heavier gain
   # penalty and a gain-only step, the feedforward frozen at v_ref.
   system: {gain_weight: 1.0}
-  reference: {iterations: 200, continuation: [0.0, 0.1, 1.0]}
+  reference: {iterations: 100, continuation: [0.0, 0.1, 1.0]}   # 100: the reference the tuned values were measured with
   n_paths: 2000
   iterations: 300
   optimizer: {lr: 0.0, betas: [0.9, 0.99]}
   lr_feedforward: null
   lr_gain: 0.1
   beta: 0.03
-  gammas: [0.0, eps, 1.0e-2, 2.0e-2]
+  gammas: [0.0, eps, 2.0e-2]
   retrain_iterations: 30
-  # the reference clears the discs by 3.9 % only: from +5 % on it runs into them, so a retraining
-  # that keeps v frozen cannot avoid them; let it move v, slowly
-  retrain_lr_feedforward: 1.0e-3
+  # The reference clears the discs by 3.9 % only, so from +5 % on x_ref runs into them; a gain-only
+  # retraining cannot leave it. Moving v at 1e-3 (quick size, 10 it) made +0 % and +5 % worse.
+  retrain_lr_feedforward: null
   retrain_lr_gain: null
   ru_threshold_lr: 0.02
   n_eval: 1000000

@@ -17,7 +17,7 @@ x_k (S+1, n, N), u_k (S, m, N) and, where the system computes it with f, ∂_x f
     ∂L/∂v_k = Σ_paths q_k + 2 c_v Δt v_k Σw,   ∂L/∂Λ = Σ_k Σ_paths q_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ Σw
 
 This is what autograd does through the Euler scheme, without its tape. Speed
-comes from the system's optional fast methods (``fast_drift``, ``drift_vjp``,
+comes from the system's optional fast methods (``drift_columns``, ``drift_vjp``,
 ``running_cost_terms``, ``running_cost_grad``, ``terminal_cost_grad`` and the
 obstacles' ``potential_terms``, ``potential_grad``: see
 systems/base.py), used only where :func:`fast_method` finds them valid.
@@ -50,7 +50,7 @@ _BLOCK_ELEMENTS = 6 * 32768
 
 # fast method -> the methods whose values or derivatives it reproduces
 _SYSTEM_PRIMALS = {
-    "fast_drift": ("drift", "b0", "control_fields"),
+    "drift_columns": ("drift", "b0", "control_fields"),
     "drift_vjp": ("drift", "b0", "control_fields"),
     "running_cost_terms": ("running_cost", "obstacle_cost", "position", "collides"),
     "running_cost_grad": ("running_cost", "obstacle_cost", "position"),
@@ -100,7 +100,7 @@ def fast_method(system: System, name: str) -> Callable | None:
 class _Methods:
     """What one run calls: each fast method, or None where autograd stands in."""
 
-    drift: Callable
+    drift_columns: Callable | None
     cost_terms: Callable | None
     drift_vjp: Callable | None
     cost_grad: Callable | None
@@ -108,7 +108,7 @@ class _Methods:
 
     @classmethod
     def of(cls, system: System) -> "_Methods":
-        return cls(fast_method(system, "fast_drift") or system.drift,
+        return cls(fast_method(system, "drift_columns"),
                    fast_method(system, "running_cost_terms"),
                    fast_method(system, "drift_vjp"), fast_method(system, "running_cost_grad"),
                    fast_method(system, "terminal_cost_grad"))
@@ -142,7 +142,7 @@ def _forward(system: System, policy: Policy, noise: Tensor, scheme: str, methods
     if additive:
         x_any = system.x0.expand(n_paths, n)
         sigmas = [system.diffusion(k * dt, x_any) for k in range(steps)]
-    running = noise.new_zeros(n_paths)
+    running, scratch = noise.new_zeros(n_paths), noise.new_empty(n_paths)
     collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
     for k in range(steps):
         t = k * dt
@@ -159,7 +159,11 @@ def _forward(system: System, policy: Policy, noise: Tensor, scheme: str, methods
         collided |= hit
         nxt = states[k + 1 if keep else (k + 1) % 2]
         # b Δt, then + x: the rounding of simulate's x + b Δt (a fused alpha-add rounds once, not twice)
-        torch.add(x, methods.drift(t, x.T, u.T).T * dt, out=nxt)
+        if methods.drift_columns is not None:  # per component: no (n, N) temporaries
+            for i, column in enumerate(methods.drift_columns(t, x.T, u.T)):
+                torch.add(x[i], torch.mul(column, dt, out=scratch), out=nxt[i])
+        else:
+            torch.add(x, system.drift(t, x.T, u.T).T * dt, out=nxt)
         if additive:
             nxt.addmm_(sigmas[k], noise[k].T)
         else:

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 
 from .policy import Policy
 from .risk import CVaR, Expectation, RiskMeasure
+from .adjoint import fast_rollout
 from .sde import NoiseSource, simulate
 from .systems.base import System
 
@@ -250,7 +251,7 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
         for lo in range(0, n_paths, chunk_size):
             hi = min(lo + chunk_size, n_paths)
             dw = noise.increments(start + lo, start + hi, dtype=system.dtype, device=system.device)
-            rollout = simulate(system, policy, dw, scheme=scheme)
+            rollout = fast_rollout(system, policy, dw, scheme=scheme)  # = simulate, without autograd overhead
             costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
             collisions += int(rollout.collided.sum())
             bar.update(hi - lo)

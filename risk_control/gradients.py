@@ -1,8 +1,10 @@
 """Gradient oracles for the descent step: E[w ∇J] over a fixed scenario set, chunk by chunk.
 
-``reverse`` differentiates through the Euler–Maruyama scheme with autograd (the
-default). ``pathwise`` evaluates the paper's fundamental-matrix formula
-(:mod:`risk_control.pathwise`); both give the same number to rounding.
+``adjoint`` runs the hand-derived discrete adjoint (:mod:`risk_control.adjoint`,
+the fast default: no autograd tape, O(S N n) memory). ``reverse`` differentiates
+through the Euler–Maruyama scheme with autograd. ``pathwise`` evaluates the
+paper's fundamental-matrix formula (:mod:`risk_control.pathwise`). All three
+give the same number to rounding.
 Chunking bounds memory: the objective is a mean over paths, so chunk gradients add.
 """
 from __future__ import annotations
@@ -14,7 +16,7 @@ from .policy import Policy
 from .sde import Rollout, simulate
 from .systems.base import System
 
-ENGINES = ("reverse", "pathwise")
+ENGINES = ("adjoint", "reverse", "pathwise")
 
 
 def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
@@ -44,6 +46,10 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
             rollout = simulate(system, policy, noise[:, sl], scheme=scheme)
             loss = (weights[sl] * rollout.costs).sum() / n_paths
             grads = torch.autograd.grad(loss, params)
+        elif engine == "adjoint":
+            from .adjoint import adjoint_gradient
+
+            rollout, grads = adjoint_gradient(system, policy, noise[:, sl], weights[sl] / n_paths, scheme=scheme)
         else:
             from .pathwise import pathwise_gradient
 

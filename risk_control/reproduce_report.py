@@ -313,7 +313,8 @@ def results_markdown(outcomes: list[SystemOutcome], all_checks: list[Check], env
         f"min, its stages {compute_s / 60:.1f} min of compute in all, resumed parts included).", "",
         f"- machine: {env['cpu']}, {env['cores']} cores ({env['torch_threads']} torch thread(s)), {env['platform']}",
         f"- versions: python {env['python']}, torch {env['torch']}, risk_control {env['risk_control']}, "
-        f"git commit {env['commit']}", "",
+        f"git commit {env['commit']} (read from .git/HEAD; uncommitted changes are not detected, so run it on a "
+        f"clean checkout)", "",
         f"## Checks ({passed} of {len(all_checks)} pass)", "",
         *(f"- {c.line()}" for c in all_checks), "", "## Settings", "", *settings, "",
         "<details><summary>the resolved configuration (conf/reproduce.yaml with the command's overrides)</summary>",

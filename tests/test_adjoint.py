@@ -197,7 +197,7 @@ def test_adjoint_equals_autograd_without_analytic_derivatives(system_class):
     """A user system with no fast methods (or stale ones) still gets simulate + autograd's numbers (1e-10)."""
     system = system_class()
     methods = _Methods.of(system)
-    assert methods.drift_vjp is None and methods.drift == system.drift
+    assert methods.drift_vjp is None and methods.drift_columns is None
     if system_class is Pendulum:  # its own f and g make the base fast cost methods stale
         assert (methods.cost_terms, methods.cost_grad, methods.terminal_grad) == (None, None, None)
     _assert_same(system, *_user_problem(system))
@@ -308,7 +308,7 @@ def _random_states(system: System, n_points: int, gen) -> tuple[torch.Tensor, to
 
 @pytest.mark.parametrize("name", ["unicycle", "astrobee"])
 def test_analytic_derivatives_equal_autograd(name):
-    """fast_drift = drift, and drift_vjp, running_cost_grad, terminal_cost_grad equal autograd (1e-12 relative)."""
+    """drift_columns = drift, and drift_vjp, running_cost_grad, terminal_cost_grad equal autograd (1e-12 relative)."""
     system = (Unicycle() if name == "unicycle" else Astrobee()).to(F64)
     gen = torch.Generator().manual_seed(11)
     x, u = _random_states(system, 500, gen)
@@ -316,7 +316,7 @@ def test_analytic_derivatives_equal_autograd(name):
     x_ref = torch.randn(system.state_dim, generator=gen, dtype=F64)
     xg, ug = x.clone().requires_grad_(), u.clone().requires_grad_()
     drift = system.drift(0.0, xg, ug)
-    torch.testing.assert_close(system.fast_drift(0.0, x, u), drift.detach(), rtol=1e-15, atol=1e-15)
+    assert torch.equal(torch.stack(system.drift_columns(0.0, x, u), -1), drift.detach())  # the same operations
     want_x, want_u = torch.autograd.grad(drift, (xg, ug), p)
     got_x, got_u = system.drift_vjp(0.0, x, u, p)
     assert _relative(got_x, want_x) < 1e-12 and _relative(got_u, want_u) < 1e-12

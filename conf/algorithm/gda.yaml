@@ -3,5 +3,5 @@ eta: 0.02             # η, descent step (the optimizer's lr); >= 0
 beta: 1.0             # β, ascent step on ζ; >= 0
 gamma: 0.0            # γ; >= 0
 iterations: 150       # GDA iterations
-engine: reverse       # gradient of J: reverse (autograd through the scheme) | pathwise (the paper's formula)
+engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once

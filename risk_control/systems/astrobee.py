@@ -81,13 +81,13 @@ class Astrobee(ControlAffineSystem):
         return self.sigma
 
     # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
-    def fast_drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
-        """:meth:`drift` = b0 + Σ u_i b_i (N, 6) without the (N, 6, 3) fields, stored component-major."""
+    def drift_columns(self, t: float, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
+        """The 6 components of :meth:`drift` = b0 + Σ u_i b_i, each (N,), without the (N, 6, 3) fields."""
         theta = x[..., 2]
         c, s = torch.cos(theta) / self.mass, torch.sin(theta) / self.mass
         force_x, force_y = u[..., 0], u[..., 1]
-        return stack_components(x[..., 3], x[..., 4], x[..., 5], c * force_x - s * force_y,
-                                s * force_x + c * force_y, u[..., 2] * (1.0 / self.inertia))
+        return (x[..., 3], x[..., 4], x[..., 5], c * force_x - s * force_y, s * force_x + c * force_y,
+                u[..., 2] * (1.0 / self.inertia))
 
     def drift_vjp(self, t: float, x: Tensor, u: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
         """``(p ∂_x b (N, 6), p ∂_u b (N, 3))`` for row vectors p (N, 6)."""

@@ -170,10 +170,11 @@ class System(nn.Module, ABC):
         return self.goal_weight * (err * err * self.goal_metric).sum(-1)
 
     # ----- optional fast paths (used by risk_control.adjoint) ---------------
-    # A system may implement any of ``fast_drift``, ``drift_vjp``,
-    # ``running_cost_terms``, ``running_cost_grad`` and
-    # ``terminal_cost_grad``; shapes follow the methods they stand for, and the
-    # returned tensors may have any strides. The engine uses one only while no
+    # A system may implement any of ``drift_columns`` (the n components of the
+    # drift, each (N,): no (N, n) tensor to assemble), ``drift_vjp``,
+    # ``running_cost_terms``, ``running_cost_grad`` and ``terminal_cost_grad``;
+    # other shapes follow the methods they stand for, and the returned tensors
+    # may have any strides. The engine uses one only while no
     # subclass below its defining class overrides a method it reproduces
     # (``risk_control.adjoint.fast_method``), so a user system that changes a
     # cost falls back to autograd instead of getting a stale derivative.

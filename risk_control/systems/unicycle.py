@@ -67,11 +67,11 @@ class Unicycle(System):
         return self.sigma
 
     # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
-    def fast_drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
-        """:meth:`drift` (N, 3), stored component-major."""
+    def drift_columns(self, t: float, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
+        """The 3 components of :meth:`drift`, each (N,)."""
         theta = x[..., 2]
         turn = self.max_turn_rate * torch.tanh(u[..., 0] / self.max_turn_rate)
-        return stack_components(self.speed * torch.cos(theta), self.speed * torch.sin(theta), turn)
+        return self.speed * torch.cos(theta), self.speed * torch.sin(theta), turn
 
     def drift_vjp(self, t: float, x: Tensor, u: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
         """``(p ∂_x b (N, 3), p ∂_u b (N, 1))`` for row vectors p (N, 3)."""
