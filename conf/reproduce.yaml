@@ -25,7 +25,7 @@ dtype: float32
 scheme: euler
 engine: auto                 # gradient engine of every method: auto (adjoint if available, else reverse) | reverse | pathwise | adjoint
 chunk_size: null             # training paths per gradient pass; null: all at once
-training_seed: 0             # the N training scenarios: paths 0..N-1 of this noise stream
+training_seed: 1             # (1: the seed the tuned values were measured with) the N training scenarios: paths 0..N-1 of this noise stream
 evaluation:
   seed: 1000003              # fresh paths, the same for every policy (common random numbers)
   chunk_size: 32768
