@@ -141,7 +141,7 @@ def _compose(*overrides: str):
     ("alphas=[0.5,0.2]", "must contain 1"),
     ("gamma_alpha=0.1", "gamma_alpha=0.1 must be one of"),
     ("unicycle.gammas=[0,-1]", "unicycle.gammas"),
-    ("evaluation.seed=0", "training seed"),
+    ("evaluation.seed=1", "training seed"),  # 1: conf/reproduce.yaml's training_seed
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),
 ])
 def test_bad_settings_are_refused_with_one_line(override, message):
