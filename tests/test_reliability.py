@@ -440,7 +440,7 @@ def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkp
     into the same directory it gives exactly the result of an evaluation never interrupted."""
     import risk_control.evaluation as evaluation
 
-    real, calls = evaluation.simulate, []
+    real, calls = evaluation.fast_rollout, []  # the chunk simulator evaluate_policy calls
 
     def flaky(*args, **kw):
         calls.append(1)
@@ -448,12 +448,12 @@ def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkp
             raise KeyboardInterrupt
         return real(*args, **kw)
 
-    monkeypatch.setattr(evaluation, "simulate", flaky)
+    monkeypatch.setattr(evaluation, "fast_rollout", flaky)
     with pytest.raises(KeyboardInterrupt):
         script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
     assert not (tmp_path / "a" / "results.json").exists()
     script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
-    monkeypatch.setattr(evaluation, "simulate", real)
+    monkeypatch.setattr(evaluation, "fast_rollout", real)
     script.evaluate(_evaluate_cfg(tmp_path / "b", checkpoint))
     assert _results(tmp_path / "a") == _results(tmp_path / "b")
 
