@@ -158,6 +158,8 @@ def _torchrun(mode: str, out: Path) -> tuple[subprocess.CompletedProcess, float]
 def two_ranks(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("dist")
     done, _ = _torchrun("agree", out)
+    if done.returncode != 0:  # one retry: _free_port's port can be taken between bind and launch
+        done, _ = _torchrun("agree", out)
     assert done.returncode == 0, done.stderr[-3000:]
     return torch.load(out / "rank0.pt", weights_only=False)
 

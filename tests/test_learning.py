@@ -110,19 +110,22 @@ def test_gda_reaches_known_optimal_gain_and_cvar_tightens_the_tail():
 
 @pytest.mark.slow
 def test_cvar_policy_collides_less_than_risk_neutral_on_unicycle():
-    """Unicycle preset: trained on 3000 scenarios, the CVaR_0.05 policy collides less
-    than the α = 1 policy on 2·10^5 fresh paths, with non-overlapping 95% Wilson intervals."""
+    """Unicycle preset at the tuned settings (conf/reproduce.yaml): trained on 2000 scenarios,
+    the CVaR_0.05 policy collides less than the α = 1 policy on 2·10^5 fresh paths, with
+    non-overlapping 95% Wilson intervals."""
     torch.set_num_threads(1)  # one thread is faster than two on a shared 2-core machine
     reference = solve_reference(Unicycle())
     system = Unicycle().to(torch.float32)
-    n_train, n_eval = 3000, 200_000
-    noise = NoiseSource.for_system(system, seed=11).increments(0, n_train, dtype=torch.float32)
+    n_train, n_eval = 2000, 200_000
+    noise = NoiseSource.for_system(system, seed=1).increments(0, n_train, dtype=torch.float32)
     rates = {}
     for alpha in (1.0, 0.05):
         policy = Policy(reference.feedforward.float(), reference.states.float(), system.horizon)
-        gda = GDA(policy, torch.optim.Adam(policy.parameters(), lr=0.02), CVaR(alpha), n_train, beta=1.0)
-        for _ in range(150):
-            gda.step(lambda w: weighted_gradient(system, policy, noise, w, chunk_size=1500))
+        optimizer = torch.optim.Adam(policy.parameters(), lr=0.02, betas=(0.9, 0.99))
+        # β = 0.1: with β = 1 the first CVaR steps chase the tail too hard (collisions jump to ~90%).
+        gda = GDA(policy, optimizer, CVaR(alpha), n_train, beta=0.1)
+        for _ in range(300):
+            gda.step(lambda w: weighted_gradient(system, policy, noise, w, engine="adjoint"))
         hits = 0
         with torch.no_grad():
             for _, _, dw in NoiseSource.for_system(system, seed=12).chunks(n_eval, 50_000, dtype=torch.float32):
