@@ -16,6 +16,8 @@ class's constructor signature and its ranges from the constructor itself.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import importlib
 import inspect
 import math
@@ -64,7 +66,7 @@ def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
 
 
 # ----------------------------------------------------------------- leaves
-class Field:
+class Field(ABC):
     """A leaf: ``accepts(value)`` says whether a value is allowed, ``bound()`` says what is.
 
     ``nullable`` also admits None; ``required=False`` lets the key be absent.
@@ -73,11 +75,13 @@ class Field:
     def __init__(self, *, nullable: bool = False, required: bool = True):
         self.nullable, self.required = nullable, required
 
+    @abstractmethod
     def accepts(self, value: Any) -> bool:
-        raise NotImplementedError
+        """Whether ``value`` is allowed."""
 
+    @abstractmethod
     def bound(self) -> str:
-        raise NotImplementedError
+        """What is allowed, for the error message."""
 
     def check(self, key: str, value: Any) -> None:
         if value is None and self.nullable:
