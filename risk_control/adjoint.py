@@ -14,7 +14,8 @@ x_k (S+1, n, N), u_k (S, m, N) and, where the system computes it with f, ∂_x f
     p_S = w ∂_x g(x_S)
     q_k = [p_{k+1} ∂_u b_k + w ∂_u f_k] Δt                          (N, m): ∂L/∂u_k
     p_k = p_{k+1} + [p_{k+1} ∂_x b_k + w ∂_x f_k] Δt + p_{k+1} ∂_x(σ_k ΔW_k) + q_k Λ
-    ∂L/∂v_k = Σ_paths q_k + 2 c_v Δt v_k Σw,   ∂L/∂Λ = Σ_k Σ_paths q_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ Σw
+    ∂L/∂v_k = Σ_paths q_k + 2 c_v Δt v_k Σw
+    ∂L/∂Λ   = Σ_k Σ_paths q_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ Σw
 
 This is what autograd does through the Euler scheme, without its tape. Speed
 comes from the system's optional fast methods (``drift_columns``, ``drift_vjp``,
@@ -143,14 +144,17 @@ def _forward(system: System, policy: Policy, noise: Tensor, scheme: str, methods
         x_any = system.x0.expand(n_paths, n)
         sigmas = [system.diffusion(k * dt, x_any) for k in range(steps)]
     running, scratch = noise.new_zeros(n_paths), noise.new_empty(n_paths)
+    deviation = noise.new_empty(n, n_paths)  # reused: a fresh (n, N) tensor per step costs its page faults
     collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
     for k in range(steps):
         t = k * dt
         x = states[k if keep else k % 2]
         u = controls[k if keep else 0]
-        torch.addmm(feedforward[k, :, None], gain, x - reference[k, :, None], out=u)
+        torch.sub(x, reference[k, :, None], out=deviation)
+        torch.addmm(feedforward[k, :, None], gain, deviation, out=u)
         if methods.cost_terms is not None:
-            cost, hit, grad_x, _ = methods.cost_terms(t, x.T, u.T, reference[k], cost_grads is not None)
+            cost, hit, grad_x, _ = methods.cost_terms(t, x.T, u.T, reference[k], cost_grads is not None,
+                                                      deviation=deviation.T)
             if cost_grads is not None:
                 cost_grads.append(grad_x.T)  # a list, not a buffer: no copy
         else:
@@ -213,7 +217,8 @@ def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "e
                      for block in _blocks(system, noise.shape[1], chunk_size)])
 
 
-def _autograd_vjp(parts: dict[str, tuple[Callable, Tensor]], x: Tensor, u: Tensor) -> tuple[Tensor | None, Tensor | None]:
+def _autograd_vjp(parts: dict[str, tuple[Callable, Tensor]], x: Tensor,
+                  u: Tensor) -> tuple[Tensor | None, Tensor | None]:
     """Σ over parts of cotangent · ∂(part(x, u))/∂(x, u), by one autograd call; None where zero.
 
     parts: name -> (function of (x (N, n), u (N, m)), cotangent shaped like its output).
@@ -290,6 +295,9 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
     additive = system.noise_type == "additive"
     weights_dt = weights * dt
     adjoint = _terminal_adjoint(system, policy, methods, states[-1], weights)  # p_S (n, N)
+    # reused buffers (a fresh (n, N) tensor per step costs its page faults): p_k alternates
+    # between two, so that p_{k+1}, which a system's vjp may return views of, stays intact
+    spare, deviation = torch.empty_like(adjoint), noise.new_empty(system.state_dim, n_paths)
     grad_v = noise.new_empty(steps, system.control_dim)
     grad_gain = torch.zeros_like(gain)
     for k in reversed(range(steps)):
@@ -315,7 +323,7 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
             pending["f"] = (lambda x_, u_, t=t, r=x_ref: system.running_cost(t, x_, u_, r), weights_dt)
         if not additive:
             pending["sigma"] = (lambda x_, u_, t=t, dw=noise[k]:
-                              _diffusion_term(system, t, x_, dw, scheme, dt), adjoint.T)
+                                _diffusion_term(system, t, x_, dw, scheme, dt), adjoint.T)
         if pending:
             g_x, g_u = _autograd_vjp(pending, x, u)
             if g_x is not None:
@@ -324,10 +332,10 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
                 q.append((g_u.T, 1.0))
         q_k = _combine(q, (system.control_dim, n_paths), noise)
         grad_v[k] = q_k.sum(1)
-        grad_gain.addmm_(q_k, (states[k] - x_ref[:, None]).T)
-        # p_k = p_{k+1} + a_x + Λᵀ q (u_k depends on x_k through the gain), into a fresh
-        # tensor: a system's vjp may return views of p_{k+1}
-        adjoint = _combine([(adjoint, 1.0)] + a_x, adjoint.shape, adjoint).addmm_(gain.T, q_k)
+        grad_gain.addmm_(q_k, torch.sub(states[k], x_ref[:, None], out=deviation).T)
+        # p_k = p_{k+1} + a_x + Λᵀ q: u_k depends on x_k through the gain
+        adjoint, spare = _combine([(adjoint, 1.0)] + a_x, adjoint.shape, adjoint, out=spare).addmm_(gain.T, q_k), \
+            adjoint
     return rollout, (grad_v, grad_gain)
 
 
@@ -338,18 +346,19 @@ def _accumulate(out: Tensor, term: Tensor, scale: float | Tensor) -> Tensor:
     return out.add_(term, alpha=scale)
 
 
-def _combine(terms: list[tuple[Tensor, float | Tensor]], shape: tuple[int, ...], like: Tensor) -> Tensor:
-    """Σ scale · term over ``terms`` as a fresh tensor of ``shape`` (zeros when there is none)."""
+def _combine(terms: list[tuple[Tensor, float | Tensor]], shape: tuple[int, ...], like: Tensor,
+             out: Tensor | None = None) -> Tensor:
+    """Σ scale · term over ``terms`` into ``out`` (aliasing no term) or a fresh tensor of ``shape``."""
     if not terms:
-        return like.new_zeros(shape)
+        return like.new_zeros(shape) if out is None else out.zero_()
     (first, scale), rest = terms[0], terms[1:]
     if rest and not isinstance(scale, Tensor) and scale == 1.0:
         # first + scale·second in one op (p_{k+1} comes with scale 1)
         (second, scale), rest = rest[0], rest[1:]
-        total = torch.addcmul(first, second, scale) if isinstance(scale, Tensor) \
-            else torch.add(first, second, alpha=scale)
+        total = torch.addcmul(first, second, scale, out=out) if isinstance(scale, Tensor) \
+            else torch.add(first, second, alpha=scale, out=out)
     else:
-        total = first * scale
+        total = torch.mul(first, scale, out=out)
     for term, scale in rest:
         _accumulate(total, term, scale)
     return total

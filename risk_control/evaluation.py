@@ -248,9 +248,8 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
     began = time.perf_counter()
     with torch.no_grad(), tqdm(total=n_paths, unit="path", unit_scale=True, leave=False,
                                disable=not progress, desc="evaluate") as bar:
-        for lo in range(0, n_paths, chunk_size):
-            hi = min(lo + chunk_size, n_paths)
-            dw = noise.increments(start + lo, start + hi, dtype=system.dtype, device=system.device)
+        for lo, hi, dw in noise.chunks(n_paths, chunk_size, offset=start, prefetch=True,
+                                       dtype=system.dtype, device=system.device):
             rollout = fast_rollout(system, policy, dw, scheme=scheme)  # = simulate, without autograd overhead
             costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
             collisions += int(rollout.collided.sum())

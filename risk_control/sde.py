@@ -8,6 +8,7 @@ own generator seeded by (seed, b), then sliced, so any chunking gives the same n
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -52,23 +53,46 @@ class NoiseSource:
                    device: torch.device | str = "cpu") -> Tensor:
         if not 0 <= start <= stop:
             raise ValueError(f"path range [{start}, {stop}) must satisfy 0 <= start <= stop")
-        shape_block = (self.steps, BLOCK, self.noise_dim)
-        pieces = []
+        # one pass: each block is drawn into a reused buffer and scaled straight into its
+        # slice of the output (no list of pieces, no concatenation, no second sweep)
+        out = torch.empty(self.steps, stop - start, self.noise_dim, dtype=dtype, device=device)
+        block = torch.empty(self.steps, BLOCK, self.noise_dim, dtype=dtype, device=device)
+        scale = math.sqrt(self.dt)
         for b in range(start // BLOCK, -(-stop // BLOCK)):
             gen = torch.Generator(device=device).manual_seed(block_seed(self.seed, b))
-            z = torch.randn(shape_block, generator=gen, dtype=dtype, device=device)
+            torch.randn(block.shape, generator=gen, dtype=dtype, device=device, out=block)
             lo, hi = max(start - b * BLOCK, 0), min(stop - b * BLOCK, BLOCK)
-            pieces.append(z[:, lo:hi])
-        z = torch.cat(pieces, dim=1) if pieces else torch.empty(self.steps, 0, self.noise_dim, dtype=dtype, device=device)
-        return z.mul_(math.sqrt(self.dt))
+            offset = b * BLOCK + lo - start
+            torch.mul(block[:, lo:hi], scale, out=out[:, offset:offset + hi - lo])
+        return out
 
-    def chunks(self, n_paths: int, chunk_size: int, **kw) -> Iterator[tuple[int, int, Tensor]]:
-        """Yield (start, stop, ΔW) over [0, n_paths) in chunks; memory bounded by chunk_size."""
+    def chunks(self, n_paths: int, chunk_size: int, *, offset: int = 0, prefetch: bool = False,
+               **kw) -> Iterator[tuple[int, int, Tensor]]:
+        """Yield (lo, hi, ΔW of paths offset+lo .. offset+hi) over [0, n_paths) in chunks.
+
+        Memory is bounded by chunk_size (two chunks with ``prefetch``). ``prefetch`` draws
+        the next chunk on a worker thread while the caller works on the current one: torch
+        releases the GIL inside its kernels, so on a multi-core CPU the noise comes almost
+        free. The increments are the same either way (each block has its own generator).
+        """
         if chunk_size <= 0:
             raise ValueError(f"chunk_size={chunk_size} must be > 0")
-        for start in range(0, n_paths, chunk_size):
-            stop = min(start + chunk_size, n_paths)
-            yield start, stop, self.increments(start, stop, **kw)
+        bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
+        draw = lambda lo, hi: self.increments(offset + lo, offset + hi, **kw)  # noqa: E731
+        if not prefetch:
+            for lo, hi in bounds:
+                yield lo, hi, draw(lo, hi)
+            return
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise") as pool:
+            pending = pool.submit(draw, *bounds[0]) if bounds else None
+            try:
+                for i, (lo, hi) in enumerate(bounds):
+                    dw = pending.result()
+                    pending = pool.submit(draw, *bounds[i + 1]) if i + 1 < len(bounds) else None
+                    yield lo, hi, dw
+            finally:  # an early exit (break, an error, Ctrl-C) leaves no draw behind
+                if pending is not None:
+                    pending.cancel()
 
 
 @dataclass

@@ -56,11 +56,16 @@ TRAIN_SEED, EVAL_SEED = 0, 1
 # ----- the problem ------------------------------------------------------------
 def make_problem(steps: int) -> tuple[Astrobee, Policy]:
     """System B and a tracking policy: a dynamically consistent reference that weaves
-    between the discs, its feedforward force, and a PD gain (nonzero, slightly perturbed)."""
+    between the discs at 1.2 radii from their centres (inside the penalty margin, as
+    SPEC §5's trained reference does), its feedforward force, and a PD gain (nonzero,
+    slightly perturbed)."""
     system = Astrobee(steps=steps).to(DTYPE)
     s = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64)
     px = 6.0 * (3 * s**2 - 2 * s**3)  # rest to rest
-    py = -0.5 * torch.cos(2 * torch.pi * (px - 1.5) / 3.0) * torch.sin(torch.pi * px / 6.0)
+    ramp = torch.clamp(torch.minimum(px, 6.0 - px), max=1.0)  # leave and reach y = 0
+    # y = −0.29 at x = 1.5 and 4.5, +0.24 at x = 3: 0.54 m = 1.2 r from the discs (1.5, 0.25),
+    # (3, −0.3), (4.5, 0.25) of radius 0.45
+    py = (-0.265 * torch.cos(2 * torch.pi * (px - 1.5) / 3.0) - 0.025) * ramp
     dt, mass = system.dt, system.mass
     pos = torch.stack([px, py], -1)
     vel = torch.cat([(pos[1:] - pos[:-1]) / dt, torch.zeros(1, 2, dtype=torch.float64)])
@@ -203,7 +208,10 @@ def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk
     """Fresh noise, costs and collisions over n_paths in chunks; returns the collision rate."""
     source, hits = NoiseSource.for_system(system, EVAL_SEED), 0
     with torch.no_grad():
-        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE):
+        # the project prefetches the next chunk's noise on a worker thread, as evaluate_policy does
+        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, prefetch=method == "adjoint"):
+            if method == "noise":  # the increments alone: a floor under every method's time
+                continue
             if method == "adjoint":
                 collided = fast_rollout(system, policy, dw).collided
             elif method == "autograd":
@@ -256,7 +264,8 @@ def memory_probe(method: str, n_paths: int, steps: int) -> dict:
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     train_step(method, system, policy, noise, weights)
     peak = _rss_kib("VmHWM:")
-    return {"bytes_per_sample_step": (peak - before) * 1024 / (n_paths * steps), "peak_growth_mib": (peak - before) / 1024}
+    growth = (peak - before) * 1024
+    return {"bytes_per_sample_step": growth / (n_paths * steps), "peak_growth_mib": growth / 2**20}
 
 
 def measure_memory(method: str, n_paths: int, steps: int, threads: int) -> dict:
@@ -287,7 +296,7 @@ def table(results: dict) -> str:
     names = {"adjoint": "project: adjoint engine", "autograd": "project: simulate + autograd",
              "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop"}
     eval_names = {"adjoint": "project: fast_rollout", "autograd": "project: simulate, no_grad",
-                  "plain": "(c) plain loop, no_grad"}
+                  "plain": "(c) plain loop, no_grad", "noise": "NoiseSource increments alone (a ceiling)"}
     lines = [f"{results['machine']['cpu']}, {results['machine']['cores']} cores, {results['threads']} threads, "
              f"OMP_WAIT_POLICY {results['omp_wait_policy']}, torch {results['torch']}, {results['date']}, "
              f"load average {results['load_average_start'][0]:.1f} at start",
@@ -353,7 +362,7 @@ def main(argv=None) -> int:
         print(f"training N={n_paths}: " + ", ".join(f"{m} {r['seconds']:.3f}s (cpu {r['cpu_seconds']:.3f}s)"
                                                     for m, r in results["training"][n_paths].items()), flush=True)
     del noise
-    eval_methods = ("adjoint", "autograd", "plain")
+    eval_methods = ("adjoint", "autograd", "plain", "noise")
     rates = {}
     times = interleaved({m: (lambda m=m: rates.__setitem__(m, eval_pass(m, system, policy, eval_paths,
                                                                          args.eval_chunk)))

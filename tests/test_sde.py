@@ -10,13 +10,14 @@ import re
 import subprocess
 import sys
 import textwrap
+import threading
 
 import numpy as np
 import pytest
 import torch
 
 from risk_control.policy import Policy
-from risk_control.sde import BLOCK, NoiseSource, simulate
+from risk_control.sde import BLOCK, NoiseSource, block_seed, simulate
 from risk_control.systems import Obstacles, System, Unicycle
 
 F64 = torch.float64
@@ -163,6 +164,37 @@ def test_increments_are_keyed_by_path_index():
             assert torch.equal(source.increments(a, b, dtype=dtype), full[:, a:b]), (a, b)
         chunked = torch.cat([dw for _, _, dw in source.chunks(m, 700, dtype=dtype)], dim=1)
         assert torch.equal(chunked, full)
+
+
+def test_increments_are_the_keyed_block_draws_scaled_by_sqrt_dt():
+    """Known answer: paths b·BLOCK .. (b+1)·BLOCK are √dt · randn((S, BLOCK, d)) from a generator
+    seeded with block_seed(seed, b), sliced; the one-pass drawing changes no bit of that."""
+    steps, dim, dt, seed = 3, 2, 0.04, 5
+    source = NoiseSource(seed, steps, dim, dt)
+    for dtype in (torch.float32, F64):
+        blocks = [torch.randn((steps, BLOCK, dim), dtype=dtype,
+                              generator=torch.Generator().manual_seed(block_seed(seed, b))) * math.sqrt(dt)
+                  for b in range(3)]
+        expected = torch.cat(blocks, dim=1)
+        for a, b in [(0, 3 * BLOCK), (7, 2 * BLOCK + 9), (BLOCK, BLOCK + 1)]:
+            assert torch.equal(source.increments(a, b, dtype=dtype), expected[:, a:b]), (dtype, a, b)
+
+
+@pytest.mark.parametrize("offset", [0, BLOCK - 3])
+def test_prefetched_chunks_equal_the_plain_ones_and_stop_cleanly(offset):
+    """chunks(prefetch=True) yields exactly the chunks of chunks(prefetch=False), paths
+    offset .. offset + n, and an early exit leaves no worker thread behind."""
+    source = NoiseSource(3, 4, 2, 0.1)
+    n = 2 * BLOCK + 50
+    plain = list(source.chunks(n, 600, offset=offset))
+    fetched = list(source.chunks(n, 600, offset=offset, prefetch=True))
+    assert [(lo, hi) for lo, hi, _ in fetched] == [(lo, hi) for lo, hi, _ in plain]
+    assert all(torch.equal(a[2], b[2]) for a, b in zip(plain, fetched))
+    assert torch.equal(torch.cat([dw for *_, dw in fetched], 1), source.increments(offset, offset + n))
+    stream = source.chunks(n, 600, prefetch=True)
+    next(stream)
+    stream.close()  # what a break or an exception in the caller's loop does
+    assert not [t for t in threading.enumerate() if t.name.startswith("noise")]
 
 
 def test_increments_differ_across_seeds_and_blocks():

@@ -183,27 +183,36 @@ class System(nn.Module, ABC):
         i, j = self.position_indices
         return x[..., i:i + 2] if j == i + 1 else self.position(x)
 
-    def running_cost_terms(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor, with_grad: bool = False
+    def running_cost_terms(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor, with_grad: bool = False,
+                           deviation: Tensor | None = None
                            ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """``(running_cost, collides(x), ∂_x f, ∂_u f)``: (N,), (N,), (N, n) or None, (N, m) or None.
 
         One pass shares the obstacle distances between the cost, the collision
         test and (``with_grad``) the gradient; ∂_u f is None: this f ignores u.
+        ``deviation``: ``x − x_ref`` (N, n) if the caller has it already.
         """
-        err = x - x_ref
+        err = x - x_ref if deviation is None else deviation
         if with_grad:  # f = ½ (2Q e)·e: the gradient first, then the cost from it
             grad = (2.0 * self.tracking_weight) * err
             cost = (grad * err) @ err.new_full((err.shape[-1],), 0.5)
-        else:
-            grad, cost = None, (err * err) @ self.tracking_weight
-        if self.obstacles is None:
-            return cost, torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device), grad, None
-        potential, hit, slope = self.obstacles.potential_terms(self._position_view(x), with_grad)
-        if with_grad:
+        else:  # component by component: no fresh (N, n) temporary, whose first touch is costly
+            grad, cost = None, torch.zeros_like(err[..., 0])
+            for i, weight in enumerate(self.tracking_weight.tolist()):
+                cost.addcmul_(err[..., i], err[..., i], value=weight)
+        hit = None
+        if self.obstacles is not None:
+            position = self._position_view(x)
+            potential, hit, slope_x, slope_y = self.obstacles._terms(position[..., 0], position[..., 1], with_grad)
+            if potential is not None:
+                cost = cost.add_(potential, alpha=self.obstacle_weight)
             i, j = self.position_indices
-            grad[..., i].add_(slope[..., 0], alpha=self.obstacle_weight)
-            grad[..., j].add_(slope[..., 1], alpha=self.obstacle_weight)
-        return cost + self.obstacle_weight * potential, hit, grad, None
+            for index, slope in ((i, slope_x), (j, slope_y)):
+                if slope is not None:
+                    grad[..., index].add_(slope, alpha=self.obstacle_weight)
+        if hit is None:
+            hit = torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device)
+        return cost, hit, grad, None
 
     def running_cost_grad(self, t: float, x: Tensor, u: Tensor, x_ref: Tensor) -> tuple[Tensor, Tensor | None]:
         """``(∂_x f (N, n), ∂_u f (N, m) or None)`` of :meth:`running_cost`; see :meth:`running_cost_terms`."""

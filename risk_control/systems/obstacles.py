@@ -108,30 +108,43 @@ class Obstacles(nn.Module):
         component-major, so each component stays a contiguous vector downstream.
         """
         px, py = position[..., 0], position[..., 1]
+        potential, inside, grad_x, grad_y = self._terms(px, py, with_grad)
+        zeros = lambda: torch.zeros_like(px)  # noqa: E731
+        potential = zeros() if potential is None else potential
+        inside = torch.zeros_like(px, dtype=torch.bool) if inside is None else inside
+        if not with_grad:
+            return potential, inside, None
+        grad_x, grad_y = zeros() if grad_x is None else grad_x, zeros() if grad_y is None else grad_y
+        return potential, inside, torch.stack([grad_x, grad_y]).movedim(0, -1)
+
+    def _terms(self, px: Tensor, py: Tensor, with_grad: bool
+               ) -> tuple[Tensor | None, Tensor | None, Tensor | None, Tensor | None]:
+        """P, the collision flags, ∂P/∂p_x and ∂P/∂p_y, each (...,) or None where it is zero."""
         near, wall_near, wall_hit = self._culled(px, py)
-        potential, inside = torch.zeros_like(px), torch.zeros_like(px, dtype=torch.bool)
-        grad_x, grad_y = (torch.zeros_like(px), torch.zeros_like(py)) if with_grad else (None, None)
+        potential = inside = grad_x = grad_y = None
         for cx, cy, r2 in near:
             dx, dy = px - cx, py - cy
             d2 = (dx * dx + dy * dy) / r2
             excess = torch.relu(self.margin - d2)
-            potential.addcmul_(excess, excess)
-            inside |= d2 < 1.0
+            potential = excess.square() if potential is None else potential.addcmul_(excess, excess)
+            inside = d2 < 1.0 if inside is None else inside.logical_or_(d2 < 1.0)
             if with_grad:
                 # d/dp relu(m − d²/r²)² = −2 relu(m − d²/r²) · 2 (p − c)/r²
-                grad_x.addcmul_(excess, dx, value=-4.0 / r2)
-                grad_y.addcmul_(excess, dy, value=-4.0 / r2)
+                slope = -4.0 / r2
+                # a first term rounds as addcmul's value·t1·t2 does, so skipping a disc changes no bit
+                grad_x = excess.mul(slope).mul_(dx) if grad_x is None else grad_x.addcmul_(excess, dx, value=slope)
+                grad_y = excess.mul(slope).mul_(dy) if grad_y is None else grad_y.addcmul_(excess, dy, value=slope)
         if wall_near:
             height = py.abs()
             wall = torch.relu(height - (self.y_max - self.wall_offset))
-            potential.addcmul_(wall, wall, value=self.wall_weight)
+            potential = wall.mul(self.wall_weight).mul_(wall) if potential is None \
+                else potential.addcmul_(wall, wall, value=self.wall_weight)
             if wall_hit:
-                inside |= height > self.y_max
+                inside = height > self.y_max if inside is None else inside.logical_or_(height > self.y_max)
             if with_grad:
-                grad_y.add_(torch.copysign(wall, py), alpha=2.0 * self.wall_weight)
-        if not with_grad:
-            return potential, inside, None
-        return potential, inside, torch.stack([grad_x, grad_y]).movedim(0, -1)
+                push = torch.copysign(wall, py) * (2.0 * self.wall_weight)
+                grad_y = push if grad_y is None else grad_y.add_(push)
+        return potential, inside, grad_x, grad_y
 
     def potential_grad(self, position: Tensor) -> Tensor:
         """∇P(p) of shape (..., 2) for positions (..., 2); see :meth:`potential_terms`."""
