@@ -61,12 +61,16 @@ unicycle:
   inflation_n_eval: 100000   # fresh paths per inflation level (Table 2)
 
 astrobee:
-  # The defaults do not train with Adam at lr >= 1e-3 (the gain destabilises): a heavier gain
-  # penalty and a gain-only step, the feedforward frozen at v_ref.
-  system: {gain_weight: 1.0}
+  # The defaults do not train with Adam at lr >= 1e-3 (the gain destabilises): a gain-only step,
+  # the feedforward frozen at v_ref. With c_λ = 1 (gain_weight 1.0) a well-trained gain tracks so
+  # tightly that α = 1 collides on 0.02 % after 800 iterations (below SPEC §5's 0.1 %): feedback
+  # is made ten times dearer, c_λ = 10, so that the risk-neutral gain leaves a tail of ≈ 3 %.
+  # 800 iterations on 4000 scenarios: at 300 on 2000 every policy is still far from converged
+  # (risk falling, and the α ordering then reflects training speed, not the risk measure).
+  system: {gain_weight: 10.0}
   reference: {iterations: 100, continuation: [0.0, 0.1, 1.0]}   # 100: the reference the tuned values were measured with
-  n_paths: 2000
-  iterations: 300
+  n_paths: 4000
+  iterations: 800
   optimizer: {lr: 0.0, betas: [0.9, 0.99]}
   lr_feedforward: null
   lr_gain: 0.1
