@@ -51,6 +51,7 @@ unicycle:
   optimizer: {lr: 0.02, betas: [0.9, 0.99]}
   lr_feedforward: null       # null: optimizer.lr
   lr_gain: null
+  lr_decay: 0.0              # every lr falls linearly to 0 over this last fraction of each training; 0: constant
   beta: 0.1                  # ζ ascent step
   gammas: [0.0, eps, 2.0e-2]   # at gamma_alpha; eps: the dtype's machine epsilon; γ ≤ α/2 keeps 1 − 2γζ ≥ 0
   retrain_iterations: 30     # warm-started retraining on each inflated system
@@ -74,6 +75,7 @@ astrobee:
   optimizer: {lr: 0.0, betas: [0.9, 0.99]}
   lr_feedforward: null
   lr_gain: 0.1
+  lr_decay: 0.2
   beta: 0.03
   gammas: [0.0, eps, 2.0e-2]
   retrain_iterations: 30

@@ -136,7 +136,8 @@ _DEVICE = Choice(DEVICES, prefixes=("cuda:",))
 # Checked in this order: the plain groups first, so that a bad algorithm.eta is named as
 # such rather than as the optimizer.lr that interpolates it.
 TRAIN_SCHEMA = Node({
-    "algorithm": Node({"eta": Real(**NON_NEGATIVE), "beta": Real(**NON_NEGATIVE), "gamma": Real(**NON_NEGATIVE),
+    "algorithm": Node({"eta": Real(**NON_NEGATIVE), "eta_feedforward": Real(**NON_NEGATIVE, nullable=True),
+                       "eta_gain": Real(**NON_NEGATIVE, nullable=True), "beta": Real(**NON_NEGATIVE), "gamma": Real(**NON_NEGATIVE),
                        "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True)}),
     "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),

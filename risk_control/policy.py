@@ -1,6 +1,7 @@
 """The feedback policy ``u(t, x) = v(t) + Λ (x − x_ref(t))`` and the inner product of U (SPEC §1)."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -57,6 +58,20 @@ class Policy(nn.Module):
     def regularization(self, feedforward_weight: float, gain_weight: float) -> Tensor:
         """``c_v ∫|v|² dt + c_λ |λ|²`` (a scalar, the same for every path)."""
         return feedforward_weight * self.dt * self.feedforward.square().sum() + gain_weight * self.gain.square().sum()
+
+    def parameter_groups(self, lr_feedforward: float | None = None, lr_gain: float | None = None) -> list[dict]:
+        """Optimizer parameter groups ``[{v}, {λ}]``, each with its own ``lr`` where given (None:
+        the optimizer's). v and λ have unrelated scales (Astrobee: a U-gradient ~10^6 on v), so
+        one step size rarely suits both; ``lr_feedforward=0`` freezes v."""
+        groups = []
+        for param, lr, name in ((self.feedforward, lr_feedforward, "lr_feedforward"), (self.gain, lr_gain, "lr_gain")):
+            group: dict = {"params": [param]}
+            if lr is not None:
+                if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr < 0:
+                    raise ValueError(f"{name}={lr!r}; expected a finite number >= 0 or None")
+                group["lr"] = float(lr)
+            groups.append(group)
+        return groups
 
     # ----- the U inner product ---------------------------------------------
     def inner(self, a: Sequence[Tensor], b: Sequence[Tensor]) -> Tensor:

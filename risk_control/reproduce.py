@@ -63,7 +63,7 @@ SYSTEM_BLOCK = Node({
     "system": SYSTEM_SCHEMA, "optimizer": OPTIMIZER_SCHEMA,
     "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0)}),
     "n_paths": Int(1), "iterations": Int(1), "lr_feedforward": Real(0.0, nullable=True),
-    "lr_gain": Real(0.0, nullable=True), "beta": Real(0.0), "gammas": Gammas(), "retrain_iterations": Int(1),
+    "lr_gain": Real(0.0, nullable=True), "lr_decay": Real(0.0, 1.0), "beta": Real(0.0), "gammas": Gammas(), "retrain_iterations": Int(1),
     "retrain_lr_feedforward": Real(0.0, nullable=True), "retrain_lr_gain": Real(0.0, nullable=True),
     "ru_threshold_lr": Real(**_POS), "n_eval": Int(MIN_EVALUATION_PATHS), "inflation_n_eval": Int(MIN_EVALUATION_PATHS),
 })
@@ -109,7 +109,7 @@ def _settings(cfg: DictConfig, name: str) -> Settings:
     return Settings(name=name, system=container(b.system), optimizer=container(b.optimizer),
                     reference_iterations=int(b.reference.iterations), continuation=list(b.reference.continuation),
                     n_paths=int(b.n_paths), iterations=int(b.iterations), lr_feedforward=b.lr_feedforward,
-                    lr_gain=b.lr_gain, beta=float(b.beta),
+                    lr_gain=b.lr_gain, lr_decay=float(b.lr_decay), beta=float(b.beta),
                     gammas=gamma_values(list(b.gammas), resolve_dtype(cfg.dtype)),
                     retrain_iterations=int(b.retrain_iterations), retrain_lr_feedforward=b.retrain_lr_feedforward,
                     retrain_lr_gain=b.retrain_lr_gain, threshold_lr=float(b.ru_threshold_lr),

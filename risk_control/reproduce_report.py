@@ -289,7 +289,8 @@ def settings_lines(common, settings: list) -> list[str]:
         lines.append(
             f"- {s.name}: {s.system['_target_'].rsplit('.', 1)[-1]}({system}); N = {s.n_paths} scenarios; "
             f"{s.iterations} iterations of {s.optimizer['_target_'].rsplit('.', 1)[-1]} (lr {s.optimizer.get('lr')}, "
-            f"feedforward lr {s.lr_feedforward}, gain lr {s.lr_gain}, betas {s.optimizer.get('betas')}; None: lr), "
+            f"feedforward lr {s.lr_feedforward}, gain lr {s.lr_gain}, betas {s.optimizer.get('betas')}; None: lr"
+            + (f"; every lr falling linearly to 0 over the last {100 * s.lr_decay:g} %" if s.lr_decay else "") + "), "
             f"β = {s.beta}, γ = {', '.join(f'{g:.3g}' for g in s.gammas)}; retraining {s.retrain_iterations} iterations (feedforward lr {s.retrain_lr_feedforward}, "
             f"gain lr {s.retrain_lr_gain}; None: as trained); Rockafellar–Uryasev t step {s.threshold_lr}·|t|; "
             f"{s.n_eval:,} fresh paths per policy, {s.inflation_n_eval:,} per inflation level")

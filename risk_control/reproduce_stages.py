@@ -81,6 +81,7 @@ class Settings:
     iterations: int
     lr_feedforward: float | None   # None: the optimizer's lr
     lr_gain: float | None
+    lr_decay: float           # the last fraction of a training's iterations over which every lr falls linearly to 0
     beta: float
     gammas: list[float]
     retrain_iterations: int
@@ -98,6 +99,18 @@ def resolve_engine(name: str) -> str:
     if name not in ENGINES:
         raise ConfigError(f"engine={name!r}; expected auto or one of {', '.join(ENGINES)}")
     return name
+
+
+def tail_decay(optimizer: torch.optim.Optimizer, iterations: int, fraction: float
+               ) -> torch.optim.lr_scheduler.LambdaLR | None:
+    """Every group's lr constant, then falling linearly to 0 over the last ``fraction`` of
+    ``iterations`` (None when fraction is 0): a constant Adam step keeps kicking the gain near
+    the optimum (Astrobee), and a run's last iterate is the policy it hands on."""
+    keep = iterations - max(int(round(fraction * iterations)), 0)
+    if keep >= iterations:
+        return None
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: 1.0 if i < keep else
+                                             max(iterations - i, 0) / (iterations - keep))
 
 
 def gamma_values(values: list, dtype: torch.dtype) -> list[float]:
@@ -190,10 +203,7 @@ class SystemRun:
 
     # -------------------------------------------------------------- training
     def _optimizer(self, policy: Policy, extra: list[dict] = ()) -> torch.optim.Optimizer:
-        groups = [{"params": [policy.feedforward]}, {"params": [policy.gain]}]
-        for group, lr in zip(groups, (self.s.lr_feedforward, self.s.lr_gain)):
-            if lr is not None:
-                group["lr"] = float(lr)
+        groups = policy.parameter_groups(self.s.lr_feedforward, self.s.lr_gain)
         return build_optimizer(OmegaConf.create(self.s.optimizer))(groups + list(extra))
 
     def train(self, method: str, alpha: float, gamma: float = 0.0, inflation: float | None = None,
@@ -259,11 +269,11 @@ class SystemRun:
             runner = GDA(policy, self._optimizer(policy), risk, n, beta=self.s.beta, gamma=gamma)
             if warm is not None:
                 runner.load_state_dict({"zeta": warm["zeta"], "iteration": 0, "optimizer": warm["optimizer"]})
-                # the loaded state brings the training step sizes; a retraining may set its own
+                # the loaded state brings the training step sizes (before any decay); a retraining may set its own
                 for group, lr in zip(runner.optimizer.param_groups, (self.s.retrain_lr_feedforward,
                                                                      self.s.retrain_lr_gain)):
-                    if lr is not None:
-                        group["lr"] = float(lr)
+                    group["lr"] = group.pop("initial_lr", group["lr"]) if lr is None else float(lr)
+                    group.pop("initial_lr", None)
             step = lambda: runner.step(gradient_oracle)  # noqa: E731
         elif method == "ru":
             costs0 = cost_oracle().costs
@@ -282,10 +292,13 @@ class SystemRun:
             step = lambda: runner.step(gradient_oracle, cost_oracle)  # noqa: E731
         else:
             raise ConfigError(f"method={method!r}; expected one of {METHODS}")
+        decay = tail_decay(runner.optimizer, iterations, self.s.lr_decay)
         began = time.perf_counter()
         for _ in tqdm(range(iterations), desc=f"{self.s.name} {key}", unit="it", leave=False,
                       disable=not c.progress, dynamic_ncols=True):
             record = step()
+            if decay is not None:
+                decay.step()
             for name, value in {**record.scalars(), "cvar_05": float(CVAR_05.value(record.costs)),
                                 "time_s": time.perf_counter() - began}.items():
                 history.setdefault(name, []).append(value)

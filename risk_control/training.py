@@ -140,7 +140,8 @@ class _Run:
                              reference["states"].to(dtype=dtype, device=device), system.horizon)
         self.noise = NoiseSource.for_system(system, int(cfg.scenarios.seed)).increments(
             start, stop, dtype=dtype, device=device)
-        self.gda = GDA(self.policy, parts.optimizer(self.policy.parameters()), parts.risk, stop - start,
+        groups = self.policy.parameter_groups(cfg.algorithm.get("eta_feedforward"), cfg.algorithm.get("eta_gain"))
+        self.gda = GDA(self.policy, parts.optimizer(groups), parts.risk, stop - start,
                        beta=float(cfg.algorithm.beta), gamma=float(cfg.algorithm.gamma), communicator=comm)
         self.history: dict[str, list[float]] = {k: [] for k in SCALARS}
         self.metrics: dict[str, float] = {}

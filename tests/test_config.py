@@ -91,6 +91,26 @@ def test_experiment_presets_compose_validate_and_build(experiment, system):
     assert parts.risk.alpha == 0.05
 
 
+def test_eta_feedforward_and_eta_gain_give_the_policy_groups_their_own_steps():
+    """algorithm.eta_feedforward / eta_gain set the lr of v's and λ's optimizer groups (null: eta);
+    a negative one is refused by name."""
+    from risk_control.policy import Policy
+    policy = Policy.zeros(4, 2, 3, 1.0)
+    for overrides, expected in ((["algorithm.eta=0.125"], (0.125, 0.125)),
+                                (["algorithm.eta=0.125", "algorithm.eta_feedforward=0", "algorithm.eta_gain=0.5"],
+                                 (0.0, 0.5))):
+        cfg = _compose(overrides)
+        validate(cfg)
+        groups = policy.parameter_groups(cfg.algorithm.eta_feedforward, cfg.algorithm.eta_gain)
+        optimizer = build_optimizer(cfg.optimizer)(groups)
+        assert [g["lr"] for g in optimizer.param_groups] == list(expected)
+        assert optimizer.param_groups[0]["params"][0] is policy.feedforward
+    with pytest.raises(ConfigError, match="eta_gain"):
+        validate(_compose(["algorithm.eta_gain=-1"]))
+    with pytest.raises(ValueError, match=r"lr_feedforward=-1\.0"):
+        policy.parameter_groups(-1.0)
+
+
 def test_default_config_validates_and_builds_float64_and_run_dtype_systems():
     """The default composes and validates; the reference system is float64/CPU, the training one float32."""
     cfg = _compose()

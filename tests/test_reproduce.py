@@ -20,7 +20,7 @@ from risk_control.config import ConfigError, checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
 from risk_control.reproduce import _validate
 from risk_control.reproduce_report import SystemOutcome, checks, settling
-from risk_control.reproduce_stages import gamma_values, key_of
+from risk_control.reproduce_stages import gamma_values, key_of, tail_decay
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")
@@ -143,6 +143,7 @@ def _compose(*overrides: str):
     ("unicycle.gammas=[0,-1]", "unicycle.gammas"),
     ("evaluation.seed=1", "training seed"),  # 1: conf/reproduce.yaml's training_seed
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),
+    ("astrobee.lr_decay=1.5", "astrobee.lr_decay=1.5"),
 ])
 def test_bad_settings_are_refused_with_one_line(override, message):
     """Each bad setting raises ConfigError naming the key before anything runs."""
@@ -155,6 +156,22 @@ def test_the_full_and_quick_presets_validate():
     for preset in ("full", "quick", "test"):
         _validate(_compose(f"reproduce={preset}"))
     assert gamma_values([0, "eps", 1e-3], torch.float32) == [0.0, torch.finfo(torch.float32).eps, 1e-3]
+
+
+def test_tail_decay_keeps_the_step_then_falls_linearly_to_zero():
+    """10 iterations, fraction 0.4: the steps used are lr × (1, 1, 1, 1, 1, 1, 1, 3/4, 2/4, 1/4), per
+    group; fraction 0 is no schedule at all."""
+    p, q = torch.zeros(1, requires_grad=True), torch.zeros(1, requires_grad=True)
+    optimizer = torch.optim.SGD([{"params": [p], "lr": 0.8}, {"params": [q], "lr": 0.4}])
+    decay = tail_decay(optimizer, 10, 0.4)
+    used = []
+    for _ in range(10):
+        used.append([g["lr"] for g in optimizer.param_groups])
+        optimizer.step()
+        decay.step()
+    factors = [1.0] * 6 + [1.0, 0.75, 0.5, 0.25]
+    assert [lr for pair in used for lr in pair] == pytest.approx([lr * f for f in factors for lr in (0.8, 0.4)])
+    assert tail_decay(optimizer, 10, 0.0) is None
 
 
 # ---------------------------------------------------------------- checks on known numbers

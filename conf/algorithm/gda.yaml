@@ -1,5 +1,7 @@
 # The γ-modified gradient descent–ascent of SPEC §3 (γ = 0: the plain rule).
 eta: 0.02             # η, descent step (the optimizer's lr); >= 0
+eta_feedforward: null # the step of v alone (its own optimizer group); null: eta. 0 freezes v at v_ref
+eta_gain: null        # the step of the gain λ alone; null: eta
 beta: 1.0             # β, ascent step on ζ; >= 0
 gamma: 0.0            # γ; >= 0
 iterations: 150       # GDA iterations
