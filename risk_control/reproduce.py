@@ -23,7 +23,9 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
+import os
 import shutil
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -190,6 +192,16 @@ def study_system(run: SystemRun) -> SystemOutcome:
     return o
 
 
+def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
+    """A worker's initializer: a daemon thread ends the worker once ``parent`` is gone (killed,
+    crashed), so no orphan keeps computing and writing; the stage files it finished remain."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _system_job(config_yaml: str, name: str, root: str, resumed: bool, began: float) -> None:
     """One system's stages in a worker process (``jobs`` > 1); everything it makes goes to disk."""
     cfg = OmegaConf.create(config_yaml)
@@ -223,7 +235,8 @@ def run_study(cfg: DictConfig) -> dict:
         jobs = min(int(cfg.jobs), len(settings))
         if jobs > 1:
             config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
                 futures = [pool.submit(_system_job, config_yaml, s.name, str(root), resumed, began) for s in settings]
                 for future in futures:
                     future.result()  # a worker's error is raised here

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import matplotlib.image
@@ -29,9 +30,9 @@ FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
 TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
 
 
-def _run(*overrides: str) -> subprocess.CompletedProcess:
+def _run(*overrides: str, preset: str = "test") -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", *overrides],
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), f"reproduce={preset}", *overrides],
                           cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT, env=env)
 
 
@@ -78,6 +79,66 @@ def test_every_output_file_exists_and_parses(study):
         assert ("[PASS]" if c["passed"] else "[FAIL]") + f" {c['system']}: {c['name']}" in md
     for name in FIGURES:
         assert f"(figures/{name})" in md
+
+
+@pytest.mark.slow
+def test_the_quick_preset_runs_every_stage_of_the_study(tmp_path):
+    """reproduce=quick (the same pipeline as the full study, small): every table row, check and
+    figure is there, and results.md names the command; its wall time is in the log's last line."""
+    run_dir = tmp_path / "quick"
+    proc = _run(f"hydra.run.dir={run_dir}", preset="quick")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    config = OmegaConf.load(run_dir / "config.yaml")
+    assert config.size == "quick"
+    table2 = json.loads((run_dir / "tables" / "table2.json").read_text())
+    assert len(table2) == 2 * 3 * 2 * len(config.inflations)
+    assert len(json.loads((run_dir / "checks.json").read_text())) == 2 * 7
+    assert all((run_dir / "figures" / name).is_file() for name in FIGURES)
+    assert "python scripts/reproduce.py reproduce=quick" in (run_dir / "results.md").read_text()
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
+def test_killing_the_study_leaves_no_worker_behind(tmp_path):
+    """SIGKILL the command while its two system workers compute: they end within seconds (they
+    watch their parent) instead of computing on as orphans into the run directory."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", "jobs=2",
+                             f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    deadline = time.monotonic() + 120
+    while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        workers = _spawned_children(proc.pid)
+    assert len(workers) == 2, "the study did not start its two workers"
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [pid for pid in workers if _alive(pid)]
+
+
+def _spawned_children(parent: int) -> list[int]:
+    """PIDs of ``parent``'s multiprocessing spawn workers (Linux /proc)."""
+    found = []
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
+            cmdline = (status.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields.get("PPid", "0")) == parent and b"spawn_main" in cmdline:
+            found.append(int(status.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "State:\tZ" not in state
 
 
 def test_table_numbers_are_the_stage_files_numbers(study):
