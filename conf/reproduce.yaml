@@ -82,7 +82,7 @@ astrobee:
   # The reference clears the discs by 3.9 % only, so from +5 % on x_ref runs into them; a gain-only
   # retraining cannot leave it. Moving v at 1e-3 (quick size, 10 it) made +0 % and +5 % worse.
   retrain_lr_feedforward: null
-  retrain_lr_gain: null
+  retrain_lr_gain: 0.01      # a tenth of the training step: at 0.1, 30 iterations at +0 % took α = 0.2 from 0.65 % to 4.7 %
   ru_threshold_lr: 0.02
   n_eval: 1000000
   inflation_n_eval: 100000

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import importlib.metadata
 import io
+import math
 import os
 import platform
 from dataclasses import dataclass, field
@@ -214,12 +215,31 @@ def baseline_commentary(o: SystemOutcome) -> list[str]:
         if (n < n_gda or s < s_gda) and t["final"]["risk"] <= 1.01 * tg["final"]["risk"]:
             speed += "; GDA is not the fastest to settle here"
         out.append(f"- {o.name}: {verdict}; {speed}.")
+    if any(o.evaluations[key].cvar_05.low > gda.high for key, _ in baseline_keys(o)[3:]):
+        out.append(_early_risk_line(o))
     h = tg["history"]
     gap = h["risk"][-1] - h["objective"][-1]
     out.append(f"- {o.name}: at GDA's last iteration ρ(J_n) − E[ζ_n(1 − γζ_n) J_n] = {gap:.3g} "
                f"({100 * gap / abs(h['risk'][-1]):.2g} % of ρ): the part of the tail its ζ, moved by β = "
                f"{o.settings['beta']:g} per step, had not caught up with; exact max has no such gap by construction.")
     return out
+
+
+def _early_risk_line(o: SystemOutcome) -> str:
+    """Why GDA can beat the baselines at an equal budget, with the training risks that show it."""
+    a = f"{o.baseline_alpha:g}"
+    n = o.settings["n_paths"]
+    tail = min(max(math.ceil(o.baseline_alpha * n), 1), n)
+    keys = [(f"gda_a{a}", "GDA"), (f"ru_a{a}", "RU"), (f"exact_a{a}", "exact max")]
+    iterations = len(o.trainings[keys[0][0]]["history"]["risk"])
+    marks = sorted({max(iterations // 10, 1), max(iterations // 3, 1), iterations})
+    risks = "; ".join(f"{label} " + " / ".join(f"{o.trainings[key]['history']['risk'][m - 1]:.4g}" for m in marks)
+                      for key, label in keys)
+    return (f"- {o.name}: why, as far as these runs show: the baselines take their gradient from the ~{tail} worst "
+            f"of N = {n} paths from the first iteration on; GDA's ζ starts at 1 (the risk-neutral gradient of all N "
+            f"paths) and moves onto the tail as β pushes it. Training CVaR_{a} after {' / '.join(map(str, marks))} "
+            f"iterations: {risks}. Every method uses the optimizer and step sizes tuned for GDA; the baselines' "
+            f"own best steps were not searched, so this compares the methods at one shared step, not at their best.")
 
 
 # ------------------------------------------------------------------ figures
