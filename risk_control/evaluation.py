@@ -11,9 +11,10 @@ from __future__ import annotations
 import math
 import numbers
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from statistics import NormalDist
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import torch
 from torch import Tensor
@@ -25,7 +26,7 @@ from .adjoint import fast_rollout
 from .sde import NoiseSource, simulate
 from .systems.base import System
 
-__all__ = ["Interval", "collision_interval", "mean_interval", "risk_interval", "student_t_quantile",
+__all__ = ["simulation_threads", "Interval", "collision_interval", "mean_interval", "risk_interval", "student_t_quantile",
            "EvaluationResult", "evaluate_policy", "inflation_sweep", "sample_trajectories",
            "markdown_table", "inflation_table", "format_collision", "format_interval", "QUANTILES"]
 
@@ -225,6 +226,24 @@ class EvaluationResult:
         }
 
 
+@contextmanager
+def simulation_threads(device: torch.device | str) -> Iterator[None]:
+    """On the CPU, one torch thread fewer while inside (at least one): the core it frees draws
+    the next chunk's noise (``NoiseSource.chunks(prefetch=True)``). Measured on 2 cores
+    (``scripts/benchmark.py``): 1 simulating thread + the noise worker is 1.6× faster than 2
+    threads without prefetch; 2 threads + the worker, 3 busy threads on 2 cores, is slower than
+    either. Elsewhere (CUDA) it changes nothing."""
+    threads = torch.get_num_threads()
+    if torch.device(device).type != "cpu" or threads <= 1:
+        yield
+        return
+    torch.set_num_threads(threads - 1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000, seed: int,
                     chunk_size: int = 32768, risk: RiskMeasure | None = None, scheme: str = "euler",
                     keep_costs: bool = True, progress: bool = False, start: int = 0,
@@ -246,7 +265,7 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
     costs = torch.empty(n_paths, dtype=torch.float64)
     collisions = 0
     began = time.perf_counter()
-    with torch.no_grad(), tqdm(total=n_paths, unit="path", unit_scale=True, leave=False,
+    with torch.no_grad(), simulation_threads(system.device), tqdm(total=n_paths, unit="path", unit_scale=True, leave=False,
                                disable=not progress, desc="evaluate") as bar:
         for lo, hi, dw in noise.chunks(n_paths, chunk_size, offset=start, prefetch=True,
                                        dtype=system.dtype, device=system.device):

@@ -22,6 +22,7 @@ method's costs are checked against the adjoint engine's first.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import os
@@ -44,6 +45,7 @@ import torch  # noqa: E402
 
 from risk_control import gradients  # noqa: E402
 from risk_control.adjoint import adjoint_gradient, fast_rollout  # noqa: E402
+from risk_control.evaluation import simulation_threads  # noqa: E402
 from risk_control.gradients import weighted_gradient  # noqa: E402
 from risk_control.policy import Policy  # noqa: E402
 from risk_control.sde import NoiseSource, simulate  # noqa: E402
@@ -207,9 +209,11 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
 def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk: int) -> float:
     """Fresh noise, costs and collisions over n_paths in chunks; returns the collision rate."""
     source, hits = NoiseSource.for_system(system, EVAL_SEED), 0
-    with torch.no_grad():
-        # the project prefetches the next chunk's noise on a worker thread, as evaluate_policy does
-        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, prefetch=method == "adjoint"):
+    project = method == "adjoint"
+    # the project does what evaluate_policy does: the next chunk's noise is drawn on a worker
+    # thread, on the core that one torch thread fewer leaves free
+    with torch.no_grad(), simulation_threads(system.device) if project else contextlib.nullcontext():
+        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, prefetch=project):
             if method == "noise":  # the increments alone: a floor under every method's time
                 continue
             if method == "adjoint":

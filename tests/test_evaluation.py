@@ -18,7 +18,7 @@ from scipy import stats
 from risk_control.evaluation import (TABLE_ROWS, collision_interval,
                                      evaluate_policy, format_collision, inflation_sweep, inflation_table,
                                      markdown_table, mean_interval, risk_interval, sample_trajectories,
-                                     student_t_quantile)
+                                     simulation_threads, student_t_quantile)
 from risk_control.plots import cost_density_figure, gradient_norm_figure, trajectories_figure
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanUpperSemideviation
@@ -359,3 +359,26 @@ def test_gradient_norm_figure(tmp_path):
     for bad in ([1.0, -1.0], [1.0, math.nan], []):
         with pytest.raises(ValueError):
             gradient_norm_figure({"γ = 0": bad})
+
+
+def test_simulation_threads_leaves_one_cpu_thread_to_the_noise_worker_and_restores_the_count():
+    """Inside, torch has one CPU thread fewer (never fewer than 1); after, even on an error, the
+    count it had; on a CUDA device nothing changes."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with simulation_threads("cpu"):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError, match="inside"):
+            with simulation_threads("cpu"):
+                raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+        torch.set_num_threads(1)
+        with simulation_threads("cpu"):
+            assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        with simulation_threads("cuda"):
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
