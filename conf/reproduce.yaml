@@ -1,6 +1,6 @@
 # The paper's study on both systems, in one command (issue 4):
 #   python scripts/reproduce.py                      # the full study (see the report for its time)
-#   python scripts/reproduce.py reproduce=quick      # the same pipeline, small (2.4 min on 2 cores)
+#   python scripts/reproduce.py reproduce=quick      # the same pipeline, small (about 70 s on 2 cores)
 #   python scripts/reproduce.py resume=true          # go on with the latest run of the same size
 #   python scripts/reproduce.py publish=true         # also copy results.md and the figures to docs/
 # Per-system settings live in the `unicycle:` and `astrobee:` blocks below, e.g.

@@ -1,5 +1,5 @@
 # @package _global_
-# The same pipeline at a small size (≈ 3 min on an idle 2-core machine, jobs=2):
+# The same pipeline at a small size (about 70 s on an idle 2-core machine, jobs=2):
 #   python scripts/reproduce.py reproduce=quick
 # Its numbers are too few and too short-trained for the checks to mean much; it shows that
 # every stage runs and what the outputs look like.
