@@ -10,7 +10,7 @@ risk:
   alpha: 0.05
 algorithm:
   eta: 0.02
-  beta: 1.0
+  beta: 0.1
   gamma: 0.0
   iterations: 300
 scenarios:
