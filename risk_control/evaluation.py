@@ -26,7 +26,7 @@ from .adjoint import fast_rollout
 from .sde import NoiseSource, simulate
 from .systems.base import System
 
-__all__ = ["simulation_threads", "Interval", "collision_interval", "mean_interval", "risk_interval", "student_t_quantile",
+__all__ = ["simulation_threads", "summary_fields", "Interval", "collision_interval", "mean_interval", "risk_interval", "student_t_quantile",
            "EvaluationResult", "evaluate_policy", "inflation_sweep", "sample_trajectories",
            "markdown_table", "inflation_table", "format_collision", "format_interval", "QUANTILES"]
 
@@ -265,8 +265,8 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
     costs = torch.empty(n_paths, dtype=torch.float64)
     collisions = 0
     began = time.perf_counter()
-    with torch.no_grad(), simulation_threads(system.device), tqdm(total=n_paths, unit="path", unit_scale=True, leave=False,
-                               disable=not progress, desc="evaluate") as bar:
+    bar = tqdm(total=n_paths, unit="path", unit_scale=True, leave=False, disable=not progress, desc="evaluate")
+    with torch.no_grad(), simulation_threads(system.device), bar:
         for lo, hi, dw in noise.chunks(n_paths, chunk_size, offset=start, prefetch=True,
                                        dtype=system.dtype, device=system.device):
             rollout = fast_rollout(system, policy, dw, scheme=scheme)  # = simulate, without autograd overhead
@@ -275,15 +275,23 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
             bar.update(hi - lo)
     wall = time.perf_counter() - began
     return EvaluationResult(
-        n_paths=n_paths, seed=seed, inflation=system.obstacles.inflation, collisions=collisions,
-        collision_rate=collision_interval(collisions, n_paths, confidence),
-        mean_cost=mean_interval(costs, confidence), risk_name=repr(risk),
-        risk=risk_interval(costs, risk, confidence, batches),
-        cvar_05=risk_interval(costs, CVaR(0.05), confidence, batches),
-        quantiles=_quantiles(torch.sort(costs).values),
+        n_paths=n_paths, seed=seed, inflation=system.obstacles.inflation,
+        **summary_fields(costs, collisions, risk, confidence, batches),
         costs=costs.to(torch.float32) if keep_costs else None,
         wall_time_s=wall, start=start, scheme=scheme,
     )
+
+
+def summary_fields(costs: Tensor, collisions: int, risk: RiskMeasure, confidence: float = 0.95,
+                   batches: int = 20) -> dict:
+    """The statistics of an :class:`EvaluationResult` from the path costs (N,) and the collision
+    count: intervals for the collision rate, the mean, ρ and CVaR_0.05, and the quantiles. Shared
+    by :func:`evaluate_policy` and by whoever gathers the costs of several shards."""
+    return dict(collisions=collisions, collision_rate=collision_interval(collisions, costs.numel(), confidence),
+                mean_cost=mean_interval(costs, confidence), risk_name=repr(risk),
+                risk=risk_interval(costs, risk, confidence, batches),
+                cvar_05=risk_interval(costs, CVaR(0.05), confidence, batches),
+                quantiles=_quantiles(torch.sort(costs).values))
 
 
 def inflation_sweep(system: System, policy: Policy, inflations: Sequence[float] = (0.0, 0.05, 0.10, 0.15, 0.20),

@@ -36,9 +36,8 @@ from risk_control.config import (EVALUATE_SCHEMA, MIN_EVALUATION_PATHS, ConfigEr
                                  checkpoint_paths, register_resolvers, resolve_device, resolve_dtype,
                                  validate_evaluation)
 from risk_control.distributed import DEFAULT_TIMEOUT_S, Communicator
-from risk_control.evaluation import (_quantiles, collision_interval, evaluate_policy, inflation_table, markdown_table,
-                                     mean_interval, risk_interval, sample_trajectories)
-from risk_control.risk import CVaR
+from risk_control.evaluation import (evaluate_policy, inflation_table, markdown_table, sample_trajectories,
+                                     summary_fields)
 
 register_resolvers()
 STARTUP = StartupErrors(EVALUATE_SCHEMA)
@@ -97,12 +96,9 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
     collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
     costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
     wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
-    level = local.collision_rate.confidence
     return dataclasses.replace(
-        local, n_paths=n_paths, start=0, collisions=collisions, wall_time_s=wall,
-        collision_rate=collision_interval(collisions, n_paths, level), mean_cost=mean_interval(costs, level),
-        risk=risk_interval(costs, common["risk"], level), cvar_05=risk_interval(costs, CVaR(0.05), level),
-        quantiles=_quantiles(torch.sort(costs).values), costs=costs.float() if keep_costs else None)
+        local, n_paths=n_paths, start=0, wall_time_s=wall, costs=costs.float() if keep_costs else None,
+        **summary_fields(costs, collisions, common["risk"], local.collision_rate.confidence))
 
 
 def evaluate(cfg: DictConfig) -> dict:
