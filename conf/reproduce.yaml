@@ -59,7 +59,7 @@ unicycle:
   retrain_lr_gain: null
   ru_threshold_lr: 0.02      # Rockafellar–Uryasev: t's step (its own Adam group) as a fraction of |t|
   n_eval: 1000000            # fresh paths per policy (Table 1, baselines, γ policies)
-  inflation_n_eval: 100000   # fresh paths per inflation level (Table 2)
+  inflation_n_eval: 1000000  # fresh paths per inflation level (Table 2): every policy, fixed or retrained, on 10^6
 
 astrobee:
   # The defaults do not train with Adam at lr >= 1e-3 (the gain destabilises): a gain-only step,
@@ -85,7 +85,7 @@ astrobee:
   retrain_lr_gain: 0.01      # a tenth of the training step: at 0.1, 30 iterations at +0 % took α = 0.2 from 0.65 % to 4.7 %
   ru_threshold_lr: 0.02
   n_eval: 1000000
-  inflation_n_eval: 100000
+  inflation_n_eval: 1000000
 
 hydra:
   run:
