@@ -229,8 +229,8 @@ class EvaluationResult:
 @contextmanager
 def simulation_threads(device: torch.device | str) -> Iterator[None]:
     """On the CPU, one torch thread fewer while inside (at least one): the core it frees draws
-    the next chunk's noise (``NoiseSource.chunks(prefetch=True)``). Measured on 2 cores
-    (``scripts/benchmark.py``): 1 simulating thread + the noise worker is 1.6× faster than 2
+    the next chunk's noise (``NoiseSource.chunks(prefetch=True)``). Measured on 2 cores over
+    10^6 Astrobee paths: 1 simulating thread + the noise worker is 1.3–1.5× faster than 2
     threads without prefetch; 2 threads + the worker, 3 busy threads on 2 cores, is slower than
     either. Elsewhere (CUDA) it changes nothing."""
     threads = torch.get_num_threads()

@@ -272,8 +272,8 @@ class SystemRun:
                 # the loaded state brings the training step sizes (before any decay); a retraining may set its own
                 for group, lr in zip(runner.optimizer.param_groups, (self.s.retrain_lr_feedforward,
                                                                      self.s.retrain_lr_gain)):
-                    group["lr"] = group.pop("initial_lr", group["lr"]) if lr is None else float(lr)
-                    group.pop("initial_lr", None)
+                    trained = group.pop("initial_lr", group["lr"])  # a tail decay left lr near 0
+                    group["lr"] = trained if lr is None else float(lr)
             step = lambda: runner.step(gradient_oracle)  # noqa: E731
         elif method == "ru":
             costs0 = cost_oracle().costs
