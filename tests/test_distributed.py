@@ -9,7 +9,6 @@ The end-to-end tests launch scripts/train.py and scripts/evaluate.py the same wa
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -290,14 +289,11 @@ def test_torchrun_resume_continues_the_same_run(trained):
     _assert_same_run(load_checkpoint(trained["resumed"]), load_checkpoint(trained["one"]))
 
 
-def test_torchrun_evaluation_counts_equal_one_process(trained):
+def test_torchrun_evaluation_counts_equal_one_process(trained, evaluate_script):
     """``torchrun --nproc_per_node=2 scripts/evaluate.py``: the collision counts (400 paths, and
     200 per inflation level) equal one process's exactly, the mean cost to float32 rounding."""
-    spec = importlib.util.spec_from_file_location("evaluate_script", ROOT / "scripts" / "evaluate.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
     tmp, checkpoint = trained["tmp"], trained["one"]
-    (one,) = script.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
+    (one,) = evaluate_script.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
                                                    f"output_dir={tmp / 'eval_one'}"]))["results"].values()
     done, _ = _launch(ROOT / "scripts" / "evaluate.py", *TINY_EVAL, f"checkpoint={checkpoint}",
                       f"output_dir={tmp / 'eval_two'}", f"hydra.run.dir={tmp / 'eval_two'}", cwd=tmp)

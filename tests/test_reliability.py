@@ -391,16 +391,6 @@ def checkpoint(tmp_path_factory):
     return train(_cfg(out, "algorithm.iterations=2")).checkpoint
 
 
-@pytest.fixture(scope="module")
-def script():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("evaluate_script", EVALUATE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _evaluate_cfg(out, checkpoint, *overrides):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return compose("evaluate", overrides=[f"checkpoint={checkpoint}", "n_paths=2000", "chunk_size=256",
@@ -435,35 +425,28 @@ def test_ten_to_the_six_paths_fit_in_2_gib(tmp_path, checkpoint):
     assert json.loads((tmp_path / "results.json").read_text())["results"]  # it did evaluate
 
 
-def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkpoint, script, monkeypatch):
+def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkpoint, evaluate_script,
+                                                                 interrupt_on_call, monkeypatch):
     """An evaluation stopped midway (Ctrl-C in its 3rd chunk) writes no results.json; run again
     into the same directory it gives exactly the result of an evaluation never interrupted."""
     import risk_control.evaluation as evaluation
 
-    real, calls = evaluation.fast_rollout, []  # the chunk simulator evaluate_policy calls
-
-    def flaky(*args, **kw):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(evaluation, "fast_rollout", flaky)
+    real = interrupt_on_call(evaluation, "fast_rollout", 3)  # the chunk simulator evaluate_policy calls
     with pytest.raises(KeyboardInterrupt):
-        script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
+        evaluate_script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
     assert not (tmp_path / "a" / "results.json").exists()
-    script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
+    evaluate_script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
     monkeypatch.setattr(evaluation, "fast_rollout", real)
-    script.evaluate(_evaluate_cfg(tmp_path / "b", checkpoint))
+    evaluate_script.evaluate(_evaluate_cfg(tmp_path / "b", checkpoint))
     assert _results(tmp_path / "a") == _results(tmp_path / "b")
 
 
-def test_results_json_is_replaced_atomically(tmp_path, checkpoint, script, monkeypatch):
+def test_results_json_is_replaced_atomically(tmp_path, checkpoint, evaluate_script, monkeypatch):
     """A crash while results.json is being rewritten (injected at the fsync, after the bytes are
     written to the temporary file) leaves the previous complete results.json and no temporary."""
     import risk_control.checkpoint as checkpoint_module
 
-    script.evaluate(_evaluate_cfg(tmp_path, checkpoint))
+    evaluate_script.evaluate(_evaluate_cfg(tmp_path, checkpoint))
     before = (tmp_path / "results.json").read_bytes()
     real = checkpoint_module.os.fsync
 
@@ -475,7 +458,7 @@ def test_results_json_is_replaced_atomically(tmp_path, checkpoint, script, monke
 
     monkeypatch.setattr(checkpoint_module.os, "fsync", crash)
     with pytest.raises(KeyboardInterrupt):
-        script.evaluate(_evaluate_cfg(tmp_path, checkpoint, "n_paths=3000"))
+        evaluate_script.evaluate(_evaluate_cfg(tmp_path, checkpoint, "n_paths=3000"))
     assert (tmp_path / "results.json").read_bytes() == before
     assert not list(tmp_path.glob(".*.tmp"))
     assert json.loads(before)["results"]

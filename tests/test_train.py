@@ -123,19 +123,10 @@ def test_resume_refuses_other_scenarios(tmp_path, tiny_run):
         train(_cfg(tmp_path, "scenarios.n_paths=32", f"resume={result.run_dir}"))
 
 
-def test_keyboard_interrupt_writes_last_and_closes(tmp_path, monkeypatch):
+def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
     """Ctrl-C in iteration 2 (0-based) ends cleanly: last.pt holds the 2 finished iterations, marked
     interrupted, and the event file is complete enough for TensorBoard to read."""
-    calls = []
-    real = training.weighted_gradient
-
-    def flaky(*args, **kw):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(training, "weighted_gradient", flaky)
+    interrupt_on_call(training, "weighted_gradient", 3)
     result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0"))
     assert result.interrupted and result.iterations == 2
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
