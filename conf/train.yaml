@@ -27,6 +27,10 @@ reference:
 resume: null
 allow_config_change: false
 
+# Start from a trained checkpoint's policy, ζ and optimizer state at iteration 0 (a retraining,
+# e.g. on inflated obstacles: system.inflation=0.1); the step sizes are this config's.
+warm_start: null
+
 # Where this run writes tb/ and checkpoints/: Hydra's run directory (with its .hydra/ logs),
 # or the resumed run's own directory.
 output_dir: ${resume_dir:${resume},${hydra:runtime.output_dir}}

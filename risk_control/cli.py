@@ -6,7 +6,7 @@ unknown group option, an override it cannot parse) in several lines, before the
 task function runs. :class:`StartupErrors` turns that report into the one line
 every other refusal gets::
 
-    error: algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, ... (a new key needs +algorithm.etaa=1)
+    error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ... (a new key needs +algorithm.etaa=1)
 
 Exit codes of both scripts: 0 done; 1 a bad configuration or checkpoint, or a
 diverged run (one line on stderr); 128 + signal number when stopped by a signal

@@ -10,7 +10,7 @@ evaluation config before any simulation, against the schemas below
 see :mod:`risk_control.schema`). Both raise :class:`ConfigError` with a one-line
 message that names the full key, the value and the bound, e.g.
 ``scenarios.n_paths=-3 must be a positive integer`` or
-``algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, ...``.
+``algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ...``.
 
 :func:`resume_changes` lists what a resumed run's config changes relative to its
 checkpoint's (``key: old → new``); the trainer refuses those that change the
@@ -22,15 +22,19 @@ import functools
 import os
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from .gda import BETA_SCALES
 from .gradients import ENGINES
+from .methods import METHODS
 from .policy import Policy
-from .risk import RiskMeasure
+from .risk import CVaR, RiskMeasure
+from .schedule import SCHEDULES, SELECTIONS, STEP_SCALES
 from .schema import (Bool, Choice, ConfigError, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts,
                      Texts, Variants, check, show)
 from .sde import SCHEMES
@@ -39,7 +43,7 @@ from .systems.base import System
 __all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
            "check_resume_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
            "FREE_ON_RESUME", "FIXED_ON_RESUME", "build_parts", "build_system", "build_risk", "build_optimizer",
-           "checkpoint_parts", "checkpoint_paths", "register_resolvers", "run_token", "resolve_device",
+           "checkpoint_parts", "checkpoint_paths", "compose_train", "register_resolvers", "run_token", "resolve_device",
            "resolve_dtype", "Parts", "CheckpointParts"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -73,6 +77,23 @@ def resume_directory(resume: str | None, default: str) -> str:
     except CheckpointError:
         return default
     return str(found) if found is not None else default
+
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_train(overrides: Iterable[str]) -> DictConfig:
+    """conf/train.yaml with ``overrides``, as ``scripts/train.py`` would compose it (without the
+    ``hydra`` node, so pass ``output_dir=...``): inside a running Hydra app through its search
+    path, elsewhere from :data:`CONF_DIR`."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    register_resolvers()
+    if GlobalHydra.instance().is_initialized():
+        return compose("train", overrides=list(overrides))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=list(overrides))
 
 
 def register_resolvers() -> None:
@@ -136,9 +157,19 @@ _DEVICE = Choice(DEVICES, prefixes=("cuda:",))
 # Checked in this order: the plain groups first, so that a bad algorithm.eta is named as
 # such rather than as the optimizer.lr that interpolates it.
 TRAIN_SCHEMA = Node({
-    "algorithm": Node({"eta": Real(**NON_NEGATIVE), "eta_feedforward": Real(**NON_NEGATIVE, nullable=True),
-                       "eta_gain": Real(**NON_NEGATIVE, nullable=True), "beta": Real(**NON_NEGATIVE), "gamma": Real(**NON_NEGATIVE),
-                       "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True)}),
+    "algorithm": Node({"method": Choice(METHODS), "eta": Real(**NON_NEGATIVE),
+                       "eta_feedforward": Real(**NON_NEGATIVE, nullable=True),
+                       "eta_gain": Real(**NON_NEGATIVE, nullable=True), "beta": Real(**NON_NEGATIVE),
+                       "beta_scale": Choice(BETA_SCALES), "step_scale": Choice(STEP_SCALES),
+                       "gamma": Real(**NON_NEGATIVE),
+                       "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True),
+                       "schedule": Node({"name": Choice(SCHEDULES), "fraction": Real(0.0, 1.0)}),
+                       "selection": Choice(SELECTIONS),
+                       "stopping": Node({"window": Int(0), "rtol": Real(**NON_NEGATIVE)}),
+                       "safeguard": Node({"tolerance": Real(**POSITIVE), "shrink": Real(0.0, 1.0, lo_open=True,
+                                                                                         hi_open=True),
+                                          "max_recoveries": Int(0)}),
+                       "ru_threshold_lr": Real(**POSITIVE)}),
     "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
     "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
@@ -148,6 +179,7 @@ TRAIN_SCHEMA = Node({
     "risk": RISK_SCHEMA,
     "optimizer": OPTIMIZER_SCHEMA,
     "resume": Text(nullable=True),
+    "warm_start": Text(nullable=True),
     "allow_config_change": Bool(),
     "output_dir": Text(),
     # torchrun only; absent from conf/ (added with +distributed.timeout_s=...)
@@ -202,6 +234,16 @@ def validate(cfg: DictConfig) -> None:
         build_optimizer(cfg.optimizer)([torch.zeros(1, requires_grad=True)])
     except Exception as error:  # noqa: BLE001
         raise ConfigError(f"optimizer: {_one_line(error)}") from None
+    method = str(cfg.algorithm.method)
+    if method == "ru":
+        risk = build_risk(cfg.risk)
+        if not (isinstance(risk, CVaR) and risk.alpha < 1):
+            raise ConfigError(f"algorithm.method=ru minimises CVaR_α with α < 1; the risk is {risk!r} "
+                              "(use risk=cvar with risk.alpha < 1, or algorithm.method=gda|exact)")
+    if method != "gda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError(f"algorithm.method={method} runs in one process; launch it without torchrun")
+    if cfg.get("warm_start") and cfg.get("resume"):
+        raise ConfigError("warm_start and resume are both set; a resume goes on from its own checkpoint")
 
 
 def validate_evaluation(cfg: DictConfig) -> None:

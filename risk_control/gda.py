@@ -28,6 +28,8 @@ from .sde import Rollout
 
 # weights (N,) -> Rollout; fills policy .grad with ∂/∂(v, λ) of mean(weights * J) (Euclidean).
 GradientOracle = Callable[[Tensor], Rollout]
+# How β is read: an absolute step (the paper's), or a step in units of the costs' standard deviation.
+BETA_SCALES = ("absolute", "spread")
 
 
 @dataclass
@@ -68,7 +70,7 @@ class GDA:
 
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int,
                  beta: float, gamma: float = 0.0, zeta: Tensor | None = None,
-                 communicator: Communicator | None = None):
+                 communicator: Communicator | None = None, beta_scale: str = "absolute"):
         if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths <= 0:
             raise ValueError(f"n_paths={n_paths!r} must be a positive integer")
         self.communicator = communicator if communicator is not None and communicator.distributed else None
@@ -77,6 +79,9 @@ class GDA:
         self.policy, self.optimizer, self.risk = policy, optimizer, risk
         self.beta = _check_rate("beta", beta)
         self.gamma = _check_rate("gamma", gamma)
+        if beta_scale not in BETA_SCALES:
+            raise ValueError(f"beta_scale={beta_scale!r}; expected one of {', '.join(BETA_SCALES)}")
+        self.beta_scale = beta_scale
         ref = policy.feedforward
         # ζ ≡ 1 lies in every dual set (each has E[ζ] = 1 and lo ≤ 1 ≤ hi).
         self.zeta = torch.ones(n_paths, dtype=ref.dtype, device=ref.device) if zeta is None else zeta.detach().clone()
@@ -102,7 +107,7 @@ class GDA:
         before = policy.flat_parameters()
         self.optimizer.step()
         step_norm = policy.norm([p.detach() - b for p, b in zip(params, before)])
-        self.zeta = self.risk.project(zeta + self.beta * (1.0 - 2.0 * gamma * zeta) * costs)
+        self.zeta = self.risk.project(zeta + self.ascent_step(costs) * (1.0 - 2.0 * gamma * zeta) * costs)
         upper = self.risk.upper_bound
         if self.communicator is not None:
             return self._global_record(policy.norm(riesz), step_norm, weights, costs, rollout.collided, zeta)
@@ -121,6 +126,20 @@ class GDA:
         )
         self.iteration += 1
         return record
+
+    def ascent_step(self, costs: Tensor) -> float:
+        """The ζ step of this iteration: β, or with ``beta_scale="spread"`` β / sd(J_n), so that β is
+        the step in units of the costs' spread (over all N paths) whatever their scale."""
+        if self.beta_scale == "absolute":
+            return self.beta
+        c = costs.double()
+        local = torch.stack([c.sum(), c.square().sum()])
+        if self.communicator is not None:
+            self.communicator.all_reduce_sum_(local)
+        mean = float(local[0]) / self.n_total
+        var = max(float(local[1]) / self.n_total - mean * mean, 0.0)
+        spread = math.sqrt(var)
+        return self.beta / spread if spread > 1e-12 * max(abs(mean), 1e-300) else self.beta
 
     def _reduce_gradients(self, params: tuple[Tensor, ...]) -> None:
         """Σ_r (n_r/N) · (rank r's mean gradient) = the gradient of the mean over all N paths:

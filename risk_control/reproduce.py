@@ -34,14 +34,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write, atomic_write_text
-from .config import (DTYPES, MAX_SEED, MIN_EVALUATION_PATHS, OPTIMIZER_SCHEMA, SYSTEM_SCHEMA, ConfigError,
-                     resolve_dtype)
+from .config import MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, validate
 from .evaluation import sample_trajectories
-from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, checks, csv_text, environment,
-                               figures, results_markdown, settings_lines, table1, table2)
-from .reproduce_stages import Common, Settings, Stages, SystemRun, gamma_values, key_of, resolve_engine
-from .schema import Bool, Choice, Field, Int, Node, Real, Reals, Text, Texts, check
-from .sde import SCHEMES
+from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
+                               results_markdown, seed_checks, settings_lines, table1, table2)
+from .reproduce_stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
+from .schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 
 # Keys that may differ between a run and its resumption: they change no number.
 FREE_ON_RESUME = ("resume", "publish", "docs_dir", "progress", "num_threads", "jobs", "strict", "run_dir", "command")
@@ -60,22 +58,15 @@ class Gammas(Field):
         return "a non-empty list of numbers >= 0 or eps"
 
 
-_POS = dict(lo=0.0, lo_open=True)
 SYSTEM_BLOCK = Node({
-    "system": SYSTEM_SCHEMA, "optimizer": OPTIMIZER_SCHEMA,
-    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0)}),
-    "n_paths": Int(1), "iterations": Int(1), "lr_feedforward": Real(0.0, nullable=True),
-    "lr_gain": Real(0.0, nullable=True), "lr_decay": Real(0.0, 1.0), "beta": Real(0.0), "gammas": Gammas(), "retrain_iterations": Int(1),
-    "retrain_lr_feedforward": Real(0.0, nullable=True), "retrain_lr_gain": Real(0.0, nullable=True),
-    "ru_threshold_lr": Real(**_POS), "n_eval": Int(MIN_EVALUATION_PATHS), "inflation_n_eval": Int(MIN_EVALUATION_PATHS),
+    "experiment": Text(), "train": Texts(), "retrain": Texts(), "gammas": Gammas(),
+    "n_eval": Int(MIN_EVALUATION_PATHS), "inflation_n_eval": Int(MIN_EVALUATION_PATHS),
 })
 SCHEMA = Node({
     "size": Text(), "systems": Texts(), "alphas": Reals(min_length=2, lo=0.0, hi=1.0, lo_open=True),
     "gamma_alpha": Real(0.0, 1.0, lo_open=True), "inflations": Reals(min_length=1, lo=0.0),
-    "dtype": Choice(tuple(DTYPES)), "scheme": Choice(SCHEMES), "engine": Text(), "chunk_size": Int(1, nullable=True),
-    "training_seed": Int(0, MAX_SEED),
-    "evaluation": Node({"seed": Int(0, MAX_SEED), "chunk_size": Int(1), "n_trajectories": Int(1),
-                        "engine": Text(nullable=True)}),
+    "training_seeds": Ints(min_length=1, lo=0, hi=MAX_SEED),
+    "evaluation": Node({"seed": Int(0, MAX_SEED), "chunk_size": Int(1), "n_trajectories": Int(1)}),
     "baselines": Node({"alpha": Real(0.0, 1.0, lo_open=True, hi_open=True)}),
     "num_threads": Int(1, nullable=True), "jobs": Int(1), "progress": Bool(), "publish": Bool(),
     "docs_dir": Text(), "strict": Bool(), "run_dir": Text(), "command": Text(nullable=True),
@@ -83,7 +74,7 @@ SCHEMA = Node({
 
 
 def _validate(cfg: DictConfig) -> None:
-    blocks = [str(k) for k in cfg if OmegaConf.is_dict(cfg[k]) and "system" in cfg[k]]  # unicycle, astrobee, ...
+    blocks = [str(k) for k in cfg if OmegaConf.is_dict(cfg[k]) and "experiment" in cfg[k]]  # unicycle, astrobee, ...
     check(cfg, Node(SCHEMA.fields, extra=("resume", *blocks)))
     if not (cfg.resume is None or isinstance(cfg.resume, (bool, str))):
         raise ConfigError(f"resume={cfg.resume!r} must be false, true or a run directory")
@@ -91,6 +82,15 @@ def _validate(cfg: DictConfig) -> None:
         if name not in cfg:
             raise ConfigError(f"systems lists {name!r} but the config has no {name} block")
         check(cfg[name], SYSTEM_BLOCK, f"{name}.")
+        settings = _settings(cfg, name)
+        for seed in (None, int(cfg.training_seeds[0])):  # the composed training config, checked like train.py's
+            try:
+                validate(settings.config(seed))
+            except ConfigError as error:
+                raise ConfigError(f"{name} (experiment={settings.experiment}, train={list(settings.train)}): "
+                                  f"{error}") from None
+            except Exception as error:  # noqa: BLE001 - Hydra's composition errors (an unknown override)
+                raise ConfigError(f"{name}.train={list(settings.train)}: {' '.join(str(error).split())}") from None
     alphas = list(cfg.alphas)
     if alphas != sorted(alphas, reverse=True) or len(set(alphas)) != len(alphas):
         raise ConfigError(f"alphas={alphas} must be distinct and in decreasing order (the first is risk-neutral)")
@@ -100,31 +100,26 @@ def _validate(cfg: DictConfig) -> None:
         raise ConfigError(f"gamma_alpha={cfg.gamma_alpha} must be one of alphas={alphas}")
     if cfg.baselines.alpha not in alphas:
         raise ConfigError(f"baselines.alpha={cfg.baselines.alpha} must be one of alphas={alphas}")
-    if cfg.training_seed == cfg.evaluation.seed:
-        raise ConfigError(f"evaluation.seed={cfg.evaluation.seed} is the training seed; evaluation needs fresh paths")
-    resolve_engine(cfg.engine)
+    seeds = list(cfg.training_seeds)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"training_seeds={seeds} must be distinct")
+    if cfg.evaluation.seed in seeds:
+        raise ConfigError(f"evaluation.seed={cfg.evaluation.seed} is a training seed; evaluation needs fresh paths")
 
 
 def _settings(cfg: DictConfig, name: str) -> Settings:
     b = cfg[name]
-    container = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
-    return Settings(name=name, system=container(b.system), optimizer=container(b.optimizer),
-                    reference_iterations=int(b.reference.iterations), continuation=list(b.reference.continuation),
-                    n_paths=int(b.n_paths), iterations=int(b.iterations), lr_feedforward=b.lr_feedforward,
-                    lr_gain=b.lr_gain, lr_decay=float(b.lr_decay), beta=float(b.beta),
-                    gammas=gamma_values(list(b.gammas), resolve_dtype(cfg.dtype)),
-                    retrain_iterations=int(b.retrain_iterations), retrain_lr_feedforward=b.retrain_lr_feedforward,
-                    retrain_lr_gain=b.retrain_lr_gain, threshold_lr=float(b.ru_threshold_lr),
-                    n_eval=int(b.n_eval), inflation_n_eval=int(b.inflation_n_eval))
+    return Settings(name=name, experiment=str(b.experiment), train=[str(o) for o in b.train],
+                    retrain=[str(o) for o in b.retrain], gammas=list(b.gammas), n_eval=int(b.n_eval),
+                    inflation_n_eval=int(b.inflation_n_eval))
 
 
 def _common(cfg: DictConfig) -> Common:
     return Common(alphas=[float(a) for a in cfg.alphas], gamma_alpha=float(cfg.gamma_alpha),
                   baseline_alpha=float(cfg.baselines.alpha), inflations=[float(p) for p in cfg.inflations],
-                  dtype=resolve_dtype(cfg.dtype), scheme=cfg.scheme, engine=resolve_engine(cfg.engine),
-                  chunk_size=cfg.chunk_size, training_seed=int(cfg.training_seed), eval_seed=int(cfg.evaluation.seed),
-                  eval_chunk=int(cfg.evaluation.chunk_size), eval_engine=cfg.evaluation.engine,
-                  n_trajectories=int(cfg.evaluation.n_trajectories), progress=bool(cfg.progress))
+                  training_seeds=[int(s) for s in cfg.training_seeds], eval_seed=int(cfg.evaluation.seed),
+                  eval_chunk=int(cfg.evaluation.chunk_size), n_trajectories=int(cfg.evaluation.n_trajectories),
+                  progress=bool(cfg.progress))
 
 
 def _flat(value, prefix: str = "") -> dict:
@@ -160,17 +155,18 @@ def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
 
 
 def study_system(run: SystemRun) -> SystemOutcome:
-    """Every stage of one system, in order of importance (Table 1 first)."""
+    """Every stage of one system at one training seed, in order of importance (Table 1 first)."""
     c, s = run.c, run.s
     o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
                       reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
-                      reference_states=run.reference["states"],
-                      settings={"n_paths": s.n_paths, "iterations": s.iterations, "gamma_alpha": c.gamma_alpha,
-                                "retrain_iterations": s.retrain_iterations, "beta": s.beta})
+                      reference_states=run.reference["states"], seed=run.seed,
+                      settings={"n_paths": int(run.cfg.scenarios.n_paths), "iterations": int(run.cfg.algorithm.iterations),
+                                "gamma_alpha": c.gamma_alpha, "retrain": list(s.retrain),
+                                "beta": float(run.cfg.algorithm.beta)})
     o.labels["open_loop"] = "open loop"
-    o.evaluations["open_loop"] = run.evaluate("open_loop", run.open_loop(), None)
+    o.evaluations["open_loop"] = run.evaluate_open_loop()
     policies = {}
-    jobs = [("gda", a, 0.0) for a in c.alphas] + [("gda", c.gamma_alpha, g) for g in s.gammas if g != 0] + \
+    jobs = [("gda", a, 0.0) for a in c.alphas] + [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0] + \
            [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
     for method, alpha, gamma in jobs:
         key = key_of(method, alpha, gamma)
@@ -178,17 +174,17 @@ def study_system(run: SystemRun) -> SystemOutcome:
         o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
             (f" γ={gamma:.3g}" if gamma else "")
         o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
-    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in s.gammas}
+    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas}
     for alpha in c.alphas:
         key, label = key_of("gda", alpha), alpha_label(alpha)
         o.fixed[label] = run.sweep(key, policies[key], alpha)
         o.retrained[label] = []
         for p in c.inflations:
             rkey = key_of("gda", alpha, inflation=p)
-            retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=run.warm_state(key))
+            retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=key)
             o.retrained[label].append(run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=s.inflation_n_eval))
     o.trajectories = sample_trajectories(run.system, policies[key_of("gda", c.alphas[-1])], n=c.n_trajectories,
-                                         seed=c.eval_seed, scheme=c.scheme)
+                                         seed=c.eval_seed, scheme=run.scheme)
     return o
 
 
@@ -202,21 +198,27 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _system_job(config_yaml: str, name: str, root: str, resumed: bool, began: float) -> None:
-    """One system's stages in a worker process (``jobs`` > 1); everything it makes goes to disk."""
+def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool, began: float) -> None:
+    """One system's reference (``seed`` None) or its stages at one seed, in a worker process
+    (``jobs`` > 1); everything it makes goes to disk."""
     cfg = OmegaConf.create(config_yaml)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     common = _common(cfg)
     common.progress = False  # the workers' bars would overwrite each other; the one-line logs remain
-    study_system(SystemRun(_settings(cfg, name), common, Stages(Path(root), resumed, began)))
+    stages = Stages(Path(root), resumed, began)
+    if seed is None:
+        solve_system_reference(_settings(cfg, name), stages)
+    else:
+        study_system(SystemRun(_settings(cfg, name), common, stages, seed))
 
 
 def run_study(cfg: DictConfig) -> dict:
     """Run (or resume) the study the config describes and write its outputs; returns a summary.
 
-    With ``jobs`` > 1 the systems run in that many worker processes (spawned, one torch thread
-    each by default); this process then reads their stage files and writes the report.
+    With ``jobs`` > 1 the (system, seed) pairs run in that many worker processes (spawned, one
+    torch thread each by default), the references first; this process then reads their stage
+    files and writes the report.
     """
     _validate(cfg)
     began = time.time()
@@ -229,36 +231,41 @@ def run_study(cfg: DictConfig) -> dict:
         if not resumed:
             atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         stages = Stages(root, resumed, began)
-        stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}")
         common = _common(cfg)
+        stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}: systems "
+                   f"{', '.join(cfg.systems)} at training seeds {', '.join(map(str, common.training_seeds))}")
         settings = [_settings(cfg, name) for name in cfg.systems]
-        jobs = min(int(cfg.jobs), len(settings))
-        if jobs > 1:
+        if int(cfg.jobs) > 1:
             config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+            with ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-                futures = [pool.submit(_system_job, config_yaml, s.name, str(root), resumed, began) for s in settings]
-                for future in futures:
-                    future.result()  # a worker's error is raised here
+                for wave in ([(s.name, None) for s in settings],
+                             # the longest first, so that the last wave is short (Astrobee's are the longest)
+                             sorted([(s.name, seed) for s in settings for seed in common.training_seeds],
+                                    key=lambda job: job[0] != "astrobee")):
+                    futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began)
+                               for name, seed in wave]
+                    for future in futures:
+                        future.result()  # a worker's error is raised here
             stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
-        outcomes = [study_system(SystemRun(s, common, stages)) for s in settings]
-        return _write(cfg, root, stages, common, settings, outcomes, time.time() - began)
+        outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
+                    for s in settings}
+        return _write(cfg, root, stages, outcomes, time.time() - began)
     finally:
         torch.set_num_threads(threads)
 
 
-def _write(cfg, root: Path, stages: Stages, common: Common, settings: list[Settings], outcomes: list[SystemOutcome],
-           wall_s: float) -> dict:
-    all_checks: list[Check] = [c for o in outcomes for c in checks(o)]
+def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutcome]], wall_s: float) -> dict:
+    all_checks: list[Check] = [c for name, per_seed in outcomes.items() for c in seed_checks(per_seed)]
     (root / "tables").mkdir(exist_ok=True)
     t1_md, t1_rows = table1(outcomes)
     tables, t2_rows, b_rows = {"table1": t1_md}, [], []
-    for o in outcomes:
-        tables[f"table2_{o.name}"], rows = table2(o)
+    for name, per_seed in outcomes.items():
+        tables[f"table2_{name}"], rows = table2(per_seed)
         t2_rows += rows
-        tables[f"baselines_{o.name}"], rows = baseline_table(o)
+        tables[f"baselines_{name}"], rows = baseline_table(per_seed)
         b_rows += rows
-    per_system = lambda kind: "\n".join(f"### {o.name}\n\n{tables[f'{kind}_{o.name}']}" for o in outcomes)  # noqa: E731
+    per_system = lambda kind: "\n".join(f"### {n}\n\n{tables[f'{kind}_{n}']}" for n in outcomes)  # noqa: E731
     for name, md, rows in (("table1", t1_md, t1_rows), ("table2", per_system("table2"), t2_rows),
                            ("baselines", per_system("baselines"), b_rows)):
         atomic_write_text(root / "tables" / f"{name}.md", md)
@@ -266,13 +273,13 @@ def _write(cfg, root: Path, stages: Stages, common: Common, settings: list[Setti
         atomic_write_text(root / "tables" / f"{name}.json", json.dumps(rows, indent=1) + "\n")
     atomic_write_text(root / "checks.json", json.dumps([c.__dict__ for c in all_checks], indent=1) + "\n")
     names = []
-    for o in outcomes:
-        for name, figure in figures(o).items():
+    for per_seed in outcomes.values():
+        for name, figure in figures(per_seed).items():
             atomic_write(root / "figures" / name, lambda handle, f=figure: f.savefig(handle, format="png", dpi=80))
             names.append(name)
     command = cfg.command or "python scripts/reproduce.py"
     markdown = results_markdown(outcomes, all_checks, environment(Path(__file__).resolve().parent), command, wall_s,
-                                tables, settings_lines(common, settings), OmegaConf.to_yaml(cfg, resolve=True))
+                                tables, settings_lines(cfg, outcomes), OmegaConf.to_yaml(cfg, resolve=True))
     atomic_write_text(root / "results.md", markdown)
     for c in all_checks:
         stages.log(c.line())
@@ -284,5 +291,5 @@ def _write(cfg, root: Path, stages: Stages, common: Common, settings: list[Setti
             shutil.copyfile(root / "figures" / name, docs / "figures" / name)
         stages.log(f"published results.md and {len(names)} figures to {docs}")
     passed = sum(c.passed for c in all_checks)
-    stages.log(f"done: {passed} of {len(all_checks)} checks pass; results in {root / 'results.md'}")
+    stages.log(f"done: {passed} of {len(all_checks)} checks pass at every seed; results in {root / 'results.md'}")
     return {"run_dir": str(root), "checks": all_checks, "passed": passed, "wall_time_s": wall_s}

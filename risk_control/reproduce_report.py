@@ -9,9 +9,9 @@ from __future__ import annotations
 import csv
 import importlib.metadata
 import io
-import math
 import os
 import platform
+import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from torch import Tensor
 
 from . import plots
-from .evaluation import EvaluationResult, format_collision, format_interval, inflation_table, markdown_table
+from .evaluation import EvaluationResult, format_collision, format_interval, markdown_table
 from .systems.base import System
 
 
@@ -43,6 +43,7 @@ class SystemOutcome:
     retrained: dict[str, list[EvaluationResult]] = field(default_factory=dict)
     trajectories: Tensor | None = None               # (S+1, n_traj, n) of the smallest α
     settings: dict = field(default_factory=dict)
+    seed: int = 0                                     # the training seed of every policy here
 
 
 def alpha_label(alpha: float) -> str:
@@ -100,6 +101,21 @@ def checks(o: SystemOutcome) -> list[Check]:
     return out
 
 
+def seed_checks(per_seed: list[SystemOutcome]) -> list[Check]:
+    """Each check of :func:`checks` over every training seed: it passes when it passes at every
+    seed, and its detail says how many do, with the failing seeds' numbers (else the first seed's)."""
+    by_seed = [(o.seed, checks(o)) for o in per_seed]
+    out = []
+    for i, first in enumerate(by_seed[0][1]):
+        results = [(seed, found[i]) for seed, found in by_seed]
+        failing = [(seed, c) for seed, c in results if not c.passed]
+        shown = failing or results[:1]
+        detail = (f"{len(results) - len(failing)} of {len(results)} seeds pass; "
+                  + "; ".join(f"seed {seed}: {c.detail}" for seed, c in shown))
+        out.append(Check(first.system, first.name, not failing, detail))
+    return out
+
+
 # ------------------------------------------------------------------ tables
 def _markdown(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
@@ -114,6 +130,14 @@ def _csv(rows: list[dict]) -> str:
     return buffer.getvalue()
 
 
+def spread(values: list[float], digits: int = 3, scale: float = 1.0) -> str:
+    """``mean ± sd`` across seeds (sample standard deviation; one seed: the value alone)."""
+    xs = [scale * v for v in values]
+    if len(xs) == 1:
+        return f"{xs[0]:.{digits}g}"
+    return f"{statistics.fmean(xs):.{digits}g} ± {statistics.stdev(xs):.2g}"
+
+
 def _row(system: str, label: str, r: EvaluationResult, **extra) -> dict:
     c, m, v = r.collision_rate, r.mean_cost, r.cvar_05
     return {"system": system, "policy": label, **extra, "inflation": r.inflation, "n_paths": r.n_paths,
@@ -122,25 +146,41 @@ def _row(system: str, label: str, r: EvaluationResult, **extra) -> dict:
             "mean_cost_high": m.high, "cvar_05": v.estimate, "cvar_05_low": v.low, "cvar_05_high": v.high}
 
 
-def table1(outcomes: list[SystemOutcome]) -> tuple[str, list[dict]]:
-    """Collision % [95 % CI] by α (and the open loop), one column per system; and its rows."""
+def _collisions(results: list[EvaluationResult]) -> str:
+    """Collision % as mean ± sd across seeds (one seed: with its 95 % interval)."""
+    if len(results) == 1:
+        return format_collision(results[0].collision_rate)
+    return spread([r.collision_rate.estimate for r in results], scale=100.0) + " %"
+
+
+def table1(outcomes: dict[str, list[SystemOutcome]]) -> tuple[str, list[dict]]:
+    """Collision % by α (and the open loop), mean ± sd across the training seeds, one column per
+    system; and its rows, one per (system, policy, seed)."""
+    first = next(iter(outcomes.values()))[0]
     keys = [("open_loop", "open-loop reference (v_ref, λ = 0)")] + \
-           [(f"gda_a{a:g}", f"GDA, CVaR_{a:g}" if a < 1 else "GDA, α = 1 (risk-neutral)") for a in outcomes[0].alphas]
-    md = _markdown(["policy", *(f"{o.name}: collision % [95 % CI]" for o in outcomes)],
-                   [[label, *(format_collision(o.evaluations[k].collision_rate) for o in outcomes)]
+           [(f"gda_a{a:g}", f"GDA, CVaR_{a:g}" if a < 1 else "GDA, α = 1 (risk-neutral)") for a in first.alphas]
+    md = _markdown(["policy", *(f"{name}: collision % (mean ± sd over {len(per)} seeds)"
+                                for name, per in outcomes.items())],
+                   [[label, *(_collisions([o.evaluations[k] for o in per]) for per in outcomes.values())]
                     for k, label in keys])
-    rows = [_row(o.name, label, o.evaluations[k], key=k) for o in outcomes for k, label in keys]
+    rows = [_row(o.name, label, o.evaluations[k], key=k, seed=o.seed)
+            for per in outcomes.values() for k, label in keys for o in per]
     return md, rows
 
 
-def table2(o: SystemOutcome) -> tuple[str, list[dict]]:
-    """The paper's Table 2 for one system: rows +0 %..+20 %, a fixed and a retrained column per α."""
-    sweeps, rows = {}, []
-    for a in o.alphas:
-        for mode, table in (("fixed", o.fixed), ("retrained", o.retrained)):
-            sweeps[f"{alpha_label(a)} {mode}"] = table[alpha_label(a)]
-            rows += [_row(o.name, f"{alpha_label(a)} {mode}", r, alpha=a, mode=mode) for r in table[alpha_label(a)]]
-    return inflation_table(sweeps), rows
+def table2(per_seed: list[SystemOutcome]) -> tuple[str, list[dict]]:
+    """The paper's Table 2 for one system: rows +0 %..+20 %, a fixed and a retrained column per α,
+    each cell collision % mean ± sd across seeds; and its rows, one per seed."""
+    first, rows, columns = per_seed[0], [], {}
+    for a in first.alphas:
+        for mode in ("fixed", "retrained"):
+            columns[f"{alpha_label(a)} {mode}"] = [getattr(o, mode)[alpha_label(a)] for o in per_seed]
+            rows += [_row(o.name, f"{alpha_label(a)} {mode}", r, alpha=a, mode=mode, seed=o.seed)
+                     for o in per_seed for r in getattr(o, mode)[alpha_label(a)]]
+    inflations = [r.inflation for r in first.fixed[alpha_label(first.alphas[0])]]
+    lines = [[f"+{100 * p:g}%", *(_collisions([sweep[i] for sweep in sweeps]) for sweeps in columns.values())]
+             for i, p in enumerate(inflations)]
+    return _markdown(["obstacles", *columns], lines), rows
 
 
 def settling(record: dict, tolerance: float = 0.01) -> tuple[int, float]:
@@ -166,85 +206,63 @@ def baseline_keys(o: SystemOutcome) -> list[tuple[str, str]]:
             (f"exact_a{a}", f"{BASELINE_LABELS['exact']}, CVaR_{a}")]
 
 
-def baseline_table(o: SystemOutcome) -> tuple[str, list[dict]]:
-    header = ["method", "CVaR_0.05 out of sample [95 % CI]", "collision % [95 % CI]", "mean cost [95 % CI]",
-              "gradient evaluations", "extra forward passes", "iterations to 1 %", "wall s to 1 %",
-              "training wall s", "final training risk"]
+def baseline_table(per_seed: list[SystemOutcome]) -> tuple[str, list[dict]]:
+    """Every method at equal budget, each cell mean ± sd across seeds; and its rows, one per seed."""
+    header = ["method", "CVaR_0.05 out of sample", "collision %", "mean cost", "gradient evaluations",
+              "extra forward passes", "iterations to 1 %", "wall s to 1 %", "training wall s", "final training risk",
+              "converged"]
     lines, rows = [], []
-    for key, label in baseline_keys(o):
-        r, t = o.evaluations[key], o.trainings.get(key)
-        n, secs = settling(t) if t else (0, 0.0)
-        lines.append([label, format_interval(r.cvar_05), format_collision(r.collision_rate),
-                      format_interval(r.mean_cost), str(t["gradient_evaluations"]) if t else "0",
-                      str(t["forward_passes"]) if t else "0", str(n) if t else "–", f"{secs:.1f}" if t else "–",
-                      f"{t['wall_time_s']:.1f}" if t else "–", f"{t['final']['risk']:.4g}" if t else "–"])
-        rows.append(_row(o.name, label, r, key=key, gradient_evaluations=t["gradient_evaluations"] if t else 0,
-                         forward_passes=t["forward_passes"] if t else 0, iterations_to_1pct=n if t else None,
-                         wall_s_to_1pct=secs if t else None, training_wall_s=t["wall_time_s"] if t else None,
-                         final_training_risk=t["final"]["risk"] if t else None))
+    for key, label in baseline_keys(per_seed[0]):
+        results = [o.evaluations[key] for o in per_seed]
+        records = [o.trainings.get(key) for o in per_seed]
+        cells = [label, spread([r.cvar_05.estimate for r in results], 4), _collisions(results),
+                 spread([r.mean_cost.estimate for r in results], 4)]
+        if records[0] is None:
+            cells += ["0", "0", "–", "–", "–", "–", "–"]
+        else:
+            settle = [settling(t) for t in records]
+            cells += [spread([t["gradient_evaluations"] for t in records]), spread([t["forward_passes"] for t in records]),
+                      spread([n for n, _ in settle]), spread([w for _, w in settle], 2),
+                      spread([t["wall_time_s"] for t in records], 2), spread([t["final"]["risk"] for t in records], 4),
+                      f"{sum(bool(t['convergence'] and t['convergence']['converged']) for t in records)} of {len(records)}"]
+        lines.append(cells)
+        for o, r, t in zip(per_seed, results, records):
+            n, secs = settling(t) if t else (None, None)
+            rows.append(_row(o.name, label, r, key=key, seed=o.seed,
+                             gradient_evaluations=t["gradient_evaluations"] if t else 0,
+                             forward_passes=t["forward_passes"] if t else 0, iterations_to_1pct=n,
+                             wall_s_to_1pct=secs, training_wall_s=t["wall_time_s"] if t else None,
+                             final_training_risk=t["final"]["risk"] if t else None,
+                             converged=bool(t["convergence"]["converged"]) if t and t["convergence"] else None))
     return _markdown(header, lines), rows
 
 
-def baseline_commentary(o: SystemOutcome) -> list[str]:
-    """Sentences from the numbers: where GDA is not best (and what the measured costs say why)."""
+def baseline_commentary(per_seed: list[SystemOutcome]) -> list[str]:
+    """Sentences from the numbers: at how many seeds GDA beats each baseline out of sample."""
+    o = per_seed[0]
     a = f"{o.baseline_alpha:g}"
-    gda_key = f"gda_a{a}"
-    gda, tg = o.evaluations[gda_key].cvar_05, o.trainings[gda_key]
-    n_gda, s_gda = settling(tg)
-    per_it_gda = tg["wall_time_s"] / max(tg["iterations"], 1)
+    gda = [p.evaluations[f"gda_a{a}"].cvar_05 for p in per_seed]
     out = []
     for key, label in baseline_keys(o)[3:]:
-        r, t = o.evaluations[key].cvar_05, o.trainings[key]
-        n, s = settling(t)
-        if r.high < gda.low:
-            verdict = (f"{label} reaches a lower out-of-sample CVaR_0.05 than GDA ({r.estimate:.4g} vs "
-                       f"{gda.estimate:.4g}, 95 % intervals apart): GDA is not best here")
-        elif r.low > gda.high:
-            verdict = (f"GDA reaches a lower out-of-sample CVaR_0.05 than {label} "
-                       f"({gda.estimate:.4g} vs {r.estimate:.4g})")
-        else:
-            verdict = (f"GDA and {label} reach the same out-of-sample CVaR_0.05 within the 95 % intervals "
-                       f"({gda.estimate:.4g} vs {r.estimate:.4g})")
-        per_it = t["wall_time_s"] / max(t["iterations"], 1)
-        speed = (f"it settles within 1 % of its final training risk after {n} iterations ({s:.1f} s), GDA after "
-                 f"{n_gda} ({s_gda:.1f} s); one iteration costs {per_it:.3g} s against GDA's {per_it_gda:.3g} s")
-        if per_it > 1.05 * per_it_gda:
-            speed += " (it simulates the paths once more, without gradient, to know J(u_n) before its gradient)"
-        ends = (f"to a final training risk of {t['final']['risk']:.4g} against GDA's {tg['final']['risk']:.4g}")
-        speed = speed.replace("of its final training risk after", f"of its final training risk ({ends}) after", 1)
-        if (n < n_gda or s < s_gda) and t["final"]["risk"] <= 1.01 * tg["final"]["risk"]:
-            speed += "; GDA is not the fastest to settle here"
-        out.append(f"- {o.name}: {verdict}; {speed}.")
-    if any(o.evaluations[key].cvar_05.low > gda.high for key, _ in baseline_keys(o)[3:]):
-        out.append(_early_risk_line(o))
-    h = tg["history"]
-    gap = h["risk"][-1] - h["objective"][-1]
-    out.append(f"- {o.name}: at GDA's last iteration ρ(J_n) − E[ζ_n(1 − γζ_n) J_n] = {gap:.3g} "
-               f"({100 * gap / abs(h['risk'][-1]):.2g} % of ρ): the part of the tail its ζ, moved by β = "
-               f"{o.settings['beta']:g} per step, had not caught up with; exact max has no such gap by construction.")
+        other = [p.evaluations[key].cvar_05 for p in per_seed]
+        lower = sum(g.estimate < r.estimate for g, r in zip(gda, other))
+        apart = sum(g.high < r.low for g, r in zip(gda, other))
+        worse = sum(r.high < g.low for g, r in zip(gda, other))
+        out.append(f"- {o.name}: GDA's out-of-sample CVaR_0.05 is lower than {label}'s at {lower} of "
+                   f"{len(per_seed)} seeds ({apart} with the 95 % intervals apart; {worse} where the baseline's is "
+                   f"lower with the intervals apart): {spread([g.estimate for g in gda], 4)} against "
+                   f"{spread([r.estimate for r in other], 4)}.")
+    out.append(f"- {o.name}: every method runs through the same trainer (conf/train.yaml's algorithm.method) with "
+               f"the same optimizer, step sizes, schedule, safeguard and iterate selection, tuned for GDA; the "
+               f"baselines' own best steps were not searched.")
     return out
 
 
-def _early_risk_line(o: SystemOutcome) -> str:
-    """Why GDA can beat the baselines at an equal budget, with the training risks that show it."""
-    a = f"{o.baseline_alpha:g}"
-    n = o.settings["n_paths"]
-    tail = min(max(math.ceil(o.baseline_alpha * n), 1), n)
-    keys = [(f"gda_a{a}", "GDA"), (f"ru_a{a}", "RU"), (f"exact_a{a}", "exact max")]
-    iterations = len(o.trainings[keys[0][0]]["history"]["risk"])
-    marks = sorted({max(iterations // 10, 1), max(iterations // 3, 1), iterations})
-    risks = "; ".join(f"{label} " + " / ".join(f"{o.trainings[key]['history']['risk'][m - 1]:.4g}" for m in marks)
-                      for key, label in keys)
-    return (f"- {o.name}: why, as far as these runs show: the baselines take their gradient from the ~{tail} worst "
-            f"of N = {n} paths from the first iteration on; GDA's ζ starts at 1 (the risk-neutral gradient of all N "
-            f"paths) and moves onto the tail as β pushes it. Training CVaR_{a} after {' / '.join(map(str, marks))} "
-            f"iterations: {risks}. Every method uses the optimizer and step sizes tuned for GDA; the baselines' "
-            f"own best steps were not searched, so this compares the methods at one shared step, not at their best.")
-
-
 # ------------------------------------------------------------------ figures
-def figures(o: SystemOutcome) -> dict[str, Figure]:
-    """Fig. 1 (gradient norm by γ), Fig. 2 (trajectories, smallest α), Fig. 3 (cost densities by α)."""
+def figures(per_seed: list[SystemOutcome]) -> dict[str, Figure]:
+    """Fig. 1 (gradient norm by γ), Fig. 2 (trajectories, smallest α), Fig. 3 (cost densities by α),
+    of the first training seed."""
+    o = per_seed[0]
     histories = {f"γ = {g:.3g}": o.trainings[key]["history"]["grad_norm"] for g, key in o.gamma_keys.items()}
     smallest = alpha_label(o.alphas[-1])
     costs = {alpha_label(a): o.evaluations[f"gda_a{a:g}"].costs for a in o.alphas}
@@ -252,12 +270,12 @@ def figures(o: SystemOutcome) -> dict[str, Figure]:
     n_costs = next(iter(costs.values())).numel()
     return {
         f"fig1_gradient_norm_{o.name}.png": plots.gradient_norm_figure(
-            histories, title=f"{o.name}: GDA gradient norm, CVaR_{o.settings['gamma_alpha']:g}, by γ"),
+            histories, title=f"{o.name}, seed {o.seed}: GDA gradient norm, CVaR_{o.settings['gamma_alpha']:g}, by γ"),
         f"fig2_trajectories_{o.name}.png": plots.trajectories_figure(
             o.plot_system, o.trajectories.cpu().double(), reference=o.reference_states,
-            title=f"{o.name}, GDA {smallest}: {o.trajectories.shape[1]} fresh paths"),
+            title=f"{o.name}, seed {o.seed}, GDA {smallest}: {o.trajectories.shape[1]} fresh paths"),
         f"fig3_cost_density_{o.name}.png": plots.cost_density_figure(
-            costs, title=f"{o.name}: cost density on {n_costs:,} fresh paths", log_x=positive),
+            costs, title=f"{o.name}, seed {o.seed}: cost density on {n_costs:,} fresh paths", log_x=positive),
     }
 
 
@@ -297,78 +315,88 @@ def environment(root: Path) -> dict:
             "commit": _commit(root), "platform": platform.platform()}
 
 
-def settings_lines(common, settings: list) -> list[str]:
-    """The study's settings in words (``common``: a reproduce_stages.Common; ``settings``: its Settings)."""
-    c = common
-    lines = [f"- α = {', '.join(f'{a:g}' for a in c.alphas)} (γ = 0), and every system's γ list at "
-             f"α = {c.gamma_alpha:g}; baselines at α = {c.baseline_alpha:g}; obstacle inflation "
-             f"{', '.join(f'+{100 * p:g}%' for p in c.inflations)}; {str(c.dtype).removeprefix('torch.')}, {c.scheme} "
-             f"scheme, gradient engine {c.engine}; training seed {c.training_seed}, evaluation seed {c.eval_seed}"]
-    for s in settings:
-        system = ", ".join(f"{k}={v}" for k, v in s.system.items() if k != "_target_")
-        lines.append(
-            f"- {s.name}: {s.system['_target_'].rsplit('.', 1)[-1]}({system}); N = {s.n_paths} scenarios; "
-            f"{s.iterations} iterations of {s.optimizer['_target_'].rsplit('.', 1)[-1]} (lr {s.optimizer.get('lr')}, "
-            f"feedforward lr {s.lr_feedforward}, gain lr {s.lr_gain}, betas {s.optimizer.get('betas')}; None: lr"
-            + (f"; every lr falling linearly to 0 over the last {100 * s.lr_decay:g} %" if s.lr_decay else "") + "), "
-            f"β = {s.beta}, γ = {', '.join(f'{g:.3g}' for g in s.gammas)}; retraining {s.retrain_iterations} iterations (feedforward lr {s.retrain_lr_feedforward}, "
-            f"gain lr {s.retrain_lr_gain}; None: as trained); Rockafellar–Uryasev t step {s.threshold_lr}·|t|; "
-            f"{s.n_eval:,} fresh paths per policy, {s.inflation_n_eval:,} per inflation level")
+def settings_lines(cfg, outcomes: dict[str, list[SystemOutcome]]) -> list[str]:
+    """The study's settings in words, and the command that trains any of its policies."""
+    seeds = ", ".join(str(o.seed) for o in next(iter(outcomes.values())))
+    lines = [f"- α = {', '.join(f'{a:g}' for a in cfg.alphas)} (γ = 0), and every system's γ list at "
+             f"α = {cfg.gamma_alpha:g}; baselines at α = {cfg.baselines.alpha:g}; obstacle inflation "
+             f"{', '.join(f'+{100 * p:g}%' for p in cfg.inflations)}; training seeds {seeds}; evaluation seed "
+             f"{cfg.evaluation.seed}"]
+    for name in outcomes:
+        block = cfg[name]
+        train = " ".join(block.train)
+        lines.append(f"- {name}: every policy is `python scripts/train.py experiment={block.experiment}"
+                     f"{' ' + train if train else ''} risk.alpha=<α> scenarios.seed=<seed>` (baselines: "
+                     f"`algorithm.method=ru|exact`); the retraining adds `{' '.join(block.retrain)} "
+                     f"system.inflation=<p> warm_start=<the α policy>`; {block.n_eval:,} fresh paths per policy, "
+                     f"{block.inflation_n_eval:,} per inflation level. The experiment preset "
+                     f"(conf/experiment/{block.experiment}.yaml) holds every training knob.")
     return lines
 
 
 def compute_seconds(o: SystemOutcome) -> float:
-    """Wall seconds of every stage of a system: reference, trainings, evaluations (resume-proof)."""
+    """Wall seconds of every stage of a system at one seed: trainings and evaluations (resume-proof)."""
     sweeps = [r for table in (o.fixed, o.retrained) for sweep in table.values() for r in sweep]
-    return (o.reference.get("wall_time_s", 0.0) + sum(t["wall_time_s"] for t in o.trainings.values())
+    return (sum(t["wall_time_s"] for t in o.trainings.values())
             + sum(r.wall_time_s for r in [*o.evaluations.values(), *sweeps]))
 
 
-def results_markdown(outcomes: list[SystemOutcome], all_checks: list[Check], env: dict, command: str,
+def results_markdown(outcomes: dict[str, list[SystemOutcome]], all_checks: list[Check], env: dict, command: str,
                      wall_s: float, tables: dict[str, str], settings: list[str], config_yaml: str) -> str:
-    compute_s = sum(compute_seconds(o) for o in outcomes)
+    compute_s = sum(compute_seconds(o) for per in outcomes.values() for o in per) + \
+        sum(per[0].reference.get("wall_time_s", 0.0) for per in outcomes.values())
     passed = sum(c.passed for c in all_checks)
+    first = next(iter(outcomes.values()))
+    n_seeds = len(first)
     head = [
-        "# Measured results: the paper's study on both systems", "",
+        "# Measured results: the paper's study on both systems, at several training seeds", "",
         f"Generated by `{command}` (every number below comes from that run; this invocation took {wall_s / 60:.1f} "
         f"min, its stages {compute_s / 60:.1f} min of compute in all, resumed parts included).", "",
         f"- machine: {env['cpu']}, {env['cores']} cores ({env['torch_threads']} torch thread(s)), {env['platform']}",
         f"- versions: python {env['python']}, torch {env['torch']}, risk_control {env['risk_control']}, "
         f"git commit {env['commit']} (read from .git/HEAD; uncommitted changes are not detected, so run it on a "
         f"clean checkout)", "",
-        f"## Checks ({passed} of {len(all_checks)} pass)", "",
+        f"Every policy is trained once per training seed ({', '.join(str(o.seed) for o in first)}); a table cell "
+        f"reads mean ± sd across the {n_seeds} seeds, and the per-seed values are in tables/*.csv and *.json. "
+        f"A check passes only when it passes at every seed.", "",
+        f"## Checks ({passed} of {len(all_checks)} pass at every seed)", "",
         *(f"- {c.line()}" for c in all_checks), "", "## Settings", "", *settings, "",
         "<details><summary>the resolved configuration (conf/reproduce.yaml with the command's overrides)</summary>",
         "", "```yaml", config_yaml.rstrip(), "```", "", "</details>", "",
-        "## Table 1: collision % by α (95 % intervals)", "",
-        "Every cell: " + "; ".join(f"{o.name} {o.evaluations['open_loop'].n_paths:,} fresh paths" for o in outcomes)
-        + f" (evaluation seed {outcomes[0].evaluations['open_loop'].seed}, the same paths for every policy of a "
-          f"system; the training scenarios are another noise stream).", "", tables["table1"],
+        "## Table 1: collision % by α", "",
+        "Every policy on " + "; ".join(f"{name} {per[0].evaluations['open_loop'].n_paths:,} fresh paths"
+                                       for name, per in outcomes.items())
+        + f" (evaluation seed {first[0].evaluations['open_loop'].seed}, the same paths for every policy and seed of "
+          f"a system; the training scenarios are other noise streams).", "", tables["table1"],
     ]
     body = []
-    for o in outcomes:
-        n_eval = o.evaluations["open_loop"].n_paths
-        labelled = {o.labels[k]: o.evaluations[k] for k in o.labels}
-        body += [f"### {o.name}: every policy on the same {n_eval:,} fresh paths", "", markdown_table(labelled)]
-    for o in outcomes:
+    for name, per in outcomes.items():
+        for o in per:
+            n_eval = o.evaluations["open_loop"].n_paths
+            labelled = {o.labels[k]: o.evaluations[k] for k in o.labels}
+            body += [f"### {name}, training seed {o.seed}: every policy on the same {n_eval:,} fresh paths", "",
+                     markdown_table(labelled)]
+    for name, per in outcomes.items():
+        o = per[0]
         n = o.fixed[alpha_label(o.alphas[0])][0].n_paths
-        body += [f"## Table 2 ({o.name}): collision % by obstacle inflation and α", "",
-                 f"Each cell: {n:,} fresh paths (the first {n:,} of the evaluation stream, the same at every "
-                 f"inflation). *fixed*: the trained policy faces the bigger obstacles; *retrained*: "
-                 f"{o.settings['retrain_iterations']} GDA iterations warm-started from it on the inflated system.",
-                 "", tables[f"table2_{o.name}"]]
-    for o in outcomes:
-        body += [f"## Baselines ({o.name})", "",
-                 f"Same {o.settings['n_paths']} training scenarios, same fresh evaluation paths, same budget of "
-                 f"{o.settings['iterations']} gradient evaluations each. *extra forward passes*: simulations "
-                 f"without gradient on top of them. *to 1 %*: iterations (and seconds) after which the method's "
-                 f"own training risk stays within 1 % of its final value.", "", tables[f"baselines_{o.name}"],
-                 *baseline_commentary(o), ""]
+        body += [f"## Table 2 ({name}): collision % by obstacle inflation and α", "",
+                 f"Each cell: mean ± sd over {len(per)} seeds, {n:,} fresh paths each (the first {n:,} of the "
+                 f"evaluation stream, the same at every inflation). *fixed*: the trained policy faces the bigger "
+                 f"obstacles; *retrained*: `{' '.join(o.settings['retrain'])}` warm-started from it on the inflated "
+                 f"system.", "", tables[f"table2_{name}"]]
+    for name, per in outcomes.items():
+        o = per[0]
+        body += [f"## Baselines ({name})", "",
+                 f"Same {o.settings['n_paths']} training scenarios per seed, same fresh evaluation paths, same budget "
+                 f"of at most {o.settings['iterations']} iterations each (the stopping rule may end a run sooner). "
+                 f"*extra forward passes*: simulations without gradient on top of the gradient evaluations. *to 1 %*: "
+                 f"iterations (and seconds) after which the method's own training risk stays within 1 % of its "
+                 f"returned policy's.", "", tables[f"baselines_{name}"], *baseline_commentary(per), ""]
     body += ["## Figures", ""]
-    for o in outcomes:
-        body += [f"![Fig. 1 {o.name}](figures/fig1_gradient_norm_{o.name}.png)",
-                 f"![Fig. 2 {o.name}](figures/fig2_trajectories_{o.name}.png)",
-                 f"![Fig. 3 {o.name}](figures/fig3_cost_density_{o.name}.png)", ""]
+    for name in outcomes:
+        body += [f"![Fig. 1 {name}](figures/fig1_gradient_norm_{name}.png)",
+                 f"![Fig. 2 {name}](figures/fig2_trajectories_{name}.png)",
+                 f"![Fig. 3 {name}](figures/fig3_cost_density_{name}.png)", ""]
     return "\n".join(head + body)
 
 

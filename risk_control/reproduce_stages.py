@@ -1,20 +1,28 @@
-"""The study's building blocks (conf/reproduce.yaml): one system's settings, its training
-runs (GDA and the two baselines), its evaluations, and the stage files that make a rerun
-with ``resume=true`` skip what is done. :mod:`risk_control.reproduce` strings them together.
+"""The study's building blocks (conf/reproduce.yaml): one system's settings, its training runs
+at one training seed, its evaluations, and the stage files that make a rerun with
+``resume=true`` skip what is done. :mod:`risk_control.reproduce` strings them together.
+
+Every policy, the baselines and the warm-started retrainings included, is trained by
+:func:`risk_control.training.train` on a config composed from conf/train.yaml, exactly as
+``python scripts/train.py experiment=<system>_cvar risk.alpha=<α> scenarios.seed=<seed>``
+would compose it (plus logging keys, which change no number): the study has no training
+loop of its own, and the command line reproduces any of its policies.
 
 Stage files, under ``<run>/<system>/``::
 
-    reference.pt                 v_ref, x_ref (float64) and the solve's quality figures
-    policies/<key>.pt            each trained policy (risk_control.checkpoint format; its
-                                 ``config`` rebuilds it, so scripts/evaluate.py reads it too)
-    evaluations/<key>.json       EvaluationResult.to_dict() on the fresh paths
-    evaluations/<key>.costs.pt   the fresh-path costs (float32), kept for Fig. 3
-    inflation/<key>.json         a list of EvaluationResult.to_dict(), one per inflation
+    reference.pt                        v_ref, x_ref (float64) and the solve's figures, shared by every seed
+    evaluations/open_loop.json          the open loop on the fresh paths (it has no training seed)
+    seed<s>/runs/<key>/                 a training run: tb/, checkpoints/final.pt (scripts/evaluate.py reads it)
+    seed<s>/trainings/<key>.json        its record: history, wall times, final figures, convergence
+    seed<s>/evaluations/<key>.json      EvaluationResult.to_dict() on the fresh paths
+    seed<s>/evaluations/<key>.costs.pt  the fresh-path costs (float32), kept for Fig. 3
+    seed<s>/inflation/<key>.json        a list of EvaluationResult.to_dict(), one per inflation
 """
 from __future__ import annotations
 
 import io
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -22,29 +30,26 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import OmegaConf
-from torch import Tensor
+from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
-from .adjoint import fast_rollout
-from .baselines import ExactMax, RockafellarUryasev, value_at_risk
-from .checkpoint import atomic_write, atomic_write_text, load_checkpoint, save_checkpoint
-from .config import ConfigError, build_optimizer, build_system
+from .checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
+from .config import ConfigError, build_system, compose_train, resolve_dtype
 from .evaluation import EvaluationResult, Interval, evaluate_policy, inflation_sweep
-from .gda import GDA
-from .gradients import ENGINES, weighted_gradient
 from .policy import Policy
 from .reference import solve_reference
 from .risk import CVaR
-from .sde import NoiseSource
 from .systems.base import System
+from .training import TrainingDiverged, reference_record, train
 
-CVAR_05 = CVaR(0.05)
 METHODS = ("gda", "ru", "exact")
+# Logging keys of every study run: no number depends on them (quiet, no periodic files).
+QUIET = ("logging.progress=false", "logging.figure_every=0", "logging.checkpoint_every=0",
+         "logging.n_trajectories=0", "logging.num_threads=null")
 
 
 class StudyDiverged(RuntimeError):
-    """A training run's path costs became non-finite (a too-large step); the message is one line."""
+    """A training run diverged (a too-large step with no recovery left); the message is one line."""
 
 
 # ------------------------------------------------------------------ settings
@@ -56,14 +61,9 @@ class Common:
     gamma_alpha: float
     baseline_alpha: float
     inflations: list[float]
-    dtype: torch.dtype
-    scheme: str
-    engine: str               # the gradient engine of every method (weighted_gradient's)
-    chunk_size: int | None    # training paths per gradient pass
-    training_seed: int
+    training_seeds: list[int]
     eval_seed: int
     eval_chunk: int
-    eval_engine: str | None   # passed to evaluate_policy(engine=...) when set
     n_trajectories: int
     progress: bool
 
@@ -73,44 +73,20 @@ class Settings:
     """One system's block of conf/reproduce.yaml, as plain values."""
 
     name: str
-    system: dict              # the system node: _target_ and constructor arguments
-    optimizer: dict           # the optimizer node (_partial_: true)
-    reference_iterations: int
-    continuation: list[float]
-    n_paths: int
-    iterations: int
-    lr_feedforward: float | None   # None: the optimizer's lr
-    lr_gain: float | None
-    lr_decay: float           # the last fraction of a training's iterations over which every lr falls linearly to 0
-    beta: float
-    gammas: list[float]
-    retrain_iterations: int
-    retrain_lr_feedforward: float | None   # None: the training step sizes
-    retrain_lr_gain: float | None
-    threshold_lr: float       # Rockafellar–Uryasev: t's step as a fraction of |t|
+    experiment: str           # conf/experiment/<experiment>.yaml: every training knob
+    train: list[str]          # further conf/train.yaml overrides for every policy of the system
+    retrain: list[str]        # overrides of the warm-started retraining on inflated obstacles
+    gammas: list[Any]         # at gamma_alpha; "eps": the dtype's machine epsilon
     n_eval: int
     inflation_n_eval: int
 
+    def overrides(self, seed: int | None = None) -> list[str]:
+        seed_part = [] if seed is None else [f"scenarios.seed={seed}"]
+        return [f"experiment={self.experiment}", *self.train, *seed_part]
 
-def resolve_engine(name: str) -> str:
-    """``auto``: the adjoint engine where weighted_gradient has it, else reverse mode."""
-    if name == "auto":
-        return "adjoint" if "adjoint" in ENGINES else "reverse"
-    if name not in ENGINES:
-        raise ConfigError(f"engine={name!r}; expected auto or one of {', '.join(ENGINES)}")
-    return name
-
-
-def tail_decay(optimizer: torch.optim.Optimizer, iterations: int, fraction: float
-               ) -> torch.optim.lr_scheduler.LambdaLR | None:
-    """Every group's lr constant, then falling linearly to 0 over the last ``fraction`` of
-    ``iterations`` (None when fraction is 0): a constant Adam step keeps kicking the gain near
-    the optimum (Astrobee), and a run's last iterate is the policy it hands on."""
-    keep = iterations - max(int(round(fraction * iterations)), 0)
-    if keep >= iterations:
-        return None
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: 1.0 if i < keep else
-                                             max(iterations - i, 0) / (iterations - keep))
+    def config(self, seed: int | None = None, *extra: str) -> DictConfig:
+        """The composed training config of this system (at ``seed``), with ``extra`` overrides."""
+        return compose_train([*self.overrides(seed), "output_dir=unused", *extra])
 
 
 def gamma_values(values: list, dtype: torch.dtype) -> list[float]:
@@ -119,7 +95,7 @@ def gamma_values(values: list, dtype: torch.dtype) -> list[float]:
 
 
 def key_of(method: str, alpha: float, gamma: float = 0.0, inflation: float | None = None) -> str:
-    """A policy's file key, e.g. ``gda_a0.05``, ``gda_a0.05_g0.001``, ``retrain_gda_a1_p0.1``."""
+    """A policy's key, e.g. ``gda_a0.05``, ``gda_a0.05_g0.001``, ``retrain_gda_a1_p0.1``."""
     key = f"{method}_a{alpha:g}" + (f"_g{gamma:.3g}" if gamma else "")
     return key if inflation is None else f"retrain_{key}_p{inflation:g}"
 
@@ -163,173 +139,100 @@ def result_from_dict(d: dict) -> EvaluationResult:
         start=d.get("start", 0), scheme=d.get("scheme", "euler"))
 
 
-# ------------------------------------------------------------------ one system
-class SystemRun:
-    """One system's parts: the systems (run dtype, and float64 for figures), the reference,
-    the training scenarios, and the train/evaluate stages over them."""
+def solve_system_reference(settings: Settings, stages: Stages) -> dict:
+    """The system's reference (solved once for every seed), or its stage file."""
+    rel = f"{settings.name}/reference.pt"
+    if stages.done(rel) or (stages.root / rel).is_file():
+        return stages.read_tensors(rel)
+    cfg = settings.config()
+    began = time.perf_counter()
+    ref = solve_reference(build_system(cfg.system), continuation=tuple(float(s) for s in cfg.reference.continuation),
+                          iterations=int(cfg.reference.iterations))
+    record = {**reference_record(ref), "summary": ref.summary(), "wall_time_s": time.perf_counter() - began}
+    stages.write_tensors(rel, record)
+    stages.log(f"{settings.name}: {ref.summary()} ({record['wall_time_s']:.1f} s)")
+    return record
 
-    def __init__(self, settings: Settings, common: Common, stages: Stages):
-        self.s, self.c, self.stages = settings, common, stages
-        self.node = OmegaConf.create(settings.system)
-        self.system = build_system(self.node, dtype=common.dtype)
-        self.plot_system = build_system(self.node)
-        self.reference = self._reference()
-        self.noise = None  # the N training scenarios (S, N, d), drawn on first use
+
+# ------------------------------------------------------------------ one system at one seed
+class SystemRun:
+    """One system at one training seed: its systems (run dtype, and float64 for figures), the
+    shared reference, and the train/evaluate stages."""
+
+    def __init__(self, settings: Settings, common: Common, stages: Stages, seed: int):
+        self.s, self.c, self.stages, self.seed = settings, common, stages, int(seed)
+        self.cfg = settings.config(self.seed)
+        self.dtype = resolve_dtype(self.cfg.scenarios.dtype)
+        self.scheme = str(self.cfg.scenarios.scheme)
+        self.system = build_system(self.cfg.system, dtype=self.dtype)
+        self.plot_system = build_system(self.cfg.system)
+        self.reference = solve_system_reference(settings, stages)
+        self.gammas = gamma_values(settings.gammas, self.dtype)
 
     def rel(self, *parts: str) -> str:
-        return "/".join((self.s.name, *parts))
-
-    def _reference(self) -> dict:
-        rel = self.rel("reference.pt")
-        if self.stages.done(rel):
-            return self.stages.read_tensors(rel)
-        began = time.perf_counter()
-        ref = solve_reference(self.plot_system, continuation=tuple(self.s.continuation),
-                              iterations=self.s.reference_iterations)
-        record = {"feedforward": ref.feedforward.double(), "states": ref.states.double(), "cost": ref.cost,
-                  "miss_distance": ref.miss_distance, "min_clearance": ref.min_clearance,
-                  "min_wall_gap": ref.min_wall_gap, "collision_free": bool(ref.collision_free),
-                  "summary": ref.summary(), "wall_time_s": time.perf_counter() - began}
-        self.stages.write_tensors(rel, record)
-        self.stages.log(f"{self.s.name}: {ref.summary()} ({record['wall_time_s']:.1f} s)")
-        return record
+        return "/".join((self.s.name, f"seed{self.seed}", *parts))
 
     def system_at(self, inflation: float) -> System:
         return self.system if inflation == 0 else self.system.with_obstacles(self.system.obstacles.inflated(inflation))
 
     def open_loop(self) -> Policy:
-        dtype = self.c.dtype
-        return Policy(self.reference["feedforward"].to(dtype), self.reference["states"].to(dtype), self.system.horizon)
-
-    # -------------------------------------------------------------- training
-    def _optimizer(self, policy: Policy, extra: list[dict] = ()) -> torch.optim.Optimizer:
-        groups = policy.parameter_groups(self.s.lr_feedforward, self.s.lr_gain)
-        return build_optimizer(OmegaConf.create(self.s.optimizer))(groups + list(extra))
-
-    def train(self, method: str, alpha: float, gamma: float = 0.0, inflation: float | None = None,
-              warm: dict | None = None) -> tuple[Policy, dict]:
-        """Train (or, resumed, load) one policy; returns it and its training record."""
-        key = key_of(method, alpha, gamma, inflation)
-        rel = self.rel("policies", f"{key}.pt")
-        if self.stages.done(rel):
-            record = load_checkpoint(self.stages.root / rel)
-            return self._policy(record["policy"]), record["study"]
-        if self.noise is None:  # the same N scenarios for every method and inflation
-            self.noise = NoiseSource.for_system(self.system, self.c.training_seed).increments(
-                0, self.s.n_paths, dtype=self.c.dtype)
-        system = self.system_at(inflation or 0.0)
-        policy = self._policy(warm["policy"]) if warm else self.open_loop()
-        iterations = self.s.retrain_iterations if inflation is not None else self.s.iterations
-        began = time.perf_counter()
-        record = self._loop(method, system, policy, alpha, gamma, iterations, warm, key)
-        record["wall_time_s"] = time.perf_counter() - began
-        config = {"system": {**self.s.system, "inflation": float(inflation or 0.0)},
-                  "risk": {"_target_": "risk_control.risk.CVaR", "alpha": float(alpha)},
-                  "scenarios": {"n_paths": self.s.n_paths, "seed": self.c.training_seed, "scheme": self.c.scheme,
-                                "dtype": str(self.c.dtype).removeprefix("torch."), "device": "cpu"},
-                  "algorithm": {"method": method, "beta": self.s.beta, "gamma": gamma, "iterations": iterations,
-                                "engine": self.c.engine, "warm_start": warm is not None},
-                  "optimizer": self.s.optimizer}
-        save_checkpoint(self.stages.root / rel, {
-            "config": OmegaConf.to_yaml(OmegaConf.create(config)), "system": self.system.name,
-            "iteration": iterations, "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
-            "optimizer": record.pop("_optimizer"), "zeta": record.pop("_zeta"), "reference": dict(self.reference),
-            "history": record["history"],
-            "metrics": record["final"], "interrupted": False, "study": record})
-        f = record["final"]
-        self.stages.log(f"{self.s.name}: trained {key} ({iterations} it) in {record['wall_time_s']:.1f} s; "
-                        f"training paths: ρ = {f['risk']:.4g}, CVaR_0.05 = {f['cvar_05']:.4g}, "
-                        f"collisions {100 * f['collision_rate']:.3g} %")
-        return policy, record
+        ref = self.reference
+        return Policy(ref["feedforward"].to(self.dtype), ref["states"].to(self.dtype), self.system.horizon)
 
     def _policy(self, state: dict) -> Policy:
-        dtype = self.c.dtype
-        return Policy(state["feedforward"].to(dtype), state["reference"].to(dtype), self.system.horizon,
-                      gain=state["gain"].to(dtype))
+        return Policy(state["feedforward"].to(self.dtype), state["reference"].to(self.dtype), self.system.horizon,
+                      gain=state["gain"].to(self.dtype))
 
-    def _loop(self, method: str, system: System, policy: Policy, alpha: float, gamma: float, iterations: int,
-              warm: dict | None, key: str) -> dict:
-        c, noise, n = self.c, self.noise, self.s.n_paths
+    # -------------------------------------------------------------- training
+    def run_dir(self, key: str) -> Path:
+        return self.stages.root / self.rel("runs", key)
 
-        def gradient_oracle(weights: Tensor):
-            rollout = weighted_gradient(system, policy, noise, weights, scheme=c.scheme, chunk_size=c.chunk_size,
-                                        engine=c.engine)
-            bad = int((~torch.isfinite(rollout.costs)).sum())
-            if bad:
-                raise StudyDiverged(f"{self.s.name} {key}: {bad} of {n} path costs are not finite at iteration "
-                                    f"{len(history.get('risk', []))}: the run diverged; try a smaller step "
-                                    f"({self.s.name}.optimizer.lr, .lr_gain, .lr_feedforward)")
-            return rollout
-
-        def cost_oracle():
-            return fast_rollout(system, policy, noise, c.scheme)
-
-        risk, forward, history = CVaR(alpha), 0, {}
-        if method == "gda":
-            runner = GDA(policy, self._optimizer(policy), risk, n, beta=self.s.beta, gamma=gamma)
-            if warm is not None:
-                runner.load_state_dict({"zeta": warm["zeta"], "iteration": 0, "optimizer": warm["optimizer"]})
-                # the loaded state brings the training step sizes (before any decay); a retraining may set its own
-                for group, lr in zip(runner.optimizer.param_groups, (self.s.retrain_lr_feedforward,
-                                                                     self.s.retrain_lr_gain)):
-                    trained = group.pop("initial_lr", group["lr"])  # a tail decay left lr near 0
-                    group["lr"] = trained if lr is None else float(lr)
-            step = lambda: runner.step(gradient_oracle)  # noqa: E731
-        elif method == "ru":
-            costs0 = cost_oracle().costs
-            forward += 1
-            threshold = torch.tensor(value_at_risk(costs0, alpha), dtype=c.dtype, requires_grad=True)
-            optimizer = self._optimizer(policy, [{"params": [threshold]}])
-            runner = RockafellarUryasev(policy, optimizer, alpha, threshold, n)
-
-            def step():
-                # t's step is relative (a fraction of |t|): the costs fall by orders of magnitude
-                # while training (Astrobee: ~5000 → ~40), so no absolute step both tracks and settles
-                optimizer.param_groups[-1]["lr"] = self.s.threshold_lr * max(abs(float(threshold.detach())), 1e-12)
-                return runner.step(gradient_oracle, cost_oracle)
-        elif method == "exact":
-            runner = ExactMax(policy, self._optimizer(policy), risk, n)
-            step = lambda: runner.step(gradient_oracle, cost_oracle)  # noqa: E731
-        else:
-            raise ConfigError(f"method={method!r}; expected one of {METHODS}")
-        decay = tail_decay(runner.optimizer, iterations, self.s.lr_decay)
-        began = time.perf_counter()
-        for _ in tqdm(range(iterations), desc=f"{self.s.name} {key}", unit="it", leave=False,
-                      disable=not c.progress, dynamic_ncols=True):
-            record = step()
-            if decay is not None:
-                decay.step()
-            for name, value in {**record.scalars(), "cvar_05": float(CVAR_05.value(record.costs)),
-                                "time_s": time.perf_counter() - began}.items():
-                history.setdefault(name, []).append(value)
-            forward += getattr(record, "forward_passes", 1) - 1
-        final = cost_oracle()
-        zeta = runner.zeta if method == "gda" else torch.ones(n, dtype=c.dtype)
-        return {"key": key, "method": method, "alpha": alpha, "gamma": gamma, "iterations": iterations,
-                "gradient_evaluations": iterations, "forward_passes": forward, "history": history,
-                "threshold": float(runner.threshold.detach()) if method == "ru" else None,
-                "final": {"risk": float(risk.value(final.costs)), "cvar_05": float(CVAR_05.value(final.costs)),
-                          "mean_cost": float(final.costs.mean()),
-                          "collision_rate": float(final.collided.double().mean())},
-                "_optimizer": runner.optimizer.state_dict(), "_zeta": zeta.detach().cpu()}
-
-    def warm_state(self, key: str) -> dict:
-        """Policy, ζ and optimizer state of a trained GDA policy: the warm start of a retraining."""
-        record = load_checkpoint(self.stages.root / self.rel("policies", f"{key}.pt"))
-        return {"policy": record["policy"], "zeta": record["zeta"].to(self.c.dtype), "optimizer": record["optimizer"]}
+    def train(self, method: str, alpha: float, gamma: float = 0.0, inflation: float | None = None,
+              warm: str | None = None) -> tuple[Policy, dict]:
+        """Train (or, resumed, load) one policy through the trainer; returns it and its record.
+        ``warm``: the key of the trained policy a retraining starts from."""
+        key = key_of(method, alpha, gamma, inflation)
+        rel = self.rel("trainings", f"{key}.json")
+        final = self.run_dir(key) / "checkpoints" / "final.pt"
+        if self.stages.done(rel) and final.is_file():
+            return self._policy(load_checkpoint(final)["policy"]), self.stages.read_json(rel)
+        if self.run_dir(key).exists():  # a killed attempt: start it again from nothing
+            shutil.rmtree(self.run_dir(key))
+        extra = [f"risk.alpha={alpha}", f"algorithm.gamma={gamma!r}", f"algorithm.method={method}"]
+        if inflation is not None:
+            warm_file = self.run_dir(warm) / "checkpoints" / "final.pt"
+            extra += [*self.s.retrain, f"system.inflation={inflation}", f"warm_start={warm_file}"]
+        cfg = self.s.config(self.seed, *extra, *QUIET, f"output_dir={self.run_dir(key)}")
+        try:
+            result = train(cfg, reference=self.reference)
+        except (TrainingDiverged, ConfigError, CheckpointError) as error:  # one line naming the run
+            raise StudyDiverged(f"{self.s.name} seed {self.seed} {key}: {error}") from None
+        iterations = result.iterations
+        record = {"key": key, "method": method, "alpha": alpha, "gamma": gamma, "seed": self.seed,
+                  "iterations": iterations, "gradient_evaluations": result.gradient_evaluations,
+                  "forward_passes": 0 if method == "gda" else iterations + (method == "ru"),
+                  "history": {**result.history, "time_s": result.times}, "final": result.final,
+                  "start": result.start, "wall_time_s": result.wall_time_s, "recoveries": result.recoveries,
+                  "returned_iteration": result.best_iteration,
+                  "convergence": result.convergence.to_dict() if result.convergence else None,
+                  "overrides": [*self.s.overrides(self.seed), *extra]}
+        self.stages.write_json(rel, record)
+        f = result.final
+        self.stages.log(f"{self.s.name} seed {self.seed}: trained {key} ({iterations} it"
+                        f"{', converged' if result.convergence and result.convergence.converged else ''}) in "
+                        f"{result.wall_time_s:.1f} s; training paths: ρ = {f['risk']:.4g}, "
+                        f"CVaR_0.05 = {f['cvar_05']:.4g}, collisions {100 * f['collision_rate']:.3g} %")
+        return self._policy(load_checkpoint(final)["policy"]), record
 
     # -------------------------------------------------------------- evaluation
     def _common(self, alpha: float | None) -> dict:
-        kw = dict(seed=self.c.eval_seed, chunk_size=self.c.eval_chunk, scheme=self.c.scheme,
-                  risk=CVaR(alpha) if alpha is not None else None, progress=self.c.progress)
-        if self.c.eval_engine:
-            kw["engine"] = self.c.eval_engine
-        return kw
+        return dict(seed=self.c.eval_seed, chunk_size=self.c.eval_chunk, scheme=self.scheme,
+                    risk=CVaR(alpha) if alpha is not None else None, progress=self.c.progress)
 
     def evaluate(self, key: str, policy: Policy, alpha: float | None, *, inflation: float = 0.0,
-                 n_paths: int | None = None, keep_costs: bool = False) -> EvaluationResult:
+                 n_paths: int | None = None, keep_costs: bool = False, rel: str | None = None) -> EvaluationResult:
         """Evaluate (or, resumed, load) ``policy`` on fresh paths; ``keep_costs`` stores the costs too."""
-        rel = self.rel("evaluations", f"{key}.json")
+        rel = rel or self.rel("evaluations", f"{key}.json")
         n_paths = n_paths or self.s.n_eval
         costs_rel = rel.replace(".json", ".costs.pt")
         if self.stages.done(rel) and (not keep_costs or self.stages.done(costs_rel)):
@@ -342,10 +245,14 @@ class SystemRun:
         if keep_costs:
             self.stages.write_tensors(costs_rel, result.costs)
         self.stages.write_json(rel, result.to_dict())
-        self.stages.log(f"{self.s.name}: evaluated {key} on {n_paths:,} fresh paths (obstacles "
+        self.stages.log(f"{self.s.name} seed {self.seed}: evaluated {key} on {n_paths:,} fresh paths (obstacles "
                         f"+{100 * inflation:g}%) in {result.wall_time_s:.1f} s: collisions "
                         f"{100 * result.collision_rate.estimate:.3g} %, CVaR_0.05 {result.cvar_05.estimate:.4g}")
         return result
+
+    def evaluate_open_loop(self) -> EvaluationResult:
+        """The open loop has no training seed: one evaluation per system, shared by every seed."""
+        return self.evaluate("open_loop", self.open_loop(), None, rel=f"{self.s.name}/evaluations/open_loop.json")
 
     def sweep(self, key: str, policy: Policy, alpha: float) -> list[EvaluationResult]:
         """The fixed policy against every inflation (common random numbers), or its stage file."""
@@ -356,6 +263,6 @@ class SystemRun:
         results = inflation_sweep(self.system, policy, self.c.inflations, n_paths=self.s.inflation_n_eval,
                                   keep_costs=False, **self._common(alpha))
         self.stages.write_json(rel, [r.to_dict() for r in results])
-        self.stages.log(f"{self.s.name}: inflation sweep of {key} ({len(results)} levels x "
+        self.stages.log(f"{self.s.name} seed {self.seed}: inflation sweep of {key} ({len(results)} levels x "
                         f"{self.s.inflation_n_eval:,} paths) in {time.perf_counter() - began:.1f} s")
         return results

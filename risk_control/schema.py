@@ -6,7 +6,7 @@ with ONE line naming the full key, the value and the bound, for
 
 * a value of the wrong type or out of range: ``algorithm.eta=-0.1 must be a number in [0, inf)``;
 * a key the schema does not know (a misspelling added with ``+``):
-  ``algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, ...``;
+  ``algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ...``;
 * a required key that is absent or ``???``: ``scenarios.seed is missing from the config``.
 
 Groups whose node is built by ``instantiate`` (system, risk, optimizer) are
@@ -199,6 +199,20 @@ class Reals(Field):
         rng = f" in {_interval(item.lo, item.hi, item.lo_open, item.hi_open)}" if bounded else ""
         end = f" ending at {self.last:.1f}" if self.last is not None else ""
         return f"a list of {count}numbers{rng}{end}"
+
+
+class Ints(Field):
+    """A list of at least ``min_length`` integers (not bools), each in [lo, hi]."""
+
+    def __init__(self, *, min_length: int = 0, lo: float = -math.inf, hi: float = math.inf, **kw):
+        super().__init__(**kw)
+        self.min_length, self.item = min_length, Int(lo, hi)
+
+    def accepts(self, value):
+        return _is_list(value) and len(value) >= self.min_length and all(self.item.accepts(v) for v in value)
+
+    def bound(self):
+        return f"a list of at least {self.min_length} {self.item.bound().replace('an integer', 'integers')}"
 
 
 class RealOrReals(Reals):

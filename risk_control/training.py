@@ -37,8 +37,10 @@ gathered and the last periodic ``last.pt`` stands.
 """
 from __future__ import annotations
 
+import copy
 import math
 import re
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,17 +54,22 @@ from tqdm.auto import tqdm
 
 from .checkpoint import (capture_rng_state, load_checkpoint, non_finite_entries, remove_stale_temporaries,
                          restore_rng_state, save_checkpoint)
+from .adjoint import fast_rollout
 from .cli import GracefulStop
 from .config import ConfigError, Parts, build_parts, check_resume_config, validate
-from .distributed import DEFAULT_TIMEOUT_S, Communicator
-from .gda import GDA, GDAStep
+from .distributed import DEFAULT_TIMEOUT_S, Communicator, DistributedRisk
+from .gda import GDAStep
 from .gradients import weighted_gradient
+from .methods import Method
 from .policy import Policy
 from .reference import solve_reference
+from .risk import CVaR
+from .schedule import Tracker, Verdict, lr_factor, problem_scales, scale_steps
 from .sde import NoiseSource, simulate
 
 SCALARS = ("grad_norm", "step_norm", "risk", "objective", "mean_cost", "collision_rate",
            "zeta_max", "zeta_at_upper")
+CVAR_05 = CVaR(0.05)  # reported beside the training risk, whatever the risk measure
 
 
 class TrainingDiverged(RuntimeError):
@@ -84,6 +91,25 @@ class TrainResult:
     wall_time_s: float = 0.0
     stop_signal: int | None = None   # the SIGINT / SIGTERM that stopped the run, if one did
     labels: dict = field(default_factory=dict)  # system, risk, n_paths, dtype, device, rank, world_size
+    convergence: Verdict | None = None  # whether the run converged, and by which criterion (None: interrupted)
+    start: dict = field(default_factory=dict)   # risk, mean_cost, collision_rate of the first iterate
+    best_iteration: int = -1         # the iterate the run returned (selection best), or the last
+    recoveries: int = 0              # too-large steps caught and undone
+    gradient_evaluations: int = 0    # iterations plus the rejected ones
+    times: list = field(default_factory=list)   # wall seconds at the end of each iteration
+    rejected_at: list = field(default_factory=list)  # the history length at each rejected step
+
+    def warnings(self) -> list[str]:
+        """One line each: a run that did not converge, or whose policy collides more than it started."""
+        out = []
+        if self.convergence is not None and not self.convergence.converged:
+            out.append(f"warning: not converged: {self.convergence.criterion}; raise algorithm.iterations "
+                       "or resume= the run")
+        before, after = self.start.get("collision_rate"), self.final.get("collision_rate")
+        if before is not None and after is not None and after > before:
+            out.append(f"warning: the trained policy collides on {100 * after:.3g} % of the training paths, "
+                       f"more than the policy it started from ({100 * before:.3g} %)")
+        return out
 
     def summary(self) -> str:
         """One paragraph: what ran, the final figures and where the outputs went."""
@@ -95,11 +121,15 @@ class TrainResult:
                     f"checkpoint {self.checkpoint or 'none'}.")
         f, r, lab = self.final, self.reference, self.labels
         head = "Interrupted" if self.interrupted else "Trained"
+        verdict = "" if self.convergence is None else (
+            f" {'Converged' if self.convergence.converged else 'Not converged'}: {self.convergence.criterion}; "
+            f"returned iterate {self.best_iteration}"
+            + (f", after {self.recoveries} recoveries from too-large steps" if self.recoveries else "") + ".")
         return (f"{head} {lab.get('system')} under {lab.get('risk')} for {self.iterations} GDA iterations "
                 f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
                 f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
                 f"{self.wall_time_s:.1f} s. Final policy on the training paths: ρ(J) = {f['risk']:.4g}, "
-                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %. "
+                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %.{verdict} "
                 f"Reference: terminal miss {r['miss_distance']:.3g} m, min clearance {r['min_clearance']:.3f} r"
                 f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "
@@ -107,7 +137,8 @@ class TrainResult:
                 f"python scripts/evaluate.py checkpoint={self.run_dir}")
 
 
-def _reference_record(ref) -> dict:
+def reference_record(ref) -> dict:
+    """The reference solve as a checkpoint stores it: v_ref, x_ref (float64, CPU) and its figures."""
     return {"feedforward": ref.feedforward.detach().cpu().double(), "states": ref.states.detach().cpu().double(),
             "cost": float(ref.cost), "miss_distance": float(ref.miss_distance),
             "min_clearance": float(ref.min_clearance), "min_wall_gap": float(ref.min_wall_gap),
@@ -125,85 +156,209 @@ def _hparam_dict(cfg: DictConfig, parts: Parts) -> dict:
     return flat
 
 
+class _Rejected(Exception):
+    """The iterate about to be stepped from is unusable (non-finite, or far worse than the best):
+    the loop recovers (:class:`~risk_control.schedule.Tracker`) or, without recoveries left, diverges."""
+
+
 class _Run:
     """The live state of one training run and the writes it makes."""
 
     def __init__(self, cfg: DictConfig, parts: Parts, run_dir: Path, writer: SummaryWriter | None,
-                 reference: dict, resume: dict | None, comm: Communicator):
-        """``writer`` is None on every rank but 0: those ranks compute and never write."""
+                 reference: dict, resume: dict | None, comm: Communicator, warm: dict | None = None):
+        """``writer`` is None on every rank but 0: those ranks compute and never write. ``warm``: a
+        checkpoint record to start from (policy, ζ, optimizer state) at iteration 0."""
         self.cfg, self.parts, self.run_dir, self.writer, self.reference = cfg, parts, run_dir, writer, reference
         self.comm = comm
         self.config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+        a = cfg.algorithm
         system, dtype, device = parts.train_system, parts.dtype, parts.device
         start, stop = comm.shard(int(cfg.scenarios.n_paths))  # this rank's paths; all N in one process
         self.policy = Policy(reference["feedforward"].to(dtype=dtype, device=device),
                              reference["states"].to(dtype=dtype, device=device), system.horizon)
+        origin = resume if resume is not None else warm
+        if origin is not None:  # a resume goes on from the last iterate; a warm start from the returned policy
+            state = origin.get("last_policy", origin["policy"]) if resume is not None else origin["policy"]
+            self.policy.load_state_dict({k: v.to(dtype=dtype, device=device) for k, v in state.items()})
         self.noise = NoiseSource.for_system(system, int(cfg.scenarios.seed)).increments(
             start, stop, dtype=dtype, device=device)
-        groups = self.policy.parameter_groups(cfg.algorithm.get("eta_feedforward"), cfg.algorithm.get("eta_gain"))
-        self.gda = GDA(self.policy, parts.optimizer(groups), parts.risk, stop - start,
-                       beta=float(cfg.algorithm.beta), gamma=float(cfg.algorithm.gamma), communicator=comm)
+        groups = self.policy.parameter_groups(a.get("eta_feedforward"), a.get("eta_gain"))
+        self.method = Method(str(a.method), self.policy, parts.optimizer, groups, parts.risk, stop - start,
+                             beta=float(a.beta), gamma=float(a.gamma), beta_scale=str(a.beta_scale),
+                             communicator=comm, cost_oracle=self.cost_oracle, threshold_lr=float(a.ru_threshold_lr))
+        if str(a.step_scale) == "problem":  # steps relative to the control's and the deviations' scales
+            self.step_scales = self._problem_scales(reference, min(int(cfg.scenarios.n_paths), 256))
+            scale_steps(self.method.optimizer, [self.policy.feedforward, self.policy.gain], list(self.step_scales))
+        # the configured steps, before any loaded optimizer state replaces the groups' lr
+        self.base_lrs = [float(g["lr"]) for g in self.method.optimizer.param_groups[:self.method.step_groups]]
+        self.tracker = Tracker(selection=str(a.selection), window=int(a.stopping.window), rtol=float(a.stopping.rtol),
+                               tolerance=float(a.safeguard.tolerance), shrink=float(a.safeguard.shrink),
+                               max_recoveries=int(a.safeguard.max_recoveries))
         self.history: dict[str, list[float]] = {k: [] for k in SCALARS}
+        self.times: list[float] = []     # wall seconds since the start of the iterations, per iteration
         self.metrics: dict[str, float] = {}
         # last.pt's iteration (None: none written by this run or the one it resumes), for messages
         self.saved_iteration: int | None = resume["iteration"] if resume is not None else None
-        self.mid_step = False  # True while GDA.step changes the policy, its optimizer and ζ
+        self.mid_step = False  # True while a step changes the policy, its optimizer and ζ
+        self.stopped_early = False
+        self.verdict: Verdict | None = None
+        self.shard = (start, stop)
+        self.last_policy: dict | None = None  # the last iterate, when the policy is a selected earlier one
+        self.returned_iteration = -1
         if resume is not None:
-            self.policy.load_state_dict({k: v.to(dtype=dtype, device=device) for k, v in resume["policy"].items()})
-            self.gda.load_state_dict({"zeta": resume["zeta"][start:stop], "iteration": resume["iteration"],
-                                      "optimizer": resume["optimizer"]})
+            self.method.load_state_dict({**resume, "zeta": resume["zeta"][start:stop]})
             self.history = {k: list(resume.get("history", {}).get(k, [])) for k in SCALARS}
+            self.times = list(resume.get("times", []))
+            if "trainer" in resume:
+                self.tracker.load_state_dict(self._local(resume["trainer"]))
             if "rng" in resume:
                 restore_rng_state(resume["rng"])
+        elif warm is not None:
+            self.method.load_state_dict({**warm, "zeta": warm["zeta"][start:stop]}, iteration=0)
         with torch.no_grad():  # every rank starts from rank 0's u_0, whatever rounding its own solve had
             for tensor in (self.policy.feedforward, self.policy.gain, self.policy.reference):
                 comm.broadcast_(tensor)
 
+    @property
+    def iteration(self) -> int:
+        return self.method.iteration
+
+    def _problem_scales(self, reference: dict, n: int) -> tuple[Tensor, Tensor]:
+        """:func:`~risk_control.schedule.problem_scales` of the open loop (v_ref, Λ = 0) on training
+        paths 0..n-1: the same on every rank and on resume, whatever the policy is now."""
+        system, dtype, device = self.parts.train_system, self.parts.dtype, self.parts.device
+        v_ref = reference["feedforward"].to(dtype=dtype, device=device)
+        x_ref = reference["states"].to(dtype=dtype, device=device)
+        noise = NoiseSource.for_system(system, int(self.cfg.scenarios.seed)).increments(0, n, dtype=dtype,
+                                                                                          device=device)
+        with torch.no_grad():
+            states = simulate(system, Policy(v_ref, x_ref, system.horizon), noise, scheme=self.cfg.scenarios.scheme,
+                              keep_states=True).states
+        deviations = torch.nan_to_num(states - x_ref[:, None, :], nan=0.0, posinf=0.0, neginf=0.0)
+        return problem_scales(v_ref, deviations)
+
+    def tracker_state(self) -> dict:
+        """The tracker's state with the best iterate's ζ gathered (N,): resumable with any K."""
+        state = self.tracker.state_dict()
+        best = state["best_state"]
+        if best is not None and self.comm.distributed:
+            best = {**best, "method": {**best["method"], "zeta": self.comm.all_gather(best["method"]["zeta"])}}
+            state["best_state"] = best
+        return state
+
+    def _local(self, state: dict) -> dict:
+        """A saved tracker state with the best iterate's ζ cut to this rank's shard."""
+        best = state.get("best_state")
+        if best is None:
+            return state
+        start, stop = self.shard
+        device, dtype = self.policy.feedforward.device, self.policy.feedforward.dtype
+        best = {"policy": {k: v.to(dtype=dtype, device=device) for k, v in best["policy"].items()},
+                "method": {**best["method"], "zeta": best["method"]["zeta"][start:stop].to(dtype=dtype, device=device)}}
+        return {**state, "best_state": best}
+
     def diverged(self, what: str, iteration: int | None = None) -> TrainingDiverged:
         """The error for a non-finite ``what`` in ``iteration`` (default: the one about to run)."""
-        iteration = self.gda.iteration if iteration is None else iteration
+        iteration = self.iteration if iteration is None else iteration
         kept = ("no checkpoint was written" if self.saved_iteration is None else
                 f"checkpoints/last.pt (iteration {self.saved_iteration}) is kept as the last finite state")
-        return TrainingDiverged(f"iteration {iteration}: {what}; the run diverged, try a smaller "
+        recovered = (f" after {self.tracker.recoveries} recoveries" if self.tracker.recoveries else "")
+        return TrainingDiverged(f"iteration {iteration}: {what}; the run diverged{recovered}, try a smaller "
                                 f"algorithm.eta (now {self.cfg.algorithm.eta}); {kept}")
 
+    # -------------------------------------------------------------- step sizes, safeguard
+    def set_step_sizes(self) -> None:
+        """Every scheduled group's lr = its configured step × the schedule's factor × the safeguard's shrink."""
+        s = self.cfg.algorithm.schedule
+        factor = lr_factor(str(s.name), self.iteration, int(self.cfg.algorithm.iterations), float(s.fraction))
+        for group, base in zip(self.method.optimizer.param_groups, self.base_lrs):
+            group["lr"] = base * factor * self.tracker.lr_scale
+
+    def snapshot(self) -> dict:
+        """A copy of everything a step changes: policy, optimizer state, ζ (this rank's)."""
+        return {"policy": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
+                "method": copy.deepcopy(self.method.state_dict())}
+
+    def restore(self, state: dict, iteration: int | None = None) -> None:
+        """Put a :meth:`snapshot` back; ``iteration`` (default: the saved one) is the count to go on from."""
+        with torch.no_grad():
+            for key, value in state["policy"].items():
+                getattr(self.policy, key).copy_(value)
+        self.method.load_state_dict(state["method"], iteration=iteration)
+        self.mid_step = False
+
+    def recover(self, reason: str, iteration: int) -> None:
+        """Back to the best iterate with smaller steps, going on at ``iteration`` (the iterations
+        already logged stay: the count is of steps taken); TrainingDiverged when no recovery is left."""
+        try:
+            self.tracker.recover(lambda state: self.restore(state, iteration))
+        except RuntimeError:
+            raise self.diverged(reason, iteration) from None
+        if self.writer is not None:
+            self.writer.add_scalar("train/recoveries", self.tracker.recoveries, self.iteration)
+        tqdm.write(f"iteration {self.iteration}: {reason}; back to iteration {self.tracker.best_iteration} with "
+                   f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.recoveries} of "
+                   f"{self.tracker.max_recoveries})", file=sys.stderr)
+
+    # -------------------------------------------------------------- oracles
+    def cost_oracle(self):
+        """The costs of the current policy on this rank's training paths, without a gradient."""
+        with torch.no_grad():
+            return fast_rollout(self.parts.train_system, self.policy, self.noise, self.cfg.scenarios.scheme)
+
     def oracle(self, weights: Tensor):
-        """weighted_gradient, with its costs and gradient checked before GDA.step uses them."""
+        """weighted_gradient, with its costs and gradient checked before the step uses them: a
+        non-finite value, or a training risk far above the best, is rejected (:class:`_Rejected`)."""
         a, s = self.cfg.algorithm, self.cfg.scenarios
         rollout = weighted_gradient(self.parts.train_system, self.policy, self.noise, weights, scheme=s.scheme,
                                     chunk_size=a.chunk_size, engine=a.engine)
         finite = torch.isfinite(rollout.costs)
-        if not bool(finite.all()):
-            raise self.diverged(f"{int((~finite).sum())} of {finite.numel()} path costs are not finite")
+        bad = self.comm.all_reduce_sum_(torch.stack([(~finite).sum().double()]))
+        if int(bad[0]):
+            raise _Rejected(f"{int(bad[0])} of {self.method.n_total} path costs are not finite")
         for name, param in (("feedforward v", self.policy.feedforward), ("gain Λ", self.policy.gain)):
             bad = int((~torch.isfinite(param.grad)).sum()) if param.grad is not None else 0
             if bad:
-                raise self.diverged(f"the gradient of the {name} has {bad} of {param.numel()} entries not finite")
+                raise _Rejected(f"the gradient of the {name} has {bad} of {param.numel()} entries not finite")
+        risk = float(self.method.risk.value(rollout.costs))
+        if not self.tracker.acceptable(risk):
+            raise _Rejected(f"the training risk ρ(J) = {risk:.4g} is more than {self.tracker.tolerance:g} "
+                            f"(relative) above the best, {self.tracker.best_risk:.4g}")
+        start = None
+        if not self.tracker.start:  # the first iterate: the open-loop reference, unless resumed or warm
+            hits = self.comm.all_reduce_sum_(torch.stack([rollout.collided.double().sum(),
+                                                          rollout.costs.double().sum()]))
+            start = {"risk": risk, "mean_cost": float(hits[1]) / self.method.n_total,
+                     "collision_rate": float(hits[0]) / self.method.n_total}
+        self.tracker.observe(self.iteration, risk, self.snapshot, start)
         self.mid_step = True
         return rollout
 
     def check_step(self, step: GDAStep) -> None:
-        """After GDA.step: ζ_{n+1}, u_{n+1} and the reported scalars must be finite."""
-        zeta = self.gda.zeta
+        """After a step: ζ_{n+1}, u_{n+1} and the reported scalars must be finite."""
+        zeta = self.method.zeta
         bad = int((~torch.isfinite(zeta)).sum())
         if bad:
-            raise self.diverged(f"ζ (the ascent weights) has {bad} of {zeta.numel()} entries not finite",
-                                step.iteration)
+            raise _Rejected(f"ζ (the ascent weights) has {bad} of {zeta.numel()} entries not finite")
         for name, param in (("feedforward v", self.policy.feedforward), ("gain Λ", self.policy.gain)):
             bad = int((~torch.isfinite(param)).sum())
             if bad:
-                raise self.diverged(f"the step made {bad} of {param.numel()} entries of the {name} not finite",
-                                    step.iteration)
+                raise _Rejected(f"the step made {bad} of {param.numel()} entries of the {name} not finite")
         for key, value in step.scalars().items():
-            if not math.isfinite(value):
-                raise self.diverged(f"the reported {key} is {value}", step.iteration)
+            if key in SCALARS and not math.isfinite(value):
+                raise _Rejected(f"the reported {key} is {value}")
         self.mid_step = False
 
-    def log_step(self, step: GDAStep) -> None:
-        for key, value in step.scalars().items():  # scalars() is built first: the history grows whole
-            self.history[key].append(value)
-            if self.writer is not None:
+    def log_step(self, step: GDAStep, elapsed_s: float) -> None:
+        scalars = step.scalars()  # built first: the history grows whole
+        for key in SCALARS:
+            self.history[key].append(scalars[key])
+        self.times.append(elapsed_s)
+        if self.writer is not None:
+            for key, value in scalars.items():
                 self.writer.add_scalar(f"train/{key}", value, step.iteration)
+            self.writer.add_scalar("train/best_risk", self.tracker.best_risk, step.iteration)
+            self.writer.add_scalar("train/lr", self.method.optimizer.param_groups[0]["lr"], step.iteration)
         if step.iteration % int(self.cfg.logging.interval) == 0:
             costs, zeta = self.comm.all_gather(step.costs), self.comm.all_gather(step.zeta)  # every rank's shard
             if self.writer is not None:
@@ -245,10 +400,29 @@ class _Run:
                 hits.append(roll.collided)
         self.final_costs = torch.cat(costs)
         hits = torch.cat(hits)
-        n = self.gda.n_total
+        n = self.method.n_total
         sums = self.comm.all_reduce_sum_(torch.stack([self.final_costs.double().sum(), hits.double().sum()]))
-        return {"risk": float(self.gda.risk.value(self.final_costs)), "mean_cost": float(sums[0]) / n,
-                "collision_rate": float(sums[1]) / n}
+        cvar = CVAR_05 if not self.comm.distributed else DistributedRisk(CVAR_05, self.comm)
+        return {"risk": float(self.method.risk.value(self.final_costs)), "mean_cost": float(sums[0]) / n,
+                "collision_rate": float(sums[1]) / n, "cvar_05": float(cvar.value(self.final_costs))}
+
+    def select(self) -> dict[str, float]:
+        """The returned policy: the final iterate, or (selection ``best``) the iterate of lowest
+        training ρ, u_0 included; returns its figures on the training paths."""
+        final = self.evaluate_training_paths()
+        self.returned_iteration = self.iteration
+        # the tracker itself stays as the iterations left it, so that a resume goes on exactly
+        blown = not math.isfinite(final["risk"])  # the last step was never checked: the safeguard's job too
+        if self.tracker.best_state is not None and (blown or (self.tracker.selection == "best"
+                                                              and self.tracker.best_risk < final["risk"])):
+            self.returned_iteration = self.tracker.best_iteration
+            # a resume goes on from the last iterate (policy, optimizer, ζ), not from the selected one
+            self.last_policy = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            with torch.no_grad():
+                for key, value in self.tracker.best_state["policy"].items():
+                    getattr(self.policy, key).copy_(value)
+            final = self.evaluate_training_paths()
+        return final
 
     def save(self, name: str, interrupted: bool = False) -> Path:
         """Every rank calls this (ζ is gathered); rank 0 flushes TensorBoard, then writes the file.
@@ -256,13 +430,14 @@ class _Run:
         Flushing first means that after a crash the event files hold every step the newest
         checkpoint has (the resume purges the later ones). A state with a NaN or inf is never saved.
         """
-        gda_state = self.gda.state_dict()
+        gda_state = self.method.state_dict()
         zeta = self.comm.all_gather(gda_state["zeta"].detach())  # the global ζ (N,): resumable with any K
         path = self.run_dir / "checkpoints" / name
         bad = non_finite_entries({"policy": dict(self.policy.state_dict()), "zeta": zeta,
                                   "optimizer": gda_state["optimizer"]["state"]})
         if bad:
             raise self.diverged(f"the state to save holds non-finite values in {', '.join(bad[:3])}")
+        tracker = self.tracker_state()  # a collective under torchrun (the best iterate's ζ is gathered)
         if self.writer is not None:
             self.writer.flush()
         if self.comm.is_main:
@@ -271,7 +446,13 @@ class _Run:
                 "policy": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
                 "optimizer": gda_state["optimizer"], "zeta": zeta.cpu(), "world_size": self.comm.world_size,
                 "reference": self.reference, "rng": capture_rng_state(), "history": self.history,
-                "metrics": dict(self.metrics), "interrupted": interrupted,
+                "times": list(self.times), "metrics": dict(self.metrics), "interrupted": interrupted,
+                "trainer": tracker,
+                **({"last_policy": {k: v.cpu() for k, v in self.last_policy.items()}}
+                   if self.last_policy is not None else {}), **({"threshold": gda_state["threshold"]}
+                                                    if "threshold" in gda_state else {}),
+                **({"convergence": {**self.verdict.to_dict(), "returned_iteration": self.returned_iteration}}
+                   if self.verdict is not None else {}),
             })
         if name == "last.pt":
             self.saved_iteration = gda_state["iteration"]
@@ -307,7 +488,7 @@ def _wait_for_a_later_second(tb_dir: Path) -> None:
         time.sleep(0.05)
 
 
-def train(cfg: DictConfig) -> TrainResult:
+def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     """Run GDA as the config says; returns a :class:`TrainResult`. Raises ConfigError on bad input.
 
     SIGINT / SIGTERM stop cleanly after the current iteration (see the module docstring):
@@ -328,7 +509,7 @@ def train(cfg: DictConfig) -> TrainResult:
                                      device=str(cfg.scenarios.device))
         try:
             with GracefulStop() as stop:
-                result = _train(cfg, comm, stop)
+                result = _train(cfg, comm, stop, reference)
             return result
         finally:  # interrupted ranks stop anywhere, so only a finished run waits for its peers
             comm.close(wait=result is not None and not result.interrupted)
@@ -336,16 +517,19 @@ def train(cfg: DictConfig) -> TrainResult:
         torch.set_num_threads(threads)  # the thread count is process-wide: give the caller's back
 
 
-def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> TrainResult:
+def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None) -> TrainResult:
     began = time.perf_counter()
     parts = build_parts(cfg)
     resume = load_checkpoint(cfg.resume) if cfg.get("resume") else None
     if resume is not None:
         _check_resume(cfg, parts, resume)
+    warm = load_checkpoint(cfg.warm_start) if cfg.get("warm_start") and resume is None else None
+    if warm is not None:
+        _check_warm_start(cfg, parts, warm)
     run_dir = Path(cfg.output_dir)
     labels = {"system": parts.system.name, "risk": repr(parts.risk), "n_paths": int(cfg.scenarios.n_paths),
               "dtype": cfg.scenarios.dtype, "device": str(parts.device), "rank": comm.rank,
-              "world_size": comm.world_size}
+              "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
     writer = None
     if comm.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -356,7 +540,6 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> TrainResu
             _wait_for_a_later_second(run_dir / "tb")
         writer = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
     run: _Run | None = None
-    reference: dict = {}
     final: dict[str, float] = {}
     checkpoint: Path | None = None
     interrupted = False
@@ -366,29 +549,39 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> TrainResu
                             0 if resume is None else int(resume["iteration"]))
         if resume is not None:
             reference = resume["reference"]
-        else:
+        elif warm is not None:
+            reference = warm["reference"]
+        elif reference is None:
             ref = solve_reference(parts.system, continuation=tuple(float(s) for s in cfg.reference.continuation),
                                   iterations=int(cfg.reference.iterations))
-            reference = _reference_record(ref)
+            reference = reference_record(ref)
+        if writer is not None and resume is None:
             for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
-                if writer is not None:
-                    writer.add_scalar(f"reference/{key}", reference[key], 0)
-        run = _Run(cfg, parts, run_dir, writer, reference, resume, comm)
+                writer.add_scalar(f"reference/{key}", reference[key], 0)
+        run = _Run(cfg, parts, run_dir, writer, reference, resume, comm, warm)
         total = int(cfg.algorithm.iterations)
         log = cfg.logging
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
         stopped = False
-        with tqdm(total=total, initial=min(run.gda.iteration, total), disable=not (log.progress and comm.is_main),
-                  desc="GDA", unit="it", dynamic_ncols=True) as bar:
-            while run.gda.iteration < total:
+        loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
+        with tqdm(total=total, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
+                  desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True) as bar:
+            while run.iteration < total and not run.stopped_early:
                 if _stop_requested(stop, comm):
                     stopped = True
                     break
-                step = run.gda.step(run.oracle)
-                run.check_step(step)
-                run.log_step(step)
-                done = run.gda.iteration
+                run.set_step_sizes()
+                iteration = run.iteration
+                try:
+                    step = run.method.step(run.oracle, run.cost_oracle)
+                    run.check_step(step)
+                except _Rejected as rejected:
+                    run.recover(str(rejected), iteration)
+                    continue
+                run.log_step(step, time.perf_counter() - loop_began)
+                done = run.iteration
                 run.metrics = step.scalars()
+                run.stopped_early = run.tracker.converged()
                 if log.figure_every and done % int(log.figure_every) == 0 and done < total:
                     run.log_figures(step.costs, done)
                 if log.checkpoint_every and done % int(log.checkpoint_every) == 0:
@@ -401,9 +594,10 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> TrainResu
             final = {k: run.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in run.metrics}
             checkpoint = run.save("last.pt", interrupted=True)
         else:
-            final = run.evaluate_training_paths()
+            final = run.select()
+            run.verdict = run.tracker.verdict(run.stopped_early)
             run.metrics = dict(final)
-            run.log_figures(run.final_costs, run.gda.iteration)
+            run.log_figures(run.final_costs, run.iteration)
             checkpoint = run.save("final.pt")  # the last collective: rank 0's remaining writes keep no one waiting
             if writer is not None:
                 _log_final(cfg, run, final)
@@ -417,11 +611,33 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> TrainResu
     finally:
         if writer is not None:
             writer.close()
-    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=run.gda.iteration if run else 0,
+    tracker = run.tracker if run is not None else None
+    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=run.iteration if run else 0,
                        final=final, history=run.history if run else {}, interrupted=interrupted,
-                       reference={k: v for k, v in reference.items() if not isinstance(v, Tensor)},
+                       reference={k: v for k, v in (reference or {}).items() if not isinstance(v, Tensor)},
                        wall_time_s=time.perf_counter() - began, labels=labels,
-                       stop_signal=stop.signum if interrupted else None)
+                       stop_signal=stop.signum if interrupted else None,
+                       convergence=run.verdict if run is not None else None,
+                       start=dict(tracker.start) if tracker else {},
+                       best_iteration=run.returned_iteration if run else -1,
+                       recoveries=tracker.recoveries if tracker else 0,
+                       gradient_evaluations=(len(run.history["risk"]) + tracker.rejected) if run else 0,
+                       times=list(run.times) if run else [],
+                       rejected_at=list(tracker.rejected_at) if tracker else [])
+
+
+def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
+    """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
+    risk measure) may differ: that is what a retraining changes."""
+    where = f"warm_start={cfg.warm_start}"
+    if warm["system"] != parts.system.name:
+        raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
+                          f"{parts.system.name!r}")
+    for key, value in (("system.steps", int(cfg.system.steps)), ("scenarios.n_paths", int(cfg.scenarios.n_paths))):
+        saved = OmegaConf.select(OmegaConf.create(warm["config"]), key)
+        if saved is not None and int(saved) != value:
+            raise ConfigError(f"{where}: {key}={value} differs from the checkpoint's {saved}; the saved "
+                              "policy and ζ have its shape")
 
 
 def _stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
@@ -438,10 +654,10 @@ def _log_final(cfg: DictConfig, run: _Run, final: dict[str, float]) -> None:
     """Rank 0's TensorBoard record of the end of the run."""
     writer = run.writer
     for key, value in final.items():
-        writer.add_scalar(f"final/{key}", value, run.gda.iteration)
+        writer.add_scalar(f"final/{key}", value, run.iteration)
     if run.history["grad_norm"]:
         from . import plots
 
         writer.add_figure("figures/gradient_norm", plots.gradient_norm_figure(
-            {f"γ = {float(cfg.algorithm.gamma):g}": run.history["grad_norm"]}), run.gda.iteration)
-    run.log_hparams(cfg, final, run.gda.iteration)
+            {f"γ = {float(cfg.algorithm.gamma):g}": run.history["grad_norm"]}), run.iteration)
+    run.log_hparams(cfg, final, run.iteration)

@@ -45,6 +45,8 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(1)
     print(result.summary())
+    for line in result.warnings():  # not converged, or colliding more than the start: one line each
+        print(line, file=sys.stderr)
     if result.interrupted:
         sys.exit(signal_exit_code(result.stop_signal or signal.SIGINT))
     return result.final["risk"]  # the objective a Hydra sweeper (e.g. Optuna) minimises

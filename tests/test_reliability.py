@@ -72,7 +72,7 @@ def _assert_same_state(a: dict, b: dict) -> None:
 # ----------------------------------------------------------------------- 1. config on the command line
 @pytest.mark.parametrize("script,args,expected", [
     (TRAIN, ["algorithm.etaa=1"],
-     "error: algorithm.etaa=1 is not a config key; algorithm has beta, chunk_size, engine, eta, eta_feedforward, eta_gain, gamma, iterations"),
+     "error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta, eta_feedforward, eta_gain, gamma, iterations, method"),
     (EVALUATE, ["checkpoint=x", "n_path=5"], "error: n_path=5 is not a config key; the config has checkpoint,"),
 ], ids=["train", "evaluate"])
 def test_misspelled_keys_exit_1_with_one_line(tmp_path, script, args, expected):
@@ -127,13 +127,18 @@ def test_graceful_stop_defers_the_first_signal_and_restores_the_handlers():
 
 # ----------------------------------------------------------------------- 3. exact resume
 N_ITERATIONS = 4  # n; the resumed runs stop at k = 1, n/2 = 2 and n - 1 = 3
+# A run of k iterations ends its step schedule at k, so only a constant schedule makes k, then
+# n, the same steps as n straight (a run stopped by a signal keeps its schedule: see the SIGKILL test).
+CONSTANT = "algorithm.schedule.name=constant"
+# The guarded-numerics tests below check the stop itself: no recovery from the bad step.
+NO_RECOVERY = "algorithm.safeguard.max_recoveries=0"
 
 
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory):
     """n iterations in one go: the known answer every resumed run must reproduce bitwise."""
     out = tmp_path_factory.mktemp("straight")
-    result = train(_cfg(out, f"algorithm.iterations={N_ITERATIONS}"))
+    result = train(_cfg(out, f"algorithm.iterations={N_ITERATIONS}", CONSTANT))
     return result, load_checkpoint(result.checkpoint), _scalars(out)
 
 
@@ -144,9 +149,9 @@ def test_stop_and_resume_is_bitwise_the_straight_run(tmp_path, straight, k):
     holds exactly the straight run's (step, value) pairs: one value per step, none stale from
     the first leg (its final/* and hparams/* at step k are purged)."""
     result, expected, expected_scalars = straight
-    first = train(_cfg(tmp_path, f"algorithm.iterations={k}"))
+    first = train(_cfg(tmp_path, f"algorithm.iterations={k}", CONSTANT))
     assert first.iterations == k and _scalars(tmp_path)["final/risk"][0][0] == k  # the first leg's end, logged
-    resumed = train(_cfg(tmp_path, f"algorithm.iterations={N_ITERATIONS}", f"resume={tmp_path}"))
+    resumed = train(_cfg(tmp_path, f"algorithm.iterations={N_ITERATIONS}", f"resume={tmp_path}", CONSTANT))
     assert resumed.history == result.history
     _assert_same_state(load_checkpoint(tmp_path), expected)
     scalars = _scalars(tmp_path)
@@ -216,7 +221,9 @@ def test_sigkill_at_random_moments_then_resume_ends_like_a_straight_run(tmp_path
     one's. A last process stopped by SIGTERM leaves TensorBoard with one value per step, and the
     whole interrupted run equals, bitwise, an uninterrupted run of as many iterations."""
     run = tmp_path / "run"
-    overrides = [*TINY, "algorithm.iterations=100000"]
+    # the same step schedule and returned iterate whatever the budget: the killed run's and the straight one's
+    fixed = [CONSTANT, "algorithm.selection=last", "algorithm.stopping.window=0"]
+    overrides = [*TINY, "algorithm.iterations=100000", *fixed]
     zygote = subprocess.Popen([sys.executable, "-c", ZYGOTE, str(CONF), str(run), *overrides], cwd=tmp_path,
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
@@ -264,7 +271,7 @@ def test_sigkill_at_random_moments_then_resume_ends_like_a_straight_run(tmp_path
     scalars = _scalars(run)
     for key in SCALARS:
         assert [step for step, _ in scalars[f"train/{key}"]] == list(range(n)), key
-    straight = train(_cfg(tmp_path / "straight", f"algorithm.iterations={n}", "logging.checkpoint_every=0"))
+    straight = train(_cfg(tmp_path / "straight", f"algorithm.iterations={n}", "logging.checkpoint_every=0", *fixed))
     _assert_same_state({**final, "metrics": {}}, {**load_checkpoint(straight.checkpoint), "metrics": {}})
     assert scalars["train/risk"] == _scalars(tmp_path / "straight")["train/risk"]
 
@@ -304,14 +311,16 @@ def test_signal_finishes_the_iteration_checkpoints_and_exits(tmp_path, signum, c
 # ----------------------------------------------------------------------- 5. guarded numerics
 def test_too_large_a_step_stops_naming_the_iteration_and_keeps_the_last_finite_checkpoint(tmp_path):
     """SGD with η = 3.5e16 (float32): the gradient at u_0 has U-norm ≈ 300 here, so u_1 has
-    ‖v‖_U ≈ 1e19: J(u_1) is still finite, but ‖∇J(u_1)‖² ≈ 4‖v‖² overflows 3.4e38. The run stops
-    at iteration 1 naming it and the gradient norm; last.pt, written after iteration 0, is
-    kept: iteration 1, every value finite; no final.pt."""
+    ‖v‖_U ≈ 1e19: J(u_1) ≈ 1e38 is still finite (‖∇J(u_1)‖² would overflow). With no recovery
+    allowed, the safeguard stops the run at iteration 1 naming the blown-up training risk against
+    the best so far; last.pt, written after iteration 0, is kept: iteration 1, every value finite;
+    no final.pt."""
     with pytest.raises(TrainingDiverged) as info:
         train(_cfg(tmp_path, "optimizer=sgd", "algorithm.eta=3.5e16", "scenarios.dtype=float32",
-                   "algorithm.iterations=5"))
+                   "algorithm.iterations=5", NO_RECOVERY))
     message = str(info.value)
-    assert message.startswith("iteration 1: the reported grad_norm is inf") and "\n" not in message, message
+    assert message.startswith("iteration 1: the training risk ρ(J) = 1.1") and "above the best, 42.65" in message
+    assert "\n" not in message, message
     assert "checkpoints/last.pt (iteration 1) is kept" in message
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert record["iteration"] == 1 and non_finite_entries(record) == []
@@ -345,7 +354,7 @@ def test_non_finite_cost_or_gradient_stops_without_touching_the_checkpoint(tmp_p
     snapshot = {}
     _poison_at(monkeypatch, 2, what, snapshot, tmp_path / "checkpoints" / "last.pt")
     with pytest.raises(TrainingDiverged) as info:
-        train(_cfg(tmp_path, "algorithm.iterations=5"))
+        train(_cfg(tmp_path, "algorithm.iterations=5", NO_RECOVERY))
     assert str(info.value).startswith(f"iteration 2: {named}"), str(info.value)
     assert (tmp_path / "checkpoints" / "last.pt").read_bytes() == snapshot["bytes"]
     assert load_checkpoint(tmp_path)["iteration"] == 2
@@ -368,7 +377,7 @@ def test_non_finite_zeta_stops_without_touching_the_checkpoint(tmp_path, monkeyp
     snapshot = {}
     _poison_at(monkeypatch, 2, "none", snapshot, last)
     with pytest.raises(TrainingDiverged) as info:
-        train(_cfg(tmp_path, "algorithm.iterations=5"))
+        train(_cfg(tmp_path, "algorithm.iterations=5", NO_RECOVERY))
     assert str(info.value).startswith("iteration 2: ζ (the ascent weights) has 64 of 64 entries not finite")
     assert last.read_bytes() == snapshot["bytes"]
     assert non_finite_entries(load_checkpoint(last)) == []
@@ -377,7 +386,7 @@ def test_non_finite_zeta_stops_without_touching_the_checkpoint(tmp_path, monkeyp
 def test_divergence_on_the_command_line_exits_nonzero_in_one_line(tmp_path):
     """The same overflow through scripts/train.py: exit 1, one line naming the iteration."""
     proc = subprocess.run([sys.executable, str(TRAIN), *TINY, "optimizer=sgd", "algorithm.eta=3.5e16",
-                           "scenarios.dtype=float32", "algorithm.iterations=5", f"output_dir={tmp_path}"],
+                           "scenarios.dtype=float32", "algorithm.iterations=5", NO_RECOVERY, f"output_dir={tmp_path}"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     err = proc.stderr.strip()
     assert proc.returncode == 1 and len(err.splitlines()) == 1 and err.startswith("error: iteration 1: "), err

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -20,11 +21,12 @@ from risk_control.checkpoint import load_checkpoint
 from risk_control.config import ConfigError, checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
 from risk_control.reproduce import _validate
-from risk_control.reproduce_report import SystemOutcome, checks, settling
-from risk_control.reproduce_stages import gamma_values, key_of, tail_decay
+from risk_control.reproduce_report import SystemOutcome, checks, seed_checks, settling
+from risk_control.reproduce_stages import gamma_values, key_of
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")
+SEEDS = (1, 2)  # conf/reproduce/test.yaml's training_seeds
 FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
            for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"))]
 TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
@@ -61,11 +63,13 @@ def test_every_output_file_exists_and_parses(study):
         assert len(rows) == len(csv_rows) > 0
         assert [r["policy"] for r in rows] == [r["policy"] for r in csv_rows]
     table1 = json.loads((run_dir / "tables" / "table1.json").read_text())
-    assert len(table1) == 2 * 4  # two systems x (open loop + three α)
+    assert len(table1) == 2 * 4 * len(SEEDS)  # two systems x (open loop + three α) x seeds
+    assert sorted({r["seed"] for r in table1}) == list(SEEDS)
     table2 = json.loads((run_dir / "tables" / "table2.json").read_text())
-    assert len(table2) == 2 * 3 * 2 * 2  # systems x α x (fixed, retrained) x the test preset's 2 inflations
+    assert len(table2) == 2 * 3 * 2 * 2 * len(SEEDS)  # systems x α x (fixed, retrained) x 2 inflations x seeds
     baselines = json.loads((run_dir / "tables" / "baselines.json").read_text())
-    assert len(baselines) == 2 * 5  # open loop, α = 1, GDA, RU, exact max per system
+    assert len(baselines) == 2 * 5 * len(SEEDS)  # open loop, α = 1, GDA, RU, exact max per system and seed
+    assert "±" in (run_dir / "tables" / "table1.md").read_text()  # cells are mean ± sd across seeds
     found = json.loads((run_dir / "checks.json").read_text())
     assert len(found) == 2 * 7 and all(isinstance(c["passed"], bool) for c in found)
     for name in FIGURES:
@@ -91,7 +95,7 @@ def test_the_quick_preset_runs_every_stage_of_the_study(tmp_path):
     config = OmegaConf.load(run_dir / "config.yaml")
     assert config.size == "quick"
     table2 = json.loads((run_dir / "tables" / "table2.json").read_text())
-    assert len(table2) == 2 * 3 * 2 * len(config.inflations)
+    assert len(table2) == 2 * 3 * 2 * len(config.inflations) * len(config.training_seeds)
     assert len(json.loads((run_dir / "checks.json").read_text())) == 2 * 7
     assert all((run_dir / "figures" / name).is_file() for name in FIGURES)
     assert "python scripts/reproduce.py reproduce=quick" in (run_dir / "results.md").read_text()
@@ -142,10 +146,11 @@ def _alive(pid: int) -> bool:
 
 
 def test_table_numbers_are_the_stage_files_numbers(study):
-    """Each Table 1 cell is the collision rate stored in that policy's evaluation file."""
+    """Each Table 1 row is the collision rate stored in that policy's evaluation file at its seed."""
     run_dir, _, _ = study
     for row in json.loads((run_dir / "tables" / "table1.json").read_text()):
-        stored = json.loads((run_dir / row["system"] / "evaluations" / f"{row['key']}.json").read_text())
+        folder = run_dir / row["system"] / ("" if row["key"] == "open_loop" else f"seed{row['seed']}")
+        stored = json.loads((folder / "evaluations" / f"{row['key']}.json").read_text())
         assert row["collisions"] == stored["collisions"]
         assert row["collision_pct"] == pytest.approx(100 * stored["collision_rate"]["estimate"], rel=1e-12)
 
@@ -159,26 +164,46 @@ def test_publish_copies_results_and_figures(study):
 
 
 def test_policies_are_checkpoints_that_rebuild_for_evaluation(study):
-    """Every trained policy is a verified checkpoint whose config rebuilds its system and policy
-    (so scripts/evaluate.py reads it), with the number of iterations the preset asks."""
+    """Every trained policy, at every seed, is a training run of the trainer: a verified
+    checkpoint whose config rebuilds its system and policy (so scripts/evaluate.py reads it),
+    trained on that seed's scenarios, with at most the iterations its preset asks."""
     run_dir, _, _ = study
-    files = sorted((run_dir / "unicycle" / "policies").glob("*.pt"))
-    assert len(files) == 3 + 2 + 2 + 3 * 2  # α runs, γ > 0 runs, baselines, retrainings (3 α x 2 inflations)
-    for file in files:
-        record = load_checkpoint(file)
-        parts = checkpoint_parts(record)
-        assert parts.system.name == "unicycle"
-        expected = 2 if file.name.startswith("retrain_") else 6  # retrain_iterations, iterations in test.yaml
-        assert record["iteration"] == expected == len(record["history"]["grad_norm"])
-    retrained = load_checkpoint(run_dir / "unicycle" / "policies" / f"{key_of('gda', 0.2, inflation=0.1)}.pt")
-    assert checkpoint_parts(retrained).system.obstacles.inflation == pytest.approx(0.1)
+    for seed in SEEDS:
+        files = sorted((run_dir / "unicycle" / f"seed{seed}" / "runs").glob("*/checkpoints/final.pt"))
+        assert len(files) == 3 + 2 + 2 + 3 * 2  # α runs, γ > 0 runs, baselines, retrainings (3 α x 2 inflations)
+        for file in files:
+            record = load_checkpoint(file)
+            parts = checkpoint_parts(record)
+            assert parts.system.name == "unicycle" and parts.training_seed == seed
+            budget = 2 if file.parts[-3].startswith("retrain_") else 6  # the test preset's retrain / train iterations
+            assert record["iteration"] == len(record["history"]["grad_norm"]) <= budget
+        retrained = load_checkpoint(run_dir / "unicycle" / f"seed{seed}" / "runs" /
+                                    key_of("gda", 0.2, inflation=0.1) / "checkpoints" / "final.pt")
+        assert checkpoint_parts(retrained).system.obstacles.inflation == pytest.approx(0.1)
+
+
+def test_the_command_line_trains_exactly_the_studys_policy(study, tmp_path):
+    """One trainer: scripts/train.py with the study's overrides for (astrobee, α = 0.05, seed 2)
+    writes bitwise the policy, ζ and history of the study's own run."""
+    run_dir, _, _ = study
+    record = json.loads((run_dir / "astrobee" / "seed2" / "trainings" / "gda_a0.05.json").read_text())
+    out = tmp_path / "cli"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *record["overrides"],
+                           f"output_dir={out}", "logging.progress=false", "logging.checkpoint_every=0"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    mine = load_checkpoint(out / "checkpoints" / "final.pt")
+    theirs = load_checkpoint(run_dir / "astrobee" / "seed2" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt")
+    for key in ("feedforward", "gain"):
+        assert torch.equal(mine["policy"][key], theirs["policy"][key]), key
+    assert torch.equal(mine["zeta"], theirs["zeta"]) and mine["history"] == theirs["history"]
 
 
 def test_resume_skips_finished_stages_and_refuses_a_changed_config(study):
     """resume=<run> recomputes nothing (the policy files stay untouched) and rewrites the same
     tables; a resumed run whose config changes a number is refused with one line."""
     run_dir, _, _ = study
-    policy = run_dir / "astrobee" / "policies" / "gda_a0.05.pt"
+    policy = run_dir / "astrobee" / "seed1" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt"
     stamp = policy.stat().st_mtime_ns
     before = (run_dir / "tables" / "table1.json").read_text()
     proc = _run(f"resume={run_dir}", f"hydra.run.dir={run_dir.parent / 'unused'}", "jobs=1")
@@ -186,9 +211,9 @@ def test_resume_skips_finished_stages_and_refuses_a_changed_config(study):
     assert policy.stat().st_mtime_ns == stamp
     assert (run_dir / "tables" / "table1.json").read_text() == before
     assert not (run_dir.parent / "unused").exists()  # Hydra's fresh empty directory is removed
-    proc = _run(f"resume={run_dir}", "unicycle.n_paths=65", f"hydra.run.dir={run_dir.parent / 'unused2'}")
+    proc = _run(f"resume={run_dir}", "unicycle.n_eval=2001", f"hydra.run.dir={run_dir.parent / 'unused2'}")
     assert proc.returncode == 1
-    assert "unicycle.n_paths: 64 → 65" in proc.stderr.strip().splitlines()[-1]
+    assert "unicycle.n_eval: 2000 → 2001" in proc.stderr.strip().splitlines()[-1]
 
 
 # ---------------------------------------------------------------- configuration
@@ -202,13 +227,16 @@ def _compose(*overrides: str):
     ("alphas=[0.5,0.2]", "must contain 1"),
     ("gamma_alpha=0.1", "gamma_alpha=0.1 must be one of"),
     ("unicycle.gammas=[0,-1]", "unicycle.gammas"),
-    ("evaluation.seed=1", "training seed"),  # 1: conf/reproduce.yaml's training_seed
+    ("evaluation.seed=1", "training seed"),  # 1: one of conf/reproduce.yaml's training_seeds
+    ("training_seeds=[1,1]", "must be distinct"),
+    ("training_seeds=[]", "training_seeds=[] must be a list of at least 1"),
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),
-    ("astrobee.lr_decay=1.5", "astrobee.lr_decay=1.5"),
+    ('astrobee.train=["algorithm.eta=-1"]', "algorithm.eta=-1 must be a number in [0, inf)"),
+    ('astrobee.train=["algorithm.etaa=1"]', "astrobee.train="),
 ])
 def test_bad_settings_are_refused_with_one_line(override, message):
     """Each bad setting raises ConfigError naming the key before anything runs."""
-    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         _validate(_compose(override))
 
 
@@ -217,22 +245,6 @@ def test_the_full_and_quick_presets_validate():
     for preset in ("full", "quick", "test"):
         _validate(_compose(f"reproduce={preset}"))
     assert gamma_values([0, "eps", 1e-3], torch.float32) == [0.0, torch.finfo(torch.float32).eps, 1e-3]
-
-
-def test_tail_decay_keeps_the_step_then_falls_linearly_to_zero():
-    """10 iterations, fraction 0.4: the steps used are lr × (1, 1, 1, 1, 1, 1, 1, 3/4, 2/4, 1/4), per
-    group; fraction 0 is no schedule at all."""
-    p, q = torch.zeros(1, requires_grad=True), torch.zeros(1, requires_grad=True)
-    optimizer = torch.optim.SGD([{"params": [p], "lr": 0.8}, {"params": [q], "lr": 0.4}])
-    decay = tail_decay(optimizer, 10, 0.4)
-    used = []
-    for _ in range(10):
-        used.append([g["lr"] for g in optimizer.param_groups])
-        optimizer.step()
-        decay.step()
-    factors = [1.0] * 6 + [1.0, 0.75, 0.5, 0.25]
-    assert [lr for pair in used for lr in pair] == pytest.approx([lr * f for f in factors for lr in (0.8, 0.4)])
-    assert tail_decay(optimizer, 10, 0.0) is None
 
 
 # ---------------------------------------------------------------- checks on known numbers
@@ -269,6 +281,18 @@ def test_checks_fail_where_the_numbers_say_so():
     assert [c.passed for c in found] == [False] * 7
     ratio = checks(_outcome([39_600, 11_600, 6_600], [0.8, 0.9, 1.0], [1.7, 1.4, 1.3], 882_000))
     assert [c.passed for c in ratio] == [True] * 5 + [False, True]  # 39600 / 6600 = 6 < 10
+
+
+def test_a_check_passes_only_when_it_passes_at_every_seed():
+    """Two seeds, the second with a 6× ratio: the ratio check fails, says 1 of 2 seeds pass and
+    names the failing seed's numbers; the other six pass with 2 of 2."""
+    good = _outcome([39_600, 11_600, 3_410], [0.873, 0.958, 1.087], [1.745, 1.385, 1.367], 882_000)
+    bad = _outcome([39_600, 11_600, 6_600], [0.8, 0.9, 1.0], [1.7, 1.4, 1.3], 882_000)
+    good.seed, bad.seed = 1, 2
+    found = seed_checks([good, bad])
+    assert [c.passed for c in found] == [True] * 5 + [False, True]
+    assert found[5].detail.startswith("1 of 2 seeds pass; seed 2: ratio 6×")
+    assert all(c.detail.startswith("2 of 2 seeds pass") for c in found if c.passed)
 
 
 def test_settling_is_the_first_iteration_after_which_the_risk_stays_within_one_percent():

@@ -154,7 +154,7 @@ def test_presets_carry_spec_values():
     assert bee.obstacles.centers.tolist() == [[1.5, 0.25], [3.0, -0.3], [4.5, 0.25]]
     assert bee.sigma.shape == (6, 3) and bee.sigma[3, 0] == bee.sigma[4, 1] == bee.sigma[5, 2] == 1e-3
     assert bee.sigma.abs().sum() == pytest.approx(3e-3)  # nothing else is noisy
-    assert (bee.feedforward_weight, bee.gain_weight) == (30.0, 1e-3)
+    assert (bee.feedforward_weight, bee.gain_weight) == (30.0, 10.0)  # c_λ tuned from the paper's 1e-3
 
 
 # ------------------------------------------------------------------ obstacles

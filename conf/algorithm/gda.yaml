@@ -1,9 +1,27 @@
-# The γ-modified gradient descent–ascent of SPEC §3 (γ = 0: the plain rule).
+# The γ-modified gradient descent–ascent (γ = 0: the plain rule), and what keeps it converging
+# without hand-tuning (risk_control/schedule.py). The baselines run through the same trainer:
+#   python scripts/train.py algorithm.method=ru      # Rockafellar–Uryasev joint descent on (u, t)
+#   python scripts/train.py algorithm.method=exact   # exact inner maximisation (ζ = argmax)
+method: gda           # gda | ru | exact
 eta: 0.02             # η, descent step (the optimizer's lr); >= 0
+step_scale: absolute  # absolute: η in the units of v and Λ | problem: η relative to each control's scale (v) and control/state-deviation scales (Λ)
 eta_feedforward: null # the step of v alone (its own optimizer group); null: eta. 0 freezes v at v_ref
 eta_gain: null        # the step of the gain λ alone; null: eta
-beta: 0.1             # β, ascent step on ζ; >= 0 (0.1: the unicycle study's tuned value; at 1.0 the default run ends at 11 % collisions, at 0.1 at 0.8 %)
+beta: 0.1             # β, ascent step on ζ; >= 0
+beta_scale: spread    # absolute: ζ + β J (the paper's rule) | spread: ζ + β J / sd(J_n), β in units of the costs' spread
 gamma: 0.0            # γ; >= 0
-iterations: 150       # GDA iterations
+iterations: 300       # the iteration budget (the stopping rule may end the run sooner)
 engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once
+schedule:             # every step size × a factor of the iteration: constant | cosine (1 → 0) | tail (1, then linear to 0 over the last fraction)
+  name: tail
+  fraction: 0.2
+selection: best       # the returned policy: best (lowest training ρ, the start included) | last
+stopping:             # converged when the training ρ varied by < rtol (relative) over the last window iterations, at its best; window 0: run the whole budget
+  window: 50
+  rtol: 1.0e-3
+safeguard:            # a step whose iterate has ρ > (1 + tolerance) × the best, or non-finite numbers, is undone: back to the best, steps × shrink
+  tolerance: 0.5
+  shrink: 0.5
+  max_recoveries: 10  # then the run stops as diverged; 0: stop at the first
+ru_threshold_lr: 0.02 # method=ru only: t's step as a fraction of |t|

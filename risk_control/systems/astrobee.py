@@ -47,7 +47,7 @@ class Astrobee(ControlAffineSystem):
         goal_metric: Sequence[float] = (1.0, 1.0, 1.0, 100.0, 100.0, 10.0),
         tracking_weight: Sequence[float] = (1.0, 1.0, 0.1, 10.0, 10.0, 1.0),
         feedforward_weight: float = 30.0,
-        gain_weight: float = 1e-3,
+        gain_weight: float = 10.0,  # c_λ: the paper starts at 1e-3; see conf/system/astrobee.yaml
     ):
         obstacles = Obstacles(discs, y_max, margin, wall_weight, wall_offset, inflation)
         super().__init__(horizon=horizon, steps=steps, x0=x0, goal=goal, obstacles=obstacles,

@@ -1,0 +1,134 @@
+"""Small benchmark systems the library was never tuned on, for tests of its default training settings.
+
+Both are planar vehicles that cross a corridor ``|p_y| <= y_max`` past discs to a goal at rest,
+with random forces on their velocities. Their constants are chosen (see ``tests/test_new_systems.py``)
+so that the deterministic reference is collision-free and reaches the goal, while the open-loop
+reference control collides on a noticeable fraction of noisy paths: feedback has work to do.
+
+Tests import this module as ``problems`` (pytest puts ``tests/`` on ``sys.path``, as it has no
+``__init__.py``), and a config names a system as ``_target_: problems.DoubleIntegrator``.
+Only drift and diffusion are implemented: the adjoint engine differentiates them with autograd.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from risk_control.systems import ControlAffineSystem, Obstacles, System
+
+
+class DoubleIntegrator(System):
+    """Planar point mass x = (p_x, p_y, v_x, v_y), u = (a_x, a_y); b = (v_x, v_y, a_x, a_y).
+
+    Additive noise on the velocities: σ is (4, 2) with ``noise`` on (v_x, v_y).
+    """
+
+    name = "double_integrator"
+    state_dim, control_dim, noise_dim = 4, 2, 2
+    noise_type = "additive"
+
+    def __init__(
+        self,
+        *,
+        noise: float = 0.1,
+        horizon: float = 5.0,
+        steps: int = 50,
+        x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
+        goal: Sequence[float] = (4.0, 0.0, 0.0, 0.0),
+        discs: Sequence[Sequence[float]] = ((1.4, 0.15, 0.35), (2.7, -0.15, 0.35)),
+        y_max: float = 1.0,
+        obstacle_weight: float = 50.0,
+        goal_weight: float = 50.0,
+        goal_metric: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+        tracking_weight: Sequence[float] = (1.0, 1.0, 0.1, 0.1),
+        feedforward_weight: float = 1.0,
+        gain_weight: float = 1e-2,
+    ):
+        super().__init__(horizon=horizon, steps=steps, x0=x0, goal=goal, obstacles=Obstacles(discs, y_max),
+                         obstacle_weight=obstacle_weight, goal_weight=goal_weight, goal_metric=goal_metric,
+                         tracking_weight=tracking_weight, feedforward_weight=feedforward_weight,
+                         gain_weight=gain_weight)
+        if not noise >= 0:
+            raise ValueError(f"noise={noise} must be >= 0")
+        sigma = torch.zeros(4, 2, dtype=torch.float64)
+        sigma[2, 0] = sigma[3, 1] = noise
+        self.register_buffer("sigma", sigma)
+
+    def drift(self, t: float, x: Tensor, u: Tensor) -> Tensor:
+        return torch.cat([x[..., 2:4], u], dim=-1)
+
+    def diffusion(self, t: float, x: Tensor) -> Tensor:
+        return self.sigma
+
+
+class PlanarQuadrotor(ControlAffineSystem):
+    """x = (p_x, p_z, θ, v_x, v_z, ω), u = (δF, τ): thrust beyond hover and torque, under gravity.
+
+    The thrust is ``m g + δF`` along the body axis (−sin θ, cos θ), so u = 0 hovers at θ = 0::
+
+        b0 = (v_x, v_z, ω, −g sin θ, g (cos θ − 1), 0)
+        b1 = (0, 0, 0, −sin θ / m, cos θ / m, 0),   b2 = (0, 0, 0, 0, 0, 1 / I)
+
+    Additive noise on (v_x, v_z) (``velocity_noise``) and on ω (``rate_noise``): σ is (6, 3).
+    The corridor lies in the (p_x, p_z) plane: ``position_indices = (0, 1)``.
+    """
+
+    name = "planar_quadrotor"
+    state_dim, control_dim, noise_dim = 6, 2, 3
+    noise_type = "additive"
+    position_indices = (0, 1)
+
+    def __init__(
+        self,
+        *,
+        mass: float = 1.0,
+        inertia: float = 0.1,
+        gravity: float = 9.81,
+        velocity_noise: float = 0.05,
+        rate_noise: float = 0.05,
+        horizon: float = 5.0,
+        steps: int = 50,
+        x0: Sequence[float] = (0.0,) * 6,
+        goal: Sequence[float] = (4.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        discs: Sequence[Sequence[float]] = ((1.4, 0.15, 0.35), (2.7, -0.15, 0.35)),
+        y_max: float = 1.0,
+        obstacle_weight: float = 50.0,
+        goal_weight: float = 50.0,
+        goal_metric: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
+        tracking_weight: Sequence[float] = (1.0, 1.0, 0.1, 0.1, 0.1, 0.01),
+        feedforward_weight: float = 1.0,
+        gain_weight: float = 1e-2,
+    ):
+        super().__init__(horizon=horizon, steps=steps, x0=x0, goal=goal, obstacles=Obstacles(discs, y_max),
+                         obstacle_weight=obstacle_weight, goal_weight=goal_weight, goal_metric=goal_metric,
+                         tracking_weight=tracking_weight, feedforward_weight=feedforward_weight,
+                         gain_weight=gain_weight)
+        if not (mass > 0 and inertia > 0 and gravity >= 0):
+            raise ValueError(f"mass={mass}, inertia={inertia} must be > 0 and gravity={gravity} >= 0")
+        if not (velocity_noise >= 0 and rate_noise >= 0):
+            raise ValueError(f"velocity_noise={velocity_noise} and rate_noise={rate_noise} must be >= 0")
+        self.register_buffer("constants", torch.tensor([1.0 / mass, 1.0 / inertia, gravity], dtype=torch.float64))
+        sigma = torch.zeros(6, 3, dtype=torch.float64)
+        sigma[3, 0] = sigma[4, 1] = velocity_noise
+        sigma[5, 2] = rate_noise
+        self.register_buffer("sigma", sigma)
+
+    def b0(self, t: float, x: Tensor) -> Tensor:
+        g = self.constants[2]
+        theta = x[..., 2]
+        return torch.stack([x[..., 3], x[..., 4], x[..., 5], -g * torch.sin(theta),
+                            g * (torch.cos(theta) - 1.0), torch.zeros_like(theta)], dim=-1)
+
+    def control_fields(self, t: float, x: Tensor) -> Tensor:
+        inv_mass, inv_inertia = self.constants[0], self.constants[1]
+        theta = x[..., 2]
+        fields = x.new_zeros(x.shape[:-1] + (6, 2))
+        fields[..., 3, 0] = -torch.sin(theta) * inv_mass
+        fields[..., 4, 0] = torch.cos(theta) * inv_mass
+        fields[..., 5, 1] = inv_inertia
+        return fields
+
+    def diffusion(self, t: float, x: Tensor) -> Tensor:
+        return self.sigma
