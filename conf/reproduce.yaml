@@ -21,9 +21,9 @@ inflations: [0.0, 0.05, 0.10, 0.15, 0.20]   # Table 2: radii scaled by 1 + p
 baselines:
   alpha: 0.05                # Rockafellar–Uryasev and exact max train CVaR_alpha
 # The training scenarios of every policy: paths 0..N-1 of these noise streams, one study per seed.
-# The settings were tuned on seeds 1 and 2 (and 7, the seed that broke the previous recipe);
-# 3, 4, 5, 6 were never looked at before this list was fixed.
-training_seeds: [1, 2, 3, 4, 5, 6]
+# The settings were tuned on seeds 1 and 2 (and 7, the seed that broke the previous recipe); these
+# five were never trained on before this list was fixed.
+training_seeds: [11, 12, 13, 14, 15]
 evaluation:
   seed: 1000003              # fresh paths, the same for every policy (common random numbers)
   chunk_size: 32768

@@ -161,10 +161,10 @@ class Tracker:
 
 
 # ------------------------------------------------------------------ problem-scaled steps
-STEP_SCALES = ("absolute", "problem")
+STEP_SCALES = ("absolute", "problem", "control")
 
 
-def problem_scales(feedforward: Tensor, deviations: Tensor) -> tuple[Tensor, Tensor]:
+def problem_scales(feedforward: Tensor, deviations: Tensor, per_state: bool = True) -> tuple[Tensor, Tensor]:
     """Per-entry step multipliers of (v, Λ) from the problem's own scales.
 
     ``feedforward`` v_ref (S, m) gives each control's scale u_i = rms_k v_ref[k, i] (floored at
@@ -177,6 +177,8 @@ def problem_scales(feedforward: Tensor, deviations: Tensor) -> tuple[Tensor, Ten
     top = float(u.max()) if u.numel() else 0.0
     u = torch.ones_like(u) if top == 0.0 else u.clamp_min(1e-3 * top)
     d = deviations.detach().double().square().mean((0, 1)).sqrt()
+    if not per_state:  # one deviation scale for every state: rms over all of them
+        d = d.square().mean().sqrt().expand_as(d)
     d_top = float(d.max()) if d.numel() else 0.0
     d = torch.ones_like(d) if d_top == 0.0 else d.clamp_min(1e-3 * d_top)
     like = feedforward

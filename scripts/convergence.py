@@ -5,13 +5,16 @@ against the new default, per system, over several training seeds.
     python scripts/convergence.py --quick                             # a smoke run
 
 Both recipes train through risk_control.training.train on the same scenario set per
-(system, seed): N paths of that seed, N the experiment preset's.
+(system, seed): the default N paths of that seed (conf/scenarios/default.yaml).
 
 - ``old``: the recipe before the robust defaults: constant Adam for 800 iterations, the
   paper's absolute ζ step, the last iterate, no safeguard, no stopping rule, with the step
   sizes that were tuned per system (unicycle: η = 0.02, β = 0.1; Astrobee: v frozen, gain
   step 0.1, β = 0.03).
-- ``new``: the library's defaults (conf/algorithm/gda.yaml) with only ``system=<name>`` and N.
+- ``new``: the library's defaults: only ``system=<name>`` (and the seed) on the command line.
+
+Every returned policy is also evaluated on ``--eval-paths`` fresh paths (evaluation seed
+1000003, as the study's): its out-of-sample CVaR_0.05 and collision rate.
 
 The best known training ρ of a (system, seed) is the lowest ρ(J(u_n)) any run of either
 recipe reached on it. A run's count is the number of gradient evaluations (rejected steps
@@ -32,15 +35,20 @@ from pathlib import Path
 
 import torch
 
-from risk_control.checkpoint import atomic_write_text
-from risk_control.config import build_system, compose_train
+from risk_control.checkpoint import atomic_write_text, load_checkpoint
+from risk_control.config import build_system, compose_train, resolve_dtype
+from risk_control.evaluation import evaluate_policy
+from risk_control.policy import Policy
 from risk_control.reference import solve_reference
+from risk_control.risk import CVaR
 from risk_control.training import TrainingDiverged, reference_record, train
 
+EVAL_SEED = 1000003  # the study's fresh paths (conf/reproduce.yaml evaluation.seed)
 PRESETS = {"unicycle": "unicycle_cvar", "astrobee": "astrobee_cvar"}
 OLD = {
     "common": ["algorithm.schedule.name=constant", "algorithm.beta_scale=absolute", "algorithm.step_scale=absolute",
                "algorithm.selection=last", "algorithm.stopping.window=0", "algorithm.safeguard.max_recoveries=0",
+               "algorithm.safeguard.tolerance=1e300",
                "algorithm.iterations=800"],
     "unicycle": ["algorithm.eta=0.02", "algorithm.eta_feedforward=null", "algorithm.eta_gain=null",
                  "algorithm.beta=0.1"],
@@ -50,17 +58,19 @@ QUIET = ["logging.progress=false", "logging.figure_every=0", "logging.checkpoint
          "logging.num_threads=1"]
 
 
-def overrides(system: str, recipe: str, seed: int, n_paths: int, extra: list[str]) -> list[str]:
-    base = [f"system={system}", f"scenarios.seed={seed}", f"scenarios.n_paths={n_paths}"]
-    if recipe == "old":
-        return [f"experiment={PRESETS[system]}", *base, *OLD["common"], *OLD[system], *extra]
+def overrides(system: str, recipe: str, seed: int, extra: list[str]) -> list[str]:
+    base = [f"system={system}", f"scenarios.seed={seed}"]
+    if recipe == "old":  # the preset's system, optimizer and risk; its own steps; the default N
+        return [f"experiment={PRESETS[system]}", *base, "scenarios.n_paths=1024", *OLD["common"], *OLD[system],
+                *extra]
     return [*base, *extra]
 
 
-def run_one(system: str, recipe: str, seed: int, n_paths: int, extra: list[str], reference: dict, out: str) -> dict:
+def run_one(system: str, recipe: str, seed: int, extra: list[str], reference: dict, out: str,
+            eval_paths: int) -> dict:
     """One training run; returns its training-risk history with the gradient evaluation of each entry."""
     torch.set_num_threads(1)
-    cfg = compose_train([*overrides(system, recipe, seed, n_paths, extra), *QUIET, f"output_dir={out}"])
+    cfg = compose_train([*overrides(system, recipe, seed, extra), *QUIET, f"output_dir={out}"])
     began = time.perf_counter()
     try:
         result = train(cfg, reference=reference)
@@ -73,10 +83,19 @@ def run_one(system: str, recipe: str, seed: int, n_paths: int, extra: list[str],
         while k < len(rejected) and rejected[k] <= n:
             k += 1
         evaluations.append(n + 1 + k)
+    wall = time.perf_counter() - began
+    state = load_checkpoint(result.checkpoint)["policy"]
+    dtype = resolve_dtype(cfg.scenarios.dtype)
+    system_ = build_system(cfg.system, dtype=dtype)
+    policy = Policy(state["feedforward"].to(dtype), state["reference"].to(dtype), system_.horizon,
+                    gain=state["gain"].to(dtype))
+    fresh = evaluate_policy(system_, policy, n_paths=eval_paths, seed=EVAL_SEED, risk=CVaR(0.05), keep_costs=False)
     return {"system": system, "recipe": recipe, "seed": seed, "diverged": None, "risk": result.history["risk"],
             "evaluations": evaluations, "final": result.final["risk"], "budget": int(cfg.algorithm.iterations),
-            "gradient_evaluations": result.gradient_evaluations, "recoveries": result.recoveries,
-            "converged": bool(result.convergence and result.convergence.converged), "wall_s": time.perf_counter() - began}
+            "n_paths": int(cfg.scenarios.n_paths), "gradient_evaluations": result.gradient_evaluations,
+            "recoveries": result.recoveries, "converged": bool(result.convergence and result.convergence.converged),
+            "wall_s": wall, "oos_cvar_05": fresh.cvar_05.estimate, "oos_collision_rate": fresh.collision_rate.estimate,
+            "eval_paths": eval_paths}
 
 
 def to_within(run: dict, best: float, tolerance: float) -> tuple[int, bool]:
@@ -88,8 +107,9 @@ def to_within(run: dict, best: float, tolerance: float) -> tuple[int, bool]:
 
 
 def table(runs: list[dict], tolerance: float) -> tuple[str, list[dict]]:
-    rows, lines = [], ["| system | recipe | median evaluations to 1 % | worst | seeds that reach it | "
-                       "final training ρ (median) | wall s (median) |", "|---|---|---|---|---|---|---|"]
+    rows, lines = [], ["| system | recipe | gradient evaluations to 1 %: median | worst | seeds that reach it | "
+                       "training ρ (median) | out-of-sample CVaR₀.₀₅: median | worst | collisions (median) | "
+                       "wall s (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
     best = {}
     for r in runs:
         key = (r["system"], r["seed"])
@@ -105,13 +125,17 @@ def table(runs: list[dict], tolerance: float) -> tuple[str, list[dict]]:
             values = [c for c, _ in counts]
             worst = max(values)
             finals = [r.get("final", math.inf) for r in mine]
+            oos = [r.get("oos_cvar_05", math.inf) for r in mine]
+            hits = [100 * r.get("oos_collision_rate", math.nan) for r in mine]
             lines.append(f"| {system} | {recipe} | {statistics.median(values):g} | {worst}"
                          f"{'' if all(ok for _, ok in counts) else ' (not reached)'} | {reached} of {len(mine)} | "
-                         f"{statistics.median(finals):.4g} | {statistics.median(r['wall_s'] for r in mine):.1f} |")
+                         f"{statistics.median(finals):.4g} | {statistics.median(oos):.4g} | {max(oos):.4g} | "
+                         f"{statistics.median(hits):.3g} % | {statistics.median(r['wall_s'] for r in mine):.1f} |")
             for r, (count, ok) in zip(mine, counts):
                 rows.append({"system": system, "recipe": recipe, "seed": r["seed"], "evaluations_to_1pct": count,
                              "reached": ok, "best_known": best[(system, r["seed"])], "final": r.get("final"),
                              "diverged": r["diverged"], "recoveries": r.get("recoveries"),
+                             "oos_cvar_05": r.get("oos_cvar_05"), "oos_collision_rate": r.get("oos_collision_rate"),
                              "converged": r.get("converged"), "wall_s": r["wall_s"]})
     return "\n".join(lines) + "\n", rows
 
@@ -125,24 +149,26 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="N = 256, 60 iterations, one seed: a smoke run")
     parser.add_argument("--out", default=None, help="write the runs and the table as JSON here")
     parser.add_argument("--work-dir", default="outputs/convergence", help="the training runs' folders")
+    parser.add_argument("--eval-paths", type=int, default=1_000_000, help="fresh paths per returned policy")
     args = parser.parse_args(argv)
     if not 0 < args.tolerance < 1:
         parser.error(f"--tolerance={args.tolerance} must be in (0, 1)")
+    if args.eval_paths < 20:
+        parser.error(f"--eval-paths={args.eval_paths} must be at least 20")
     seeds = args.seeds[:1] if args.quick else args.seeds
-    extra = ["algorithm.iterations=60"] if args.quick else []
+    extra = ["algorithm.iterations=60", "scenarios.n_paths=256"] if args.quick else []
+    eval_paths = min(args.eval_paths, 20000) if args.quick else args.eval_paths
     jobs = []
     for system in args.systems:
-        cfg = compose_train([f"experiment={PRESETS[system]}", "output_dir=unused"])
-        n_paths = 256 if args.quick else int(cfg.scenarios.n_paths)
+        cfg = compose_train([f"system={system}", "output_dir=unused"])  # both recipes use this system and reference
         ref = solve_reference(build_system(cfg.system), continuation=tuple(float(s) for s in cfg.reference.continuation),
                               iterations=int(cfg.reference.iterations))
-        print(f"{system}: {ref.summary()}; N = {n_paths}", file=sys.stderr, flush=True)
+        print(f"{system}: {ref.summary()}", file=sys.stderr, flush=True)
         record = reference_record(ref)
         for seed in seeds:
             for recipe in ("old", "new"):
                 out = str(Path(args.work_dir) / f"{system}_{recipe}_seed{seed}")
-                # the old recipe's budget is its own 800 iterations, unless --quick
-                jobs.append((system, recipe, seed, n_paths, extra, record, out))
+                jobs.append((system, recipe, seed, extra, record, out, eval_paths))
     began = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(run_one, *job) for job in jobs]
@@ -150,7 +176,8 @@ def main(argv=None) -> int:
         for future in futures:
             runs.append(future.result())
             r = runs[-1]
-            state = f"diverged ({r['diverged']})" if r["diverged"] else f"final ρ {r['final']:.4g}"
+            state = f"diverged ({r['diverged']})" if r["diverged"] else \
+                f"training ρ {r['final']:.4g}, out-of-sample CVaR_0.05 {r['oos_cvar_05']:.4g}"
             print(f"[{time.perf_counter() - began:6.0f} s] {r['system']} {r['recipe']} seed {r['seed']}: {state}, "
                   f"{len(r['risk'])} iterations in {r['wall_s']:.0f} s", file=sys.stderr, flush=True)
     markdown, rows = table(runs, args.tolerance)

@@ -26,7 +26,7 @@ from risk_control.reproduce_stages import gamma_values, key_of
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")
-SEEDS = (1, 2)  # conf/reproduce/test.yaml's training_seeds
+SEEDS = (11, 12)  # conf/reproduce/test.yaml's training_seeds
 FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
            for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"))]
 TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
@@ -183,17 +183,17 @@ def test_policies_are_checkpoints_that_rebuild_for_evaluation(study):
 
 
 def test_the_command_line_trains_exactly_the_studys_policy(study, tmp_path):
-    """One trainer: scripts/train.py with the study's overrides for (astrobee, α = 0.05, seed 2)
+    """One trainer: scripts/train.py with the study's overrides for (astrobee, α = 0.05, seed 12)
     writes bitwise the policy, ζ and history of the study's own run."""
     run_dir, _, _ = study
-    record = json.loads((run_dir / "astrobee" / "seed2" / "trainings" / "gda_a0.05.json").read_text())
+    record = json.loads((run_dir / "astrobee" / "seed12" / "trainings" / "gda_a0.05.json").read_text())
     out = tmp_path / "cli"
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *record["overrides"],
                            f"output_dir={out}", "logging.progress=false", "logging.checkpoint_every=0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     mine = load_checkpoint(out / "checkpoints" / "final.pt")
-    theirs = load_checkpoint(run_dir / "astrobee" / "seed2" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt")
+    theirs = load_checkpoint(run_dir / "astrobee" / "seed12" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt")
     for key in ("feedforward", "gain"):
         assert torch.equal(mine["policy"][key], theirs["policy"][key]), key
     assert torch.equal(mine["zeta"], theirs["zeta"]) and mine["history"] == theirs["history"]
@@ -203,7 +203,7 @@ def test_resume_skips_finished_stages_and_refuses_a_changed_config(study):
     """resume=<run> recomputes nothing (the policy files stay untouched) and rewrites the same
     tables; a resumed run whose config changes a number is refused with one line."""
     run_dir, _, _ = study
-    policy = run_dir / "astrobee" / "seed1" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt"
+    policy = run_dir / "astrobee" / "seed11" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt"
     stamp = policy.stat().st_mtime_ns
     before = (run_dir / "tables" / "table1.json").read_text()
     proc = _run(f"resume={run_dir}", f"hydra.run.dir={run_dir.parent / 'unused'}", "jobs=1")
@@ -227,7 +227,7 @@ def _compose(*overrides: str):
     ("alphas=[0.5,0.2]", "must contain 1"),
     ("gamma_alpha=0.1", "gamma_alpha=0.1 must be one of"),
     ("unicycle.gammas=[0,-1]", "unicycle.gammas"),
-    ("evaluation.seed=1", "training seed"),  # 1: one of conf/reproduce.yaml's training_seeds
+    ("evaluation.seed=11", "training seed"),  # 11: one of conf/reproduce.yaml's training_seeds
     ("training_seeds=[1,1]", "must be distinct"),
     ("training_seeds=[]", "training_seeds=[] must be a list of at least 1"),
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),

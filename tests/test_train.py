@@ -18,12 +18,12 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.training as training
+import risk_control.training_run as training_run
 from risk_control.checkpoint import load_checkpoint
 from risk_control.config import build_risk, build_system
 from risk_control.policy import Policy
 from risk_control.sde import NoiseSource, simulate
-from risk_control.training import SCALARS, train
+from risk_control.training import SCALARS, TrainingDiverged, train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, SCRIPT = ROOT / "conf", ROOT / "scripts" / "train.py"
@@ -126,7 +126,7 @@ def test_resume_refuses_other_scenarios(tmp_path, tiny_run):
 def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
     """Ctrl-C in iteration 2 (0-based) ends cleanly: last.pt holds the 2 finished iterations, marked
     interrupted, and the event file is complete enough for TensorBoard to read."""
-    interrupt_on_call(training, "weighted_gradient", 3)
+    interrupt_on_call(training_run, "weighted_gradient", 3)
     result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0"))
     assert result.interrupted and result.iterations == 2
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
@@ -216,7 +216,7 @@ def test_sigint_writes_last_checkpoint_and_exits_130(tmp_path):
 def test_divergence_is_one_clear_error(tmp_path):
     """A step so large that J overflows float32 (η = 1e30 with |∇| ~ 1e2 puts v² beyond 3.4e38) stops
     the run with TrainingDiverged naming algorithm.eta, instead of a NaN deep in the ζ projection."""
-    with pytest.raises(training.TrainingDiverged, match="algorithm.eta") as info:
+    with pytest.raises(TrainingDiverged, match="algorithm.eta") as info:
         train(_cfg(tmp_path, "optimizer=sgd", "algorithm.eta=1e30", "scenarios.dtype=float32"))
     assert "\n" not in str(info.value)
 

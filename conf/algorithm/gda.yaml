@@ -3,14 +3,14 @@
 #   python scripts/train.py algorithm.method=ru      # Rockafellar–Uryasev joint descent on (u, t)
 #   python scripts/train.py algorithm.method=exact   # exact inner maximisation (ζ = argmax)
 method: gda           # gda | ru | exact
-eta: 0.02             # η, descent step (the optimizer's lr); >= 0
-step_scale: absolute  # absolute: η in the units of v and Λ | problem: η relative to each control's scale (v) and control/state-deviation scales (Λ)
+eta: 0.05             # η, descent step (the optimizer's lr, in step_scale's units); >= 0
+step_scale: problem   # problem: a step η moves each control by about η of its own scale, through v (η·rms v_ref_i) or Λ (η·rms v_ref_i / rms dev_j) | control: Λ's columns share one deviation scale | absolute: η in the units of v and Λ
 eta_feedforward: null # the step of v alone (its own optimizer group); null: eta. 0 freezes v at v_ref
 eta_gain: null        # the step of the gain λ alone; null: eta
-beta: 0.1             # β, ascent step on ζ; >= 0
+beta: 0.1             # β, ascent step on ζ (in beta_scale's units); >= 0
 beta_scale: spread    # absolute: ζ + β J (the paper's rule) | spread: ζ + β J / sd(J_n), β in units of the costs' spread
 gamma: 0.0            # γ; >= 0
-iterations: 300       # the iteration budget (the stopping rule may end the run sooner)
+iterations: 2000      # the iteration budget: the stopping rule ends a settled run sooner (unicycle: ~350)
 engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once
 schedule:             # every step size × a factor of the iteration: constant | cosine (1 → 0) | tail (1, then linear to 0 over the last fraction)

@@ -1,6 +1,8 @@
 # @package _global_
-# The paper's System A setting: unicycle, CVaR_0.05, Adam, a longer run.
-#   python scripts/train.py experiment=unicycle_cvar
+# The paper's System A setting, as the study trains it (scripts/reproduce.py): unicycle, CVaR_0.05,
+# the library's default steps (conf/algorithm/gda.yaml), N = 2000 scenarios.
+#   python scripts/train.py experiment=unicycle_cvar                      # the study's α = 0.05 policy of seed 0
+#   python scripts/train.py experiment=unicycle_cvar risk.alpha=1 scenarios.seed=12
 defaults:
   - override /system: unicycle
   - override /risk: cvar
@@ -8,14 +10,11 @@ defaults:
 
 risk:
   alpha: 0.05
-algorithm:
-  eta: 0.02
-  beta: 0.1
-  gamma: 0.0
-  iterations: 300
+optimizer:
+  betas: [0.9, 0.99]
 scenarios:
-  n_paths: 4096
+  n_paths: 2000
   dtype: float32
 logging:
-  figure_every: 50
-  checkpoint_every: 25
+  figure_every: 200
+  checkpoint_every: 50

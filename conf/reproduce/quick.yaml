@@ -4,7 +4,7 @@
 # Its numbers are too few and too short-trained for the checks to mean much; it shows that
 # every stage runs and what the outputs look like.
 size: quick
-training_seeds: [1, 2]
+training_seeds: [11, 12]
 inflations: [0.0, 0.1]
 unicycle:
   train: [scenarios.n_paths=256, algorithm.iterations=60]

@@ -1,7 +1,7 @@
 # @package _global_
 # A tiny study for tests/test_reproduce.py (well under a minute): short horizons, few paths.
 size: test
-training_seeds: [1, 2]
+training_seeds: [11, 12]
 inflations: [0.0, 0.1]
 evaluation: {n_trajectories: 10, chunk_size: 4096}
 progress: false
