@@ -24,6 +24,7 @@ baselines:
 # The settings were tuned on seeds 1 and 2 (and 7, the seed that broke the previous recipe); these
 # five were never trained on before this list was fixed.
 training_seeds: [11, 12, 13, 14, 15]
+gamma_seeds: 1               # the first this many seeds also train α = gamma_alpha at every γ (Fig. 1 draws the first)
 evaluation:
   seed: 1000003              # fresh paths, the same for every policy (common random numbers)
   chunk_size: 32768

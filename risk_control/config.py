@@ -1,8 +1,9 @@
 """From a Hydra config to the run's parts, and the validation that runs first.
 
-This is the package's one ``instantiate`` site: the system, the risk measure and
-the optimizer partial are built here from their ``_target_`` nodes, so that
-library constructors only ever see plain numbers, tensors and modules.
+The system, the risk measure and the optimizer partial are built here from their
+``_target_`` nodes, by registered name only (:mod:`risk_control.registry`: no
+``instantiate``, so a config, least of all one read from a checkpoint, cannot name code
+to run), and library constructors only ever see plain numbers and lists.
 
 :func:`validate` checks a training config and :func:`validate_evaluation` an
 evaluation config before any simulation, against the schemas below
@@ -26,9 +27,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import torch
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from . import registry
 from .gda import BETA_SCALES
 from .gradients import ENGINES
 from .methods import METHODS
@@ -228,10 +229,14 @@ def validate(cfg: DictConfig) -> None:
     for group, build in (("system", build_system), ("risk", build_risk)):
         try:
             build(cfg[group])
+        except ConfigError:
+            raise
         except Exception as error:  # noqa: BLE001 - reported as one line naming the group
             raise ConfigError(f"{group}: {_one_line(error)}") from None
     try:
         build_optimizer(cfg.optimizer)([torch.zeros(1, requires_grad=True)])
+    except ConfigError:
+        raise
     except Exception as error:  # noqa: BLE001
         raise ConfigError(f"optimizer: {_one_line(error)}") from None
     method = str(cfg.algorithm.method)
@@ -310,6 +315,10 @@ def describe_changes(changes: list[tuple[str, Any, Any]]) -> str:
 def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
     """Refuse a resume whose config changes the problem (see :func:`resume_changes`), listing every
     change, unless ``cfg.allow_config_change``; a change of :data:`FIXED_ON_RESUME` always."""
+    try:  # a checkpoint's config is data: no interpolation in it is resolved (a resolver is code)
+        registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(saved), resolve=False), "config")
+    except ConfigError as error:
+        raise ConfigError(f"{where}: the checkpoint's {error}") from None
     changes = resume_changes(saved, cfg)
     for key, before, after in changes:
         if _covered(key, FIXED_ON_RESUME):
@@ -322,27 +331,26 @@ def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
 
 # ----------------------------------------------------------------- builders
 def build_system(node: DictConfig, *, dtype: torch.dtype = torch.float64,
-                 device: torch.device | str = "cpu") -> System:
-    """The system a ``system`` node names (``_target_`` + constructor arguments), moved to dtype/device."""
-    system = instantiate(node, _convert_="all")
+                 device: torch.device | str = "cpu", trusted: bool = True) -> System:
+    """The system a ``system`` node names (a registered ``_target_`` + plain constructor arguments,
+    :mod:`risk_control.registry`), moved to dtype/device. ``trusted=False`` for a config read
+    from a checkpoint: registered classes only, no interpolation."""
+    system = registry.build("system", node, trusted=trusted)
     if not isinstance(system, System):
         raise ConfigError(f"system._target_={node.get('_target_')!r} does not build a risk_control System")
     return system.to(dtype=dtype, device=device)
 
 
-def build_risk(node: DictConfig) -> RiskMeasure:
-    risk = instantiate(node, _convert_="all")
+def build_risk(node: DictConfig, *, trusted: bool = True) -> RiskMeasure:
+    risk = registry.build("risk", node, trusted=trusted)
     if not isinstance(risk, RiskMeasure):
         raise ConfigError(f"risk._target_={node.get('_target_')!r} does not build a risk_control RiskMeasure")
     return risk
 
 
-def build_optimizer(node: DictConfig) -> OptimizerFactory:
-    """``params -> Optimizer`` (the node has ``_partial_: true``)."""
-    factory = instantiate(node, _convert_="all")
-    if not callable(factory):
-        raise ConfigError(f"optimizer._target_={node.get('_target_')!r} must build a callable (set _partial_: true)")
-    return factory
+def build_optimizer(node: DictConfig, *, trusted: bool = True) -> OptimizerFactory:
+    """``params -> Optimizer`` (the node has ``_partial_: true``): a registered torch.optim class."""
+    return registry.build("optimizer", node, trusted=trusted)
 
 
 def resolve_dtype(name: str) -> torch.dtype:
@@ -398,18 +406,21 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
     """
     where = f"checkpoint {record.get('path', '?')}"
     try:
+        # the file's config names classes by registered name only: nothing in it is imported or run,
+        # and no interpolation in it is resolved (a resolver is code too)
         config = OmegaConf.create(record["config"])
-        dtype = dtype or resolve_dtype(config.scenarios.dtype)
-        system = build_system(config.system, dtype=dtype, device=device)
-        plot_system = build_system(config.system)
-        risk = build_risk(config.risk)
+        registry.check_plain_tree(OmegaConf.to_container(config, resolve=False), "config")
+        dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
+        system = build_system(config.system, dtype=dtype, device=device, trusted=False)
+        plot_system = build_system(config.system, trusted=False)
+        risk = build_risk(config.risk, trusted=False)
         state = record["policy"]
         policy = Policy(state["feedforward"].to(dtype=dtype, device=device),
                         state["reference"].to(dtype=dtype, device=device), system.horizon,
                         gain=state["gain"].to(dtype=dtype, device=device))
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
-    except ConfigError:
-        raise
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
     except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
         raise ConfigError(f"{where}: cannot rebuild the policy ({_one_line(error)})") from None
     if system.name != record["system"]:

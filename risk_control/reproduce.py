@@ -65,7 +65,7 @@ SYSTEM_BLOCK = Node({
 SCHEMA = Node({
     "size": Text(), "systems": Texts(), "alphas": Reals(min_length=2, lo=0.0, hi=1.0, lo_open=True),
     "gamma_alpha": Real(0.0, 1.0, lo_open=True), "inflations": Reals(min_length=1, lo=0.0),
-    "training_seeds": Ints(min_length=1, lo=0, hi=MAX_SEED),
+    "training_seeds": Ints(min_length=1, lo=0, hi=MAX_SEED), "gamma_seeds": Int(0),
     "evaluation": Node({"seed": Int(0, MAX_SEED), "chunk_size": Int(1), "n_trajectories": Int(1)}),
     "baselines": Node({"alpha": Real(0.0, 1.0, lo_open=True, hi_open=True)}),
     "num_threads": Int(1, nullable=True), "jobs": Int(1), "progress": Bool(), "publish": Bool(),
@@ -117,7 +117,8 @@ def _settings(cfg: DictConfig, name: str) -> Settings:
 def _common(cfg: DictConfig) -> Common:
     return Common(alphas=[float(a) for a in cfg.alphas], gamma_alpha=float(cfg.gamma_alpha),
                   baseline_alpha=float(cfg.baselines.alpha), inflations=[float(p) for p in cfg.inflations],
-                  training_seeds=[int(s) for s in cfg.training_seeds], eval_seed=int(cfg.evaluation.seed),
+                  training_seeds=[int(s) for s in cfg.training_seeds], gamma_seeds=int(cfg.gamma_seeds),
+                  eval_seed=int(cfg.evaluation.seed),
                   eval_chunk=int(cfg.evaluation.chunk_size), n_trajectories=int(cfg.evaluation.n_trajectories),
                   progress=bool(cfg.progress))
 
@@ -166,7 +167,9 @@ def study_system(run: SystemRun) -> SystemOutcome:
     o.labels["open_loop"] = "open loop"
     o.evaluations["open_loop"] = run.evaluate_open_loop()
     policies = {}
-    jobs = [("gda", a, 0.0) for a in c.alphas] + [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0] + \
+    with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]  # Fig. 1's γ variants: the first seeds only
+    jobs = [("gda", a, 0.0) for a in c.alphas] + \
+           [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0 and with_gammas] + \
            [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
     for method, alpha, gamma in jobs:
         key = key_of(method, alpha, gamma)
@@ -174,7 +177,7 @@ def study_system(run: SystemRun) -> SystemOutcome:
         o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
             (f" γ={gamma:.3g}" if gamma else "")
         o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
-    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas}
+    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas if with_gammas or g == 0}
     for alpha in c.alphas:
         key, label = key_of("gda", alpha), alpha_label(alpha)
         o.fixed[label] = run.sweep(key, policies[key], alpha)

@@ -62,6 +62,7 @@ class Common:
     baseline_alpha: float
     inflations: list[float]
     training_seeds: list[int]
+    gamma_seeds: int          # how many of training_seeds (the first) also train the γ variants of Fig. 1
     eval_seed: int
     eval_chunk: int
     n_trajectories: int

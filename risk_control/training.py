@@ -61,6 +61,7 @@ from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
+from . import registry
 from .checkpoint import load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop
 from .config import ConfigError, Parts, build_parts, check_resume_config, validate
@@ -303,6 +304,10 @@ def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
     """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
     risk measure) may differ: that is what a retraining changes."""
     where = f"warm_start={cfg.warm_start}"
+    try:  # a checkpoint's config is data: no interpolation in it is resolved
+        registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(warm["config"]), resolve=False), "config")
+    except ConfigError as error:
+        raise ConfigError(f"{where}: the checkpoint's {error}") from None
     if warm["system"] != parts.system.name:
         raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
                           f"{parts.system.name!r}")

@@ -373,6 +373,11 @@ def log_final(cfg: DictConfig, run: TrainingRun, final: dict[str, float]) -> Non
     writer = run.writer
     for key, value in final.items():
         writer.add_scalar(f"final/{key}", value, run.iteration)
+    if run.verdict is not None:  # whether it converged, by which criterion, which iterate it returned
+        writer.add_scalar("final/converged", float(run.verdict.converged), run.iteration)
+        writer.add_text("convergence", f"{'converged' if run.verdict.converged else 'not converged'}: "
+                                       f"{run.verdict.criterion}; returned iterate {run.returned_iteration}; "
+                                       f"{run.tracker.recoveries} recoveries", run.iteration)
     if run.history["grad_norm"]:
         from . import plots
 

@@ -38,7 +38,7 @@ def test_groups_have_the_documented_options():
     assert _options("system") == ["astrobee", "unicycle"]
     assert _options("risk") == ["cvar", "expectation", "mean_cvar", "semideviation", "worst_case"]
     assert _options("optimizer") == ["adam", "sgd"]
-    assert _options("experiment") == ["astrobee_cvar", "unicycle_cvar"]
+    assert _options("experiment") == ["astrobee_cvar", "paper_gda", "unicycle_cvar"]
     for group in ("algorithm", "scenarios", "logging"):
         assert _options(group), group
 

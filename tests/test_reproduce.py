@@ -170,7 +170,8 @@ def test_policies_are_checkpoints_that_rebuild_for_evaluation(study):
     run_dir, _, _ = study
     for seed in SEEDS:
         files = sorted((run_dir / "unicycle" / f"seed{seed}" / "runs").glob("*/checkpoints/final.pt"))
-        assert len(files) == 3 + 2 + 2 + 3 * 2  # α runs, γ > 0 runs, baselines, retrainings (3 α x 2 inflations)
+        gammas = 2 if seed == SEEDS[0] else 0  # the γ > 0 runs train at the first seed (gamma_seeds: 1)
+        assert len(files) == 3 + gammas + 2 + 3 * 2  # α runs, γ runs, baselines, retrainings (3 α x 2 inflations)
         for file in files:
             record = load_checkpoint(file)
             parts = checkpoint_parts(record)

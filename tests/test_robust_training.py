@@ -14,6 +14,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from pathlib import Path
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from risk_control.checkpoint import load_checkpoint
 from risk_control.config import ConfigError
@@ -179,6 +180,9 @@ def test_the_stopping_rule_ends_a_converged_run_early_and_says_so(tmp_path):
                         "algorithm.stopping.window=3"))
     assert result.iterations == 4 and result.convergence.converged
     assert load_checkpoint(result.checkpoint)["convergence"]["converged"] is True
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    assert [e.value for e in events.Scalars("final/converged")] == [1.0]
     assert not result.warnings()
     short = train(_cfg(tmp_path / "short", "algorithm.iterations=2"))
     assert not short.convergence.converged and short.warnings()[0].startswith("warning: not converged")

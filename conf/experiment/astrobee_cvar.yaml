@@ -19,7 +19,7 @@ algorithm:
   eta: 0.1
   eta_feedforward: 0.0
   eta_gain: 0.1
-  iterations: 1200
+  iterations: 1000
 optimizer:
   betas: [0.9, 0.99]
 scenarios:
