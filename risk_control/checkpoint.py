@@ -65,6 +65,7 @@ import hashlib
 import io
 import math
 import os
+import stat
 import pickle
 import random
 import re
@@ -92,6 +93,15 @@ class CheckpointError(Exception):
     def __init__(self, path: str | os.PathLike, reason: str):
         self.path, self.reason = str(path), reason
         super().__init__(f"checkpoint {self.path}: {reason}")
+
+
+class WriteError(CheckpointError):
+    """A file (a checkpoint, a result) that could not be written: disk full, a size limit, no
+    permission. Nothing was replaced; the message is one line naming the file."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        Exception.__init__(self, f"{path}: {reason}")
+        self.path, self.reason = str(path), reason
 
 
 # ----------------------------------------------------------------- crash-safe writes
@@ -146,19 +156,22 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
     Stale temporary files in the directory (from killed writers) are removed first.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path.parent)
     tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path.parent)
         with open(tmp, "xb") as handle:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         # Also on Ctrl-C: never leave a half-written temporary file behind.
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(error, OSError):  # disk full, a file-size limit, no permission: one line
+            raise WriteError(path, f"could not be written ({type(error).__name__}: {error.strerror or error}); "
+                                   "the file there before, if any, is unchanged") from None
         raise
     _fsync_directory(path.parent)
 
@@ -195,6 +208,40 @@ def unseal(data: bytes, file: str | os.PathLike) -> bytes:
     if hashlib.sha256(body).digest() != data[HEADER_BYTES + length:]:
         raise CheckpointError(file, "corrupted: its SHA-256 digest does not match its contents")
     return body[HEADER_BYTES:]
+
+
+# A checkpoint holds a policy, an optimizer state and ζ (N,): far below this, whatever N.
+MAX_CHECKPOINT_BYTES = 4 * 2**30
+
+
+def read_bounded(file: str | os.PathLike, limit: int = MAX_CHECKPOINT_BYTES) -> bytes:
+    """The bytes of a sealed file, read only if it is a regular file and only up to the length
+    its header declares (plus the digest): a FIFO, a device (a symlink to /dev/zero), a directory
+    or a file longer than declared is refused with one CheckpointError, without blocking."""
+    try:  # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer forever
+        fd = os.open(file, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as error:
+        raise CheckpointError(file, f"unreadable ({type(error).__name__}: {error.strerror or error})") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(info.st_mode) else "a device" if stat.S_ISCHR(info.st_mode)
+                    or stat.S_ISBLK(info.st_mode) else "a socket" if stat.S_ISSOCK(info.st_mode) else "not a file")
+            raise CheckpointError(file, f"{kind}, not a regular file; a checkpoint is read only from a regular file")
+        if info.st_size > limit:
+            raise CheckpointError(file, f"{info.st_size:,} bytes, more than any checkpoint ({limit:,} at most)")
+        with os.fdopen(os.dup(fd), "rb") as handle:
+            head = handle.read(HEADER_BYTES)
+            declared = (int.from_bytes(head[len(MAGIC):HEADER_BYTES], "little") + _DIGEST_BYTES
+                        if len(head) == HEADER_BYTES and head.startswith(MAGIC) else info.st_size)
+            if HEADER_BYTES + declared != info.st_size and head.startswith(MAGIC):
+                raise CheckpointError(file, f"truncated or corrupted: {info.st_size} bytes on disk, its header "
+                                            f"promises {HEADER_BYTES + declared}")
+            return head + handle.read(min(declared, limit))
+    except OSError as error:
+        raise CheckpointError(file, f"unreadable ({type(error).__name__}: {error.strerror or error})") from None
+    finally:
+        os.close(fd)
 
 
 def non_finite_entries(value: Any, prefix: str = "") -> list[str]:
@@ -251,11 +298,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     The returned dict also carries ``"path"``: the file actually read.
     """
     file = resolve_checkpoint_path(path)
-    try:
-        data = file.read_bytes()
-    except OSError as error:
-        raise CheckpointError(file, f"unreadable ({type(error).__name__}: {error.strerror or error})") from None
-    payload = unseal(data, file)
+    payload = unseal(read_bounded(file), file)
     try:
         record = torch.load(io.BytesIO(payload), map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:

@@ -15,10 +15,14 @@ diverged run (one line on stderr); 128 + signal number when stopped by a signal
 from __future__ import annotations
 
 import io
+import logging
+import os
 import re
+import shutil
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Sequence
 
 from .schema import Node, Variants
@@ -165,3 +169,43 @@ class GracefulStop:
             signal.signal(signum, handler)
         self._previous.clear()
         return False
+
+
+def file_log(message: str, level: int = logging.INFO) -> None:
+    """Write ``message`` to the run's log file (``train.log``, ``evaluate.log``: Hydra's job
+    logging) without repeating it on the console, where the scripts print it plainly."""
+    record = logging.LogRecord("risk_control", level, __file__, 0, message, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+
+
+def discard_refused_run(directory: str | os.PathLike | None) -> None:
+    """Remove Hydra's run directory of a run refused before it wrote anything: it then holds only
+    ``.hydra/`` and log files (the refusal is on stderr). Anything else in it (a checkpoint,
+    TensorBoard logs) keeps it."""
+    if directory is None:
+        return
+    root = Path(directory)
+    if not root.is_dir():
+        return
+    for entry in root.iterdir():
+        if entry.name == ".hydra" and entry.is_dir():
+            continue
+        if entry.is_file() and entry.suffix == ".log":
+            continue
+        return
+    for handler in logging.getLogger().handlers:  # the log file is about to go
+        if isinstance(handler, logging.FileHandler) and Path(handler.baseFilename).parent == root:
+            handler.close()
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def hydra_run_dir() -> str | None:
+    """The running Hydra app's run directory, or None outside one."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return HydraConfig.get().runtime.output_dir
+    except Exception:  # noqa: BLE001 - not inside a Hydra app
+        return None

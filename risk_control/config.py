@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from . import registry
+from . import memory, registry
 from .gda import BETA_SCALES
 from .gradients import ENGINES
 from .methods import METHODS
@@ -44,7 +44,7 @@ from .systems.base import System
 __all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
            "check_resume_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
            "FREE_ON_RESUME", "FIXED_ON_RESUME", "build_parts", "build_system", "build_risk", "build_optimizer",
-           "checkpoint_parts", "checkpoint_paths", "compose_train", "register_resolvers", "run_token", "resolve_device",
+           "checkpoint_parts", "checkpoint_paths", "check_evaluation_memory", "compose_train", "register_resolvers", "run_token", "resolve_device",
            "resolve_dtype", "Parts", "CheckpointParts"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -135,7 +135,8 @@ SYSTEM_SCHEMA = Variants({
         "mass": Real(**POSITIVE), "inertia": Real(**POSITIVE), "velocity_noise": Real(**NON_NEGATIVE),
         "rate_noise": Real(**NON_NEGATIVE), **_system_fields(6)}),
 })
-_ALPHA = Real(0.0, 1.0, lo_open=True)
+# Below 1e-9 the dual set's bound 1/α overflows float32 (and below 1/N CVaR is the worst case: risk=worst_case).
+_ALPHA = Real(1e-9, 1.0)
 RISK_SCHEMA = Variants({
     "risk_control.risk.Expectation": Node({}),
     "risk_control.risk.CVaR": Node({"alpha": _ALPHA}),
@@ -239,6 +240,7 @@ def validate(cfg: DictConfig) -> None:
         raise
     except Exception as error:  # noqa: BLE001
         raise ConfigError(f"optimizer: {_one_line(error)}") from None
+    _check_training_memory(cfg)
     method = str(cfg.algorithm.method)
     if method == "ru":
         risk = build_risk(cfg.risk)
@@ -249,6 +251,40 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"algorithm.method={method} runs in one process; launch it without torchrun")
     if cfg.get("warm_start") and cfg.get("resume"):
         raise ConfigError("warm_start and resume are both set; a resume goes on from its own checkpoint")
+
+
+def _check_training_memory(cfg: DictConfig) -> None:
+    """The scenarios and the gradient tape must fit in the memory this machine has available."""
+    system = build_system(cfg.system, dtype=torch.float32)  # cheap: only the shapes are read
+    world = max(int(os.environ.get("WORLD_SIZE", "1")), 1)
+    n_paths = -(-int(cfg.scenarios.n_paths) // world)  # this process's shard
+    itemsize = torch.finfo(DTYPES[cfg.scenarios.dtype]).bits // 8
+    estimate = memory.training_bytes(n_paths=n_paths, steps=int(system.steps), n=system.state_dim,
+                                     m=system.control_dim, d=system.noise_dim, itemsize=itemsize,
+                                     engine=str(cfg.algorithm.engine), chunk_size=cfg.algorithm.chunk_size)
+    chunked = cfg.algorithm.chunk_size is not None
+    key, value = ("scenarios.n_paths", int(cfg.scenarios.n_paths))
+    if estimate > memory.USABLE * memory.available_bytes() and int(system.steps) > 10 * n_paths:
+        key, value = "system.steps", int(system.steps)  # a grid far longer than the path count: name the grid
+    memory.check_fits(f"the training scenarios and the {cfg.algorithm.engine} engine's tape (system.steps="
+                      f"{int(system.steps)}, {cfg.scenarios.dtype}"
+                      f"{', algorithm.chunk_size=' + str(cfg.algorithm.chunk_size) if chunked else ''})",
+                      key, value, estimate)
+
+
+def check_evaluation_memory(n_paths: int, chunk_size: int, system: System, *, key: str = "n_paths",
+                            chunk_key: str = "chunk_size", budget: bool = True) -> None:
+    """An evaluation's costs and chunks must fit in the available memory, and (``budget``) its
+    chunk within the documented 2 GiB of 10^6 paths."""
+    itemsize = torch.finfo(system.dtype).bits // 8
+    shape = dict(steps=int(system.steps), n=system.state_dim, d=system.noise_dim, itemsize=itemsize)
+    memory.check_fits("the kept costs and the chunks in flight", key, n_paths,
+                      memory.evaluation_bytes(n_paths=n_paths, chunk_size=chunk_size, **shape))
+    if budget:
+        chunk_cost = memory.evaluation_bytes(n_paths=min(n_paths, 10**6), chunk_size=chunk_size, **shape)
+        memory.check_fits(f"{min(n_paths, 10**6):,} paths in chunks of {chunk_size} (system.steps="
+                          f"{int(system.steps)}): evaluation promises 10^6 paths within 2 GiB", chunk_key,
+                          chunk_size, chunk_cost + memory.EVALUATION_BASE, memory.EVALUATION_BUDGET)
 
 
 def validate_evaluation(cfg: DictConfig) -> None:

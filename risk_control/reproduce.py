@@ -25,6 +25,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -34,7 +35,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write, atomic_write_text
-from .config import MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, validate
+from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
+                     resolve_dtype, validate)
 from .evaluation import sample_trajectories
 from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
                                results_markdown, seed_checks, settings_lines, table1, table2)
@@ -85,7 +87,12 @@ def _validate(cfg: DictConfig) -> None:
         settings = _settings(cfg, name)
         for seed in (None, int(cfg.training_seeds[0])):  # the composed training config, checked like train.py's
             try:
-                validate(settings.config(seed))
+                train_cfg = settings.config(seed)
+                validate(train_cfg)
+                system = build_system(train_cfg.system, dtype=resolve_dtype(train_cfg.scenarios.dtype))
+                for key in ("n_eval", "inflation_n_eval"):
+                    check_evaluation_memory(int(cfg[name][key]), int(cfg.evaluation.chunk_size), system,
+                                            key=f"{name}.{key}", chunk_key="evaluation.chunk_size")
             except ConfigError as error:
                 raise ConfigError(f"{name} (experiment={settings.experiment}, train={list(settings.train)}): "
                                   f"{error}") from None
@@ -193,7 +200,11 @@ def study_system(run: SystemRun) -> SystemOutcome:
 
 def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     """A worker's initializer: a daemon thread ends the worker once ``parent`` is gone (killed,
-    crashed), so no orphan keeps computing and writing; the stage files it finished remain."""
+    crashed, stopped by a signal), so no orphan keeps computing and writing; the stage files it
+    finished remain. SIGINT and SIGTERM are the parent's to handle (a terminal's Ctrl-C reaches
+    the whole process group): the worker ignores them and ends with its parent."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(poll_s)
@@ -230,7 +241,10 @@ def run_study(cfg: DictConfig) -> dict:
         torch.set_num_threads(int(cfg.num_threads))
     try:
         root, resumed = _run_directory(cfg)
-        root.mkdir(parents=True, exist_ok=True)
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigError(f"run_dir={root} cannot be created ({error.strerror or error})") from None
         if not resumed:
             atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         stages = Stages(root, resumed, began)
@@ -240,8 +254,10 @@ def run_study(cfg: DictConfig) -> dict:
         settings = [_settings(cfg, name) for name in cfg.systems]
         if int(cfg.jobs) > 1:
             config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-            with ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+            pool = ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_exit_with_parent, initargs=(os.getpid(),))
+            finished = False
+            try:
                 for wave in ([(s.name, None) for s in settings],
                              # the longest first, so that the last wave is short (Astrobee's are the longest)
                              sorted([(s.name, seed) for s in settings for seed in common.training_seeds],
@@ -250,6 +266,11 @@ def run_study(cfg: DictConfig) -> dict:
                                for name, seed in wave]
                     for future in futures:
                         future.result()  # a worker's error is raised here
+                finished = True
+            finally:
+                # on an error or a signal the stages in progress are abandoned: this process exits at
+                # once and its workers follow within a second (_exit_with_parent); finished stages stay
+                pool.shutdown(wait=finished, cancel_futures=True)
             stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
         outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
                     for s in settings}

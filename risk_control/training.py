@@ -206,7 +206,10 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
               "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
     writer = None
     if comm.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigError(f"output_dir={run_dir} cannot be created ({error.strerror or error})") from None
         remove_stale_temporaries(run_dir / "checkpoints")  # a killed predecessor's half-written files
         purge_step = None
         if resume is not None:  # steps >= k were logged after the checkpoint: TensorBoard drops them

@@ -10,6 +10,7 @@ step, the returned iterate, and the checkpoint payloads.
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ from torch.utils.tensorboard.summary import hparams
 from tqdm.auto import tqdm
 
 from .adjoint import fast_rollout
+from .cli import file_log
 from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
 from .config import Parts
 from .distributed import Communicator, DistributedRisk
@@ -196,9 +198,11 @@ class TrainingRun:
             raise self.diverged(reason, iteration) from None
         if self.writer is not None:
             self.writer.add_scalar("train/recoveries", self.tracker.recoveries, self.iteration)
-        tqdm.write(f"iteration {self.iteration}: {reason}; back to iteration {self.tracker.best_iteration} with "
-                   f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.recoveries} of "
-                   f"{self.tracker.max_recoveries})", file=sys.stderr)
+        line = (f"iteration {self.iteration}: {reason}; back to iteration {self.tracker.best_iteration} with "
+                f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.recoveries} of "
+                f"{self.tracker.max_recoveries})")
+        tqdm.write(line, file=sys.stderr)
+        file_log(line, logging.WARNING)
 
     # -------------------------------------------------------------- oracles
     def cost_oracle(self):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import re
 import signal
 import sys
@@ -31,8 +32,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from risk_control import plots
 from risk_control.checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
-from risk_control.cli import GracefulStop, StartupErrors, signal_exit_code
-from risk_control.config import (EVALUATE_SCHEMA, MIN_EVALUATION_PATHS, ConfigError, build_system, checkpoint_parts,
+from risk_control.cli import (GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir,
+                              signal_exit_code)
+from risk_control.config import (EVALUATE_SCHEMA, MIN_EVALUATION_PATHS, ConfigError, build_system,
+                                 check_evaluation_memory, checkpoint_parts,
                                  checkpoint_paths, register_resolvers, resolve_device, resolve_dtype,
                                  validate_evaluation)
 from risk_control.distributed import DEFAULT_TIMEOUT_S, Communicator
@@ -71,6 +74,8 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
             raise ConfigError(f"system={requested} does not match checkpoint {record['path']}, "
                               f"which was trained on {record['system']!r}")
         parts = checkpoint_parts(record, dtype=dtype, device=device)
+        for key, chunk_key in (("n_paths", "chunk_size"), ("inflation_n_paths", "chunk_size")):
+            check_evaluation_memory(int(cfg[key]), int(cfg.chunk_size), parts.system, key=key, chunk_key=chunk_key)
         if cfg.seed is not None and int(cfg.seed) == parts.training_seed:
             raise ConfigError(f"seed={cfg.seed} is the training seed of {record['path']}; evaluation needs fresh "
                               f"paths: pass another seed (or null for {parts.training_seed + SEED_OFFSET})")
@@ -120,7 +125,10 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
                               f"{comm.world_size} processes; expected at least {MIN_EVALUATION_PATHS} each")
     out = Path(cfg.output_dir)
     if comm.is_main:
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigError(f"output_dir={out} cannot be created ({error.strerror or error})") from None
     entries = _load(cfg)
     results, sweeps, report, slugs = {}, {}, {}, set()
     for label, record, parts in entries:
@@ -129,8 +137,9 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
         common = dict(seed=seed, chunk_size=int(cfg.chunk_size), risk=parts.risk, scheme=scheme,
                       progress=bool(cfg.progress) and comm.is_main)
         if comm.is_main:
-            print(f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}",
-                  file=sys.stderr)
+            line = f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}"
+            print(line, file=sys.stderr)
+            file_log(line)
         result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
         # as inflation_sweep, shard by shard: the same noise at every inflation
         sweep = [_evaluate_paths(comm, parts.system.with_obstacles(parts.system.obstacles.inflated(float(p))),
@@ -160,7 +169,9 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)
-    print(f"results in {out}: results.json, results.md, cost_density.png, trajectories_*.png")
+    done = f"results in {out}: results.json, results.md, cost_density.png, trajectories_*.png"
+    print(done)
+    file_log(done)
     return payload
 
 
@@ -178,6 +189,8 @@ def main(cfg: DictConfig) -> None:
         evaluate(cfg)
     except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
+        file_log(f"error: {error}", logging.ERROR)
+        discard_refused_run(hydra_run_dir())  # a refused run leaves no empty folder behind
         sys.exit(1)
     except KeyboardInterrupt as stop:
         print("interrupted: nothing written for the unfinished evaluation; run it again for the same result",

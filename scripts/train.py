@@ -13,6 +13,7 @@ iterations had begun: resume= goes on from it).
 """
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 
@@ -20,7 +21,8 @@ import hydra
 from omegaconf import DictConfig
 
 from risk_control.checkpoint import CheckpointError
-from risk_control.cli import GracefulStop, StartupErrors, signal_exit_code
+from risk_control.cli import (GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir,
+                              signal_exit_code)
 from risk_control.config import TRAIN_SCHEMA, ConfigError, register_resolvers
 from risk_control.training import TrainingDiverged, train
 
@@ -43,10 +45,14 @@ def main(cfg: DictConfig) -> float:
         result = train(cfg)
     except (ConfigError, CheckpointError, TrainingDiverged) as error:
         print(f"error: {error}", file=sys.stderr)
+        file_log(f"error: {error}", logging.ERROR)
+        discard_refused_run(hydra_run_dir())  # a refused run leaves no empty folder behind
         sys.exit(1)
     print(result.summary())
+    file_log(result.summary())
     for line in result.warnings():  # not converged, or colliding more than the start: one line each
         print(line, file=sys.stderr)
+        file_log(line, logging.WARNING)
     if result.interrupted:
         sys.exit(signal_exit_code(result.stop_signal or signal.SIGINT))
     return result.final["risk"]  # the objective a Hydra sweeper (e.g. Optuna) minimises

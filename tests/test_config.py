@@ -149,8 +149,8 @@ def test_evaluate_config_composes_with_optional_system_check():
 
 # Each bad value, the key it must name and a piece of the expected range it must state.
 BAD_TRAIN = [
-    ("risk.alpha=1.5", "risk.alpha=1.5", "(0, 1]"),
-    ("risk.alpha=0", "risk.alpha=0", "(0, 1]"),
+    ("risk.alpha=1.5", "risk.alpha=1.5", "[1e-09, 1]"),
+    ("risk.alpha=0", "risk.alpha=0", "[1e-09, 1]"),
     ("scenarios.n_paths=-3", "scenarios.n_paths=-3", "positive integer"),
     ("scenarios.n_paths=0", "scenarios.n_paths=0", "positive integer"),
     ("scenarios.n_paths=abc", "scenarios.n_paths='abc'", "positive integer"),

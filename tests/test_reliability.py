@@ -169,7 +169,7 @@ def test_resume_that_changes_the_problem_is_refused_listing_the_changes(tmp_path
         train(_cfg(tmp_path, "algorithm.iterations=2", "risk.alpha=0.2", "algorithm.eta=0.01", f"resume={tmp_path}"))
     message = str(info.value)
     assert "\n" not in message and "allow_config_change=true" in message
-    for change in ("algorithm.eta: 0.02 → 0.01", "optimizer.lr: 0.02 → 0.01", "risk.alpha: 0.05 → 0.2"):
+    for change in ("algorithm.eta: 0.05 → 0.01", "optimizer.lr: 0.05 → 0.01", "risk.alpha: 0.05 → 0.2"):
         assert change in message, message
     allowed = train(_cfg(tmp_path, "algorithm.iterations=2", "risk.alpha=0.2", "allow_config_change=true",
                          f"resume={tmp_path}"))
@@ -317,7 +317,7 @@ def test_too_large_a_step_stops_naming_the_iteration_and_keeps_the_last_finite_c
     no final.pt."""
     with pytest.raises(TrainingDiverged) as info:
         train(_cfg(tmp_path, "optimizer=sgd", "algorithm.eta=3.5e16", "scenarios.dtype=float32",
-                   "algorithm.iterations=5", NO_RECOVERY))
+                   "algorithm.iterations=5", "algorithm.step_scale=absolute", NO_RECOVERY))
     message = str(info.value)
     assert message.startswith("iteration 1: the training risk ρ(J) = 1.1") and "above the best, 42.65" in message
     assert "\n" not in message, message

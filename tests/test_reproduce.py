@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -121,6 +122,41 @@ def test_killing_the_study_leaves_no_worker_behind(tmp_path):
     while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not [pid for pid in workers if _alive(pid)]
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signum, code):
+    """SIGTERM, or SIGINT to a study launched with SIGINT ignored (as a background shell does):
+    exit 128 + signal within seconds, one line saying so, no worker left; the stages finished
+    before it stay on disk and resume=true completes the study."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", "jobs=2",
+                             f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    deadline = time.monotonic() + 180
+    while not list(run_dir.glob("*/seed*/trainings/*.json")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    workers = _spawned_children(proc.pid)
+    assert workers, "the study did not start its workers"
+    began = time.monotonic()
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code and time.monotonic() - began < 30, (proc.returncode, err[-2000:])
+    # (the workers' progress lines share stderr and may follow it until they notice the exit)
+    assert "interrupted: the finished stages are on disk; go on with resume=true" in err.strip().splitlines()
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [pid for pid in workers if _alive(pid)]
+    kept = sorted(p.name for p in run_dir.glob("*/seed*/trainings/*.json"))
+    assert kept
+    done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=1")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert set(kept) <= {p.name for p in run_dir.glob("*/seed*/trainings/*.json")}
+    assert (run_dir / "results.md").is_file()
 
 
 def _spawned_children(parent: int) -> list[int]:

@@ -143,3 +143,148 @@ def test_the_allowlist_is_the_projects_classes_and_torch_optim():
         build_optimizer(OmegaConf.create({"_target_": "torch.optim.SGD", "lr": 0.1}))
     with pytest.raises(ConfigError, match="risk._target_='builtins.eval' is not a registered risk"):
         build_risk(OmegaConf.create({"_target_": "builtins.eval", "source": "1"}), trusted=True)
+
+
+# ----------------------------------------------------------------- files that are not checkpoints
+def _refused_fast(path) -> str:
+    """load_checkpoint(path) raises CheckpointError within 10 s (an alarm ends a hang); its message."""
+    import signal
+
+    from risk_control.checkpoint import CheckpointError
+
+    def hang(signum, frame):
+        raise AssertionError(f"load_checkpoint({path}) blocked")
+
+    previous = signal.signal(signal.SIGALRM, hang)
+    signal.alarm(10)
+    try:
+        with pytest.raises(CheckpointError) as info:
+            load_checkpoint(path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert "\n" not in str(info.value)
+    return str(info.value)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="needs FIFOs (POSIX)")
+def test_a_fifo_is_refused_at_once_instead_of_waiting_for_a_writer(tmp_path):
+    import os
+
+    fifo = tmp_path / "last.pt"
+    os.mkfifo(fifo)
+    assert "a FIFO, not a regular file" in _refused_fast(fifo)
+
+
+@pytest.mark.skipif(not Path("/dev/zero").exists(), reason="needs /dev/zero")
+def test_a_symlink_to_dev_zero_is_refused_without_reading_it(tmp_path):
+    """The reported attack grew one process to 23.5 GB: now nothing is read from a device."""
+    link = tmp_path / "final.pt"
+    link.symlink_to("/dev/zero")
+    assert "a device, not a regular file" in _refused_fast(link)
+
+
+def test_a_file_longer_than_its_header_declares_is_refused(tmp_path):
+    """A valid checkpoint with a gigabyte-sized tail (here a few bytes stand for it): the size
+    disagrees with the declared length, so the file is refused before its body is read."""
+    file = _checkpoint(tmp_path / "ok.pt", {})
+    with open(file, "ab") as handle:
+        handle.write(b"\0" * 1000)
+    assert "its header promises" in _refused_fast(file)
+
+
+# ----------------------------------------------------------------- sizes bounded by memory
+@pytest.mark.parametrize("override, key", [
+    ("scenarios.n_paths=1000000000000", "scenarios.n_paths=1000000000000 needs about"),
+    ("system.steps=100000000", "system.steps=100000000 needs about"),
+])
+def test_a_size_that_cannot_fit_is_refused_before_anything_is_allocated(tmp_path, override, key):
+    """validate() estimates the scenarios and the tape from the shapes and refuses, in one line
+    naming the key, the estimate and the limit, what the available memory cannot hold."""
+    from hydra import compose, initialize_config_dir
+
+    from risk_control.config import validate
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"output_dir={tmp_path}", override])
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    message = str(info.value)
+    assert message.startswith(key) and "this run may use" in message and "\n" not in message, message
+
+
+def test_an_evaluation_chunk_beyond_the_2_gib_promise_is_refused():
+    """10^6 Astrobee paths in one chunk would hold ~7 GB of noise: refused naming chunk_size; the
+    default chunk (32768) fits, and 10^12 paths cannot keep their costs."""
+    from risk_control.config import check_evaluation_memory
+    from risk_control.systems import Astrobee
+
+    bee = Astrobee().to(torch.float32)
+    check_evaluation_memory(10**6, 32768, bee)
+    with pytest.raises(ConfigError, match="chunk_size=1000000 needs about .* evaluation promises 10\\^6 paths"):
+        check_evaluation_memory(10**6, 10**6, bee)
+    with pytest.raises(ConfigError, match="n_paths=1000000000000 needs about"):
+        check_evaluation_memory(10**12, 32768, bee)
+
+
+@pytest.mark.parametrize("override", ["risk.alpha=1e-300", "risk=mean_cvar risk.alpha=1e-45"])
+def test_a_vanishing_alpha_is_refused_at_validation(tmp_path, override):
+    """α below 1e-9 (its bound 1/α overflows float32) ends in one line naming risk.alpha, not a
+    traceback from the projection."""
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *override.split(),
+                           f"output_dir={tmp_path}", f"hydra.run.dir={tmp_path}"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    err = proc.stderr.strip()
+    assert proc.returncode == 1 and err.splitlines() == [f"error: {override.split()[-1]} must be a number in [1e-09, 1]"], err
+
+
+# ----------------------------------------------------------------- failures end in one line, nothing left behind
+def test_a_full_disk_while_writing_leaves_the_previous_file_and_says_so_in_one_line(tmp_path):
+    """An ENOSPC in the middle of a write: WriteError naming the file and the cause, the file
+    there before unchanged byte for byte, no temporary file left."""
+    import errno
+
+    from risk_control.checkpoint import WriteError, atomic_write
+
+    target = tmp_path / "last.pt"
+    target.write_bytes(b"the previous checkpoint")
+
+    def fill(handle):
+        handle.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(WriteError) as info:
+        atomic_write(target, fill)
+    assert "No space left on device" in str(info.value) and str(target) in str(info.value)
+    assert "\n" not in str(info.value)
+    assert target.read_bytes() == b"the previous checkpoint" and sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+
+
+def test_an_unwritable_output_dir_is_one_line_and_exit_1(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "output_dir=/proc/nope",
+                           "system.steps=20", "scenarios.n_paths=64"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        "error: output_dir=/proc/nope cannot be created (No such file or directory)"], proc.stderr
+
+
+@pytest.mark.parametrize("script, args", [("train.py", ["risk.alpha=2"]), ("evaluate.py", ["checkpoint=/nonexistent"])])
+def test_a_refused_run_leaves_no_folder_behind(tmp_path, script, args):
+    """Hydra creates the run folder before the config is checked; a refusal removes it again."""
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    runs = [p for p in (tmp_path / "outputs").rglob("*") if (p / ".hydra").is_dir()]
+    assert runs == [], runs
+
+
+def test_the_log_file_holds_the_runs_lines(tmp_path):
+    """train.log (Hydra's job log) holds the closing summary the console shows."""
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "system.steps=20",
+                           "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
+                           "reference.iterations=10", "logging.figure_every=0"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (log,) = (tmp_path / "outputs" / "train").glob("*/*/train.log")
+    text = log.read_text()
+    assert "Trained unicycle" in text and "warning: not converged" in text, text

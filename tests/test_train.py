@@ -179,7 +179,7 @@ def test_multirun_sweeps_alpha_into_numbered_subdirectories(tmp_path):
     assert alphas == [1, 0.5]
 
 
-@pytest.mark.parametrize("override,needle", [("risk.alpha=1.5", "error: risk.alpha=1.5 must be a number in (0, 1]"),
+@pytest.mark.parametrize("override,needle", [("risk.alpha=1.5", "error: risk.alpha=1.5 must be a number in [1e-09, 1]"),
                                              ("scenarios.n_paths=-3", "error: scenarios.n_paths=-3 must be")])
 def test_bad_value_exits_1_with_one_line_and_no_traceback(tmp_path, override, needle):
     """A bad value exits 1 before any simulation, with exactly one line on stderr and no traceback."""
