@@ -15,7 +15,7 @@ after a warm-started retraining. Then write, under the run directory::
     figures/fig{1,2,3}_*_<system>.png
     results.md                     all of it, with machine, versions, commit and command
 
-``publish=true`` copies results.md and the figures to ``docs_dir``. ``resume=true`` (the
+``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``. ``resume=true`` (the
 latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
 """
 from __future__ import annotations
@@ -313,7 +313,10 @@ def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutco
         shutil.copyfile(root / "results.md", docs / "results.md")
         for name in names:
             shutil.copyfile(root / "figures" / name, docs / "figures" / name)
-        stages.log(f"published results.md and {len(names)} figures to {docs}")
+        (docs / "tables").mkdir(exist_ok=True)  # every seed's values, behind the mean ± sd cells
+        for table in sorted((root / "tables").iterdir()):
+            shutil.copyfile(table, docs / "tables" / table.name)
+        stages.log(f"published results.md, the tables and {len(names)} figures to {docs}")
     passed = sum(c.passed for c in all_checks)
     stages.log(f"done: {passed} of {len(all_checks)} checks pass at every seed; results in {root / 'results.md'}")
     return {"run_dir": str(root), "checks": all_checks, "passed": passed, "wall_time_s": wall_s}

@@ -192,9 +192,11 @@ def test_table_numbers_are_the_stage_files_numbers(study):
 
 
 def test_publish_copies_results_and_figures(study):
-    """publish=true puts the same results.md and the figures under docs_dir."""
+    """publish=true puts the same results.md, tables and figures under docs_dir."""
     run_dir, docs, _ = study
     assert (docs / "results.md").read_text() == (run_dir / "results.md").read_text()
+    for table in (run_dir / "tables").iterdir():
+        assert (docs / "tables" / table.name).read_bytes() == table.read_bytes()
     for name in FIGURES:
         assert (docs / "figures" / name).read_bytes() == (run_dir / "figures" / name).read_bytes()
 
