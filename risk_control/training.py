@@ -120,7 +120,8 @@ class TrainResult:
         verdict = "" if self.convergence is None else (
             f" {'Converged' if self.convergence.converged else 'Not converged'}: {self.convergence.criterion}; "
             f"returned iterate {self.best_iteration}"
-            + (f", after {self.recoveries} recoveries from too-large steps" if self.recoveries else "") + ".")
+            + (f", after {self.recoveries} {'recovery' if self.recoveries == 1 else 'recoveries'} from "
+               "too-large steps" if self.recoveries else "") + ".")
         return (f"{head} {lab.get('system')} under {lab.get('risk')} for {self.iterations} GDA iterations "
                 f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
                 f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
