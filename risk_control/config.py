@@ -451,9 +451,7 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
         plot_system = build_system(config.system, trusted=False)
         risk = build_risk(config.risk, trusted=False)
         state = record["policy"]
-        policy = Policy(state["feedforward"].to(dtype=dtype, device=device),
-                        state["reference"].to(dtype=dtype, device=device), system.horizon,
-                        gain=state["gain"].to(dtype=dtype, device=device))
+        policy = Policy.from_state(state, system.horizon, dtype, device)
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None

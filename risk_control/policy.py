@@ -43,6 +43,13 @@ class Policy(nn.Module):
         return cls(torch.zeros(steps, control_dim, dtype=dtype, device=device),
                    torch.zeros(steps + 1, state_dim, dtype=dtype, device=device), horizon)
 
+    @classmethod
+    def from_state(cls, state: dict, horizon: float, dtype: torch.dtype | None = None,
+                   device: torch.device | str | None = None) -> "Policy":
+        """The policy a ``state_dict()`` (a checkpoint's ``policy``) holds, in ``dtype`` on ``device``."""
+        move = lambda t: t.to(dtype=dtype or t.dtype, device=device or t.device)  # noqa: E731
+        return cls(move(state["feedforward"]), move(state["reference"]), horizon, gain=move(state["gain"]))
+
     @property
     def steps(self) -> int:
         return self.feedforward.shape[0]

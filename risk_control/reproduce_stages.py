@@ -37,10 +37,9 @@ from .checkpoint import CheckpointError, atomic_write, atomic_write_text, load_c
 from .config import ConfigError, build_system, compose_train, resolve_dtype
 from .evaluation import EvaluationResult, Interval, evaluate_policy, inflation_sweep
 from .policy import Policy
-from .reference import solve_reference
 from .risk import CVaR
 from .systems.base import System
-from .training import TrainingDiverged, reference_record, train
+from .training import TrainingDiverged, reference_record, solve_config_reference, train
 
 METHODS = ("gda", "ru", "exact")
 # Logging keys of every study run: no number depends on them (quiet, no periodic files).
@@ -147,8 +146,7 @@ def solve_system_reference(settings: Settings, stages: Stages) -> dict:
         return stages.read_tensors(rel)
     cfg = settings.config()
     began = time.perf_counter()
-    ref = solve_reference(build_system(cfg.system), continuation=tuple(float(s) for s in cfg.reference.continuation),
-                          iterations=int(cfg.reference.iterations))
+    ref = solve_config_reference(cfg)
     record = {**reference_record(ref), "summary": ref.summary(), "wall_time_s": time.perf_counter() - began}
     stages.write_tensors(rel, record)
     stages.log(f"{settings.name}: {ref.summary()} ({record['wall_time_s']:.1f} s)")
@@ -181,8 +179,7 @@ class SystemRun:
         return Policy(ref["feedforward"].to(self.dtype), ref["states"].to(self.dtype), self.system.horizon)
 
     def _policy(self, state: dict) -> Policy:
-        return Policy(state["feedforward"].to(self.dtype), state["reference"].to(self.dtype), self.system.horizon,
-                      gain=state["gain"].to(self.dtype))
+        return Policy.from_state(state, self.system.horizon, self.dtype)
 
     # -------------------------------------------------------------- training
     def run_dir(self, key: str) -> Path:

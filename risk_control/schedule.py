@@ -79,8 +79,7 @@ class Tracker:
     best_state: Any = None
     start: dict = field(default_factory=dict)    # ρ, mean cost and collision rate of the first iterate
     lr_scale: float = 1.0                        # the product of the shrinks so far
-    recoveries: int = 0
-    rejected: int = 0                            # gradient evaluations whose step was not taken
+    recoveries: int = 0                          # gradient evaluations whose step was undone
     rejected_at: list = field(default_factory=list)  # the iteration count at each of them
     trace: list = field(default_factory=list)   # the training ρ of each iterate stepped from
 
@@ -106,7 +105,6 @@ class Tracker:
         restore(copy.deepcopy(self.best_state))
         self.rejected_at.append(len(self.trace))
         self.recoveries += 1
-        self.rejected += 1
         self.lr_scale *= self.shrink
 
     # ---------------------------------------------------------------- bookkeeping
@@ -151,10 +149,10 @@ class Tracker:
     def state_dict(self) -> dict:
         return {"best_risk": self.best_risk, "best_iteration": self.best_iteration, "best_state": self.best_state,
                 "start": dict(self.start), "lr_scale": self.lr_scale, "recoveries": self.recoveries,
-                "rejected": self.rejected, "rejected_at": list(self.rejected_at), "trace": list(self.trace)}
+                "rejected_at": list(self.rejected_at), "trace": list(self.trace)}
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("best_risk", "best_iteration", "best_state", "lr_scale", "recoveries", "rejected"):
+        for key in ("best_risk", "best_iteration", "best_state", "lr_scale", "recoveries"):
             setattr(self, key, state[key])
         self.start, self.trace = dict(state["start"]), list(state["trace"])
         self.rejected_at = list(state.get("rejected_at", []))

@@ -64,13 +64,13 @@ from tqdm.auto import tqdm
 from . import registry
 from .checkpoint import load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop
-from .config import ConfigError, Parts, build_parts, check_resume_config, validate
+from .config import ConfigError, Parts, build_parts, build_system, check_resume_config, validate
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
 from .reference import solve_reference
 from .schedule import Verdict
 from .training_run import SCALARS, Rejected, TrainingDiverged, TrainingRun, log_final
 
-__all__ = ["train", "TrainResult", "TrainingDiverged", "SCALARS", "reference_record"]
+__all__ = ["train", "TrainResult", "TrainingDiverged", "SCALARS", "reference_record", "solve_config_reference"]
 
 
 @dataclass
@@ -132,6 +132,14 @@ class TrainResult:
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "
                 f"{self.checkpoint if self.checkpoint else 'none'}. Evaluate on fresh paths with: "
                 f"python scripts/evaluate.py checkpoint={self.run_dir}")
+
+
+def solve_config_reference(cfg: DictConfig, system=None):
+    """The reference solve that the config's ``reference`` group asks for, of ``system`` (default:
+    ``cfg.system`` in float64 on the CPU): a :class:`~risk_control.reference.Reference`."""
+    system = build_system(cfg.system) if system is None else system
+    return solve_reference(system, continuation=tuple(float(s) for s in cfg.reference.continuation),
+                           iterations=int(cfg.reference.iterations))
 
 
 def reference_record(ref) -> dict:
@@ -230,9 +238,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         elif warm is not None:
             reference = warm["reference"]
         elif reference is None:
-            ref = solve_reference(parts.system, continuation=tuple(float(s) for s in cfg.reference.continuation),
-                                  iterations=int(cfg.reference.iterations))
-            reference = reference_record(ref)
+            reference = reference_record(solve_config_reference(cfg, parts.system))
         if writer is not None and resume is None:
             for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
                 writer.add_scalar(f"reference/{key}", reference[key], 0)
@@ -299,7 +305,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
                        start=dict(tracker.start) if tracker else {},
                        best_iteration=run.returned_iteration if run else -1,
                        recoveries=tracker.recoveries if tracker else 0,
-                       gradient_evaluations=(len(run.history["risk"]) + tracker.rejected) if run else 0,
+                       gradient_evaluations=(len(run.history["risk"]) + tracker.recoveries) if run else 0,
                        times=list(run.times) if run else [],
                        rejected_at=list(tracker.rejected_at) if tracker else [])
 

@@ -183,9 +183,7 @@ class TrainingRun:
 
     def restore(self, state: dict, iteration: int | None = None) -> None:
         """Put a :meth:`snapshot` back; ``iteration`` (default: the saved one) is the count to go on from."""
-        with torch.no_grad():
-            for key, value in state["policy"].items():
-                getattr(self.policy, key).copy_(value)
+        self.policy.load_state_dict(state["policy"])  # copies into the same parameters
         self.method.load_state_dict(state["method"], iteration=iteration)
         self.mid_step = False
 
@@ -322,9 +320,7 @@ class TrainingRun:
             self.returned_iteration = self.tracker.best_iteration
             # a resume goes on from the last iterate (policy, optimizer, ζ), not from the selected one
             self.last_policy = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
-            with torch.no_grad():
-                for key, value in self.tracker.best_state["policy"].items():
-                    getattr(self.policy, key).copy_(value)
+            self.policy.load_state_dict(self.tracker.best_state["policy"])
             final = self.evaluate_training_paths()
         return final
 

@@ -36,12 +36,10 @@ from pathlib import Path
 import torch
 
 from risk_control.checkpoint import atomic_write_text, load_checkpoint
-from risk_control.config import build_system, compose_train, resolve_dtype
+from risk_control.config import checkpoint_parts, compose_train
 from risk_control.evaluation import evaluate_policy
-from risk_control.policy import Policy
-from risk_control.reference import solve_reference
 from risk_control.risk import CVaR
-from risk_control.training import TrainingDiverged, reference_record, train
+from risk_control.training import TrainingDiverged, reference_record, solve_config_reference, train
 
 EVAL_SEED = 1000003  # the study's fresh paths (conf/reproduce.yaml evaluation.seed)
 PRESETS = {"unicycle": "unicycle_cvar", "astrobee": "astrobee_cvar"}
@@ -84,12 +82,8 @@ def run_one(system: str, recipe: str, seed: int, extra: list[str], reference: di
             k += 1
         evaluations.append(n + 1 + k)
     wall = time.perf_counter() - began
-    state = load_checkpoint(result.checkpoint)["policy"]
-    dtype = resolve_dtype(cfg.scenarios.dtype)
-    system_ = build_system(cfg.system, dtype=dtype)
-    policy = Policy(state["feedforward"].to(dtype), state["reference"].to(dtype), system_.horizon,
-                    gain=state["gain"].to(dtype))
-    fresh = evaluate_policy(system_, policy, n_paths=eval_paths, seed=EVAL_SEED, risk=CVaR(0.05), keep_costs=False)
+    parts = checkpoint_parts(load_checkpoint(result.checkpoint))  # the returned policy, in the run's dtype
+    fresh = evaluate_policy(parts.system, parts.policy, n_paths=eval_paths, seed=EVAL_SEED, risk=CVaR(0.05), keep_costs=False)
     return {"system": system, "recipe": recipe, "seed": seed, "diverged": None, "risk": result.history["risk"],
             "evaluations": evaluations, "final": result.final["risk"], "budget": int(cfg.algorithm.iterations),
             "n_paths": int(cfg.scenarios.n_paths), "gradient_evaluations": result.gradient_evaluations,
@@ -161,8 +155,7 @@ def main(argv=None) -> int:
     jobs = []
     for system in args.systems:
         cfg = compose_train([f"system={system}", "output_dir=unused"])  # both recipes use this system and reference
-        ref = solve_reference(build_system(cfg.system), continuation=tuple(float(s) for s in cfg.reference.continuation),
-                              iterations=int(cfg.reference.iterations))
+        ref = solve_config_reference(cfg)
         print(f"{system}: {ref.summary()}", file=sys.stderr, flush=True)
         record = reference_record(ref)
         for seed in seeds:
