@@ -170,7 +170,7 @@ TRAIN_SCHEMA = Node({
                        "stopping": Node({"window": Int(0), "rtol": Real(**NON_NEGATIVE)}),
                        "safeguard": Node({"tolerance": Real(**POSITIVE), "shrink": Real(0.0, 1.0, lo_open=True,
                                                                                          hi_open=True),
-                                          "max_recoveries": Int(0)}),
+                                          "max_recoveries": Int(0), "regrow": Int(0)}),
                        "ru_threshold_lr": Real(**POSITIVE)}),
     "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),

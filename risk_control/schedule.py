@@ -74,6 +74,7 @@ class Tracker:
     tolerance: float = 0.5
     shrink: float = 0.5
     max_recoveries: int = 10
+    regrow: int = 0                              # accepted steps after which a shrunk step grows back × 1/shrink; 0: never
     best_risk: float = math.inf
     best_iteration: int = -1
     best_state: Any = None
@@ -82,6 +83,7 @@ class Tracker:
     recoveries: int = 0                          # gradient evaluations whose step was undone
     rejected_at: list = field(default_factory=list)  # the iteration count at each of them
     trace: list = field(default_factory=list)   # the training ρ of each iterate stepped from
+    streak: int = 0                              # iterates accepted since the last recovery or regrowth
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -106,6 +108,7 @@ class Tracker:
         self.rejected_at.append(len(self.trace))
         self.recoveries += 1
         self.lr_scale *= self.shrink
+        self.streak = 0
 
     # ---------------------------------------------------------------- bookkeeping
     def observe(self, iteration: int, risk: float, snapshot: Callable[[], Any], record: dict | None = None) -> None:
@@ -115,6 +118,9 @@ class Tracker:
         if risk < self.best_risk:
             self.best_risk, self.best_iteration, self.best_state = risk, iteration, snapshot()
         self.trace.append(risk)
+        self.streak += 1
+        if self.regrow > 0 and self.lr_scale < 1.0 and self.streak >= self.regrow:
+            self.lr_scale, self.streak = min(1.0, self.lr_scale / self.shrink), 0
 
     def converged(self) -> bool:
         """The stopping rule: over the last ``window`` iterations the training ρ varied by less than
@@ -149,13 +155,14 @@ class Tracker:
     def state_dict(self) -> dict:
         return {"best_risk": self.best_risk, "best_iteration": self.best_iteration, "best_state": self.best_state,
                 "start": dict(self.start), "lr_scale": self.lr_scale, "recoveries": self.recoveries,
-                "rejected_at": list(self.rejected_at), "trace": list(self.trace)}
+                "rejected_at": list(self.rejected_at), "trace": list(self.trace), "streak": self.streak}
 
     def load_state_dict(self, state: dict) -> None:
         for key in ("best_risk", "best_iteration", "best_state", "lr_scale", "recoveries"):
             setattr(self, key, state[key])
         self.start, self.trace = dict(state["start"]), list(state["trace"])
         self.rejected_at = list(state.get("rejected_at", []))
+        self.streak = int(state.get("streak", 0))
 
 
 # ------------------------------------------------------------------ problem-scaled steps

@@ -51,6 +51,7 @@ gathered and the last periodic ``last.pt`` stands.
 from __future__ import annotations
 
 import re
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,7 +63,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from . import registry
-from .checkpoint import load_checkpoint, remove_stale_temporaries
+from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop
 from .config import ConfigError, Parts, build_parts, build_system, check_resume_config, validate
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
@@ -225,6 +226,9 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             purge_step = int(resume["iteration"])
             _wait_for_a_later_second(run_dir / "tb")
         writer = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
+    previous_hook = threading.excepthook
+    threading.excepthook = _quiet_writer_thread(previous_hook)
+    failed: OSError | None = None
     run: TrainingRun | None = None
     final: dict[str, float] = {}
     checkpoint: Path | None = None
@@ -292,9 +296,19 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             # see the module docstring: the ranks may be mid-collective; and a half-done step is no state
             if not comm.distributed and not run.mid_step:
                 checkpoint = run.save("last.pt", interrupted=True)
+    except OSError as error:  # TensorBoard's event file or a figure: disk full, a file-size limit
+        failed = error
     finally:
         if writer is not None:
-            writer.close()
+            try:
+                writer.close()
+            except OSError as error:
+                failed = failed or error
+            threading.excepthook = previous_hook
+    if failed is not None:
+        kept = (f"checkpoints/last.pt (iteration {run.saved_iteration}) is kept" if run is not None
+                and run.saved_iteration is not None else "no checkpoint was written")
+        raise WriteError(run_dir / "tb", f"the run's logs could not be written ({failed.strerror or failed}); {kept}")
     tracker = run.tracker if run is not None else None
     return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=run.iteration if run else 0,
                        final=final, history=run.history if run else {}, interrupted=interrupted,
@@ -308,6 +322,15 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
                        gradient_evaluations=(len(run.history["risk"]) + tracker.recoveries) if run else 0,
                        times=list(run.times) if run else [],
                        rejected_at=list(tracker.rejected_at) if tracker else [])
+
+
+def _quiet_writer_thread(previous):
+    """A thread hook that drops the OSError of TensorBoard's writer thread (disk full): the
+    writer raises it again in this thread at its next call, where it ends the run in one line."""
+    def hook(args) -> None:
+        if not (isinstance(args.exc_value, OSError) and type(args.thread).__name__ == "_AsyncWriterThread"):
+            previous(args)
+    return hook
 
 
 def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:

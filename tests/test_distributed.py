@@ -82,6 +82,8 @@ def _run_gda(comm: Communicator, fault: str | None = None) -> list[dict]:
         if fault and comm.rank == 1 and it == FAULT_ITERATION:
             if fault == "raise":
                 raise RuntimeError(f"injected fault on rank 1 at iteration {it}")
+            if fault == "stop":  # a stopped process: it cannot even take torchrun's SIGTERM
+                os.kill(os.getpid(), signal.SIGSTOP)
             time.sleep(300)  # "hang": a stuck rank; the peer's collective must time out
         step = gda.step(lambda w: weighted_gradient(system, policy, noise, w))
         trace.append({"scalars": step.scalars(), "feedforward": policy.feedforward.detach().clone(),
@@ -120,7 +122,7 @@ def _worker(mode: str, out: Path) -> None:
     # as scripts/train.py does: SIGTERM (torchrun tearing the job down) raises KeyboardInterrupt,
     # which only fires once a blocking collective returns: the faults must not hang on it
     signal.signal(signal.SIGTERM, _interrupt)
-    timeout = 3.0 if mode == "hang" else 60.0  # "hang" tests the collective timeout itself
+    timeout = 3.0 if mode in ("hang", "stop") else 60.0  # "hang", "stop" test the collective timeout itself
     with Communicator.from_env(backend="gloo", timeout_s=timeout, device="cpu") as comm:
         result = {"world_size": comm.world_size, "shard": comm.shard(N_PATHS)}
         result["trace"] = _run_gda(comm, fault=None if mode == "agree" else mode)
@@ -212,14 +214,20 @@ def test_sharded_evaluation_counts_equal_one_process(two_ranks):
     assert two_ranks["collisions"] == single.collisions
 
 
-@pytest.mark.parametrize("mode", ["raise", "hang"])
+# torchrun's grace between the SIGTERM to the remaining ranks and a SIGKILL (torch's default)
+TORCHRUN_GRACE_S = 30.0
+
+
+@pytest.mark.parametrize("mode", ["raise", "hang", "stop"])
 def test_one_failed_rank_ends_the_job(tmp_path, mode):
-    """Rank 1 raises (or hangs) at iteration 2 while rank 0 waits in a collective: the
-    launcher exits non-zero, within 60 s, instead of hanging. ("hang" relies on the 3 s
-    collective timeout; the 120 s subprocess timeout is only a guard.)"""
+    """Rank 1 raises, hangs, or is stopped (SIGSTOP) at iteration 2 while rank 0 waits in a
+    collective: the launcher exits non-zero instead of hanging, within the README's bound of the
+    collective timeout (3 s here) + torchrun's 30 s grace + start-up. Only the stopped rank needs
+    the grace: it cannot act on torchrun's SIGTERM and is killed when the grace ends. (The 120 s
+    subprocess timeout is only a guard.)"""
     done, wall = _torchrun(mode, tmp_path)
     assert done.returncode != 0
-    assert wall < 60.0, wall
+    assert wall < 3.0 + TORCHRUN_GRACE_S + 20.0, wall
     log = done.stdout + done.stderr
     assert f"rank 0 finished iteration {FAULT_ITERATION - 1}" in log  # the job was running when it failed
     assert f"rank 0 finished iteration {FAULT_ITERATION}" not in log
@@ -305,6 +313,77 @@ def test_torchrun_evaluation_counts_equal_one_process(trained, evaluate_script):
     # the gathered costs are float32 copies of float64 costs: relative rounding 6e-8
     assert two["evaluation"]["mean_cost"]["estimate"] == pytest.approx(one["evaluation"]["mean_cost"]["estimate"],
                                                                        rel=1e-6)
+
+
+# ------------------------------------------------------------- a signal to a 2-rank training
+# A budget no test waits for, a checkpoint every iteration: the signal always lands mid-run.
+ENDLESS = [*TINY, "algorithm.iterations=1000000", "algorithm.stopping.window=0", "logging.figure_every=0",
+           "logging.checkpoint_every=1"]
+
+
+def _wait_for(path: Path, procs: list[subprocess.Popen], timeout: float = 90.0) -> None:
+    began = time.perf_counter()
+    while not path.exists():
+        assert all(p.poll() is None for p in procs), "a rank ended before the run began"
+        assert time.perf_counter() - began < timeout, f"no {path} after {timeout} s"
+        time.sleep(0.2)
+
+
+def _train_args(run_dir: Path) -> list[str]:
+    return [str(ROOT / "scripts" / "train.py"), *ENDLESS, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}"]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_every_rank_stopped_by_a_signal_exits_with_the_shells_status(tmp_path, signum):
+    """Both ranks of a 2-process training (started as torchrun starts them: RANK, WORLD_SIZE and
+    the master's address in the environment) get the signal torchrun forwards. Each finishes its
+    iteration, they agree to stop, rank 0 writes last.pt, and each exits 128 + signum (130, 143)."""
+    run_dir, port = tmp_path / "run", _free_port()
+    procs = []
+    for rank in range(2):
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1",
+               "MASTER_PORT": str(port), "WORLD_SIZE": "2", "RANK": str(rank), "LOCAL_RANK": str(rank),
+               "LOCAL_WORLD_SIZE": "2"}
+        procs.append(subprocess.Popen([sys.executable, *_train_args(run_dir)], cwd=tmp_path, env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    try:
+        _wait_for(run_dir / "checkpoints" / "last.pt", procs)
+        for p in procs:
+            p.send_signal(signum)
+        codes = [p.wait(timeout=60) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert codes == [128 + signum] * 2, [p.stderr.read()[-2000:] for p in procs]
+    record = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert record["interrupted"] and record["world_size"] == 2 and record["iteration"] >= 1
+
+
+def test_a_signal_to_the_launcher_ends_the_job_with_the_shells_status(tmp_path):
+    """``python -m risk_control.launch`` (torchrun's arguments): SIGTERM to it reaches both ranks,
+    which stop after an iteration and keep last.pt; the job exits 143 (torchrun's own status is 1)
+    with one line, no traceback, and resume= goes on from last.pt."""
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
+    launcher = subprocess.Popen([sys.executable, "-m", "risk_control.launch", "--nproc_per_node=2",
+                                 "--master_addr=127.0.0.1", f"--master_port={_free_port()}", *_train_args(run_dir)],
+                                cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(run_dir / "checkpoints" / "last.pt", [launcher])
+        launcher.send_signal(signal.SIGTERM)
+        out, err = launcher.communicate(timeout=60)
+    finally:
+        launcher.kill()
+    assert launcher.returncode == 143, err[-2000:]
+    assert "stopped by SIGTERM" in err and "Traceback" not in err
+    assert "rank 1 of 2 interrupted" in out + err
+    stopped = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert stopped["interrupted"] and stopped["world_size"] == 2
+    done, _ = _launch(ROOT / "scripts" / "train.py", *TINY, f"algorithm.iterations={stopped['iteration'] + 1}",
+                      f"resume={run_dir}", "allow_config_change=true", f"hydra.run.dir={tmp_path / 'resumed'}",
+                      cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert load_checkpoint(run_dir / "checkpoints" / "final.pt")["iteration"] == stopped["iteration"] + 1
 
 
 # ----------------------------------------------------------------- single-process tests

@@ -73,6 +73,37 @@ def test_recovery_restores_the_best_state_and_shrinks_the_steps_until_none_are_l
         t.recover(restored.append)
 
 
+
+def test_a_shrunk_step_grows_back_after_regrow_accepted_iterates_never_above_the_configured():
+    """regrow = 3, shrink 0.5: two recoveries leave the steps × 0.25; every 3 accepted iterates
+    double them, up to × 1 and no further. A recovery restarts the count; regrow 0 never grows."""
+    t = Tracker(shrink=0.5, regrow=3)
+    t.observe(0, 5.0, dict)
+    t.recover(lambda state: None)
+    t.recover(lambda state: None)
+    scales = []
+    for n in range(1, 11):
+        t.observe(n, 5.0 - 0.1 * n, dict)
+        scales.append(t.lr_scale)
+    assert scales == [0.25, 0.25, 0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0]
+    t.observe(11, 3.0, dict)
+    t.observe(12, 3.0, dict)
+    t.recover(lambda state: None)      # the count restarts: 2 accepted iterates do not regrow
+    t.observe(13, 3.0, dict)
+    t.observe(14, 3.0, dict)
+    assert t.lr_scale == 0.5
+    again = Tracker(shrink=0.5)
+    again.load_state_dict(t.state_dict())   # the count is part of a checkpoint's state
+    again.regrow = 3
+    again.observe(15, 3.0, dict)
+    assert again.lr_scale == 1.0
+    never = Tracker(shrink=0.5)
+    never.observe(0, 5.0, dict)
+    never.recover(lambda state: None)
+    for n in range(1, 100):
+        never.observe(n, 4.0, dict)
+    assert never.lr_scale == 0.5
+
 def test_the_stopping_rule_fires_when_rho_settles_at_its_best_and_not_before():
     """window 5, rtol 1e-3: ρ falling 1 % per iteration never stops; ρ that rose from a best of 1
     to a flat 1.2 (a plateau above the best) does not stop either; ρ flat at its best for 5

@@ -260,12 +260,50 @@ def test_a_full_disk_while_writing_leaves_the_previous_file_and_says_so_in_one_l
     assert target.read_bytes() == b"the previous checkpoint" and sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
 
 
-def test_an_unwritable_output_dir_is_one_line_and_exit_1(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "output_dir=/proc/nope",
-                           "system.steps=20", "scenarios.n_paths=64"],
+@pytest.mark.parametrize("limit_kb, every", [(20, 0), (60, 10)])
+def test_a_file_size_limit_on_the_logs_ends_training_in_one_line_and_keeps_the_last_checkpoint(tmp_path, limit_kb,
+                                                                                               every):
+    """RLIMIT_FSIZE (the kernel's EFBIG, as a full disk's ENOSPC) hits TensorBoard's event file,
+    which its writer thread appends to: the run stops with one line naming tb/ and the cause,
+    exit 1, no traceback from either thread. Without checkpoints it says none was written; at
+    60 KB with one every 10 iterations the last one it names is loadable at that iteration."""
+    import re
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_kb * 1024, limit_kb * 1024))
+
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "system.steps=20",
+                           "scenarios.n_paths=64", "algorithm.iterations=400", "algorithm.stopping.window=0",
+                           "logging.progress=false", "reference.iterations=10", f"logging.checkpoint_every={every}",
+                           f"output_dir={run}"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=180, preexec_fn=limit)
+    errors = [line for line in proc.stderr.splitlines() if not line.startswith("iteration ")]  # recoveries
+    assert proc.returncode == 1 and len(errors) == 1, proc.stderr
+    prefix = f"error: {run / 'tb'}: the run's logs could not be written (File too large); "
+    assert errors[0].startswith(prefix), errors
+    kept = re.fullmatch(r"checkpoints/last\.pt \(iteration (\d+)\) is kept", errors[0][len(prefix):])
+    if not every:
+        assert errors[0][len(prefix):] == "no checkpoint was written"
+    else:
+        assert kept and load_checkpoint(run / "checkpoints" / "last.pt")["iteration"] == int(kept[1]) >= 10
+
+
+@pytest.mark.parametrize("script, args", [
+    ("train.py", ["output_dir=/proc/nope", "system.steps=20", "scenarios.n_paths=64"]),
+    ("evaluate.py", ["output_dir=/proc/nope", "checkpoint=CHECKPOINT"]),
+    ("reproduce.py", ["reproduce=test", "run_dir=/proc/nope"]),
+])
+def test_an_unwritable_output_dir_is_one_line_and_exit_1(tmp_path, script, args):
+    """/proc refuses new folders: each script says so in one line naming the key, and exits 1."""
+    checkpoint = _checkpoint(tmp_path / "final.pt", {})
+    args = [a.replace("CHECKPOINT", str(checkpoint)) for a in args]
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    key = args[-1].split("=")[0] if script == "reproduce.py" else "output_dir"
     assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
-        "error: output_dir=/proc/nope cannot be created (No such file or directory)"], proc.stderr
+        f"error: {key}=/proc/nope cannot be created (No such file or directory)"], proc.stderr
 
 
 @pytest.mark.parametrize("script, args", [("train.py", ["risk.alpha=2"]), ("evaluate.py", ["checkpoint=/nonexistent"])])

@@ -24,4 +24,5 @@ safeguard:            # a step whose iterate has ρ > (1 + tolerance) × the bes
   tolerance: 0.5
   shrink: 0.5
   max_recoveries: 10  # then the run stops as diverged; 0: stop at the first
+  regrow: 0           # after this many accepted steps a shrunk step grows back (× 1/shrink, up to the configured one); 0: never
 ru_threshold_lr: 0.02 # method=ru only: t's step as a fraction of |t|
