@@ -26,12 +26,27 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         torchrun(argv)
-    except SignalException as stopped:
+    except BaseException as error:
+        stopped = _signal_exception(error, SignalException)
+        if stopped is None:
+            raise
         name = signal.Signals(stopped.sigval).name
         print(f"stopped by {name}: every rank was sent {name} and ended its iteration; a training run "
               f"keeps checkpoints/last.pt (resume= goes on from it)", file=sys.stderr)
         return 128 + int(stopped.sigval)
     return 0
+
+
+def _signal_exception(error: BaseException, kind: type) -> BaseException | None:
+    """The SignalException that ``error`` is or arose while handling: torchrun's agent tears the
+    workers down inside its handler, and the signal can land in its bookkeeping there."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, kind):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
 
 
 if __name__ == "__main__":

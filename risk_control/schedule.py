@@ -16,8 +16,8 @@ one copy of the (small) policy and optimizer state, so a run resumes bitwise.
 * :class:`Tracker` -- keeps the best iterate (lowest training ρ; u_0 is a candidate, so the
   returned policy is never worse on its own training objective than the starting policy),
   rejects a step whose ρ grew by more than ``tolerance`` (relative) over the best, or whose
-  costs are not finite, by restoring the best state and halving the steps (``shrink``), and
-  declares convergence when ρ has varied by less than ``rtol`` (relative) over the last
+  costs are not finite, by restoring the best state and halving the steps (``shrink``; they
+  grow back after ``regrow`` accepted iterations), and declares convergence when ρ has varied by less than ``rtol`` (relative) over the last
   ``window`` iterations and settled at the best.
 """
 from __future__ import annotations
@@ -69,18 +69,19 @@ class Tracker:
     """
 
     selection: str = "best"
-    window: int = 50
+    window: int = 100
     rtol: float = 1e-3
     tolerance: float = 0.5
     shrink: float = 0.5
     max_recoveries: int = 10
-    regrow: int = 0                              # accepted steps after which a shrunk step grows back × 1/shrink; 0: never
+    regrow: int = 50                             # accepted steps after which a shrunk step grows back × 1/shrink; 0: never
     best_risk: float = math.inf
     best_iteration: int = -1
     best_state: Any = None
     start: dict = field(default_factory=dict)    # ρ, mean cost and collision rate of the first iterate
     lr_scale: float = 1.0                        # the product of the shrinks so far
     recoveries: int = 0                          # gradient evaluations whose step was undone
+    failures: int = 0                            # recoveries since the best iterate last improved
     rejected_at: list = field(default_factory=list)  # the iteration count at each of them
     trace: list = field(default_factory=list)   # the training ρ of each iterate stepped from
     streak: int = 0                              # iterates accepted since the last recovery or regrowth
@@ -101,12 +102,15 @@ class Tracker:
 
     def recover(self, restore: Callable[[Any], None]) -> None:
         """Go back to the best state and shrink the steps; raises RuntimeError when the run has
-        recovered ``max_recoveries`` times already (or has no state to go back to)."""
-        if self.best_state is None or self.recoveries >= self.max_recoveries:
-            raise RuntimeError(f"{self.recoveries} recoveries from too-large steps did not help")
+        recovered ``max_recoveries`` times in a row without a better iterate in between (or has
+        no state to go back to). Recoveries with progress between them (a step that grew back,
+        ``regrow``, and was too large again) do not add up to a divergence."""
+        if self.best_state is None or self.failures >= self.max_recoveries:
+            raise RuntimeError(f"{self.failures} recoveries in a row from too-large steps did not help")
         restore(copy.deepcopy(self.best_state))
         self.rejected_at.append(len(self.trace))
         self.recoveries += 1
+        self.failures += 1
         self.lr_scale *= self.shrink
         self.streak = 0
 
@@ -117,6 +121,7 @@ class Tracker:
             self.start = dict(record)
         if risk < self.best_risk:
             self.best_risk, self.best_iteration, self.best_state = risk, iteration, snapshot()
+            self.failures = 0
         self.trace.append(risk)
         self.streak += 1
         if self.regrow > 0 and self.lr_scale < 1.0 and self.streak >= self.regrow:
@@ -136,8 +141,10 @@ class Tracker:
         scale = max(abs(low), 1e-300)
         return high - low <= self.rtol * scale and low - self.best_risk <= self.rtol * scale
 
-    def verdict(self, stopped_early: bool) -> Verdict:
+    def verdict(self, stopped_early: bool, stalled: str | None = None) -> Verdict:
         w = self.window
+        if stalled:
+            return Verdict(False, f"the safeguard gave up: {stalled}")
         if stopped_early:
             return Verdict(True, f"the training ρ varied by less than {self.rtol:g} (relative) over the last "
                                  f"{w} iterations, at its best")
@@ -155,7 +162,8 @@ class Tracker:
     def state_dict(self) -> dict:
         return {"best_risk": self.best_risk, "best_iteration": self.best_iteration, "best_state": self.best_state,
                 "start": dict(self.start), "lr_scale": self.lr_scale, "recoveries": self.recoveries,
-                "rejected_at": list(self.rejected_at), "trace": list(self.trace), "streak": self.streak}
+                "rejected_at": list(self.rejected_at), "trace": list(self.trace), "streak": self.streak,
+                "failures": self.failures}
 
     def load_state_dict(self, state: dict) -> None:
         for key in ("best_risk", "best_iteration", "best_state", "lr_scale", "recoveries"):
@@ -163,6 +171,7 @@ class Tracker:
         self.start, self.trace = dict(state["start"]), list(state["trace"])
         self.rejected_at = list(state.get("rejected_at", []))
         self.streak = int(state.get("streak", 0))
+        self.failures = int(state.get("failures", self.recoveries))
 
 
 # ------------------------------------------------------------------ problem-scaled steps

@@ -254,7 +254,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
         with tqdm(total=total, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
                   desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True) as bar:
-            while run.iteration < total and not run.stopped_early:
+            while run.iteration < total and not run.stopped_early and run.stalled is None:
                 if _stop_requested(stop, comm):
                     stopped = True
                     break
@@ -264,7 +264,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
                     step = run.method.step(run.oracle, run.cost_oracle)
                     run.check_step(step)
                 except Rejected as rejected:
-                    run.recover(str(rejected), iteration)
+                    run.recover(str(rejected), iteration, finite=rejected.finite)
                     continue
                 run.log_step(step, time.perf_counter() - loop_began)
                 done = run.iteration
@@ -283,7 +283,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             checkpoint = run.save("last.pt", interrupted=True)
         else:
             final = run.select()
-            run.verdict = run.tracker.verdict(run.stopped_early)
+            run.verdict = run.tracker.verdict(run.stopped_early, stalled=run.stalled)
             run.metrics = dict(final)
             run.log_figures(run.final_costs, run.iteration)
             checkpoint = run.save("final.pt")  # the last collective: rank 0's remaining writes keep no one waiting

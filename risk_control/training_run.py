@@ -59,7 +59,14 @@ def _hparam_dict(cfg: DictConfig, parts: Parts) -> dict:
 
 class Rejected(Exception):
     """The iterate about to be stepped from is unusable (non-finite, or far worse than the best):
-    the loop recovers (:class:`~risk_control.schedule.Tracker`) or, without recoveries left, diverges."""
+    the loop recovers (:class:`~risk_control.schedule.Tracker`). Without recoveries left, a
+    non-finite iterate is a divergence, and so is a finite one before any iterate improved on the
+    start; a ``finite`` one (only too far above the best) after progress ends the run at its best
+    iterate, not converged: the steps keep overshooting a policy worth keeping."""
+
+    def __init__(self, message: str, finite: bool = False):
+        super().__init__(message)
+        self.finite = finite
 
 
 class TrainingRun:
@@ -104,6 +111,7 @@ class TrainingRun:
         self.saved_iteration: int | None = resume["iteration"] if resume is not None else None
         self.mid_step = False  # True while a step changes the policy, its optimizer and ζ
         self.stopped_early = False
+        self.stalled: str | None = None  # why the safeguard gave up on a finite best iterate, if it did
         self.verdict: Verdict | None = None
         self.shard = (start, stop)
         self.last_policy: dict | None = None  # the last iterate, when the policy is a selected earlier one
@@ -188,18 +196,28 @@ class TrainingRun:
         self.method.load_state_dict(state["method"], iteration=iteration)
         self.mid_step = False
 
-    def recover(self, reason: str, iteration: int) -> None:
+    def recover(self, reason: str, iteration: int, finite: bool = False) -> None:
         """Back to the best iterate with smaller steps, going on at ``iteration`` (the iterations
-        already logged stay: the count is of steps taken); TrainingDiverged when no recovery is left."""
+        already logged stay: the count is of steps taken). Without a recovery left: TrainingDiverged;
+        but a ``finite`` rejection in a run that has improved on its start goes back to the best
+        iterate and ends the run there (``stalled``): what it learned is kept."""
         try:
             self.tracker.recover(lambda state: self.restore(state, iteration))
         except RuntimeError:
-            raise self.diverged(reason, iteration) from None
+            if not (finite and self.tracker.best_state is not None and self.tracker.best_iteration > 0):
+                raise self.diverged(reason, iteration) from None
+            self.restore(copy.deepcopy(self.tracker.best_state), iteration)
+            self.stalled = (f"{self.tracker.failures} steps in a row were undone with no better iterate "
+                            f"between them (the last: {reason})")
+            line = f"iteration {self.iteration}: {self.stalled}; the run ends at its best iterate"
+            tqdm.write(line, file=sys.stderr)
+            file_log(line, logging.WARNING)
+            return
         if self.writer is not None:
             self.writer.add_scalar("train/recoveries", self.tracker.recoveries, self.iteration)
         line = (f"iteration {self.iteration}: {reason}; back to iteration {self.tracker.best_iteration} with "
-                f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.recoveries} of "
-                f"{self.tracker.max_recoveries})")
+                f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.failures} of "
+                f"{self.tracker.max_recoveries} in a row, {self.tracker.recoveries} in all)")
         tqdm.write(line, file=sys.stderr)
         file_log(line, logging.WARNING)
 
@@ -226,7 +244,7 @@ class TrainingRun:
         risk = float(self.method.risk.value(rollout.costs))
         if not self.tracker.acceptable(risk):
             raise Rejected(f"the training risk ρ(J) = {risk:.4g} is more than {self.tracker.tolerance:g} "
-                            f"(relative) above the best, {self.tracker.best_risk:.4g}")
+                           f"(relative) above the best, {self.tracker.best_risk:.4g}", finite=True)
         start = None
         if not self.tracker.start:  # the first iterate: the open-loop reference, unless resumed or warm
             hits = self.comm.all_reduce_sum_(torch.stack([rollout.collided.double().sum(),

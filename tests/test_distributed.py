@@ -375,7 +375,7 @@ def test_a_signal_to_the_launcher_ends_the_job_with_the_shells_status(tmp_path):
     finally:
         launcher.kill()
     assert launcher.returncode == 143, err[-2000:]
-    assert "stopped by SIGTERM" in err and "Traceback" not in err
+    assert "stopped by SIGTERM" in err and "Traceback" not in err, err[-3000:]
     assert "rank 1 of 2 interrupted" in out + err
     stopped = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     assert stopped["interrupted"] and stopped["world_size"] == 2

@@ -169,7 +169,7 @@ def test_resume_that_changes_the_problem_is_refused_listing_the_changes(tmp_path
         train(_cfg(tmp_path, "algorithm.iterations=2", "risk.alpha=0.2", "algorithm.eta=0.01", f"resume={tmp_path}"))
     message = str(info.value)
     assert "\n" not in message and "allow_config_change=true" in message
-    for change in ("algorithm.eta: 0.05 → 0.01", "optimizer.lr: 0.05 → 0.01", "risk.alpha: 0.05 → 0.2"):
+    for change in ("algorithm.eta: 0.1 → 0.01", "optimizer.lr: 0.1 → 0.01", "risk.alpha: 0.05 → 0.2"):
         assert change in message, message
     allowed = train(_cfg(tmp_path, "algorithm.iterations=2", "risk.alpha=0.2", "allow_config_change=true",
                          f"resume={tmp_path}"))

@@ -74,6 +74,22 @@ def test_recovery_restores_the_best_state_and_shrinks_the_steps_until_none_are_l
 
 
 
+def test_only_recoveries_in_a_row_without_a_better_iterate_end_the_run():
+    """max_recoveries = 2: five recoveries, each after a new best iterate, are progress (a step
+    that grew back and overshot), not divergence; the count of 'in a row' restarts at each
+    better iterate, and two more without one then raise. The total is kept for the record."""
+    t = Tracker(shrink=0.5, max_recoveries=2)
+    t.observe(0, 10.0, dict)
+    for n in range(1, 6):
+        t.observe(n, 10.0 - n, dict)       # a better iterate
+        t.recover(lambda state: None)
+    assert t.recoveries == 5 and t.failures == 1
+    t.recover(lambda state: None)
+    with pytest.raises(RuntimeError, match="2 recoveries in a row"):
+        t.recover(lambda state: None)
+    assert t.recoveries == 6
+
+
 def test_a_shrunk_step_grows_back_after_regrow_accepted_iterates_never_above_the_configured():
     """regrow = 3, shrink 0.5: two recoveries leave the steps × 0.25; every 3 accepted iterates
     double them, up to × 1 and no further. A recovery restarts the count; regrow 0 never grows."""
@@ -97,7 +113,7 @@ def test_a_shrunk_step_grows_back_after_regrow_accepted_iterates_never_above_the
     again.regrow = 3
     again.observe(15, 3.0, dict)
     assert again.lr_scale == 1.0
-    never = Tracker(shrink=0.5)
+    never = Tracker(shrink=0.5, regrow=0)
     never.observe(0, 5.0, dict)
     never.recover(lambda state: None)
     for n in range(1, 100):
@@ -193,6 +209,23 @@ def test_a_too_large_step_is_undone_and_the_run_ends_finite_and_no_worse(tmp_pat
     assert record["trainer"]["recoveries"] == result.recoveries
     assert record["trainer"]["lr_scale"] == pytest.approx(0.5 ** result.recoveries)
     assert all(math.isfinite(v) for v in record["policy"]["feedforward"].flatten().tolist())
+
+
+def test_a_run_whose_steps_keep_overshooting_ends_at_its_best_iterate_not_as_diverged(tmp_path):
+    """tolerance 1e-9: every step that raises ρ at all is undone; with max_recoveries = 1 the
+    second such step in a row, after some progress, has no recovery left. ρ is finite and the run
+    has improved on its start, so that is no divergence: the run ends before its budget at its
+    best iterate, writes final.pt, and its verdict says it did not converge and why."""
+    result = train(_cfg(tmp_path, "algorithm.iterations=300", "algorithm.stopping.window=0",
+                        "algorithm.safeguard.tolerance=1e-9", "algorithm.safeguard.max_recoveries=1",
+                        "algorithm.safeguard.regrow=0"))
+    assert result.iterations < 200 and result.recoveries >= 2
+    assert not result.convergence.converged and "the safeguard gave up" in result.convergence.criterion
+    record = load_checkpoint(result.checkpoint)
+    assert result.checkpoint.name == "final.pt" and record["convergence"]["converged"] is False
+    best = min([*result.history["risk"], result.start["risk"]])
+    assert result.final["risk"] == pytest.approx(best, rel=1e-6)
+    assert any("safeguard gave up" in line for line in result.warnings())
 
 
 def test_the_returned_policy_is_the_best_iterate_the_start_included(tmp_path):

@@ -20,6 +20,8 @@ algorithm:
   eta_feedforward: 0.0
   eta_gain: 0.1
   iterations: 1000
+  stopping: {window: 50}   # as the study ran (docs/results.md)
+  safeguard: {regrow: 0}
 optimizer:
   betas: [0.9, 0.99]
 scenarios:

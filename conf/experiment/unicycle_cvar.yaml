@@ -1,6 +1,8 @@
 # @package _global_
 # The paper's System A setting, as the study trains it (scripts/reproduce.py): unicycle, CVaR_0.05,
-# the library's default steps (conf/algorithm/gda.yaml), N = 2000 scenarios.
+# N = 2000 scenarios, and the steps the study was run with: the library's defaults of that time
+# (η = 0.05, a 50-iteration stopping window, no regrowth of a shrunk step), pinned here so that the
+# preset keeps giving the published policies (docs/results.md) while the defaults move on.
 #   python scripts/train.py experiment=unicycle_cvar                      # the study's α = 0.05 policy of seed 0
 #   python scripts/train.py experiment=unicycle_cvar risk.alpha=1 scenarios.seed=12
 defaults:
@@ -10,6 +12,10 @@ defaults:
 
 risk:
   alpha: 0.05
+algorithm:
+  eta: 0.05
+  stopping: {window: 50}
+  safeguard: {regrow: 0}
 optimizer:
   betas: [0.9, 0.99]
 scenarios:
