@@ -17,7 +17,7 @@ device: auto             # cpu | cuda | auto
 num_threads: 1           # torch CPU threads (1: see conf/logging/default.yaml); null: torch's default
 progress: true           # tqdm progress bars
 
-inflations: [0.0, 0.05, 0.10, 0.15, 0.20]   # obstacle inflation sweep (SPEC §6); [] skips it
+inflations: [0.0, 0.05, 0.10, 0.15, 0.20]   # obstacle inflation sweep (docs/method.md §6); [] skips it
 inflation_n_paths: 100000                   # fresh paths per inflation level
 n_trajectories: 100      # sample trajectories drawn per checkpoint
 

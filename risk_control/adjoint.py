@@ -1,6 +1,6 @@
 """Fast engines: a hand-derived discrete adjoint for training and a forward-only rollout for evaluation.
 
-Both compute exactly what :func:`risk_control.sde.simulate` computes (SPEC §3, §4)::
+Both compute exactly what :func:`risk_control.sde.simulate` computes (docs/method.md §3, §4)::
 
     u_k     = v_k + Λ (x_k − x_ref_k)
     x_{k+1} = x_k + b(t_k, x_k, u_k) Δt + σ(t_k, x_k) ΔW_k                     k = 0..S−1

@@ -1,4 +1,4 @@
-"""Two baselines for risk-averse training, on the same gradient oracle as GDA (SPEC §3).
+"""Two baselines for risk-averse training, on the same gradient oracle as GDA (docs/method.md §3).
 
 Rockafellar–Uryasev joint descent (Rockafellar & Uryasev 2000; Miller & Yang 2017)
 minimises, jointly over the policy u and a scalar threshold t,

@@ -1,7 +1,7 @@
 """Sharding the scenario set across processes: a small communicator and the collective risk maths.
 
 Each of K processes (launched by ``torchrun``) simulates a contiguous block of path
-indices; the noise of path i depends only on (seed, i) (SPEC §4), so a path is the
+indices; the noise of path i depends only on (seed, i) (docs/method.md §4), so a path is the
 same whichever rank simulates it. The algorithm stays the single-machine one:
 
 * gradients: each rank's mean over its n_r paths, weighted by n_r/N and summed

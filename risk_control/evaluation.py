@@ -1,4 +1,4 @@
-"""Out-of-sample evaluation of a trained policy on fresh paths (SPEC §6): pure computation.
+"""Out-of-sample evaluation of a trained policy on fresh paths (docs/method.md §6): pure computation.
 
 Collision rate with a binomial confidence interval, mean cost and ρ(J) with
 confidence intervals, cost quantiles, the obstacle-inflation sweep (the paper's

@@ -1,4 +1,4 @@
-"""The paper's gradient descent–ascent update rules over (v, λ) and a per-path ζ (SPEC §3).
+"""The paper's gradient descent–ascent update rules over (v, λ) and a per-path ζ (docs/method.md §3).
 
     u_{n+1} = u_n − η E[ζ_n (1 − γ ζ_n) ∇J(u_n)]          (descent: any torch.optim optimizer)
     ζ_{n+1} = P_{∂ρ(0)}(ζ_n + β (1 − 2γ ζ_n) J_n)         (projected ascent)
@@ -34,7 +34,7 @@ BETA_SCALES = ("absolute", "spread")
 
 @dataclass
 class GDAStep:
-    """Everything SPEC §3 asks to report about iteration n (all at (u_n, ζ_n))."""
+    """Everything docs/method.md §3 asks to report about iteration n (all at (u_n, ζ_n))."""
 
     iteration: int
     grad_norm: float          # ‖E[ζ_n (1 − γ ζ_n) ∇J(u_n)]‖_U

@@ -1,4 +1,4 @@
-"""The paper's pathwise gradient (its Proposition on the computation of gradients, SPEC §3) on the grid.
+"""The paper's pathwise gradient (its Proposition on the computation of gradients, docs/method.md §3) on the grid.
 
 Discrete formula. Euler–Maruyama with ``u_k = v_k + Λ (x_k − x_ref_k)`` reads::
 

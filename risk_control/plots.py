@@ -1,4 +1,4 @@
-"""The paper's figures (SPEC §6): sample trajectories (Fig. 2), cost densities (Fig. 3)
+"""The paper's figures (docs/method.md §6): sample trajectories (Fig. 2), cost densities (Fig. 3)
 and the gradient norm over iterations for several γ (Fig. 1).
 
 Each function returns a ``matplotlib.figure.Figure`` built without pyplot, so no

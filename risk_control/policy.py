@@ -1,4 +1,4 @@
-"""The feedback policy ``u(t, x) = v(t) + Λ (x − x_ref(t))`` and the inner product of U (SPEC §1)."""
+"""The feedback policy ``u(t, x) = v(t) + Λ (x − x_ref(t))`` and the inner product of U (docs/method.md §1)."""
 from __future__ import annotations
 
 import math

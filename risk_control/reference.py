@@ -1,4 +1,4 @@
-"""The deterministic reference problem (σ = 0, λ = 0) that gives v_ref and x_ref (SPEC §5).
+"""The deterministic reference problem (σ = 0, λ = 0) that gives v_ref and x_ref (docs/method.md §5).
 
     min_v  c_v ∫|v|² dt + w_obs ∫ P(p) dt + w_goal |x(T) − x_goal|²_G
 

@@ -1,6 +1,6 @@
 """The study's report, as pure functions of its measured results (nothing here writes files).
 
-The checks of SPEC §5 and issue 4 (each a pass/fail line computed from the numbers),
+The study's checks of docs/method.md §5 (each a pass/fail line computed from the numbers),
 Table 1 (collision % by α), Table 2 (by inflation and α), the baseline comparison and
 its commentary, the three figures, and ``results.md`` with the machine and versions.
 """
@@ -67,7 +67,7 @@ def _pct(result: EvaluationResult) -> str:
 
 
 def checks(o: SystemOutcome) -> list[Check]:
-    """SPEC §5's conditions 1–5 and issue 4's two further ones, from the measured numbers."""
+    """The study's checks (docs/method.md §5): conditions 1–5 and the two further ones, from the measured numbers."""
     ev, alphas = o.evaluations, o.alphas
     by_alpha = [ev[f"gda_a{a:g}"] for a in alphas]
     names = " → ".join(alpha_label(a) for a in alphas)

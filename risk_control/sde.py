@@ -1,4 +1,4 @@
-"""Batched Euler–Maruyama / Milstein simulation of a controlled SDE over many sample paths (SPEC §4).
+"""Batched Euler–Maruyama / Milstein simulation of a controlled SDE over many sample paths (docs/method.md §4).
 
 Noise comes from a :class:`NoiseSource` keyed by (seed, path index): path i sees
 the same Brownian increments whatever the batch, chunk, process or device order.

@@ -59,7 +59,7 @@ TRAIN_SEED, EVAL_SEED = 0, 1
 def make_problem(steps: int) -> tuple[Astrobee, Policy]:
     """System B and a tracking policy: a dynamically consistent reference that weaves
     between the discs at 1.2 radii from their centres (inside the penalty margin, as
-    SPEC §5's trained reference does), its feedforward force, and a PD gain (nonzero,
+    docs/method.md §5's trained reference does), its feedforward force, and a PD gain (nonzero,
     slightly perturbed)."""
     system = Astrobee(steps=steps).to(DTYPE)
     s = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64)

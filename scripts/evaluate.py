@@ -1,4 +1,4 @@
-"""Evaluate trained policies on fresh paths (SPEC §6).
+"""Evaluate trained policies on fresh paths (docs/method.md §6).
 
     python scripts/evaluate.py checkpoint=outputs/train/<day>/<run>            # a run dir or a .pt file
     python scripts/evaluate.py 'checkpoints=[runA,runB,runC]' 'labels=[alpha 1,alpha 0.2,alpha 0.05]'

@@ -126,7 +126,7 @@ def test_blocks_of_paths_add_up():
 def test_inflated_obstacles_are_seen():
     """A system facing inflated obstacles (with_obstacles) collides where simulate says, through the fast path."""
     system, policy = _preset_problem("astrobee", F64, seed=4)
-    bigger = system.with_obstacles(system.obstacles.inflated(0.2))  # +20 %: a figure SPEC §6 asks for
+    bigger = system.with_obstacles(system.obstacles.inflated(0.2))  # +20 %: a figure docs/method.md §6 asks for
     noise = NoiseSource.for_system(system, 5).increments(0, N_PATHS, dtype=F64)
     with torch.no_grad():
         expected = simulate(bigger, policy, noise)

@@ -45,7 +45,7 @@ def test_groups_have_the_documented_options():
 
 @pytest.mark.parametrize("option", ["unicycle", "astrobee"])
 def test_system_config_lists_every_constructor_argument_at_its_default(option):
-    """conf/system/<option>.yaml names every keyword of the class's __init__ with the SPEC §5 default
+    """conf/system/<option>.yaml names every keyword of the class's __init__ with the docs/method.md §5 default
     (the signature is the known answer), so users see every knob; it instantiates that class."""
     cls = SYSTEMS[option]
     node = _compose([f"system={option}"]).system

@@ -1,5 +1,5 @@
 """Tests of risk_control.gda: one step of the paper's (γ-modified) GDA against an independent
-autograd computation of E[w ∇J] and of the projected ascent (SPEC §3), its reports, Adam as
+autograd computation of E[w ∇J] and of the projected ascent (docs/method.md §3), its reports, Adam as
 the descent player, checkpoint round trips and input checks."""
 import io
 

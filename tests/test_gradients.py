@@ -18,7 +18,7 @@ from risk_control.systems import Astrobee, ControlAffineSystem, Obstacles, Unicy
 F64 = torch.float64
 STEPS = 30  # short grid: the checks are per step, so 30 steps exercise the same code as 200
 N_PATHS = 16  # enough paths for non-uniform weights to matter; 5 below does not divide it
-ENGINE_RTOL = 1e-8  # SPEC §3: the two engines agree to 1e-8 relative in float64
+ENGINE_RTOL = 1e-8  # docs/method.md §3: the two engines agree to 1e-8 relative in float64
 FD_H = 1e-6  # relative central-difference step in float64: rounding ~1e-16/h and truncation ~h² balance near 1e-6
 
 

@@ -1,5 +1,5 @@
 """Tests of risk_control.policy: the parameters (v, Λ), the feedback law, the U inner
-product and the mesh independence of a GDA step taken with the Riesz gradient (SPEC §1)."""
+product and the mesh independence of a GDA step taken with the Riesz gradient (docs/method.md §1)."""
 import math
 
 import pytest

@@ -1,4 +1,4 @@
-"""Reliability promises of the trainer and the evaluation (issue 6), each checked end to end:
+"""Reliability promises of the trainer and the evaluation, each checked end to end:
 
 * one-line refusals of misspelled keys on the command line (Hydra's struct errors included);
 * exact resume: n iterations straight equal k, stop, resume to n, bitwise, for k = 1, n/2, n−1,

@@ -1,4 +1,4 @@
-"""Tests of risk_control.systems: the two presets' dynamics against SPEC §5 by hand, the
+"""Tests of risk_control.systems: the two presets' dynamics against docs/method.md §5 by hand, the
 obstacle penalty and collision test, a user-defined system end to end, and the reference solve."""
 import math
 
@@ -92,7 +92,7 @@ def test_astrobee_drift_matches_spec_by_hand():
     """Astrobee drift = b0 + Σ u_i b_i with b0 = (v, ω, 0), b1 = (0, cos θ/M, sin θ/M, 0),
     b2 = (0, −sin θ/M, cos θ/M, 0), b3 = (0, 0, 0, 1/I); M = 9.58 kg, I = 0.162 kg·m² by default."""
     system = Astrobee()
-    assert system.mass == 9.58 and system.inertia == 0.162  # NASA's measured values (SPEC §5)
+    assert system.mass == 9.58 and system.inertia == 0.162  # NASA's measured values (docs/method.md §5)
     for mass, inertia in ((9.58, 0.162), (2.0, 0.5)):
         system = Astrobee(mass=mass, inertia=inertia)
         x, u = _random_states(6, 6, 0), _random_states(6, 3, 1)
@@ -142,7 +142,7 @@ def test_unicycle_turn_rate_saturates():
 
 
 def test_presets_carry_spec_values():
-    """The presets' horizons, grids, noise, corridors and discs are SPEC §5's starting values."""
+    """The presets' horizons, grids, noise, corridors and discs are docs/method.md §5's starting values."""
     assert set(SYSTEMS) == {"unicycle", "astrobee"} and SYSTEMS["unicycle"] is Unicycle
     uni, bee = Unicycle(), Astrobee()
     assert (uni.horizon, uni.steps, uni.obstacles.y_max, uni.obstacles.margin) == (10.0, 200, 1.5, 1.2)

@@ -1,4 +1,4 @@
-# System B of SPEC §5: NASA's Astrobee free-flyer in the plane (Setting B, control-affine).
+# System B of docs/method.md §5: NASA's Astrobee free-flyer in the plane (Setting B, control-affine).
 # Every constructor argument of risk_control.systems.Astrobee, at its default.
 _target_: risk_control.systems.Astrobee
 mass: 9.58                  # M, kg

@@ -1,4 +1,4 @@
-# System A of SPEC §5: unicycle steering at constant speed (Setting A).
+# System A of docs/method.md §5: unicycle steering at constant speed (Setting A).
 # Every constructor argument of risk_control.systems.Unicycle, at its default.
 _target_: risk_control.systems.Unicycle
 speed: 1.0                  # V, m/s

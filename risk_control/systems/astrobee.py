@@ -1,4 +1,4 @@
-"""System B of SPEC §5: NASA's Astrobee free-flyer in the plane (Setting B, control-affine)."""
+"""System B of docs/method.md §5: NASA's Astrobee free-flyer in the plane (Setting B, control-affine)."""
 from __future__ import annotations
 
 from typing import Sequence

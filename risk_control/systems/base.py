@@ -8,7 +8,7 @@ moves it. It declares its structure as class attributes, as torchsde does:
 - ``"diagonal"``: d = n and σ_i depends on x_i only; ``diffusion(t, x)`` returns (N, n);
 - ``"general"``: ``diffusion(t, x)`` returns (N, n, d).
 
-Costs follow SPEC §1/§5: the stochastic problem uses the running cost
+Costs follow docs/method.md §1, §5: the stochastic problem uses the running cost
 ``f = |x − x_ref|²_Q + w_obs P(p)`` and ``g = 0``; the deterministic reference
 solve uses ``w_obs P(p)`` and ``w_goal |x(T) − x_goal|²_G``. The control
 penalties ``c_v ∫|v|² + c_λ |λ|²`` act on the policy parameters, not on paths.

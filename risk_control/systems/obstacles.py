@@ -1,4 +1,4 @@
-"""Disc obstacles in a straight corridor: the smooth penalty P and the collision test (SPEC §5)."""
+"""Disc obstacles in a straight corridor: the smooth penalty P and the collision test (docs/method.md §5)."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""System A of SPEC §5: unicycle steering at constant speed (Setting A, not control-affine)."""
+"""System A of docs/method.md §5: unicycle steering at constant speed (Setting A, not control-affine)."""
 from __future__ import annotations
 
 from typing import Sequence
