@@ -25,7 +25,7 @@ import threading
 from pathlib import Path
 from typing import Sequence
 
-from .schema import Node, Variants
+from .schema import ConfigError, Node, Variants
 
 EXIT_ERROR = 1  # what Hydra exits with on a bad command line, and our scripts on any refusal
 _HINT = "Set the environment variable HYDRA_FULL_ERROR=1"
@@ -178,6 +178,14 @@ def file_log(message: str, level: int = logging.INFO) -> None:
     for handler in logging.getLogger().handlers:
         if isinstance(handler, logging.FileHandler):
             handler.handle(record)
+
+
+def make_run_dir(path: str | os.PathLike, key: str) -> None:
+    """Create a run's output folder (and its parents), or refuse with one line naming ``key``."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(f"{key}={path} cannot be created ({error.strerror or error})") from None
 
 
 def discard_refused_run(directory: str | os.PathLike | None) -> None:

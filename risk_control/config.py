@@ -42,10 +42,10 @@ from .sde import SCHEMES
 from .systems.base import System
 
 __all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
-           "check_resume_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
+           "check_resume_config", "check_saved_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
            "FREE_ON_RESUME", "FIXED_ON_RESUME", "build_parts", "build_system", "build_risk", "build_optimizer",
-           "checkpoint_parts", "checkpoint_paths", "check_evaluation_memory", "compose_train", "register_resolvers", "run_token", "resolve_device",
-           "resolve_dtype", "Parts", "CheckpointParts"]
+           "checkpoint_parts", "checkpoint_paths", "check_evaluation_memory", "compose_train", "register_resolvers",
+           "run_token", "resolve_device", "resolve_dtype", "Parts", "CheckpointParts"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda", "auto")
@@ -348,13 +348,19 @@ def describe_changes(changes: list[tuple[str, Any, Any]]) -> str:
     return "; ".join(f"{key}: {text(before)} → {text(after)}" for key, before, after in changes)
 
 
-def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
-    """Refuse a resume whose config changes the problem (see :func:`resume_changes`), listing every
-    change, unless ``cfg.allow_config_change``; a change of :data:`FIXED_ON_RESUME` always."""
-    try:  # a checkpoint's config is data: no interpolation in it is resolved (a resolver is code)
+def check_saved_config(saved: str, where: str) -> None:
+    """A checkpoint's config (YAML text) is data: plain values only, no interpolation (a resolver
+    is code); else one ConfigError line prefixed with ``where``."""
+    try:
         registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(saved), resolve=False), "config")
     except ConfigError as error:
         raise ConfigError(f"{where}: the checkpoint's {error}") from None
+
+
+def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
+    """Refuse a resume whose config changes the problem (see :func:`resume_changes`), listing every
+    change, unless ``cfg.allow_config_change``; a change of :data:`FIXED_ON_RESUME` always."""
+    check_saved_config(saved, where)
     changes = resume_changes(saved, cfg)
     for key, before, after in changes:
         if _covered(key, FIXED_ON_RESUME):

@@ -35,6 +35,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write, atomic_write_text
+from .cli import make_run_dir
 from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
                      resolve_dtype, validate)
 from .evaluation import sample_trajectories
@@ -241,10 +242,7 @@ def run_study(cfg: DictConfig) -> dict:
         torch.set_num_threads(int(cfg.num_threads))
     try:
         root, resumed = _run_directory(cfg)
-        try:
-            root.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ConfigError(f"run_dir={root} cannot be created ({error.strerror or error})") from None
+        make_run_dir(root, "run_dir")
         if not resumed:
             atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         stages = Stages(root, resumed, began)

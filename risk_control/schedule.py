@@ -17,8 +17,8 @@ one copy of the (small) policy and optimizer state, so a run resumes bitwise.
   returned policy is never worse on its own training objective than the starting policy),
   rejects a step whose ρ grew by more than ``tolerance`` (relative) over the best, or whose
   costs are not finite, by restoring the best state and halving the steps (``shrink``; they
-  grow back after ``regrow`` accepted iterations), and declares convergence when ρ has varied by less than ``rtol`` (relative) over the last
-  ``window`` iterations and settled at the best.
+  grow back after ``regrow`` accepted iterations), and declares convergence when ρ has varied
+  by less than ``rtol`` (relative) over the last ``window`` iterations and settled at the best.
 """
 from __future__ import annotations
 

@@ -62,10 +62,10 @@ from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
-from . import registry
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
-from .cli import GracefulStop
-from .config import ConfigError, Parts, build_parts, build_system, check_resume_config, validate
+from .cli import GracefulStop, make_run_dir
+from .config import (ConfigError, Parts, build_parts, build_system, check_resume_config, check_saved_config,
+                     validate)
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
 from .reference import solve_reference
 from .schedule import Verdict
@@ -216,10 +216,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
               "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
     writer = None
     if comm.is_main:
-        try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ConfigError(f"output_dir={run_dir} cannot be created ({error.strerror or error})") from None
+        make_run_dir(run_dir, "output_dir")
         remove_stale_temporaries(run_dir / "checkpoints")  # a killed predecessor's half-written files
         purge_step = None
         if resume is not None:  # steps >= k were logged after the checkpoint: TensorBoard drops them
@@ -337,10 +334,7 @@ def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
     """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
     risk measure) may differ: that is what a retraining changes."""
     where = f"warm_start={cfg.warm_start}"
-    try:  # a checkpoint's config is data: no interpolation in it is resolved
-        registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(warm["config"]), resolve=False), "config")
-    except ConfigError as error:
-        raise ConfigError(f"{where}: the checkpoint's {error}") from None
+    check_saved_config(warm["config"], where)
     if warm["system"] != parts.system.name:
         raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
                           f"{parts.system.name!r}")

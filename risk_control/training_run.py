@@ -103,7 +103,7 @@ class TrainingRun:
         self.tracker = Tracker(selection=str(a.selection), window=int(a.stopping.window), rtol=float(a.stopping.rtol),
                                tolerance=float(a.safeguard.tolerance), shrink=float(a.safeguard.shrink),
                                max_recoveries=int(a.safeguard.max_recoveries),
-                               regrow=int(a.safeguard.get("regrow", 0)))
+                               regrow=int(a.safeguard.regrow))
         self.history: dict[str, list[float]] = {k: [] for k in SCALARS}
         self.times: list[float] = []     # wall seconds since the start of the iterations, per iteration
         self.metrics: dict[str, float] = {}

@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from risk_control import plots
 from risk_control.checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
 from risk_control.cli import (GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir,
-                              signal_exit_code)
+                              make_run_dir, signal_exit_code)
 from risk_control.config import (EVALUATE_SCHEMA, MIN_EVALUATION_PATHS, ConfigError, build_system,
                                  check_evaluation_memory, checkpoint_parts,
                                  checkpoint_paths, register_resolvers, resolve_device, resolve_dtype,
@@ -125,10 +125,7 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
                               f"{comm.world_size} processes; expected at least {MIN_EVALUATION_PATHS} each")
     out = Path(cfg.output_dir)
     if comm.is_main:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ConfigError(f"output_dir={out} cannot be created ({error.strerror or error})") from None
+        make_run_dir(out, "output_dir")
     entries = _load(cfg)
     results, sweeps, report, slugs = {}, {}, {}, set()
     for label, record, parts in entries:
