@@ -350,7 +350,12 @@ def _stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
     all-reduce), so that all of them stop after the same iteration and can gather ζ to save it."""
     if not comm.distributed:
         return stop.signum is not None
-    flag = comm.all_reduce_max(torch.tensor([stop.signum or 0], device=comm.device))
-    stop.signum = stop.signum or (int(flag[0]) or None)
-    return stop.signum is not None
+    # The answer is the reduced flag alone, the same on every rank: a signal that lands on this
+    # rank after its own flag was read is counted at the next iteration, not now (deciding on the
+    # local stop.signum here let one rank stop while its peer stepped on, and both waited out
+    # the collective timeout).
+    flag = int(comm.all_reduce_max(torch.tensor([stop.signum or 0], device=comm.device))[0])
+    if flag:
+        stop.signum = stop.signum or flag
+    return flag != 0
 

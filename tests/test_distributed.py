@@ -398,6 +398,33 @@ def test_shards_partition_the_paths():
     assert Communicator(1, 2).shard(63) == (32, 63)  # the first N mod K ranks take the extra path
 
 
+def test_ranks_agree_to_stop_even_when_the_signal_lands_during_the_vote():
+    """The stop vote is one all-reduce of each rank's flag. A signal that reaches this rank while
+    the all-reduce is in flight (after its 0 was sent; the peers saw 0 too) must not make this
+    rank stop alone: it answers with the reduced flag, like its peers, and stops at the next vote."""
+    from risk_control.cli import GracefulStop
+    from risk_control.training import _stop_requested
+
+    stop = GracefulStop()
+
+    class Voting:  # a 2-rank vote whose peer has no signal
+        distributed, device = True, "cpu"
+
+        def __init__(self):
+            self.sent = []
+
+        def all_reduce_max(self, tensor):
+            self.sent.append(int(tensor[0]))
+            if len(self.sent) == 1:
+                stop.signum = signal.SIGTERM    # the signal lands mid-collective
+            return tensor.clone()               # the peer's 0 does not raise the max
+
+    comm = Voting()
+    assert _stop_requested(stop, comm) is False            # the vote said 0: go on with the peer
+    assert _stop_requested(stop, comm) is True             # the next vote carries the signal
+    assert comm.sent == [0, int(signal.SIGTERM)] and stop.signum == signal.SIGTERM
+
+
 def test_single_process_is_the_local_code(monkeypatch):
     """Without torchrun's WORLD_SIZE, from_env is a 1-process no-op communicator, and
     DistributedRisk and GDA with it give bitwise the results of the plain code."""
