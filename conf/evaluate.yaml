@@ -31,3 +31,17 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  help:   # Hydra's template, with this script's own groups only (conf/ is shared by the scripts)
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      ${config_groups:system}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

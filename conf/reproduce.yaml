@@ -63,3 +63,17 @@ hydra:
   output_subdir: null        # config.yaml in the run directory holds the resolved config
   job:
     chdir: false
+  help:   # Hydra's template, with this script's own groups only (conf/ is shared by the scripts)
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      ${config_groups:reproduce}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

@@ -43,3 +43,17 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.runtime.choices.system}_${hydra.runtime.choices.risk}${oc.select:risk.alpha,""}
   job:
     chdir: false
+  help:   # Hydra's template, with training's own groups only (conf/ also holds reproduce.py's)
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      ${config_groups:system,risk,optimizer,algorithm,scenarios,logging,experiment}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

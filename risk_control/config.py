@@ -97,9 +97,19 @@ def compose_train(overrides: Iterable[str]) -> DictConfig:
         return compose("train", overrides=list(overrides))
 
 
+def config_groups(*groups: str) -> str:
+    """``group: option, option`` per line for the named config groups of :data:`CONF_DIR`: what a
+    script's ``--help`` lists (``${config_groups:system,risk}``), so that train.py's help does not
+    offer reproduce.py's groups, which Hydra's own list would, as they share conf/."""
+    return "\n".join(f"{g}: {', '.join(sorted(p.stem for p in (CONF_DIR / g).glob('*.yaml')))}" for g in groups)
+
+
 def register_resolvers() -> None:
-    """Register ``${unique:}`` (see :func:`run_token`) and ``${resume_dir:resume,default}`` (see
-    :func:`resume_directory`) for the run directories in conf/."""
+    """Register ``${unique:}`` (see :func:`run_token`), ``${resume_dir:resume,default}`` (see
+    :func:`resume_directory`) for the run directories in conf/, and ``${config_groups:...}`` (see
+    :func:`config_groups`) for the scripts' help."""
+    if not OmegaConf.has_resolver("config_groups"):
+        OmegaConf.register_new_resolver("config_groups", config_groups)
     if not OmegaConf.has_resolver("unique"):
         OmegaConf.register_new_resolver("unique", run_token)
     if not OmegaConf.has_resolver("resume_dir"):

@@ -230,3 +230,22 @@ def test_thread_setting_does_not_leak(tmp_path):
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("script,groups", [
+    ("train", ["system", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"]),
+    ("evaluate", ["system"]),
+    ("reproduce", ["reproduce"]),
+])
+def test_help_lists_only_the_scripts_own_config_groups(script, groups):
+    """``--help`` lists each group the script composes, with every option file of conf/<group>/,
+    and no group of another script (conf/ is shared: train.py used to offer ``reproduce``)."""
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{script}.py"), "--help"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    section = out.stdout.split("== Configuration groups ==")[1].split("== Config ==")[0]
+    listed = {line.split(":")[0]: line.split(":")[1].strip() for line in section.splitlines() if ": " in line}
+    assert list(listed) == groups
+    for group in groups:
+        options = sorted(p.stem for p in (ROOT / "conf" / group).glob("*.yaml"))
+        assert listed[group] == ", ".join(options)
