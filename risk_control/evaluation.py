@@ -13,10 +13,10 @@ import numbers
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from statistics import NormalDist
 from typing import Iterator, Sequence
 
 import torch
+from scipy import stats
 from torch import Tensor
 from tqdm.auto import tqdm
 
@@ -74,72 +74,35 @@ def _samples(values: object, what: str, at_least: int) -> Tensor:
 
 # --------------------------------------------------------------------- statistics
 def _normal_quantile(p: float) -> float:
-    return NormalDist().inv_cdf(p)
-
-
-def _student_t_cdf(t: float, df: int) -> float:
-    """P(T <= t) for Student's t with integer ``df``: the finite series of
-    Abramowitz & Stegun 26.7.3–4 in θ = arctan(t/√df), exact up to rounding."""
-    theta = math.atan(abs(t) / math.sqrt(df))
-    s, c2 = math.sin(theta), math.cos(theta) ** 2
-    if df % 2 == 1:
-        term, series = math.cos(theta), 0.0
-        for j in range(1, (df - 1) // 2 + 1):  # cos θ (1 + (2/3)cos²θ + (2·4)/(3·5)cos⁴θ + …)
-            series += term
-            term *= c2 * (2 * j) / (2 * j + 1)
-        two_sided = 2.0 / math.pi * (theta + s * series)
-    else:
-        term, series = 1.0, 0.0
-        for j in range(1, df // 2 + 1):  # 1 + (1/2)cos²θ + (1·3)/(2·4)cos⁴θ + …
-            series += term
-            term *= c2 * (2 * j - 1) / (2 * j)
-        two_sided = s * series
-    return 0.5 + math.copysign(0.5 * two_sided, t)
+    return float(stats.norm.ppf(p))
 
 
 def student_t_quantile(p: float, df: int) -> float:
-    """The p-quantile of Student's t with integer ``df`` >= 1, by bisection on the exact CDF."""
+    """The p-quantile of Student's t with integer ``df`` >= 1 (scipy's ``t.ppf``)."""
     df = _count("df", df)
     if df < 1 or not 0 < p < 1:
         raise ValueError(f"student_t_quantile: need 0 < p < 1 and df >= 1, got p={p}, df={df}")
-    if p < 0.5:
-        return -student_t_quantile(1.0 - p, df)
-    lo, hi = 0.0, 1.0
-    while _student_t_cdf(hi, df) < p:
-        lo, hi = hi, 2.0 * hi
-    for _ in range(200):  # the bracket halves each time: far past double precision
-        mid = 0.5 * (lo + hi)
-        if mid in (lo, hi):
-            break
-        lo, hi = (mid, hi) if _student_t_cdf(mid, df) < p else (lo, mid)
-    return 0.5 * (lo + hi)
+    return float(stats.t.ppf(p, df))
 
 
 def collision_interval(hits: int, n: int, confidence: float = 0.95) -> Interval:
-    """Collision probability ``hits/n`` with a two-sided confidence interval.
+    """Collision probability ``hits/n`` with a two-sided confidence interval (scipy's
+    ``binomtest(...).proportion_ci``).
 
-    * 0 < hits < n: the Wilson score interval (closed form; close to nominal
-      coverage even for rates near 0 and 1, unlike the Wald interval).
-    * hits == 0: the exact Clopper–Pearson interval ``[0, 1 − (α/2)^{1/n}]``,
-      α = 1 − confidence. At 95 % its upper end is ≈ 3.689/n: the two-sided
-      bound. The "rule of three" 3/n is the one-sided 95 % bound ``1 − α^{1/n}``;
-      it is not what is reported here, to keep every interval two-sided at the same level.
-    * hits == n: the mirror image, ``[(α/2)^{1/n}, 1]``.
+    * 0 < hits < n: the Wilson score interval (close to nominal coverage even for rates near
+      0 and 1, unlike the Wald interval).
+    * hits == 0 or hits == n: the exact Clopper–Pearson interval, ``[0, 1 − (α/2)^{1/n}]`` at
+      0 hits, α = 1 − confidence. At 95 % its upper end is ≈ 3.689/n: the two-sided bound. The
+      "rule of three" 3/n is the one-sided 95 % bound ``1 − α^{1/n}``; it is not what is
+      reported here, to keep every interval two-sided at the same level.
     """
     hits, n = _count("hits", hits), _count("n", n)
     confidence = _confidence(confidence)
     if n <= 0 or not 0 <= hits <= n:
         raise ValueError(f"collision_interval: need n > 0 and 0 <= hits <= n, got hits={hits}, n={n}")
-    alpha = 1.0 - confidence
-    if hits == 0:
-        return Interval(0.0, 0.0, 1.0 - (alpha / 2) ** (1.0 / n), confidence)
-    if hits == n:
-        return Interval(1.0, (alpha / 2) ** (1.0 / n), 1.0, confidence)
-    z = _normal_quantile(1.0 - alpha / 2)
-    p, z2 = hits / n, z * z
-    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return Interval(p, max(centre - half, 0.0), min(centre + half, 1.0), confidence)
+    method = "exact" if hits in (0, n) else "wilson"
+    ci = stats.binomtest(hits, n).proportion_ci(confidence_level=confidence, method=method)
+    return Interval(hits / n, max(float(ci.low), 0.0), min(float(ci.high), 1.0), confidence)
 
 
 def mean_interval(values: Tensor, confidence: float = 0.95) -> Interval:

@@ -1,11 +1,12 @@
 """Tests of risk_control.evaluation and risk_control.plots.
 
-Known answers come from scipy (Wilson and Clopper–Pearson intervals, Student-t
-quantiles), from closed forms for Exp(1) costs, from direct simulation on the same
+Known answers come from closed forms (the Wilson and the zero-hit Clopper–Pearson
+intervals), a printed Student-t table, scipy's quantiles, closed forms for Exp(1) costs, from direct simulation on the same
 keyed noise, and from a hand-written collision test on the stored states.
 """
 import json
 import math
+from statistics import NormalDist
 import subprocess
 import sys
 import textwrap
@@ -58,28 +59,32 @@ def _setup(dtype=F64):
 @pytest.mark.parametrize("hits,n", [(1, 10), (7, 1000), (50, 100), (99, 100), (3530, 10**6)])
 @pytest.mark.parametrize("confidence", [0.95, 0.9])
 def test_collision_interval_is_wilson(hits, n, confidence):
-    """0 < hits < n: the Wilson score interval, as scipy computes it."""
-    ci = stats.binomtest(hits, n).proportion_ci(confidence_level=confidence, method="wilson")
+    """0 < hits < n: the Wilson score interval, against its closed form
+    (p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n), z the normal quantile of the stdlib."""
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = hits / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     got = collision_interval(hits, n, confidence)
     assert got.estimate == hits / n
-    assert got.low == pytest.approx(ci.low, rel=1e-10)
-    assert got.high == pytest.approx(ci.high, rel=1e-10)
+    assert got.low == pytest.approx(centre - half, rel=1e-9)
+    assert got.high == pytest.approx(centre + half, rel=1e-9)
     assert got.confidence == confidence
 
 
 @pytest.mark.parametrize("n", [1, 100, 10**6])
 def test_collision_interval_zero_and_all_hits_are_exact(n):
-    """hits = 0 and hits = n: the two-sided Clopper–Pearson bounds (scipy's beta quantiles);
-    at 0 hits the upper end is ≈ −ln(0.025)/n = 3.689/n, not the one-sided rule of three 3/n."""
+    """hits = 0 and hits = n: the two-sided Clopper–Pearson bounds, whose closed form at 0 hits is
+    1 − (α/2)^{1/n}; at 10^6 paths the upper end is ≈ −ln(0.025)/n = 3.689/n, not the one-sided
+    rule of three 3/n."""
     zero = collision_interval(0, n)
     assert (zero.estimate, zero.low) == (0.0, 0.0)
-    assert zero.high == pytest.approx(stats.beta.ppf(0.975, 1, n), rel=1e-9)
-    assert zero.high == pytest.approx(stats.binomtest(0, n).proportion_ci(0.95, "exact").high, rel=1e-9)
+    assert zero.high == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-9)
     if n == 10**6:
         assert zero.high * n == pytest.approx(-math.log(0.025), rel=1e-5)  # 3.6889
     full = collision_interval(n, n)
     assert (full.estimate, full.high) == (1.0, 1.0)
-    assert full.low == pytest.approx(stats.beta.ppf(0.025, n, 1), rel=1e-9)
+    assert full.low == pytest.approx(0.025 ** (1 / n), rel=1e-9)
 
 
 @pytest.mark.parametrize("hits,n,confidence", [(-1, 10, 0.95), (11, 10, 0.95), (0, 0, 0.95), (1.5, 10, 0.95),
@@ -97,11 +102,25 @@ def test_collision_formatting():
 
 
 # ------------------------------------------------------------------------ t quantile
-@pytest.mark.parametrize("df", [*range(1, 41), 99, 250])
-def test_student_t_quantile_matches_scipy(df):
-    """The exact-CDF bisection agrees with scipy's t.ppf, odd and even df alike."""
-    for p in (0.025, 0.6, 0.9, 0.975, 0.995):
-        assert student_t_quantile(p, df) == pytest.approx(stats.t.ppf(p, df), rel=1e-9, abs=1e-12)
+# two-sided 95 % and 99 % critical values of Student's t (printed tables, e.g. NIST/SEMATECH
+# e-Handbook 1.3.6.7.2), and the normal limit
+T_TABLE = {1: (12.706, 63.657), 2: (4.303, 9.925), 5: (2.571, 4.032), 10: (2.228, 3.169),
+           19: (2.093, 2.861), 30: (2.042, 2.750), 100: (1.984, 2.626)}
+
+
+@pytest.mark.parametrize("df", sorted(T_TABLE))
+def test_student_t_quantile_matches_the_printed_table(df):
+    """The 0.975 and 0.995 quantiles agree with a printed t table to its 3 decimals, and the
+    quantile is odd in p − 1/2."""
+    for p, expected in zip((0.975, 0.995), T_TABLE[df]):
+        assert student_t_quantile(p, df) == pytest.approx(expected, abs=6e-4)
+        assert student_t_quantile(1 - p, df) == pytest.approx(-student_t_quantile(p, df), rel=1e-12)
+
+
+def test_student_t_quantile_rejects_bad_inputs():
+    for p, df in ((0.0, 3), (1.0, 3), (0.5, 0), (0.5, 2.5)):
+        with pytest.raises(ValueError):
+            student_t_quantile(p, df)
 
 
 # --------------------------------------------------------------------------- coverage
