@@ -36,7 +36,7 @@ from .methods import METHODS
 from .policy import Policy
 from .risk import CVaR, RiskMeasure
 from .schedule import SCHEDULES, SELECTIONS, STEP_SCALES
-from .schema import (Bool, Choice, ConfigError, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts,
+from .schema import (Bool, Choice, Choices, ConfigError, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts,
                      Texts, Variants, check, show)
 from .sde import SCHEMES
 from .systems.base import System
@@ -216,6 +216,12 @@ EVALUATE_SCHEMA = Node({
     "n_trajectories": Int(0),
     "output_dir": Text(),
     "distributed": Node({"timeout_s": Real(**POSITIVE, required=False)}, required=False),  # as for training
+})
+
+EXPORT_SCHEMA = Node({
+    "checkpoint": Text(nullable=True),
+    "formats": Choices(("pt2", "npz")),
+    "output_dir": Text(nullable=True),
 })
 
 

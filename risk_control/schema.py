@@ -167,6 +167,17 @@ class Choice(Field):
         return f"one of {', '.join(self.options)}{extra}"
 
 
+class Choices(Choice):
+    """A non-empty list of distinct strings, each one of ``options``."""
+
+    def accepts(self, value):
+        return (_is_list(value) and len(value) > 0 and len(set(map(str, value))) == len(value)
+                and all(super(Choices, self).accepts(v) for v in value))
+
+    def bound(self):
+        return f"a non-empty list of distinct names from {', '.join(self.options)}"
+
+
 class Reals(Field):
     """A list of numbers, each in [lo, hi]: exactly ``length`` of them (None: at least
     ``min_length``), ending at ``last`` when given (the reference continuation ends at 1.0)."""
