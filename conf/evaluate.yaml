@@ -4,7 +4,7 @@ defaults:
   - _self_
   - system: null         # optional check: system=astrobee errors on a unicycle checkpoint
 
-checkpoint: null         # a checkpoint file or a training run directory
+checkpoint: null         # a checkpoint file, a training run directory, or a -m sweep folder (each of its jobs)
 checkpoints: []          # or several, evaluated on the same fresh paths
 labels: []               # column names for `checkpoints` (default: the training risk measure)
 

@@ -285,6 +285,25 @@ def resolve_checkpoint_path(path: str | os.PathLike) -> Path:
     raise CheckpointError(path, "a directory without checkpoints/final.pt or checkpoints/last.pt")
 
 
+def _has_checkpoint(folder: Path) -> bool:
+    return any((f / name).is_file() for f in (folder / "checkpoints", folder) for name in ("final.pt", "last.pt"))
+
+
+def sweep_runs(path: str | os.PathLike) -> list[Path] | None:
+    """The runs of a sweep folder (a ``-m`` multirun: ``<sweep>/<job>/checkpoints/...``) in job
+    order, or None when ``path`` is not one: a file, a run, or a folder with no run inside."""
+    path = Path(path).expanduser()
+    if not path.is_dir() or _has_checkpoint(path):
+        return None
+    runs = [child for child in path.iterdir() if child.is_dir() and _has_checkpoint(child)]
+    if not runs:
+        return None
+    def order(run: Path):  # Hydra names a job <number>_<choices>: 10 after 9
+        head = run.name.split("_", 1)[0]
+        return (0, int(head), run.name) if head.isdigit() else (1, 0, run.name)
+    return sorted(runs, key=order)
+
+
 def run_directory(checkpoint: str | os.PathLike) -> Path | None:
     """The run directory a checkpoint file lives in (``<run>/checkpoints/<file>``), else None."""
     file = Path(checkpoint)

@@ -315,10 +315,17 @@ def validate_evaluation(cfg: DictConfig) -> None:
 
 
 def checkpoint_paths(cfg: DictConfig) -> list[str]:
-    """The checkpoints an evaluation config names: ``checkpoint`` (one, or a list) then ``checkpoints``."""
+    """The checkpoints an evaluation config names: ``checkpoint`` (one, or a list) then
+    ``checkpoints``; a sweep folder stands for each of its runs, in job order."""
+    from .checkpoint import sweep_runs
+
     single = cfg.get("checkpoint")
     paths = [] if single is None else [single] if isinstance(single, str) else list(single)
-    return [str(p) for p in paths] + [str(p) for p in cfg.get("checkpoints") or []]
+    out = []
+    for path in [*paths, *(cfg.get("checkpoints") or [])]:
+        runs = sweep_runs(str(path))
+        out.extend([str(path)] if runs is None else [str(r) for r in runs])
+    return out
 
 
 # ----------------------------------------------------------------- resume

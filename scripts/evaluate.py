@@ -2,6 +2,7 @@
 
     python scripts/evaluate.py checkpoint=outputs/train/<day>/<run>            # a run dir or a .pt file
     python scripts/evaluate.py 'checkpoints=[runA,runB,runC]' 'labels=[alpha 1,alpha 0.2,alpha 0.05]'
+    python scripts/evaluate.py checkpoint=outputs/multirun/<day>/<sweep>    # every job of a -m sweep
     python scripts/evaluate.py checkpoint=<run> n_paths=100000 'inflations=[]'
 
 Writes, under outputs/evaluate/<timestamp>_<unique>/: results.json, results.md (one

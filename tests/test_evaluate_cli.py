@@ -127,3 +127,26 @@ def test_refusals_before_any_simulation(tmp_path, runs, evaluate_script):
     payload = evaluate_script.evaluate(_compose("evaluate", [*base, f"checkpoint={runs['cvar']}", "system=unicycle",
                                                     "inflations=[]", "seed=7"]))
     assert next(iter(payload["results"].values()))["evaluation"]["seed"] == 7
+
+
+def test_a_sweep_folder_stands_for_its_runs_in_job_order(tmp_path, runs):
+    """checkpoint=<a -m sweep folder> evaluates every job (<n>_<choices>/checkpoints/) in one table,
+    job 10 after job 9; a folder with no run in it is refused in one line."""
+    import shutil
+    sweep = tmp_path / "sweep"
+    for job, risk in (("10_unicycle_cvar", "cvar"), ("9_unicycle_expectation", "expectation")):
+        shutil.copytree(runs[risk], sweep / job)
+    (sweep / "multirun.yaml").write_text("hydra: {}\n")
+    from risk_control.config import checkpoint_paths
+    assert checkpoint_paths(_compose("evaluate", [f"checkpoint={sweep}"])) == [
+        str(sweep / "9_unicycle_expectation"), str(sweep / "10_unicycle_cvar")]
+    proc = _run(tmp_path, f"checkpoint={sweep}", "inflations=[]")
+    assert proc.returncode == 0, proc.stderr
+    (out,) = tmp_path.glob("outputs/evaluate/*")
+    results = json.loads((out / "results.json").read_text())["results"]
+    assert [r["evaluation"]["risk_name"] for r in results.values()] == ["Expectation()", "CVaR(alpha=0.05)"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    proc = _run(tmp_path, f"checkpoint={empty}")
+    assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1
+    assert "without checkpoints/final.pt" in proc.stderr
