@@ -21,11 +21,12 @@ ENGINES = ("adjoint", "reverse", "pathwise")
 
 def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
                       scheme: str = "euler", chunk_size: int | None = None,
-                      engine: str = "reverse") -> Rollout:
+                      engine: str = "adjoint") -> Rollout:
     """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into ``policy``'s ``.grad``.
 
     noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
-    (costs and collision flags; states are not kept).
+    (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
+    fastest (the trainer's default too); the three agree to rounding.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine={engine!r}; expected one of {ENGINES}")

@@ -195,7 +195,7 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
         return rollout.costs
     if method == "autograd":
         policy.zero_grad(set_to_none=False)
-        return weighted_gradient(system, policy, noise, weights).costs
+        return weighted_gradient(system, policy, noise, weights, engine="reverse").costs
     if method == "torchsde":
         costs, _ = torchsde_rollout(Plain(system), policy, noise)
     elif method == "plain":

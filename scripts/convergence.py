@@ -52,6 +52,7 @@ OLD = {
                  "algorithm.beta=0.1"],
     "astrobee": ["algorithm.eta=0.1", "algorithm.eta_feedforward=0", "algorithm.eta_gain=0.1", "algorithm.beta=0.03"],
 }
+DEFAULT_N = int(compose_train(["output_dir=unused"]).scenarios.n_paths)  # conf/scenarios/default.yaml
 QUIET = ["logging.progress=false", "logging.figure_every=0", "logging.checkpoint_every=0", "logging.n_trajectories=0",
          "logging.num_threads=1"]
 
@@ -59,7 +60,7 @@ QUIET = ["logging.progress=false", "logging.figure_every=0", "logging.checkpoint
 def overrides(system: str, recipe: str, seed: int, extra: list[str]) -> list[str]:
     base = [f"system={system}", f"scenarios.seed={seed}"]
     if recipe == "old":  # the preset's system, optimizer and risk; its own steps; the default N
-        return [f"experiment={PRESETS[system]}", *base, "scenarios.n_paths=1024", *OLD["common"], *OLD[system],
+        return [f"experiment={PRESETS[system]}", *base, f"scenarios.n_paths={DEFAULT_N}", *OLD["common"], *OLD[system],
                 *extra]
     return [*base, *extra]
 
@@ -138,6 +139,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--systems", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
+    parser.add_argument("--recipes", nargs="+", default=["old", "new"], choices=["old", "new"],
+                        help="which recipes to run (the best known ρ is the lowest of the runs made)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (one torch thread each)")
     parser.add_argument("--tolerance", type=float, default=0.01, help="relative distance to the best known ρ")
     parser.add_argument("--quick", action="store_true", help="N = 256, 60 iterations, one seed: a smoke run")
@@ -159,7 +162,7 @@ def main(argv=None) -> int:
         print(f"{system}: {ref.summary()}", file=sys.stderr, flush=True)
         record = reference_record(ref)
         for seed in seeds:
-            for recipe in ("old", "new"):
+            for recipe in args.recipes:
                 out = str(Path(args.work_dir) / f"{system}_{recipe}_seed{seed}")
                 jobs.append((system, recipe, seed, extra, record, out, eval_paths))
     began = time.perf_counter()

@@ -19,6 +19,11 @@ N_PATHS = 128
 # the required agreement with simulate + autograd; observed: ~3e-7 in float32 (the forward repeats
 # simulate's float operations, the backward sums in another order) and ~1e-15 in float64
 RTOL = {torch.float32: 1e-5, torch.float64: 1e-10}
+# fast_rollout against simulate: the same operations fused differently by the CPU's kernels, so
+# in float32 a cost of 10⁴–10⁵ (deep in an obstacle's penalty) carries the rounding of S = 200
+# steps, S·ε ≈ 1.2e-5 and a few times that at worst: 3.6e-5 was seen on one path of 512 on an
+# AMD EPYC machine, while an earlier one agreed to 1e-5
+FAST_RTOL = {torch.float32: 1e-4, torch.float64: 1e-10}
 
 
 # ----- problems ----------------------------------------------------------------
@@ -97,13 +102,13 @@ def test_adjoint_equals_autograd_on_presets(name, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("name", ["unicycle", "astrobee"])
 def test_fast_rollout_equals_simulate(name, dtype):
-    """The forward-only path gives simulate's costs (1e-5 f32, 1e-10 f64) and the very same collision flags."""
+    """The forward-only path gives simulate's costs (1e-4 f32, 1e-10 f64) and the very same collision flags."""
     system, policy = _preset_problem(name, dtype, seed=3)
     noise = NoiseSource.for_system(system, 2).increments(0, 4 * N_PATHS, dtype=dtype)
     with torch.no_grad():
         expected = simulate(system, policy, noise)
     rollout = fast_rollout(system, policy, noise)
-    torch.testing.assert_close(rollout.costs, expected.costs, rtol=RTOL[dtype], atol=0)
+    torch.testing.assert_close(rollout.costs, expected.costs, rtol=FAST_RTOL[dtype], atol=0)
     assert torch.equal(rollout.collided, expected.collided)
     assert 0 < expected.collided.float().mean() < 1
     assert rollout.states is None and not rollout.costs.requires_grad

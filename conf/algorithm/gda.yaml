@@ -14,7 +14,7 @@ iterations: 3000      # the iteration budget: the stopping rule ends a settled r
 engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once
 schedule:             # every step size × a factor of the iteration: constant | cosine (1 → 0) | tail (1, then linear to 0 over the last fraction)
-  name: tail
+  name: cosine
   fraction: 0.2
 selection: best       # the returned policy: best (lowest training ρ, the start included) | last
 stopping:             # converged when the training ρ varied by < rtol (relative) over the last window iterations, at its best; window 0: run the whole budget

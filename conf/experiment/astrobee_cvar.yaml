@@ -21,6 +21,7 @@ algorithm:
   eta_gain: 0.1
   iterations: 1000
   stopping: {window: 50}   # as the study ran (docs/results.md)
+  schedule: {name: tail, fraction: 0.2}   # the study's decay (the default is now cosine)
   safeguard: {regrow: 0}
 optimizer:
   betas: [0.9, 0.99]

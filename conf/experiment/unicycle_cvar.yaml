@@ -15,6 +15,7 @@ risk:
 algorithm:
   eta: 0.05
   stopping: {window: 50}
+  schedule: {name: tail, fraction: 0.2}   # the study's decay (the default is now cosine)
   safeguard: {regrow: 0}
 optimizer:
   betas: [0.9, 0.99]
