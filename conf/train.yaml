@@ -24,6 +24,8 @@ reference:
 # algorithm.chunk_size, logging.* and scenarios.device may change; any other difference from
 # the checkpoint's config is refused (listed as key: old → new) unless allow_config_change=true.
 # system.steps, scenarios.n_paths and the system class fix the saved shapes: never changeable.
+# The step schedule is a function of (iteration, algorithm.iterations): with the default cosine,
+# a resume to a larger budget goes on along the new budget's cosine (schedule.name=constant does not).
 resume: null
 allow_config_change: false
 

@@ -284,8 +284,10 @@ def test_signal_finishes_the_iteration_checkpoints_and_exits(tmp_path, signum, c
     SIGTERM through ``train.py resume=<run>`` alone, which goes on in the run's own directory)
     gives bitwise what k + 1 straight iterations give, with one TensorBoard value per step."""
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, str(TRAIN), *TINY, "algorithm.iterations=100000", f"output_dir={run}"],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the budget changes from 100000 to k + 1: a schedule that does not depend on it (cosine's does)
+    proc = subprocess.Popen([sys.executable, str(TRAIN), *TINY, CONSTANT, "algorithm.iterations=100000",
+                             f"output_dir={run}"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     deadline = time.time() + 120  # a bound for a stuck start, not a timing assertion
     while time.time() < deadline and not (run / "checkpoints" / "last.pt").exists():
         time.sleep(0.05)
@@ -298,12 +300,12 @@ def test_signal_finishes_the_iteration_checkpoints_and_exits(tmp_path, signum, c
     assert [step for step, _ in _scalars(run)["train/risk"]] == list(range(k))
     assert "Interrupted" in out
     if signum == signal.SIGTERM:  # resume= alone (no output_dir): it goes on in the run's own directory
-        done = subprocess.run([sys.executable, str(TRAIN), *TINY, f"algorithm.iterations={k + 1}", f"resume={run}"],
-                              cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        done = subprocess.run([sys.executable, str(TRAIN), *TINY, CONSTANT, f"algorithm.iterations={k + 1}",
+                               f"resume={run}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr
     else:
-        train(_cfg(run, f"algorithm.iterations={k + 1}", f"resume={run}"))
-    straight = train(_cfg(tmp_path / "straight", f"algorithm.iterations={k + 1}"))
+        train(_cfg(run, f"algorithm.iterations={k + 1}", f"resume={run}", CONSTANT))
+    straight = train(_cfg(tmp_path / "straight", f"algorithm.iterations={k + 1}", CONSTANT))
     _assert_same_state(load_checkpoint(run / "checkpoints" / "final.pt"), load_checkpoint(straight.checkpoint))
     assert [step for step, _ in _scalars(run)["train/risk"]] == list(range(k + 1))
 

@@ -108,9 +108,11 @@ def test_tensorboard_has_every_tag_and_finite_values(tiny_run):
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
     """2 iterations, then resume to 4, gives the same history and weights as 4 iterations at once
     (noise keyed by (seed, path), Adam moments and ζ restored from the checkpoint)."""
-    first = train(_cfg(tmp_path / "a", "algorithm.iterations=2"))
-    resumed = train(_cfg(tmp_path / "b", "algorithm.iterations=4", f"resume={first.run_dir}"))
-    straight = train(_cfg(tmp_path / "c", "algorithm.iterations=4"))
+    # a step schedule that does not depend on the budget (cosine's does: 2 then 4 is another schedule)
+    constant = "algorithm.schedule.name=constant"
+    first = train(_cfg(tmp_path / "a", "algorithm.iterations=2", constant))
+    resumed = train(_cfg(tmp_path / "b", "algorithm.iterations=4", f"resume={first.run_dir}", constant))
+    straight = train(_cfg(tmp_path / "c", "algorithm.iterations=4", constant))
     assert resumed.iterations == 4 and resumed.history == straight.history
     a, b = load_checkpoint(resumed.checkpoint)["policy"], load_checkpoint(straight.checkpoint)["policy"]
     assert all(torch.equal(a[k], b[k]) for k in a)
