@@ -278,24 +278,29 @@ def resolve_checkpoint_path(path: str | os.PathLike) -> Path:
         raise CheckpointError(path, "no such file or directory")
     if not path.is_dir():
         return path
-    for folder in (path / "checkpoints", path):
+    found = _run_checkpoint(path)
+    if found is None:
+        raise CheckpointError(path, "a directory without checkpoints/final.pt or checkpoints/last.pt")
+    return found
+
+
+def _run_checkpoint(folder: Path) -> Path | None:
+    """A run directory's checkpoint: ``checkpoints/final.pt``, else ``checkpoints/last.pt`` (or the
+    same files in ``folder`` itself); None when it holds none."""
+    for inner in (folder / "checkpoints", folder):
         for name in ("final.pt", "last.pt"):
-            if (folder / name).is_file():
-                return folder / name
-    raise CheckpointError(path, "a directory without checkpoints/final.pt or checkpoints/last.pt")
-
-
-def _has_checkpoint(folder: Path) -> bool:
-    return any((f / name).is_file() for f in (folder / "checkpoints", folder) for name in ("final.pt", "last.pt"))
+            if (inner / name).is_file():
+                return inner / name
+    return None
 
 
 def sweep_runs(path: str | os.PathLike) -> list[Path] | None:
     """The runs of a sweep folder (a ``-m`` multirun: ``<sweep>/<job>/checkpoints/...``) in job
     order, or None when ``path`` is not one: a file, a run, or a folder with no run inside."""
     path = Path(path).expanduser()
-    if not path.is_dir() or _has_checkpoint(path):
+    if not path.is_dir() or _run_checkpoint(path) is not None:
         return None
-    runs = [child for child in path.iterdir() if child.is_dir() and _has_checkpoint(child)]
+    runs = [child for child in path.iterdir() if child.is_dir() and _run_checkpoint(child) is not None]
     if not runs:
         return None
     def order(run: Path):  # Hydra names a job <number>_<choices>: 10 after 9

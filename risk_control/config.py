@@ -35,6 +35,7 @@ from .gradients import ENGINES
 from .methods import METHODS
 from .policy import Policy
 from .risk import CVaR, RiskMeasure
+from .export import FORMATS as EXPORT_FORMATS
 from .schedule import SCHEDULES, SELECTIONS, STEP_SCALES
 from .schema import (Bool, Choice, Choices, ConfigError, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts,
                      Texts, Variants, check, show)
@@ -220,7 +221,7 @@ EVALUATE_SCHEMA = Node({
 
 EXPORT_SCHEMA = Node({
     "checkpoint": Text(nullable=True),
-    "formats": Choices(("pt2", "npz")),
+    "formats": Choices(EXPORT_FORMATS),
     "output_dir": Text(nullable=True),
 })
 
