@@ -30,6 +30,7 @@ hydra:
     dir: outputs/multirun_evaluate/${now:%Y-%m-%d_%H-%M-%S}_${unique:}
     subdir: ${hydra.job.num}
   job:
+    name: evaluate           # the log file's name (evaluate.log), whichever door ran the command
     chdir: false
   help:   # Hydra's template, with this script's own groups only (conf/ is shared by the scripts)
     template: |

@@ -9,6 +9,8 @@ hydra:
   run:
     dir: .
   output_subdir: null   # no .hydra/ folder: export writes only its files
+  job:
+    name: export
   help:   # Hydra's template (this script composes no config group)
     template: |
       ${hydra.help.header}

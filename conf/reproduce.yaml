@@ -62,6 +62,7 @@ hydra:
     dir: outputs/reproduce/${now:%Y-%m-%d_%H-%M-%S}_${hydra:runtime.choices.reproduce}
   output_subdir: null        # config.yaml in the run directory holds the resolved config
   job:
+    name: reproduce           # the log file's name (reproduce.log), whichever door ran the command
     chdir: false
   help:   # Hydra's template, with this script's own groups only (conf/ is shared by the scripts)
     template: |

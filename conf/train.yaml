@@ -17,6 +17,8 @@ defaults:
 reference:
   iterations: 100
   continuation: [0.0, 0.1, 1.0]
+  cache: true    # reuse the solve of the same system and settings (risk_control/reference_cache.py:
+                 # $RISK_CONTROL_CACHE, default ~/.cache/risk_control); false: solve every run
 
 # Continue from a checkpoint (a file or a run directory) up to algorithm.iterations, in the
 # checkpoint's own run directory unless output_dir is given: its tb/ and checkpoints/ go on,
@@ -44,6 +46,7 @@ hydra:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${unique:}
     subdir: ${hydra.job.num}_${hydra.runtime.choices.system}_${hydra.runtime.choices.risk}${oc.select:risk.alpha,""}
   job:
+    name: train           # the log file's name (train.log), whichever door ran the command
     chdir: false
   help:   # Hydra's template, with training's own groups only (conf/ also holds reproduce.py's)
     template: |

@@ -20,6 +20,7 @@ problem unless ``allow_config_change=true``.
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
 import uuid
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ from .sde import SCHEMES
 from .systems.base import System
 
 __all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
-           "check_resume_config", "check_saved_config", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
+           "check_resume_config", "check_saved_config", "config_on_resume", "command_line_keys", "resume_directory", "TRAIN_SCHEMA", "EVALUATE_SCHEMA",
            "FREE_ON_RESUME", "FIXED_ON_RESUME", "build_parts", "build_system", "build_risk", "build_optimizer",
            "checkpoint_parts", "checkpoint_paths", "check_evaluation_memory", "compose_train", "register_resolvers",
            "run_token", "resolve_device", "resolve_dtype", "Parts", "CheckpointParts"]
@@ -81,7 +82,16 @@ def resume_directory(resume: str | None, default: str) -> str:
     return str(found) if found is not None else default
 
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+def _conf_dir() -> Path:
+    """The configs' folder: the installed package data ``risk_control.conf`` (an editable
+    install maps it to the repository's conf/), or conf/ beside the package in a bare checkout."""
+    spec = importlib.util.find_spec("risk_control.conf")
+    if spec is not None and spec.origin:
+        return Path(spec.origin).resolve().parent
+    return Path(__file__).resolve().parents[1] / "conf"
+
+
+CONF_DIR = _conf_dir()
 
 
 def compose_train(overrides: Iterable[str]) -> DictConfig:
@@ -187,7 +197,8 @@ TRAIN_SCHEMA = Node({
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
     "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
                      "n_trajectories": Int(0), "progress": Bool(), "num_threads": Int(1, nullable=True)}),
-    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0)}),
+    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0),
+                           "cache": Bool(required=False)}),
     "system": SYSTEM_SCHEMA,
     "risk": RISK_SCHEMA,
     "optimizer": OPTIMIZER_SCHEMA,
@@ -332,7 +343,7 @@ def checkpoint_paths(cfg: DictConfig) -> list[str]:
 # ----------------------------------------------------------------- resume
 # Keys a resumed run may change freely: how long it runs, how it logs, where and in what
 # pieces it computes. A prefix covers its whole group.
-FREE_ON_RESUME = ("algorithm.iterations", "algorithm.chunk_size", "logging", "scenarios.device", "resume",
+FREE_ON_RESUME = ("algorithm.iterations", "algorithm.chunk_size", "logging", "scenarios.device", "reference.cache", "resume",
                   "allow_config_change", "output_dir", "distributed", "hydra")
 # Keys that fix the shapes of what a checkpoint holds (ζ (N,), v (S, m)): never changeable.
 FIXED_ON_RESUME = ("system._target_", "system.steps", "scenarios.n_paths")
@@ -379,6 +390,54 @@ def check_saved_config(saved: str, where: str) -> None:
         registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(saved), resolve=False), "config")
     except ConfigError as error:
         raise ConfigError(f"{where}: the checkpoint's {error}") from None
+
+
+# Keys of the run being started, never of the checkpoint's run: where it writes, what it resumes.
+RUN_KEYS = ("resume", "output_dir", "allow_config_change", "warm_start")
+
+
+def _leaves(cfg: DictConfig) -> dict[str, Any]:
+    """Every leaf of ``cfg`` but the run's own keys, resolved."""
+    keep = [key for key in cfg if key not in RUN_KEYS]
+    return _flatten(OmegaConf.to_container(OmegaConf.masked_copy(cfg, keep), resolve=True))
+
+
+def config_on_resume(cfg: DictConfig, base: DictConfig, saved: str, explicit: Iterable[str] = ()) -> DictConfig:
+    """The config a ``resume=`` run goes on with: the checkpoint's ``saved`` config (YAML text),
+    changed at every leaf where ``cfg`` (the command line's composition) differs from ``base``
+    (the same composition without the command line's changes). So a resume restates nothing:
+    a sweep job's own overrides come back from its checkpoint, and what the command line does
+    change is then allowed or refused by :func:`check_resume_config` as any change is; keys (or
+    groups) in ``explicit``, named on the command line, count as changes even at the default. Keys the
+    saved config lacks (added to conf/ since) come from ``cfg`` where they belong to the same
+    class; :data:`RUN_KEYS` always come from ``cfg``."""
+    check_saved_config(saved, f"resume={cfg.get('resume')}")
+    out = OmegaConf.create(saved)
+    old, new, defaults = _flatten(OmegaConf.to_container(out)), _leaves(cfg), _leaves(base)
+    classes = {key[:-len("._target_")] for key in new if key.endswith("._target_")}
+    for key, value in new.items():
+        owner = next((c for c in classes if key.startswith(c + ".")), None)
+        same_class = owner is None or old.get(f"{owner}._target_") == new.get(f"{owner}._target_")
+        if value != defaults.get(key, ABSENT) or _covered(key, explicit) or (key not in old and same_class):
+            OmegaConf.update(out, key, value, force_add=True)
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    for key in RUN_KEYS:
+        if key in raw:
+            out[key] = raw[key]  # output_dir may be an interpolation on resume
+    return out
+
+
+def command_line_keys() -> list[str]:
+    """The keys and groups the running Hydra app's command line set (``a.b=1`` gives ``a.b``,
+    ``system=astrobee`` gives ``system``); empty outside an app."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        task = list(HydraConfig.get().overrides.task)
+    except Exception:  # noqa: BLE001 - not inside a Hydra app
+        return []
+    return [o.key_or_group for o in OverridesParser.create().parse_overrides(task)]
 
 
 def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:

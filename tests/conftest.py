@@ -1,21 +1,21 @@
 """Fixtures that several test modules share."""
 from __future__ import annotations
 
-import importlib.util
+import atexit
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
 
+from risk_control.reference_cache import CACHE_ENV
+
+# The reference-solve cache of the whole session (subprocesses inherit it): never the user's.
+os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="risk_control_test_cache_")
+atexit.register(shutil.rmtree, os.environ[CACHE_ENV], True)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="session")
-def evaluate_script():
-    """``scripts/evaluate.py`` loaded as a module (it is a script, outside the package), once."""
-    spec = importlib.util.spec_from_file_location("evaluate_script", ROOT / "scripts" / "evaluate.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture

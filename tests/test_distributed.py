@@ -33,6 +33,7 @@ from risk_control.risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviatio
 from risk_control.sde import NoiseSource
 from risk_control.systems import Unicycle
 from risk_control.training import SCALARS, train
+from risk_control import evaluation_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -297,11 +298,11 @@ def test_torchrun_resume_continues_the_same_run(trained):
     _assert_same_run(load_checkpoint(trained["resumed"]), load_checkpoint(trained["one"]))
 
 
-def test_torchrun_evaluation_counts_equal_one_process(trained, evaluate_script):
+def test_torchrun_evaluation_counts_equal_one_process(trained):
     """``torchrun --nproc_per_node=2 scripts/evaluate.py``: the collision counts (400 paths, and
     200 per inflation level) equal one process's exactly, the mean cost to float32 rounding."""
     tmp, checkpoint = trained["tmp"], trained["one"]
-    (one,) = evaluate_script.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
+    (one,) = evaluation_run.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
                                                    f"output_dir={tmp / 'eval_one'}"]))["results"].values()
     done, _ = _launch(ROOT / "scripts" / "evaluate.py", *TINY_EVAL, f"checkpoint={checkpoint}",
                       f"output_dir={tmp / 'eval_two'}", f"hydra.run.dir={tmp / 'eval_two'}", cwd=tmp)

@@ -18,6 +18,7 @@ from risk_control.config import ConfigError, build_system
 from risk_control.policy import Policy
 from risk_control.sde import NoiseSource, simulate
 from risk_control.training import train
+from risk_control import evaluation_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, SCRIPT = ROOT / "conf", ROOT / "scripts" / "evaluate.py"
@@ -68,11 +69,11 @@ def test_two_checkpoints_give_one_table_and_all_files(tmp_path, runs):
     assert results["neutral"]["evaluation"]["risk_name"] == "Expectation()"
 
 
-def test_result_matches_an_independent_rollout_on_the_default_seed(tmp_path, runs, evaluate_script):
+def test_result_matches_an_independent_rollout_on_the_default_seed(tmp_path, runs):
     """The collision count and mean cost equal a direct simulation of the checkpoint's weights on
     paths 0..n-1 of seed = training seed + 1_000_003: the policy is rebuilt from the file alone."""
     cfg = _compose("evaluate", [*TINY_EVAL, f"checkpoint={runs['cvar']}", f"output_dir={tmp_path}"])
-    payload = evaluate_script.evaluate(cfg)
+    payload = evaluation_run.evaluate(cfg)
     (entry,) = payload["results"].values()
     record = load_checkpoint(runs["cvar"])
     assert entry["evaluation"]["seed"] == entry["training_seed"] + SEED_OFFSET == SEED_OFFSET
@@ -91,11 +92,11 @@ def test_result_matches_an_independent_rollout_on_the_default_seed(tmp_path, run
     assert (tmp_path / "results.json").is_file()
 
 
-def test_inflations_empty_skips_the_sweep(tmp_path, runs, evaluate_script):
+def test_inflations_empty_skips_the_sweep(tmp_path, runs):
     """inflations=[] evaluates once, with no inflation rows and no inflation table."""
     cfg = _compose("evaluate", [*TINY_EVAL, "inflations=[]", "n_trajectories=0", f"checkpoint={runs['expectation']}",
                                 f"output_dir={tmp_path}"])
-    (entry,) = evaluate_script.evaluate(cfg)["results"].values()
+    (entry,) = evaluation_run.evaluate(cfg)["results"].values()
     assert entry["inflation"] == []
     assert "obstacles grow" not in (tmp_path / "results.md").read_text()
     assert not list(tmp_path.glob("trajectories_*.png"))
@@ -115,16 +116,16 @@ def test_missing_checkpoint_exits_1_naming_the_file(tmp_path):
     assert proc.returncode == 1 and proc.stderr.strip() == "error: checkpoint no/such/run: no such file or directory"
 
 
-def test_refusals_before_any_simulation(tmp_path, runs, evaluate_script):
+def test_refusals_before_any_simulation(tmp_path, runs):
     """The training seed itself, an unreadable file and a matching system check, called in-process."""
     base = [*TINY_EVAL, f"output_dir={tmp_path}"]
     with pytest.raises(ConfigError, match="seed=0 is the training seed"):
-        evaluate_script.evaluate(_compose("evaluate", [*base, f"checkpoint={runs['cvar']}", "seed=0"]))
+        evaluation_run.evaluate(_compose("evaluate", [*base, f"checkpoint={runs['cvar']}", "seed=0"]))
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 64)
     with pytest.raises(CheckpointError, match="junk.pt"):
-        evaluate_script.evaluate(_compose("evaluate", [*base, f"checkpoint={tmp_path / 'junk.pt'}"]))
+        evaluation_run.evaluate(_compose("evaluate", [*base, f"checkpoint={tmp_path / 'junk.pt'}"]))
     assert not (tmp_path / "results.json").exists()
-    payload = evaluate_script.evaluate(_compose("evaluate", [*base, f"checkpoint={runs['cvar']}", "system=unicycle",
+    payload = evaluation_run.evaluate(_compose("evaluate", [*base, f"checkpoint={runs['cvar']}", "system=unicycle",
                                                     "inflations=[]", "seed=7"]))
     assert next(iter(payload["results"].values()))["evaluation"]["seed"] == 7
 

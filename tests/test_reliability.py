@@ -33,6 +33,7 @@ import risk_control.training_run as training_run
 from risk_control.checkpoint import load_checkpoint, non_finite_entries
 from risk_control.config import ConfigError
 from risk_control.training import SCALARS, TrainingDiverged, train
+from risk_control import evaluation_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, TRAIN, EVALUATE = ROOT / "conf", ROOT / "scripts" / "train.py", ROOT / "scripts" / "evaluate.py"
@@ -436,7 +437,7 @@ def test_ten_to_the_six_paths_fit_in_2_gib(tmp_path, checkpoint):
     assert json.loads((tmp_path / "results.json").read_text())["results"]  # it did evaluate
 
 
-def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkpoint, evaluate_script,
+def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkpoint,
                                                                  interrupt_on_call, monkeypatch):
     """An evaluation stopped midway (Ctrl-C in its 3rd chunk) writes no results.json; run again
     into the same directory it gives exactly the result of an evaluation never interrupted."""
@@ -444,20 +445,20 @@ def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkp
 
     real = interrupt_on_call(evaluation, "fast_rollout", 3)  # the chunk simulator evaluate_policy calls
     with pytest.raises(KeyboardInterrupt):
-        evaluate_script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
+        evaluation_run.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
     assert not (tmp_path / "a" / "results.json").exists()
-    evaluate_script.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
+    evaluation_run.evaluate(_evaluate_cfg(tmp_path / "a", checkpoint))
     monkeypatch.setattr(evaluation, "fast_rollout", real)
-    evaluate_script.evaluate(_evaluate_cfg(tmp_path / "b", checkpoint))
+    evaluation_run.evaluate(_evaluate_cfg(tmp_path / "b", checkpoint))
     assert _results(tmp_path / "a") == _results(tmp_path / "b")
 
 
-def test_results_json_is_replaced_atomically(tmp_path, checkpoint, evaluate_script, monkeypatch):
+def test_results_json_is_replaced_atomically(tmp_path, checkpoint, monkeypatch):
     """A crash while results.json is being rewritten (injected at the fsync, after the bytes are
     written to the temporary file) leaves the previous complete results.json and no temporary."""
     import risk_control.checkpoint as checkpoint_module
 
-    evaluate_script.evaluate(_evaluate_cfg(tmp_path, checkpoint))
+    evaluation_run.evaluate(_evaluate_cfg(tmp_path, checkpoint))
     before = (tmp_path / "results.json").read_bytes()
     real = checkpoint_module.os.fsync
 
@@ -469,7 +470,7 @@ def test_results_json_is_replaced_atomically(tmp_path, checkpoint, evaluate_scri
 
     monkeypatch.setattr(checkpoint_module.os, "fsync", crash)
     with pytest.raises(KeyboardInterrupt):
-        evaluate_script.evaluate(_evaluate_cfg(tmp_path, checkpoint, "n_paths=3000"))
+        evaluation_run.evaluate(_evaluate_cfg(tmp_path, checkpoint, "n_paths=3000"))
     assert (tmp_path / "results.json").read_bytes() == before
     assert not list(tmp_path.glob(".*.tmp"))
     assert json.loads(before)["results"]

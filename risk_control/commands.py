@@ -1,0 +1,203 @@
+"""The command line: ``risk-control train|evaluate|reproduce|export [Hydra overrides]``.
+
+The same commands run as ``python -m risk_control <command> ...`` and as the repository's
+``python scripts/<command>.py ...`` (thin wrappers of :func:`run`). Each is a Hydra app on the
+configs shipped with the package (:data:`risk_control.config.CONF_DIR`, the repository's
+conf/), so every override, ``-m`` sweep, ``--help`` and ``--config-dir`` works the same way
+through each door::
+
+    risk-control train system=astrobee
+    risk-control train --config-dir my_conf system=my_system     # your own system's config
+    risk-control evaluate checkpoint=outputs/train/<day>/<run>
+    risk-control reproduce reproduce=quick
+    risk-control export checkpoint=<run>
+
+Exit codes: 0 done; 1 a bad configuration or checkpoint, or a diverged run (one line on
+stderr, also for a misspelled key or an unknown command); 128 + signal number when stopped by
+a signal (130 SIGINT, 143 SIGTERM) after writing what the stop promises.
+"""
+from __future__ import annotations
+
+import logging
+import shlex
+import signal
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+import hydra
+from omegaconf import DictConfig, open_dict
+
+from .checkpoint import CheckpointError, load_checkpoint, run_directory
+from .cli import (EXIT_ERROR, GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir, make_run_dir,
+                  signal_exit_code)
+from .config import (CONF_DIR, EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA, ConfigError, checkpoint_parts,
+                     register_resolvers)
+from .schema import Node, check
+
+__all__ = ["main", "run", "COMMANDS"]
+
+register_resolvers()
+_state: dict[str, object] = {"startup": None, "invoked_as": "risk-control"}
+
+
+def _hydra_app(config_name: str) -> Callable[[Callable[[DictConfig], object]], Callable[[], object]]:
+    return hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)
+
+
+def _begin(on_signal: Callable) -> None:
+    """First thing in each app: give stderr back, and make SIGINT / SIGTERM stop it (SIGINT too
+    when a background launch set it to "ignore")."""
+    startup = _state["startup"]
+    if isinstance(startup, StartupErrors):
+        startup.release()
+    for signum in GracefulStop.SIGNALS:
+        signal.signal(signum, on_signal)
+
+
+def _refuse(error: Exception) -> None:
+    """One line on stderr (and in the run's log), no empty run folder left behind, exit 1."""
+    print(f"error: {error}", file=sys.stderr)
+    file_log(f"error: {error}", logging.ERROR)
+    discard_refused_run(hydra_run_dir())
+    sys.exit(EXIT_ERROR)
+
+
+def _exit_now(signum, frame):
+    # Until train() installs its graceful stop (after validation), a signal just ends the process.
+    raise SystemExit(signal_exit_code(signum))
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signum)
+
+
+@_hydra_app("train")
+def _train(cfg: DictConfig) -> float:
+    from .training import TrainingDiverged, train
+
+    _begin(_exit_now)
+    try:
+        result = train(cfg)
+    except (ConfigError, CheckpointError, TrainingDiverged) as error:
+        _refuse(error)
+    print(result.summary())
+    file_log(result.summary())
+    for line in result.warnings():  # not converged, or colliding more than the start: one line each
+        print(line, file=sys.stderr)
+        file_log(line, logging.WARNING)
+    if result.interrupted:
+        sys.exit(signal_exit_code(result.stop_signal or signal.SIGINT))
+    return result.final["risk"]  # the objective a Hydra sweeper (e.g. Optuna) minimises
+
+
+@_hydra_app("evaluate")
+def _evaluate(cfg: DictConfig) -> None:
+    from .evaluation_run import evaluate
+
+    _begin(_interrupt)
+    try:
+        evaluate(cfg)
+    except (ConfigError, CheckpointError) as error:
+        _refuse(error)
+    except KeyboardInterrupt as stop:
+        print("interrupted: nothing written for the unfinished evaluation; run it again for the same result",
+              file=sys.stderr)
+        sys.exit(signal_exit_code(stop.args[0] if stop.args else signal.SIGINT))
+
+
+@_hydra_app("reproduce")
+def _reproduce(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from .reproduce import run_study
+    from .reproduce_stages import StudyDiverged
+
+    _begin(_interrupt)
+    if cfg.command is None:  # how to run this study again, for the report
+        with open_dict(cfg):
+            cfg.command = " ".join([str(_state["invoked_as"]), *map(shlex.quote, HydraConfig.get().overrides.task)])
+    try:
+        summary = run_study(cfg)
+    except (ConfigError, CheckpointError, StudyDiverged) as error:
+        _refuse(error)
+    except KeyboardInterrupt as stop:
+        print("interrupted: the finished stages are on disk; go on with resume=true", file=sys.stderr)
+        sys.exit(signal_exit_code(stop.args[0] if stop.args else signal.SIGINT))
+    if cfg.strict and summary["passed"] < len(summary["checks"]):
+        sys.exit(EXIT_ERROR)
+
+
+def export(cfg: DictConfig) -> list[Path]:
+    """Write the checkpoint's policy in each of ``cfg.formats`` (conf/export.yaml); the paths written."""
+    from .export import export_policy
+
+    check(cfg, EXPORT_SCHEMA)
+    if cfg.checkpoint is None:
+        raise ConfigError("checkpoint is missing: pass checkpoint=<file or run dir>")
+    record = load_checkpoint(cfg.checkpoint)
+    parts = checkpoint_parts(record)
+    run_dir = run_directory(record["path"])
+    target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(record["path"]).parent) / "export"
+    make_run_dir(target, "output_dir")
+    return export_policy(parts.policy, target, list(cfg.formats), system=str(record["system"]))
+
+
+@_hydra_app("export")
+def _export(cfg: DictConfig) -> None:
+    _begin(_exit_now)
+    try:
+        written = export(cfg)
+    except (ConfigError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(EXIT_ERROR)
+    for path in written:
+        print(path)
+
+
+def _reproduce_schema() -> Node:
+    from .reproduce import SCHEMA
+
+    return SCHEMA
+
+
+# name: (the Hydra app, its schema for one-line startup errors, what it does)
+COMMANDS: dict[str, tuple[Callable[[], object], Callable[[], Node], str]] = {
+    "train": (_train, lambda: TRAIN_SCHEMA, "train a policy (conf/train.yaml)"),
+    "evaluate": (_evaluate, lambda: EVALUATE_SCHEMA, "evaluate checkpoints on fresh paths (conf/evaluate.yaml)"),
+    "reproduce": (_reproduce, _reproduce_schema, "the paper's study on both systems (conf/reproduce.yaml)"),
+    "export": (_export, lambda: EXPORT_SCHEMA, "write a trained policy as files that need no risk_control"),
+}
+
+
+def run(name: str, *, invoked_as: str | None = None) -> None:
+    """Run command ``name`` on the overrides in ``sys.argv[1:]`` (Hydra reads them there)."""
+    app, schema, _ = COMMANDS[name]
+    _state["invoked_as"] = invoked_as or f"risk-control {name}"
+    startup = StartupErrors(schema())
+    _state["startup"] = startup
+    with startup:
+        app()
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    rows = "\n".join(f"  {name:<{width}}  {about}" for name, (_, _, about) in COMMANDS.items())
+    return (f"usage: risk-control <command> [Hydra overrides ...]   (or python -m risk_control ...)\n\n"
+            f"commands:\n{rows}\n\n'risk-control <command> --help' lists the command's config groups and keys.")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``risk-control <command> [overrides]``: the console entry point."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"error: unknown command {name!r}; expected one of {', '.join(COMMANDS)} "
+              f"(risk-control --help)", file=sys.stderr)
+        return EXIT_ERROR
+    sys.argv = [f"risk-control {name}", *rest]
+    run(name)
+    return 0
