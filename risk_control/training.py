@@ -51,6 +51,7 @@ gathered and the last periodic ``last.pt`` stands.
 from __future__ import annotations
 
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -63,11 +64,12 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
-from .cli import GracefulStop, make_run_dir
+from .cli import GracefulStop, file_log, make_run_dir
 from .config import (ConfigError, Parts, build_parts, build_system, check_resume_config, check_saved_config,
-                     validate)
+                     command_line_keys, compose_train, config_on_resume, validate)
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
 from .reference import solve_reference
+from .reference_cache import reference_for
 from .schedule import Verdict
 from .training_run import SCALARS, Rejected, TrainingDiverged, TrainingRun, log_final
 
@@ -135,6 +137,12 @@ class TrainResult:
                 f"python scripts/evaluate.py checkpoint={self.run_dir}")
 
 
+def _say(line: str) -> None:
+    """One line on stderr (clear of the progress bar) and in the run's log file."""
+    tqdm.write(line, file=sys.stderr)
+    file_log(line)
+
+
 def solve_config_reference(cfg: DictConfig, system=None):
     """The reference solve that the config's ``reference`` group asks for, of ``system`` (default:
     ``cfg.system`` in float64 on the CPU): a :class:`~risk_control.reference.Reference`."""
@@ -181,6 +189,9 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     saves ``last.pt`` too, unless the step had begun changing the state.
     Raises :class:`TrainingDiverged` on non-finite numbers.
     """
+    if cfg.get("resume"):  # the run's own saved config, with the command line's changes on top
+        cfg = config_on_resume(cfg, compose_train([f"resume={cfg.resume}"]), load_checkpoint(cfg.resume)["config"],
+                               explicit=command_line_keys())
     validate(cfg)
     threads = torch.get_num_threads()
     if cfg.logging.num_threads:
@@ -238,8 +249,9 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             reference = resume["reference"]
         elif warm is not None:
             reference = warm["reference"]
-        elif reference is None:
-            reference = reference_record(solve_config_reference(cfg, parts.system))
+        elif reference is None:  # solved once per system and settings, then read from the cache
+            reference = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
+                                      say=_say if comm.is_main else lambda line: None)
         if writer is not None and resume is None:
             for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
                 writer.add_scalar(f"reference/{key}", reference[key], 0)
