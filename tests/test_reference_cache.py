@@ -1,0 +1,118 @@
+"""The reference solve cached by digest (risk_control/reference_cache.py): a second run reuses
+exactly the first one's solve and says so; the digest follows what the solve depends on and
+nothing else; racing processes, a damaged file and a planted pickle are all safe."""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+
+from risk_control.checkpoint import load_checkpoint
+from risk_control.config import build_system, compose_train
+from risk_control.reference_cache import CACHE_ENV, reference_digest, reference_for
+from risk_control.training import reference_record, solve_config_reference, train
+
+TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
+        "logging.figure_every=0", "logging.n_trajectories=0", "logging.checkpoint_every=0", "reference.iterations=20",
+        "scenarios.device=cpu"]
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    folder = tmp_path / "cache"
+    monkeypatch.setenv(CACHE_ENV, str(folder))
+    return folder
+
+
+def _cfg(tmp_path, *extra):
+    return compose_train([*TINY, f"output_dir={tmp_path / 'run'}", *extra])
+
+
+def _records(folder: Path) -> list[Path]:
+    return sorted((folder / "reference").glob("*.pt"))
+
+
+def test_a_second_run_reuses_the_first_solve_and_says_so(tmp_path, cache, capsys):
+    first = train(_cfg(tmp_path / "a"))
+    assert "reference: solved in" in capsys.readouterr().err and len(_records(cache)) == 1
+    second = train(_cfg(tmp_path / "b", "scenarios.seed=5", "risk.alpha=0.2"))  # same system: same solve
+    assert "reference: reused the cached solve" in capsys.readouterr().err
+    assert len(_records(cache)) == 1
+    fresh = reference_record(solve_config_reference(_cfg(tmp_path)))  # the known answer: a solve now
+    for key, value in fresh.items():
+        for result in (first, second):
+            cached = load_checkpoint(result.checkpoint)["reference"][key]
+            assert torch.equal(cached, value) if isinstance(value, torch.Tensor) else cached == value, key
+
+
+def test_the_digest_follows_the_solve_s_inputs_only(tmp_path):
+    base = _cfg(tmp_path)
+    system = build_system(base.system)
+    digest = reference_digest(base, system)
+    assert reference_digest(_cfg(tmp_path, "scenarios.seed=3", "risk.alpha=0.5", "algorithm.eta=0.3",
+                                 "reference.cache=false"), system) == digest
+    for change in ("reference.iterations=21", "reference.continuation=[0.0,1.0]", "system.obstacle_weight=40.0",
+                   "system=astrobee"):
+        cfg = _cfg(tmp_path, change)
+        assert reference_digest(cfg, build_system(cfg.system)) != digest, change
+
+
+def test_cache_off_writes_nothing(tmp_path, cache):
+    train(_cfg(tmp_path, "reference.cache=false"))
+    assert not cache.exists()
+
+
+def _race(args):
+    folder, out, barrier = args
+    os.environ[CACHE_ENV] = folder
+    cfg = compose_train([*TINY, f"output_dir={out}"])
+    system = build_system(cfg.system)
+    barrier.wait()  # both look for the file before either has written it
+    record = reference_for(cfg, system, lambda: reference_record(solve_config_reference(cfg, system)))
+    return {k: v.tolist() if isinstance(v, torch.Tensor) else v for k, v in record.items()}
+
+
+def test_two_processes_racing_both_get_the_solve_and_leave_one_whole_file(tmp_path, cache):
+    context = multiprocessing.get_context("spawn")
+    with context.Manager() as manager:
+        barrier = manager.Barrier(2)
+        with context.Pool(2) as pool:
+            one, two = pool.map(_race, [(str(cache), str(tmp_path / f"r{i}"), barrier) for i in range(2)])
+    assert one == two
+    (path,) = _records(cache)
+    assert not list((cache / "reference").glob(".*.tmp"))
+    loaded = torch.load(path, weights_only=True)
+    assert loaded["feedforward"].tolist() == one["feedforward"]
+
+
+class _Planted:
+    def __reduce__(self):
+        return (Path.touch, (Path(os.environ["PLANTED_MARKER"]),))
+
+
+@pytest.mark.parametrize("damage", ["garbage", "wrong shapes", "a pickle that runs code"])
+def test_an_unusable_file_is_solved_again_and_replaced(tmp_path, cache, capsys, monkeypatch, damage):
+    cfg = _cfg(tmp_path)
+    system = build_system(cfg.system)
+    solve = lambda: reference_record(solve_config_reference(cfg, system))  # noqa: E731
+    good = reference_for(cfg, system, solve)
+    (path,) = _records(cache)
+    marker = tmp_path / "marker"
+    monkeypatch.setenv("PLANTED_MARKER", str(marker))
+    if damage == "garbage":
+        path.write_bytes(b"\x00not a torch file")
+    elif damage == "wrong shapes":
+        torch.save({**good, "feedforward": torch.zeros(3, 1)}, path)
+    else:
+        path.write_bytes(pickle.dumps({"feedforward": _Planted()}))
+    lines = []
+    again = reference_for(cfg, system, solve, say=lines.append)
+    assert len(lines) == 2 and "is unusable" in lines[0] and "solving again" in lines[0], lines
+    assert "cached as" in lines[1]
+    assert not marker.exists()
+    assert torch.equal(again["feedforward"], good["feedforward"])
+    assert torch.equal(torch.load(path, weights_only=True)["feedforward"], good["feedforward"])
