@@ -83,12 +83,16 @@ def resume_directory(resume: str | None, default: str) -> str:
 
 
 def _conf_dir() -> Path:
-    """The configs' folder: the installed package data ``risk_control.conf`` (an editable
-    install maps it to the repository's conf/), or conf/ beside the package in a bare checkout."""
+    """The configs' folder: conf/ of the source checkout this package was imported from (a
+    checkout, or an editable install of one), else the installed package data ``risk_control.conf``."""
+    root = Path(__file__).resolve().parents[1]
+    if (root / "pyproject.toml").is_file() and (root / "conf" / "train.yaml").is_file():
+        return root / "conf"
     spec = importlib.util.find_spec("risk_control.conf")
-    if spec is not None and spec.origin:
-        return Path(spec.origin).resolve().parent
-    return Path(__file__).resolve().parents[1] / "conf"
+    if spec is None or not spec.origin:
+        raise ImportError("risk_control's configs are missing: neither conf/ beside the package nor the "
+                          "package data risk_control.conf (reinstall with pip install .)")
+    return Path(spec.origin).resolve().parent
 
 
 CONF_DIR = _conf_dir()
