@@ -272,14 +272,39 @@ def inflation_sweep(system: System, policy: Policy, inflations: Sequence[float] 
 
 
 def sample_trajectories(system: System, policy: Policy, *, n: int = 100, seed: int,
-                        scheme: str = "euler") -> Tensor:
-    """States (S+1, n, n_state) of the noise paths 0..n−1 of ``seed``, detached."""
-    n = _count("n", n)
-    if n <= 0:
-        raise ValueError(f"sample_trajectories: n={n} must be > 0")
-    dw = NoiseSource.for_system(system, seed).increments(0, n, dtype=system.dtype, device=system.device)
+                        scheme: str = "euler", indices: Sequence[int] | None = None) -> Tensor:
+    """States (S+1, n, n_state) of the noise paths 0..n−1 of ``seed`` (or of the paths
+    ``indices``, in that order), detached."""
+    source = NoiseSource.for_system(system, seed)
+    if indices is None:
+        n = _count("n", n)
+        if n <= 0:
+            raise ValueError(f"sample_trajectories: n={n} must be > 0")
+        dw = source.increments(0, n, dtype=system.dtype, device=system.device)
+    else:
+        picked = [_count("indices[]", int(i)) for i in indices]
+        if not picked:
+            raise ValueError("sample_trajectories: indices is empty; expected at least one path index")
+        dw = torch.cat([source.increments(i, i + 1, dtype=system.dtype, device=system.device) for i in picked], dim=1)
     with torch.no_grad():
         return simulate(system, policy, dw, scheme=scheme, keep_states=True).states
+
+
+def tail_trajectories(system: System, policy: Policy, costs: Tensor, *, seed: int, alpha: float = 0.05,
+                      limit: int = 30, start: int = 0, scheme: str = "euler") -> tuple[Tensor, str]:
+    """The paths a risk-averse reader looks at: the k = min(⌈α N⌉, ``limit``) costliest of the N
+    paths ``start .. start + N − 1`` of ``seed`` whose ``costs`` (N,) are given, worst first,
+    as states (S+1, k, n), with a legend label saying what they are."""
+    n = int(costs.numel())
+    if n == 0:
+        raise ValueError("tail_trajectories: costs is empty")
+    k = max(1, min(math.ceil(alpha * n - 1e-9), int(limit)))
+    worst = torch.topk(costs.detach().float().cpu(), k).indices + int(start)
+    states = sample_trajectories(system, policy, seed=seed, scheme=scheme, indices=worst.tolist())
+    tail = math.ceil(alpha * n - 1e-9)
+    label = (f"the {k} costliest of {n:,} paths" if k == tail else
+             f"the {k} costliest of the {tail:,} in the {100 * alpha:g} % tail of {n:,} paths")
+    return states, label
 
 
 # ------------------------------------------------------------------------ tables

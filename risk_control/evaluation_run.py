@@ -29,7 +29,8 @@ from .cli import file_log, make_run_dir
 from .config import (MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory, checkpoint_parts,
                      checkpoint_paths, resolve_device, resolve_dtype, validate_evaluation)
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
-from .evaluation import evaluate_policy, inflation_table, markdown_table, sample_trajectories, summary_fields
+from .evaluation import (evaluate_policy, format_collision, inflation_table, markdown_table, sample_trajectories,
+                         summary_fields, tail_trajectories)
 
 __all__ = ["evaluate", "SEED_OFFSET"]
 
@@ -95,6 +96,29 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
         **summary_fields(costs, collisions, common["risk"], local.collision_rate.confidence))
 
 
+TAIL_ALPHA = 0.05  # the tail the figures show: the costliest 5 % of the fresh paths
+
+
+def _trajectories(parts, result, label: str, system_name: str, n: int, seed: int, scheme: str):
+    """A light sample of ``n`` fresh paths, the costliest of the α-tail on top, collisions marked."""
+    sample = sample_trajectories(parts.system, parts.policy, n=n, seed=seed, scheme=scheme)
+    tail, tail_label = tail_trajectories(parts.system, parts.policy, result.costs, seed=seed, alpha=TAIL_ALPHA,
+                                         scheme=scheme)
+    rate = format_collision(result.collision_rate)
+    return plots.trajectories_figure(
+        parts.plot_system, sample.cpu().double(), reference=parts.policy.reference.cpu().double(),
+        tail=tail.cpu().double(), tail_label=tail_label,
+        title=f"{system_name}, {label}: collisions {rate} on {result.n_paths:,} fresh paths")
+
+
+def _by_system(entries) -> dict[str, list]:
+    """The loaded checkpoints grouped by system (one policy figure per system: same shapes)."""
+    groups: dict[str, list] = {}
+    for entry in entries:
+        groups.setdefault(str(entry[1]["system"]), []).append(entry)
+    return groups
+
+
 def evaluate(cfg: DictConfig) -> dict:
     """Evaluate every checkpoint the config names; write (rank 0) and return the results."""
     validate_evaluation(cfg)
@@ -136,11 +160,8 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
                          "training_iterations": int(record["iteration"]), "training_seed": parts.training_seed,
                          "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
         if int(cfg.n_trajectories) > 0 and comm.is_main:
-            states = sample_trajectories(parts.system, parts.policy, n=int(cfg.n_trajectories), seed=seed,
-                                         scheme=scheme)
-            _save_figure(out / f"trajectories_{_slug(label, slugs)}.png", plots.trajectories_figure(
-                parts.plot_system, states.cpu().double(), reference=parts.policy.reference.cpu().double(),
-                title=f"{record['system']}, {label}: {states.shape[1]} fresh paths"))
+            _save_figure(out / f"trajectories_{_slug(label, slugs)}.png",
+                         _trajectories(parts, result, label, record["system"], int(cfg.n_trajectories), seed, scheme))
     payload = {"config": OmegaConf.to_container(cfg, resolve=True), "results": report}
     if not comm.is_main:
         return payload
@@ -148,6 +169,14 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     positive = all(bool((c > 0).all()) for c in costs.values())
     _save_figure(out / "cost_density.png", plots.cost_density_figure(
         costs, title=f"cost density on {int(cfg.n_paths):,} fresh paths", log_x=positive))
+    if positive:
+        _save_figure(out / "cost_tail.png", plots.cost_tail_figure(
+            costs, alpha=TAIL_ALPHA, title=f"the cost's tail on {int(cfg.n_paths):,} fresh paths"))
+    for system_name, group in _by_system(entries).items():
+        _save_figure(out / f"policy_{system_name}.png", plots.policy_figure(
+            {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
+            v_ref=group[0][1]["reference"]["feedforward"], control_names=group[0][2].system.control_names,
+            state_names=group[0][2].system.state_names, title=f"{system_name}: the learned feedforward and gain"))
     table = markdown_table(results)
     markdown = f"# Evaluation on fresh paths\n\n{table}"
     if any(sweeps.values()):
@@ -155,7 +184,8 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)
-    done = f"results in {out}: results.json, results.md, cost_density.png, trajectories_*.png"
+    done = (f"results in {out}: results.json, results.md, cost_tail.png, cost_density.png, policy_*.png, "
+            "trajectories_*.png")
     print(done)
     file_log(done)
     return payload

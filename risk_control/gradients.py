@@ -9,6 +9,8 @@ Chunking bounds memory: the objective is a mean over paths, so chunk gradients a
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import Tensor
 
@@ -16,7 +18,30 @@ from .policy import Policy
 from .sde import Rollout, simulate
 from .systems.base import System
 
-ENGINES = ("adjoint", "reverse", "pathwise")
+Engine = Callable[[System, Policy, Tensor, Tensor, str], "tuple[Rollout, tuple[Tensor, Tensor]]"]
+
+
+def _reverse(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str):
+    rollout = simulate(system, policy, noise, scheme=scheme)
+    return rollout, torch.autograd.grad((weights * rollout.costs).sum(), (policy.feedforward, policy.gain))
+
+
+def _adjoint(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str):
+    from .adjoint import adjoint_gradient  # imported on first use: it imports this module's neighbours
+
+    return adjoint_gradient(system, policy, noise, weights, scheme=scheme)
+
+
+def _pathwise(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str):
+    from .pathwise import pathwise_gradient
+
+    return pathwise_gradient(system, policy, noise, weights, scheme=scheme)
+
+
+# The engine registry: name -> f(system, policy, noise chunk (S, n, d), weights (n,) already divided
+# by N, scheme) -> (rollout, (∂/∂v, ∂/∂λ)). The config's algorithm.engine names one of these.
+ENGINE_REGISTRY: dict[str, Engine] = {"adjoint": _adjoint, "reverse": _reverse, "pathwise": _pathwise}
+ENGINES = tuple(ENGINE_REGISTRY)
 
 
 def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
@@ -28,8 +53,9 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
     fastest (the trainer's default too); the three agree to rounding.
     """
-    if engine not in ENGINES:
-        raise ValueError(f"engine={engine!r}; expected one of {ENGINES}")
+    if engine not in ENGINE_REGISTRY:
+        raise ValueError(f"engine={engine!r}; expected one of {', '.join(ENGINE_REGISTRY)}")
+    run_engine = ENGINE_REGISTRY[engine]
     n_paths = noise.shape[1]
     if weights.shape != (n_paths,):
         raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
@@ -43,18 +69,7 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     parts = []
     for start in range(0, n_paths, chunk):
         sl = slice(start, min(start + chunk, n_paths))
-        if engine == "reverse":
-            rollout = simulate(system, policy, noise[:, sl], scheme=scheme)
-            loss = (weights[sl] * rollout.costs).sum() / n_paths
-            grads = torch.autograd.grad(loss, params)
-        elif engine == "adjoint":
-            from .adjoint import adjoint_gradient
-
-            rollout, grads = adjoint_gradient(system, policy, noise[:, sl], weights[sl] / n_paths, scheme=scheme)
-        else:
-            from .pathwise import pathwise_gradient
-
-            rollout, grads = pathwise_gradient(system, policy, noise[:, sl], weights[sl] / n_paths, scheme=scheme)
+        rollout, grads = run_engine(system, policy, noise[:, sl], weights[sl] / n_paths, scheme)
         for p, g in zip(params, grads):
             p.grad.add_(g)
         parts.append(rollout.detach())

@@ -15,15 +15,17 @@ import torch
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
+from matplotlib.ticker import FuncFormatter
 from torch import Tensor
 
 from .risk import CVaR
 from .systems.base import System
 
-__all__ = ["trajectories_figure", "cost_density_figure", "gradient_norm_figure", "MAX_PATHS"]
+__all__ = ["trajectories_figure", "cost_density_figure", "cost_tail_figure", "policy_figure",
+           "gradient_norm_figure", "MAX_PATHS"]
 
 MAX_PATHS = 100  # the paper's Fig. 2 draws 100; more turns the plot into a smear
-SAFE, HIT, REFERENCE = "tab:blue", "tab:red", "black"
+SAFE, TAIL, HIT, REFERENCE = "tab:blue", "tab:orange", "tab:red", "black"
 
 
 def _numpy(name: str, values: Tensor | np.ndarray | Sequence[float]) -> np.ndarray:
@@ -36,56 +38,108 @@ def _numpy(name: str, values: Tensor | np.ndarray | Sequence[float]) -> np.ndarr
     return arr
 
 
+def _first_contacts(system: System, states: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) whether each path (S+1, N, n) touches an obstacle or a wall at a grid time, and
+    (k, 2) the position of each colliding path's first contact."""
+    with torch.no_grad():
+        touching = system.collides(states)  # (S+1, N)
+        hit = touching.any(0)
+        first = touching.float().argmax(0)  # the first True of each column
+        xy = system.position(states)
+        contact = xy[first, torch.arange(states.shape[1], device=states.device)][hit]
+    return hit.cpu().numpy(), contact.cpu().double().numpy()
+
+
+def _terminal_note(system: System, xy: np.ndarray, goal: Sequence[float], reference: Tensor | None) -> str:
+    """Where the paths end: their mean distance to the goal at T (and the reference's), and
+    whether the training cost asks them to be there at all (the base class's g = 0 does not)."""
+    miss = float(np.hypot(xy[-1, :, 0] - goal[0], xy[-1, :, 1] - goal[1]).mean())
+    text = f"terminal miss |p(T) − p_goal|: paths' mean {miss:.2f} m"
+    if reference is not None:
+        end = system.position(reference.detach()[-1]).tolist()
+        text += f", reference {math.hypot(end[0] - goal[0], end[1] - goal[1]):.2f} m"
+    if type(system).terminal_cost is System.terminal_cost:
+        text += "\n(g = 0: training tracks x_ref and avoids obstacles; it has no terminal cost)"
+    return text
+
+
 def trajectories_figure(system: System, states: Tensor, reference: Tensor | None = None,
-                        title: str = "") -> Figure:
+                        title: str = "", tail: Tensor | None = None, tail_label: str = "",
+                        note: str = "") -> Figure:
     """Paths (S+1, N, n) over the corridor and the obstacles, in the plane of ``system.position``.
 
-    Draws the first ``MAX_PATHS`` paths, thin and transparent; those that collide at
-    a grid time (``system.collides``) are red and drawn on top, so they show. Discs at
-    their true radius (filled) and, if ``system.obstacles.inflation`` > 0, at the
-    inflated radius (dashed); the corridor walls; the reference (S+1, n) thick;
-    start and goal markers; equal aspect.
+    The first ``MAX_PATHS`` paths are a light sample, thin and transparent. ``tail`` (S+1, k, n),
+    when given, are the paths that matter for a risk-averse policy, e.g. the worst of the α-tail
+    by cost: drawn on top in orange, described by ``tail_label``. Every path that collides at a
+    grid time (``system.collides``) is red with an × at its first contact, above the others, so
+    that it shows. Discs at their true radius (filled) and, if ``system.obstacles.inflation`` > 0,
+    at the inflated radius (dashed); the corridor walls; the reference (S+1, n) thick; start and
+    goal markers; ``note`` (e.g. the reference's terminal miss) in a corner. The axes are cropped
+    to the corridor and the paths' extent, with equal aspect.
     """
-    if states.dim() != 3 or states.shape[2] != system.state_dim:
-        raise ValueError(f"states must be (S+1, N, n) with n={system.state_dim}, got {tuple(states.shape)}")
-    states = states[:, :MAX_PATHS].detach()
-    with torch.no_grad():
-        hit = system.collides(states).any(0).cpu().numpy()  # (N,)
-        xy = system.position(states).cpu().double().numpy()  # (S+1, N, 2)
+    for name, paths in (("states", states), ("tail", tail)):
+        if paths is not None and (paths.dim() != 3 or paths.shape[2] != system.state_dim):
+            raise ValueError(f"{name} must be (S+1, N, n) with n={system.state_dim}, got {tuple(paths.shape)}")
+    groups = [("sample", states[:, :MAX_PATHS].detach())]
+    if tail is not None and tail.shape[1] > 0:
+        groups.append(("tail", tail.detach()))
     obstacles = system.obstacles
-    fig = Figure(figsize=(10, 4), layout="constrained")
+    start = system.position(system.x0).tolist()
+    goal = system.position(system.goal).tolist()
+    drawn = {}
+    for name, paths in groups:
+        hit, contact = _first_contacts(system, paths)
+        with torch.no_grad():
+            drawn[name] = (system.position(paths).cpu().double().numpy(), hit, contact)
+    xs = np.concatenate([xy[..., 0].ravel() for xy, _, _ in drawn.values()] + [np.array([start[0], goal[0]])])
+    x_lo, x_hi = xs.min() - 0.3, xs.max() + 0.3
+    y_max = obstacles.y_max
+    y_lim = 1.06 * y_max
+    width = 10.0
+    fig = Figure(figsize=(width, min(6.0, max(2.6, width * 2 * y_lim / (x_hi - x_lo)) + 1.1)), layout="constrained")
     ax = fig.add_subplot()
     for centre, r, r_eff in zip(obstacles.centers.tolist(), obstacles.radii.tolist(),
                                 obstacles.effective_radii.tolist()):
         ax.add_patch(Circle(centre, r, facecolor="0.75", edgecolor="0.3", zorder=1))
         if obstacles.inflation > 0:
             ax.add_patch(Circle(centre, r_eff, fill=False, edgecolor="0.3", linestyle="--", zorder=1))
-    for i in [*np.flatnonzero(~hit), *np.flatnonzero(hit)]:
-        ax.plot(xy[:, i, 0], xy[:, i, 1], color=HIT if hit[i] else SAFE, lw=0.8 if hit[i] else 0.6,
-                alpha=0.9 if hit[i] else 0.3, zorder=3 if hit[i] else 2)
+    xy, hit, _ = drawn["sample"]
+    for i in np.flatnonzero(~hit):
+        ax.plot(xy[:, i, 0], xy[:, i, 1], color=SAFE, lw=0.5, alpha=0.25, zorder=2)
+    if "tail" in drawn:
+        xy_t, hit_t, _ = drawn["tail"]
+        for i in np.flatnonzero(~hit_t):
+            ax.plot(xy_t[:, i, 0], xy_t[:, i, 1], color=TAIL, lw=0.9, alpha=0.8, zorder=3)
     if reference is not None:
         ref = system.position(reference.detach()).cpu().double().numpy()
-        # above the safe paths, below the colliding ones, which must stay visible
         ax.plot(ref[:, 0], ref[:, 1], color=REFERENCE, lw=2.0, zorder=2.5)
-    start = system.position(system.x0).tolist()
-    goal = system.position(system.goal).tolist()
+    hits = 0
+    for xy_g, hit_g, contact in drawn.values():  # colliding paths last, so they stay visible
+        for i in np.flatnonzero(hit_g):
+            ax.plot(xy_g[:, i, 0], xy_g[:, i, 1], color=HIT, lw=0.9, alpha=0.9, zorder=4)
+        if contact.size:
+            ax.plot(contact[:, 0], contact[:, 1], marker="x", color=HIT, ms=7, mew=1.6, ls="none", zorder=6)
+        hits += int(hit_g.sum())
     ax.plot(*start, marker="o", color="tab:green", ms=8, ls="none", zorder=5)
     ax.plot(*goal, marker="*", color="tab:orange", mec="black", ms=14, ls="none", zorder=5)
-    x_lo = min(xy[..., 0].min(), start[0], goal[0]) - 0.5
-    x_hi = max(xy[..., 0].max(), start[0], goal[0]) + 0.5
-    y_max = obstacles.y_max
     for side in (1, -1):  # the walls, with the forbidden region shaded beyond them
         ax.axhline(side * y_max, color="black", lw=1.5, zorder=1)
-        ax.fill_between([x_lo, x_hi], side * y_max, side * 1.15 * y_max, color="0.85", hatch="//",
+        ax.fill_between([x_lo, x_hi], side * y_max, side * y_lim, color="0.85", hatch="//",
                         edgecolor="0.6", lw=0, zorder=0)
     ax.set_xlim(x_lo, x_hi)
-    ax.set_ylim(-1.15 * y_max, 1.15 * y_max)
+    ax.set_ylim(-y_lim, y_lim)
     ax.set_aspect("equal")
     ax.set_xlabel("$p_x$ [m]")
     ax.set_ylabel("$p_y$ [m]")
-    n, k = hit.size, int(hit.sum())
-    handles = [Line2D([], [], color=SAFE, alpha=0.6, label=f"paths ({n - k} of {n} collision-free)"),
-               Line2D([], [], color=HIT, label=f"colliding ({k} of {n})")]
+    note = "\n".join(filter(None, [_terminal_note(system, drawn["sample"][0], goal, reference), note]))
+    if note:
+        ax.text(0.005, 0.985, note, transform=ax.transAxes, va="top", ha="left", fontsize="small",
+                bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.85}, zorder=7)
+    n = drawn["sample"][1].size
+    handles = [Line2D([], [], color=SAFE, alpha=0.6, label=f"a sample of {n} paths")]
+    if "tail" in drawn:
+        handles.append(Line2D([], [], color=TAIL, label=tail_label or f"tail ({drawn['tail'][1].size} paths)"))
+    handles.append(Line2D([], [], color=HIT, marker="x", label=f"colliding, × first contact ({hits} drawn)"))
     if reference is not None:
         handles.append(Line2D([], [], color=REFERENCE, lw=2.0, label="reference"))
     handles.append(Patch(facecolor="0.75", edgecolor="0.3", label="obstacle"))
@@ -94,7 +148,8 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
                              label=f"obstacle +{100 * obstacles.inflation:g}%"))
     handles += [Line2D([], [], marker="o", color="tab:green", ls="none", label="start"),
                 Line2D([], [], marker="*", color="tab:orange", mec="black", ms=12, ls="none", label="goal")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize="small", frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4), fontsize="small",
+               frameon=False)
     ax.set_title(title)
     return fig
 
@@ -154,6 +209,97 @@ def cost_density_figure(costs: dict[str, Tensor | np.ndarray], title: str = "", 
     ax.set_ylabel("density of $\\log_{10} J$" if log_x else "density of J")
     ax.legend(fontsize="small", title=f"dashed: CVaR$_{{{tail_alpha:g}}}$", title_fontsize="small")
     ax.set_title(title)
+    return fig
+
+
+def cost_tail_figure(costs: dict[str, Tensor | np.ndarray], alpha: float = 0.05, title: str = "") -> Figure:
+    """The tail of each label's cost distribution: P(J > c) against c on log axes, so that the
+    1 % and the 0.01 % of the worst paths are as readable as the bulk. Each curve marks its
+    VaR_α (●, where the curve crosses P = α, the dotted line) and CVaR_α (dashed vertical line,
+    the mean cost beyond the VaR): a risk-averse policy moves both left. ``costs`` maps
+    label -> (N,) costs, which must be > 0 for the log axis.
+    """
+    if not costs:
+        raise ValueError("cost_tail_figure: costs is empty; expected at least one label")
+    if not 0 < alpha < 1:
+        raise ValueError(f"cost_tail_figure: alpha={alpha} must be in (0, 1)")
+    fig = Figure(figsize=(7, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    risk, floor = CVaR(alpha), 1.0
+    for i, (label, values) in enumerate(costs.items()):
+        c = np.sort(_numpy(f"costs[{label!r}]", values))
+        if c[0] <= 0:
+            raise ValueError(f"costs[{label!r}] has min {c[0]:g} <= 0; the log axis needs J > 0")
+        n = c.size
+        # P(J > c_(k)) = (n − k)/n for the k-th smallest (1-based): drawn at ~2000 levels, denser in the tail
+        keep = np.unique(np.concatenate([np.linspace(0, n - 1, 500).astype(int),
+                                         n - np.unique(np.geomspace(1, n, 1500).astype(int))]))
+        survival = (n - 1 - keep) / n
+        shown = survival > 0
+        colour = f"C{i}"
+        var = float(c[max(0, math.ceil(n * (1 - alpha)) - 1)])
+        cvar = float(risk.value(torch.from_numpy(c)))
+        ax.step(c[keep][shown], survival[shown], where="post", color=colour, lw=1.5,
+                label=f"{label}: VaR {var:.4g}, CVaR {cvar:.4g}")
+        ax.plot([var], [alpha], marker="o", color=colour, ms=6, zorder=5)
+        ax.axvline(cvar, color=colour, ls="--", lw=1.0)
+        floor = min(floor, 1.0 / n)
+    ax.axhline(alpha, color="0.4", ls=":", lw=1.0)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    plain = FuncFormatter(lambda value, _: f"{value:g}")  # 30, not 3 × 10¹
+    ax.xaxis.set_major_formatter(plain)
+    ax.xaxis.set_minor_formatter(plain)
+    ax.set_ylim(floor / 2, 1.2)
+    ax.set_xlabel("cost c")
+    ax.set_ylabel("P(J > c)")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize="small", title=f"α = {alpha:g}: ● VaR$_α$, dashed CVaR$_α$", title_fontsize="small")
+    ax.set_title(title)
+    return fig
+
+
+def policy_figure(policies: dict[str, "object"], horizon: float, v_ref: Tensor | None = None,
+                  control_names: Sequence[str] | None = None, state_names: Sequence[str] | None = None,
+                  title: str = "") -> Figure:
+    """What each policy u(t, x) = v(t) + Λ (x − x_ref(t)) learned: the feedforward v(t) per
+    control against the reference's ``v_ref`` (S, m; dotted), and the feedback gain Λ (m × n) as
+    a heat map per label, on one colour scale. ``policies`` maps label ->
+    :class:`~risk_control.policy.Policy`."""
+    if not policies:
+        raise ValueError("policy_figure: policies is empty; expected at least one label")
+    first = next(iter(policies.values()))
+    m, n = first.gain.shape
+    controls = list(control_names or [f"u{j}" for j in range(m)])
+    states = list(state_names or [f"x{j}" for j in range(n)])
+    fig = Figure(figsize=(4.0 + 3.2 * len(policies), 2.1 * m + 0.6), layout="constrained")
+    grid = fig.add_gridspec(m, 1 + len(policies), width_ratios=[2.2] + [max(1.0, n / 6)] * len(policies))
+    steps = first.feedforward.shape[0]
+    t = np.arange(steps + 1) * horizon / steps
+    reference = None if v_ref is None else v_ref.detach().cpu().double().numpy()
+    axes = [fig.add_subplot(grid[j, 0]) for j in range(m)]
+    for i, (label, policy) in enumerate(policies.items()):
+        v = policy.feedforward.detach().cpu().double().numpy()
+        for j, ax in enumerate(axes):
+            ax.step(t, np.append(v[:, j], v[-1, j]), where="post", color=f"C{i}", lw=1.2, label=label)
+    for j, ax in enumerate(axes):
+        if reference is not None:
+            ax.step(t, np.append(reference[:, j], reference[-1, j]), where="post", color="black", ls=":", lw=1.0,
+                    label="v_ref")
+        ax.set_ylabel(f"v: {controls[j]}")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize="x-small", ncol=2)
+    axes[-1].set_xlabel("t [s]")
+    gains = {label: p.gain.detach().cpu().double().numpy() for label, p in policies.items()}
+    bound = max(float(np.abs(g).max()) for g in gains.values()) or 1.0
+    for i, (label, gain) in enumerate(gains.items()):
+        ax = fig.add_subplot(grid[:, 1 + i])
+        image = ax.imshow(gain, cmap="RdBu_r", vmin=-bound, vmax=bound, aspect="auto")
+        ax.set_xticks(range(n), states, rotation=90, fontsize="x-small")
+        ax.set_yticks(range(m), controls, fontsize="x-small")
+        ax.set_title(f"Λ, {label}", fontsize="small")
+    fig.colorbar(image, ax=fig.axes[-1], shrink=0.8, label="gain")
+    fig.suptitle(title)
     return fig
 
 

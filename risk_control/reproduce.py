@@ -38,7 +38,7 @@ from .checkpoint import atomic_write, atomic_write_text
 from .cli import make_run_dir
 from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
                      resolve_dtype, validate)
-from .evaluation import sample_trajectories
+from .evaluation import sample_trajectories, tail_trajectories
 from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
                                results_markdown, seed_checks, settings_lines, table1, table2)
 from .reproduce_stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
@@ -194,8 +194,13 @@ def study_system(run: SystemRun) -> SystemOutcome:
             rkey = key_of("gda", alpha, inflation=p)
             retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=key)
             o.retrained[label].append(run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=s.inflation_n_eval))
-    o.trajectories = sample_trajectories(run.system, policies[key_of("gda", c.alphas[-1])], n=c.n_trajectories,
+    smallest = key_of("gda", c.alphas[-1])
+    o.trajectories = sample_trajectories(run.system, policies[smallest], n=c.n_trajectories,
                                          seed=c.eval_seed, scheme=run.scheme)
+    o.tail, o.tail_label = tail_trajectories(run.system, policies[smallest], o.evaluations[smallest].costs,
+                                             seed=c.eval_seed, scheme=run.scheme)
+    o.policies = {alpha_label(a): policies[key_of("gda", a)] for a in c.alphas}
+    o.reference_feedforward = run.reference["feedforward"]
     return o
 
 

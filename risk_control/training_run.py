@@ -297,16 +297,25 @@ class TrainingRun:
         n = min(int(self.cfg.logging.n_trajectories), self.noise.shape[1])
         system64 = self.parts.system
         title = f"{system64.name}, {self.parts.risk!r}, iteration {global_step}"
-        if n > 0:
+        if n > 0:  # a light sample, and the costliest of the 5 % tail on top (this rank's paths)
+            local = costs[:self.noise.shape[1]].cpu()
+            worst = torch.topk(local, max(1, min(30, math.ceil(0.05 * local.numel())))).indices
             with torch.no_grad():
-                states = simulate(self.parts.train_system, self.policy, self.noise[:, :n],
-                                  scheme=self.cfg.scenarios.scheme, keep_states=True).states
+                states, tail = (simulate(self.parts.train_system, self.policy, dw, scheme=self.cfg.scenarios.scheme,
+                                         keep_states=True).states for dw in (self.noise[:, :n], self.noise[:, worst]))
             self.writer.add_figure("figures/trajectories", plots.trajectories_figure(
-                system64, states.cpu().double(), reference=self.reference["states"], title=title), global_step)
+                system64, states.cpu().double(), reference=self.reference["states"], title=title,
+                tail=tail.cpu().double(), tail_label=f"the {worst.numel()} costliest training paths"), global_step)
         positive = costs[costs > 0].cpu()
         if positive.numel() > 1:
             self.writer.add_figure("figures/cost_density", plots.cost_density_figure(
                 {"training paths": positive}, title=title), global_step)
+        if positive.numel() == costs.numel() and positive.numel() > 1:
+            self.writer.add_figure("figures/cost_tail", plots.cost_tail_figure(
+                {"training paths": positive}, title=title), global_step)
+        self.writer.add_figure("figures/policy", plots.policy_figure(
+            {f"iteration {global_step}": self.policy}, system64.horizon, v_ref=self.reference["feedforward"],
+            control_names=system64.control_names, state_names=system64.state_names, title=title), global_step)
 
     def evaluate_training_paths(self) -> dict[str, float]:
         """ρ, mean cost and collision rate of the current policy on the N training paths

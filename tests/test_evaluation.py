@@ -19,8 +19,9 @@ from scipy import stats
 from risk_control.evaluation import (TABLE_ROWS, collision_interval,
                                      evaluate_policy, format_collision, inflation_sweep, inflation_table,
                                      markdown_table, mean_interval, risk_interval, sample_trajectories,
-                                     simulation_threads, student_t_quantile)
-from risk_control.plots import cost_density_figure, gradient_norm_figure, trajectories_figure
+                                     simulation_threads, student_t_quantile, tail_trajectories)
+from risk_control.plots import (cost_density_figure, cost_tail_figure, gradient_norm_figure, policy_figure,
+                                trajectories_figure)
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanUpperSemideviation
 from risk_control.sde import NoiseSource, simulate
@@ -325,22 +326,103 @@ def _png(fig, path):
     return data
 
 
+def _path_lines(ax, colour):
+    return [line for line in ax.lines if line.get_color() == colour and line.get_linestyle() == "-"]
+
+
 def test_trajectories_figure(tmp_path):
-    """100 paths as lines (colliding ones red), the reference, the discs at true and inflated
-    radius, metre axis labels; it saves as a PNG."""
+    """A light sample of 100 paths (colliding ones red, an × at each one's first contact), the
+    reference, the discs at true and inflated radius, metre axis labels, axes cropped to the
+    corridor, and a note of the terminal miss that matches the paths; it saves as a PNG."""
     system, policy = _setup()
     inflated = system.with_obstacles(system.obstacles.inflated(0.2))
     states = sample_trajectories(inflated, policy, n=150, seed=3)
     fig = trajectories_figure(inflated, states, policy.reference, title="100 paths")
     ax = fig.axes[0]
-    red = sum(line.get_color() == "tab:red" for line in ax.lines)
-    assert red == int(inflated.collides(states[:, :100]).any(0).sum()) and 0 < red < 100
-    assert len(ax.lines) >= 100 + 1  # paths (at most 100 of 150) + reference (+ start/goal markers)
+    touching = inflated.collides(states[:, :100])  # (S+1, 100)
+    hit = touching.any(0)
+    assert len(_path_lines(ax, "tab:red")) == int(hit.sum()) and 0 < int(hit.sum()) < 100
+    assert len(_path_lines(ax, "tab:blue")) == 100 - int(hit.sum())
+    (crosses,) = [line for line in ax.lines if line.get_marker() == "x"]
+    first = [int(torch.nonzero(touching[:, i])[0]) for i in torch.nonzero(hit).flatten().tolist()]
+    expected = torch.stack([inflated.position(states[t, i]) for t, i in zip(first, torch.nonzero(hit).flatten())])
+    assert np.allclose(np.column_stack(crosses.get_data()), expected.numpy())
     assert len(ax.patches) == 2 * 2  # two discs, each at the true and the inflated radius
     assert "[m]" in ax.get_xlabel() and "[m]" in ax.get_ylabel() and ax.get_title() == "100 paths"
+    assert ax.get_ylim() == pytest.approx((-1.06 * inflated.obstacles.y_max, 1.06 * inflated.obstacles.y_max))
+    end = inflated.position(states[-1, :100])
+    miss = float((end - torch.tensor(inflated.position(inflated.goal).tolist(), dtype=F64)).norm(dim=-1).mean())
+    (note,) = ax.texts
+    assert f"paths' mean {miss:.2f} m" in note.get_text() and "g = 0" in note.get_text()
     _png(fig, tmp_path / "trajectories.png")
     with pytest.raises(ValueError):
         trajectories_figure(system, states[..., :2])
+
+
+def test_tail_trajectories_are_the_costliest_paths_drawn_on_top(tmp_path):
+    """tail_trajectories returns the paths of the k largest costs, worst first: the same states
+    as those paths in a plain sample of every path; the figure draws them in orange (red where
+    they collide) above the sample."""
+    system, policy = _setup()
+    n = 400
+    result = evaluate_policy(system, policy, n_paths=n, seed=5, chunk_size=128)
+    tail, label = tail_trajectories(system, policy, result.costs, seed=5, alpha=0.05, limit=12)
+    worst = torch.topk(result.costs, 12).indices
+    everything = sample_trajectories(system, policy, n=n, seed=5)
+    assert torch.allclose(tail, everything[:, worst], atol=1e-12)
+    assert label == "the 12 costliest of the 20 in the 5 % tail of 400 paths"
+    assert tail_trajectories(system, policy, result.costs, seed=5, alpha=0.02)[1] == "the 8 costliest of 400 paths"
+    fig = trajectories_figure(system, everything[:, :50], policy.reference, tail=tail, tail_label=label)
+    ax = fig.axes[0]
+    hit, sample_hit = system.collides(tail).any(0), system.collides(everything[:, :50]).any(0)
+    assert len(_path_lines(ax, "tab:orange")) == int((~hit).sum())
+    assert len(_path_lines(ax, "tab:red")) == int(hit.sum()) + int(sample_hit.sum())
+    on_top = _path_lines(ax, "tab:orange") + _path_lines(ax, "tab:red")
+    assert min(line.get_zorder() for line in on_top) > max(line.get_zorder() for line in _path_lines(ax, "tab:blue"))
+    assert any(t.get_text().startswith(label) for t in fig.legends[0].get_texts())
+    _png(fig, tmp_path / "tail.png")
+
+
+def test_cost_tail_figure_is_the_empirical_survival_function(tmp_path):
+    """On costs 1, 2, ..., 100 the curve is P(J > c) = (100 − c)/100 at each sample c, on log
+    axes; the VaR_0.05 marker sits at (95, 0.05) and the CVaR_0.05 line at 98 (the mean of
+    96..100 plus the 95 at weight 0: the closed form of CVaR); bad input raises."""
+    costs = {"a": torch.arange(1.0, 101.0, dtype=F64), "b": torch.arange(1.0, 101.0, dtype=F64) * 2}
+    fig = cost_tail_figure(costs, alpha=0.05, title="tail")
+    ax = fig.axes[0]
+    assert ax.get_xscale() == "log" and ax.get_yscale() == "log" and ax.get_ylabel() == "P(J > c)"
+    curve = ax.lines[0]
+    x, y = curve.get_data()
+    assert np.allclose(y, (100 - x) / 100)
+    var = [line for line in ax.lines if line.get_marker() == "o"]
+    assert [tuple(np.ravel(v.get_data())) for v in var] == [(95.0, 0.05), (190.0, 0.05)]
+    cvar = [line for line in ax.lines if line.get_linestyle() == "--"]
+    assert [line.get_xdata()[0] for line in cvar] == pytest.approx([98.0, 196.0])
+    assert cvar[0].get_xdata()[0] == pytest.approx(CVaR(0.05).value(costs["a"]).item())
+    _png(fig, tmp_path / "tail.png")
+    for bad in ({}, {"a": torch.tensor([0.0, 1.0])}):
+        with pytest.raises(ValueError):
+            cost_tail_figure(bad)
+    with pytest.raises(ValueError, match="alpha=1.5"):
+        cost_tail_figure(costs, alpha=1.5)
+
+
+def test_policy_figure_draws_v_and_the_gain(tmp_path):
+    """One step line of v per control and policy, v_ref dotted, and the gain Λ as an image
+    holding exactly its entries, on one colour scale symmetric about 0."""
+    system, policy = _setup()
+    other = Policy(torch.full((system.steps, 1), 0.3, dtype=F64), policy.reference, system.horizon,
+                   2 * policy.gain.detach())
+    fig = policy_figure({"p": policy, "q": other}, system.horizon, v_ref=torch.zeros(system.steps, 1),
+                        control_names=system.control_names, state_names=system.state_names)
+    v_axis = fig.axes[0]
+    assert len(v_axis.lines) == 3 and v_axis.lines[-1].get_linestyle() == ":"
+    assert np.allclose(v_axis.lines[1].get_ydata()[:-1], 0.3)
+    images = [ax.images[0] for ax in fig.axes if ax.images]
+    assert [np.asarray(im.get_array()).tolist() for im in images] == [policy.gain.tolist(), other.gain.tolist()]
+    assert images[0].get_clim() == pytest.approx((-2.0, 2.0))  # max |Λ| over both: 2 × 1.0
+    assert [t.get_text() for t in fig.axes[1].get_xticklabels()] == list(system.state_names)
+    _png(fig, tmp_path / "policy.png")
 
 
 def test_cost_density_figure(tmp_path):

@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")
 SEEDS = (11, 12)  # conf/reproduce/test.yaml's training_seeds
 FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
-           for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"))]
+           for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"), (4, "cost_tail"),
+                           (5, "policy"))]
 TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
 
 

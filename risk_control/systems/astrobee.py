@@ -20,6 +20,8 @@ class Astrobee(ControlAffineSystem):
     """
 
     name = "astrobee"
+    state_names = ("p_x", "p_y", "θ", "v_x", "v_y", "ω")
+    control_names = ("F_x", "F_y", "τ")
     state_dim = 6
     control_dim = 3
     noise_dim = 3

@@ -54,6 +54,8 @@ class System(nn.Module, ABC):
     noise_dim: ClassVar[int]
     noise_type: ClassVar[str] = "general"
     position_indices: ClassVar[tuple[int, int]] = (0, 1)
+    state_names: ClassVar[tuple[str, ...] | None] = None    # for figures; None: x0, x1, ...
+    control_names: ClassVar[tuple[str, ...] | None] = None  # for figures; None: u0, u1, ...
 
     def __init__(
         self,

@@ -16,6 +16,8 @@ class Unicycle(System):
     """x = (p_x, p_y, θ), u = angular-rate command; b = (V cos θ, V sin θ, ω_max tanh(u/ω_max))."""
 
     name = "unicycle"
+    state_names = ("p_x", "p_y", "θ")
+    control_names = ("ω",)
     state_dim = 3
     control_dim = 1
     noise_dim = 3
