@@ -304,7 +304,7 @@ def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutco
         for name, figure in figures(per_seed).items():
             atomic_write(root / "figures" / name, lambda handle, f=figure: f.savefig(handle, format="png", dpi=80))
             names.append(name)
-    command = cfg.command or "python scripts/reproduce.py"
+    command = cfg.command or "risk-control reproduce"
     markdown = results_markdown(outcomes, all_checks, environment(Path(__file__).resolve().parent), command, wall_s,
                                 tables, settings_lines(cfg, outcomes), OmegaConf.to_yaml(cfg, resolve=True))
     atomic_write_text(root / "results.md", markdown)

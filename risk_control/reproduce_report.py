@@ -341,7 +341,7 @@ def settings_lines(cfg, outcomes: dict[str, list[SystemOutcome]]) -> list[str]:
     for name in outcomes:
         block = cfg[name]
         train = " ".join(block.train)
-        lines.append(f"- {name}: every policy is `python scripts/train.py experiment={block.experiment}"
+        lines.append(f"- {name}: every policy is `risk-control train experiment={block.experiment}"
                      f"{' ' + train if train else ''} risk.alpha=<α> scenarios.seed=<seed>` (baselines: "
                      f"`algorithm.method=ru|exact`); the retraining adds `{' '.join(block.retrain)} "
                      f"system.inflation=<p> warm_start=<the α policy>`; {block.n_eval:,} fresh paths per policy, "

@@ -134,13 +134,17 @@ class TrainResult:
                 f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "
                 f"{self.checkpoint if self.checkpoint else 'none'}. Evaluate on fresh paths with: "
-                f"python scripts/evaluate.py checkpoint={self.run_dir}")
+                f"risk-control evaluate checkpoint={self.run_dir}")
 
 
-def _say(line: str) -> None:
-    """One line on stderr (clear of the progress bar) and in the run's log file."""
-    tqdm.write(line, file=sys.stderr)
-    file_log(line)
+def _say(console: bool):
+    """A note for the run's log file (train.log), also on stderr clear of the progress bar when
+    ``console`` (with the bar on: a run with it off keeps stderr for its one-line errors)."""
+    def say(line: str) -> None:
+        if console:
+            tqdm.write(line, file=sys.stderr)
+        file_log(line)
+    return say
 
 
 def solve_config_reference(cfg: DictConfig, system=None):
@@ -251,7 +255,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             reference = warm["reference"]
         elif reference is None:  # solved once per system and settings, then read from the cache
             reference = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
-                                      say=_say if comm.is_main else lambda line: None)
+                                      say=_say(bool(cfg.logging.progress) and comm.is_main))
         if writer is not None and resume is None:
             for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
                 writer.add_scalar(f"reference/{key}", reference[key], 0)

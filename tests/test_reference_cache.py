@@ -37,9 +37,10 @@ def _records(folder: Path) -> list[Path]:
 
 
 def test_a_second_run_reuses_the_first_solve_and_says_so(tmp_path, cache, capsys):
-    first = train(_cfg(tmp_path / "a"))
+    """With the progress bar on, the note is on stderr (and in train.log, tested through the CLI)."""
+    first = train(_cfg(tmp_path / "a", "logging.progress=true"))
     assert "reference: solved in" in capsys.readouterr().err and len(_records(cache)) == 1
-    second = train(_cfg(tmp_path / "b", "scenarios.seed=5", "risk.alpha=0.2"))  # same system: same solve
+    second = train(_cfg(tmp_path / "b", "scenarios.seed=5", "risk.alpha=0.2", "logging.progress=true"))
     assert "reference: reused the cached solve" in capsys.readouterr().err
     assert len(_records(cache)) == 1
     fresh = reference_record(solve_config_reference(_cfg(tmp_path)))  # the known answer: a solve now
@@ -59,6 +60,19 @@ def test_the_digest_follows_the_solve_s_inputs_only(tmp_path):
                    "system=astrobee"):
         cfg = _cfg(tmp_path, change)
         assert reference_digest(cfg, build_system(cfg.system)) != digest, change
+
+
+def test_the_run_log_says_whether_the_solve_was_reused(tmp_path, cache):
+    """Through the command line with the bar off: train.log has the note, stderr does not (it
+    holds only the run's warnings, one line each)."""
+    import subprocess
+    import sys
+
+    for run, said in (("a", "reference: solved in"), ("b", "reference: reused the cached solve")):
+        out = subprocess.run([sys.executable, "-m", "risk_control", "train", *TINY, f"hydra.run.dir={run}"],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0 and "reference:" not in out.stderr, out.stderr
+        assert said in (tmp_path / run / "train.log").read_text()
 
 
 def test_cache_off_writes_nothing(tmp_path, cache):
