@@ -290,18 +290,27 @@ def sample_trajectories(system: System, policy: Policy, *, n: int = 100, seed: i
         return simulate(system, policy, dw, scheme=scheme, keep_states=True).states
 
 
-def tail_trajectories(system: System, policy: Policy, costs: Tensor, *, seed: int, alpha: float = 0.05,
-                      limit: int = 30, start: int = 0, scheme: str = "euler") -> tuple[Tensor, str]:
-    """The paths a risk-averse reader looks at: the k = min(⌈α N⌉, ``limit``) costliest of the N
-    paths ``start .. start + N − 1`` of ``seed`` whose ``costs`` (N,) are given, worst first,
-    as states (S+1, k, n), with a legend label saying what they are."""
+TAIL_ALPHA = 0.05  # the tail the figures show: the costliest 5 % of the paths
+TAIL_LIMIT = 30    # at most this many of them drawn
+
+
+def tail_indices(costs: Tensor, alpha: float = TAIL_ALPHA, limit: int = TAIL_LIMIT) -> Tensor:
+    """Indices of the k = min(⌈α N⌉, ``limit``) (at least 1) largest of ``costs`` (N,), worst first."""
     n = int(costs.numel())
     if n == 0:
-        raise ValueError("tail_trajectories: costs is empty")
+        raise ValueError("tail_indices: costs is empty")
     k = max(1, min(math.ceil(alpha * n - 1e-9), int(limit)))
-    worst = torch.topk(costs.detach().float().cpu(), k).indices + int(start)
-    states = sample_trajectories(system, policy, seed=seed, scheme=scheme, indices=worst.tolist())
-    tail = math.ceil(alpha * n - 1e-9)
+    return torch.topk(costs.detach().float().cpu(), k).indices
+
+
+def tail_trajectories(system: System, policy: Policy, costs: Tensor, *, seed: int, alpha: float = TAIL_ALPHA,
+                      limit: int = TAIL_LIMIT, start: int = 0, scheme: str = "euler") -> tuple[Tensor, str]:
+    """The paths a risk-averse reader looks at: the :func:`tail_indices` of the N paths
+    ``start .. start + N − 1`` of ``seed`` whose ``costs`` (N,) are given, worst first, as states
+    (S+1, k, n), with a legend label saying what they are."""
+    worst = tail_indices(costs, alpha, limit)
+    states = sample_trajectories(system, policy, seed=seed, scheme=scheme, indices=(worst + int(start)).tolist())
+    n, k, tail = int(costs.numel()), worst.numel(), math.ceil(alpha * costs.numel() - 1e-9)
     label = (f"the {k} costliest of {n:,} paths" if k == tail else
              f"the {k} costliest of the {tail:,} in the {100 * alpha:g} % tail of {n:,} paths")
     return states, label

@@ -29,8 +29,8 @@ from .cli import file_log, make_run_dir
 from .config import (MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory, checkpoint_parts,
                      checkpoint_paths, resolve_device, resolve_dtype, validate_evaluation)
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
-from .evaluation import (evaluate_policy, format_collision, inflation_table, markdown_table, sample_trajectories,
-                         summary_fields, tail_trajectories)
+from .evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflation_table, markdown_table,
+                         sample_trajectories, summary_fields, tail_trajectories)
 
 __all__ = ["evaluate", "SEED_OFFSET"]
 
@@ -96,14 +96,10 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
         **summary_fields(costs, collisions, common["risk"], local.collision_rate.confidence))
 
 
-TAIL_ALPHA = 0.05  # the tail the figures show: the costliest 5 % of the fresh paths
-
-
 def _trajectories(parts, result, label: str, system_name: str, n: int, seed: int, scheme: str):
     """A light sample of ``n`` fresh paths, the costliest of the α-tail on top, collisions marked."""
     sample = sample_trajectories(parts.system, parts.policy, n=n, seed=seed, scheme=scheme)
-    tail, tail_label = tail_trajectories(parts.system, parts.policy, result.costs, seed=seed, alpha=TAIL_ALPHA,
-                                         scheme=scheme)
+    tail, tail_label = tail_trajectories(parts.system, parts.policy, result.costs, seed=seed, scheme=scheme)
     rate = format_collision(result.collision_rate)
     return plots.trajectories_figure(
         parts.plot_system, sample.cpu().double(), reference=parts.policy.reference.cpu().double(),

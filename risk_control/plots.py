@@ -38,16 +38,16 @@ def _numpy(name: str, values: Tensor | np.ndarray | Sequence[float]) -> np.ndarr
     return arr
 
 
-def _first_contacts(system: System, states: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) whether each path (S+1, N, n) touches an obstacle or a wall at a grid time, and
-    (k, 2) the position of each colliding path's first contact."""
+def _drawn_paths(system: System, states: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of paths (S+1, N, n): their positions (S+1, N, 2), whether each touches an obstacle or a
+    wall at a grid time (N,), and (k, 2) the position of each colliding path's first contact."""
     with torch.no_grad():
         touching = system.collides(states)  # (S+1, N)
         hit = touching.any(0)
         first = touching.float().argmax(0)  # the first True of each column
         xy = system.position(states)
         contact = xy[first, torch.arange(states.shape[1], device=states.device)][hit]
-    return hit.cpu().numpy(), contact.cpu().double().numpy()
+    return xy.cpu().double().numpy(), hit.cpu().numpy(), contact.cpu().double().numpy()
 
 
 def _terminal_note(system: System, xy: np.ndarray, goal: Sequence[float], reference: Tensor | None) -> str:
@@ -74,8 +74,8 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
     grid time (``system.collides``) is red with an × at its first contact, above the others, so
     that it shows. Discs at their true radius (filled) and, if ``system.obstacles.inflation`` > 0,
     at the inflated radius (dashed); the corridor walls; the reference (S+1, n) thick; start and
-    goal markers; ``note`` (e.g. the reference's terminal miss) in a corner. The axes are cropped
-    to the corridor and the paths' extent, with equal aspect.
+    goal markers; in a corner, the sample's and the reference's terminal miss, then ``note``. The
+    axes are cropped to the corridor and the paths' extent, with equal aspect.
     """
     for name, paths in (("states", states), ("tail", tail)):
         if paths is not None and (paths.dim() != 3 or paths.shape[2] != system.state_dim):
@@ -86,11 +86,7 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
     obstacles = system.obstacles
     start = system.position(system.x0).tolist()
     goal = system.position(system.goal).tolist()
-    drawn = {}
-    for name, paths in groups:
-        hit, contact = _first_contacts(system, paths)
-        with torch.no_grad():
-            drawn[name] = (system.position(paths).cpu().double().numpy(), hit, contact)
+    drawn = {name: _drawn_paths(system, paths) for name, paths in groups}
     xs = np.concatenate([xy[..., 0].ravel() for xy, _, _ in drawn.values()] + [np.array([start[0], goal[0]])])
     x_lo, x_hi = xs.min() - 0.3, xs.max() + 0.3
     y_max = obstacles.y_max

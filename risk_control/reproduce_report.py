@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from torch import Tensor
 
 from . import plots
-from .evaluation import EvaluationResult, format_collision, format_interval, markdown_table
+from .evaluation import TAIL_ALPHA, EvaluationResult, format_collision, format_interval, markdown_table
 from .systems.base import System
 
 
@@ -286,7 +286,7 @@ def figures(per_seed: list[SystemOutcome]) -> dict[str, Figure]:
     }
     if positive:  # the effect of α in one glance: the tails, with each policy's VaR and CVaR
         out[f"fig4_cost_tail_{o.name}.png"] = plots.cost_tail_figure(
-            costs, alpha=0.05, title=f"{o.name}, seed {o.seed}: the cost's tail on {n_costs:,} fresh paths, by α")
+            costs, alpha=TAIL_ALPHA, title=f"{o.name}, seed {o.seed}: the cost's tail on {n_costs:,} fresh paths, by α")
     if o.policies:
         out[f"fig5_policy_{o.name}.png"] = plots.policy_figure(
             o.policies, o.plot_system.horizon, v_ref=o.reference_feedforward,

@@ -193,8 +193,9 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     saves ``last.pt`` too, unless the step had begun changing the state.
     Raises :class:`TrainingDiverged` on non-finite numbers.
     """
-    if cfg.get("resume"):  # the run's own saved config, with the command line's changes on top
-        cfg = config_on_resume(cfg, compose_train([f"resume={cfg.resume}"]), load_checkpoint(cfg.resume)["config"],
+    resume = load_checkpoint(cfg.resume) if cfg.get("resume") else None
+    if resume is not None:  # the run's own saved config, with the command line's changes on top
+        cfg = config_on_resume(cfg, compose_train([f"resume={cfg.resume}"]), resume["config"],
                                explicit=command_line_keys())
     validate(cfg)
     threads = torch.get_num_threads()
@@ -208,7 +209,7 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
                                      device=str(cfg.scenarios.device))
         try:
             with GracefulStop() as stop:
-                result = _train(cfg, comm, stop, reference)
+                result = _train(cfg, comm, stop, reference, resume)
             return result
         finally:  # interrupted ranks stop anywhere, so only a finished run waits for its peers
             comm.close(wait=result is not None and not result.interrupted)
@@ -216,11 +217,11 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
         torch.set_num_threads(threads)  # the thread count is process-wide: give the caller's back
 
 
-def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None) -> TrainResult:
+def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None,
+           resume: dict | None = None) -> TrainResult:
     began = time.perf_counter()
     parts = build_parts(cfg)
-    resume = load_checkpoint(cfg.resume) if cfg.get("resume") else None
-    if resume is not None:
+    if resume is not None:  # the checkpoint train() read
         _check_resume(cfg, parts, resume)
     warm = load_checkpoint(cfg.warm_start) if cfg.get("warm_start") and resume is None else None
     if warm is not None:

@@ -27,6 +27,7 @@ from .cli import file_log
 from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
 from .config import Parts
 from .distributed import Communicator, DistributedRisk
+from .evaluation import tail_indices
 from .gda import GDAStep
 from .gradients import weighted_gradient
 from .methods import Method
@@ -298,8 +299,7 @@ class TrainingRun:
         system64 = self.parts.system
         title = f"{system64.name}, {self.parts.risk!r}, iteration {global_step}"
         if n > 0:  # a light sample, and the costliest of the 5 % tail on top (this rank's paths)
-            local = costs[:self.noise.shape[1]].cpu()
-            worst = torch.topk(local, max(1, min(30, math.ceil(0.05 * local.numel())))).indices
+            worst = tail_indices(costs[:self.noise.shape[1]])
             with torch.no_grad():
                 states, tail = (simulate(self.parts.train_system, self.policy, dw, scheme=self.cfg.scenarios.scheme,
                                          keep_states=True).states for dw in (self.noise[:, :n], self.noise[:, worst]))
