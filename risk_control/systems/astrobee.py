@@ -26,6 +26,7 @@ class Astrobee(ControlAffineSystem):
     control_dim = 3
     noise_dim = 3
     noise_type = "additive"
+    autonomous = True
 
     def __init__(
         self,

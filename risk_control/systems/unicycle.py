@@ -22,6 +22,7 @@ class Unicycle(System):
     control_dim = 1
     noise_dim = 3
     noise_type = "additive"
+    autonomous = True
 
     def __init__(
         self,
