@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import importlib.util
 import json
 import os
 import platform
@@ -242,9 +243,15 @@ def interleaved(calls: dict, repeats: int, warmups: dict | None = None) -> dict[
 
 
 def _summary(times: dict[str, list[float]], sample_steps: int) -> dict:
+    """The median round, and the spread over the rounds: rates from the slowest and the fastest."""
     wall = statistics.median(times["wall"])
-    return {"seconds": wall, "rate": sample_steps / wall, "cpu_seconds": statistics.median(times["cpu"]),
+    return {"seconds": wall, "rate": sample_steps / wall, "rate_min": sample_steps / max(times["wall"]),
+            "rate_max": sample_steps / min(times["wall"]), "cpu_seconds": statistics.median(times["cpu"]),
             "all_seconds": times["wall"]}
+
+
+def _spread(row: dict) -> str:
+    return f"{row['rate_min'] / 1e6:.2f}–{row['rate_max'] / 1e6:.2f}" if "rate_min" in row else "—"
 
 
 # ----- memory: one training step in a fresh process -----------------------------
@@ -304,25 +311,28 @@ def table(results: dict) -> str:
     lines = [f"{results['machine']['cpu']}, {results['machine']['cores']} cores, {results['threads']} threads, "
              f"OMP_WAIT_POLICY {results['omp_wait_policy']}, torch {results['torch']}, {results['date']}, "
              f"load average {results['load_average_start'][0]:.1f} at start",
-             f"{'figure':<48}{'value':>14}{'vs (b)':>9}{'vs (c)':>9}"]
+             f"{'figure':<48}{'median':>10}{'min–max':>14}{'vs (b)':>9}{'vs (c)':>9}"]
     for n_paths, rows in results["training"].items():
         lines.append(f"training, N = {n_paths} (M sample-steps/s, forward + backward)")
         for method, row in rows.items():
             b, c = rows.get("torchsde", {}).get("rate"), rows.get("plain", {}).get("rate")
-            lines.append(f"  {names[method]:<46}{row['rate'] / 1e6:>14.2f}{_ratio(row['rate'], b):>9}"
-                         f"{_ratio(row['rate'], c):>9}")
+            lines.append(f"  {names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}"
+                         f"{_ratio(row['rate'], b):>9}{_ratio(row['rate'], c):>9}")
     ev = results["evaluation"]
     lines.append(f"evaluation, N = {ev['paths']} in chunks of {ev['chunk']} (M sample-steps/s, noise included)")
     for method, row in ev["methods"].items():
         c = ev["methods"].get("plain", {}).get("rate")
-        lines.append(f"  {eval_names[method]:<46}{row['rate'] / 1e6:>14.2f}{'—':>9}{_ratio(row['rate'], c):>9}")
+        noise = ev["methods"].get("noise", {}).get("rate")
+        share = f"  ({row['rate'] / noise:.2f} of the noise rate)" if noise and method != "noise" else ""
+        lines.append(f"  {eval_names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}{'—':>9}"
+                     f"{_ratio(row['rate'], c):>9}{share}")
     mem = results["memory"]
     lines.append(f"training memory, N = {mem['paths']} (peak bytes per sample-step; ratio = saving)")
     for method, row in mem["methods"].items():
         b, c = mem["methods"].get("torchsde", {}).get("bytes_per_sample_step"), \
             mem["methods"].get("plain", {}).get("bytes_per_sample_step")
         v = row["bytes_per_sample_step"]
-        lines.append(f"  {names[method]:<46}{v:>14.1f}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
+        lines.append(f"  {names[method]:<46}{v:>10.1f}{'—':>14}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
     return "\n".join(lines)
 
 
@@ -340,6 +350,8 @@ def main(argv=None) -> int:
     parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--probe-paths", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if importlib.util.find_spec("torchsde") is None:
+        parser.error("torchsde is not installed, and baseline (b) needs it: pip install -e '.[bench]'")
     torch.set_num_threads(args.threads)
     if args.memory_probe:
         print(json.dumps(memory_probe(args.memory_probe, args.probe_paths, args.steps)))

@@ -114,6 +114,25 @@ def test_fast_rollout_equals_simulate(name, dtype):
     assert rollout.states is None and not rollout.costs.requires_grad
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+def test_cuda_engine_equals_the_cpu(name):
+    """On a GPU in float64, the adjoint engine and the fast rollout give the CPU's costs, flags and
+    gradients on the same increments (1e-10), with every tensor left on the GPU."""
+    system, policy = _preset_problem(name, F64)
+    noise = NoiseSource.for_system(system, 1).increments(0, N_PATHS, dtype=F64)
+    weights = _weights(N_PATHS, F64)
+    cpu, (cpu_v, cpu_gain) = adjoint_gradient(system, policy, noise, weights)
+    gpu_system, gpu_policy = system.to("cuda"), policy.to("cuda")
+    gpu, (gpu_v, gpu_gain) = adjoint_gradient(gpu_system, gpu_policy, noise.cuda(), weights.cuda())
+    assert gpu.costs.is_cuda and gpu_v.is_cuda
+    torch.testing.assert_close(gpu.costs.cpu(), cpu.costs, rtol=1e-10, atol=0)
+    assert torch.equal(gpu.collided.cpu(), cpu.collided)
+    assert _relative(gpu_v.cpu(), cpu_v) < 1e-10 and _relative(gpu_gain.cpu(), cpu_gain) < 1e-10
+    fast = fast_rollout(gpu_system, gpu_policy, noise.cuda())
+    torch.testing.assert_close(fast.costs.cpu(), cpu.costs, rtol=1e-10, atol=0)
+
+
 def test_blocks_of_paths_add_up():
     """Blocks of 50 paths (the last one short) give the whole batch's costs and gradients (1e-12, float64)."""
     system, policy = _preset_problem("astrobee", F64, seed=6)
