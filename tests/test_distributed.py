@@ -140,12 +140,14 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _launch(script: Path, *args: str, cwd: Path | None = None,
+def _launch(script: Path | list[str], *args: str, cwd: Path | None = None,
             timeout: float = 120.0) -> tuple[subprocess.CompletedProcess, float]:
-    """``torchrun --nproc_per_node=2 script args`` on loopback; returns the result and the wall time."""
+    """``torchrun --nproc_per_node=2 script args`` on loopback (``script`` may be torchrun's
+    ``["-m", module, ...]``); returns the result and the wall time."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "PYTHONFAULTHANDLER": "1"}
+    program = [str(script)] if isinstance(script, Path) else script
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
-           f"--master_port={_free_port()}", str(script), *args]
+           f"--master_port={_free_port()}", *program, *args]
     began = time.perf_counter()
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
     return done, time.perf_counter() - began
@@ -289,6 +291,20 @@ def test_torchrun_training_equals_one_process(trained):
     assert two["zeta"].shape == (63,) and float((two["zeta"] - 1).abs().max()) > 0.5
     _assert_same_run(two, one)
     assert len(list((trained["two"] / "tb").glob("events.out.tfevents.*"))) == 1
+
+
+def test_torchrun_module_entry_point_equals_one_process(trained):
+    """``torchrun --nproc_per_node=2 -m risk_control train``, as the README gives it for an
+    installed package, from a folder outside the checkout: the same run as one process."""
+    outside = trained["tmp"] / "elsewhere"
+    outside.mkdir()
+    run_dir = outside / "run"
+    done, _ = _launch(["-m", "risk_control", "train"], *TINY, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}",
+                      cwd=outside)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = load_checkpoint(run_dir)
+    assert got["world_size"] == 2
+    _assert_same_run(got, load_checkpoint(trained["one"]))
 
 
 def test_torchrun_resume_continues_the_same_run(trained):
