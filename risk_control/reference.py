@@ -101,7 +101,9 @@ def reference_cost_and_grad(system: System, feedforward: Tensor, obstacle_scale:
         x = states.detach().requires_grad_(True)
         running = system.reference_running_cost(x[:-1]).sum() * dt
         terminal = system.reference_terminal_cost(x[-1])
-        (state_grad,) = torch.autograd.grad(obstacle_scale * running + terminal, x)
+        state_cost = obstacle_scale * running + terminal
+        # a system whose reference costs ignore the state (no obstacles, no goal weight) has none
+        state_grad = torch.autograd.grad(state_cost, x)[0] if state_cost.requires_grad else torch.zeros_like(x)
     with torch.no_grad():  # the sum in reference_cost's order, so that the two agree bit for bit
         cost = system.feedforward_weight * dt * v.square().sum() + obstacle_scale * running + terminal
         step = (torch.eye(system.state_dim, dtype=v.dtype, device=v.device) + dt * A).transpose(1, 2).contiguous()

@@ -92,3 +92,14 @@ def test_solve_reaches_a_stationary_point_of_the_unicycle_problem():
     _, grad, _ = reference_cost_and_grad(system, ref.feedforward)
     assert float(grad.norm()) < 1e-4 * float(start_grad.norm())
     assert ref.cost < float(start_cost) and ref.collision_free
+
+
+def test_known_answer_without_state_costs():
+    """With no obstacles and no goal weight the cost is c_v Δt Σ|v_k|², whose gradient is
+    2 c_v Δt v: the adjoint recursion must add nothing."""
+    system = DoubleIntegrator(steps=10, goal_weight=0.0, feedforward_weight=3.0)
+    system.obstacles = None
+    v = _controls(system)
+    cost, grad, _ = reference_cost_and_grad(system, v)
+    assert cost.item() == pytest.approx(3.0 * system.dt * float(v.square().sum()), rel=1e-14)
+    torch.testing.assert_close(grad, 2.0 * 3.0 * system.dt * v, rtol=1e-14, atol=0)
