@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -81,6 +82,7 @@ def _run_gda(comm: Communicator, fault: str | None = None) -> list[dict]:
     trace = []
     for it in range(ITERATIONS):
         if fault and comm.rank == 1 and it == FAULT_ITERATION:
+            print(f"fault at {time.time():.3f}", flush=True)  # the test's clock starts here, after start-up
             if fault == "raise":
                 raise RuntimeError(f"injected fault on rank 1 at iteration {it}")
             if fault == "stop":  # a stopped process: it cannot even take torchrun's SIGTERM
@@ -226,12 +228,16 @@ def test_one_failed_rank_ends_the_job(tmp_path, mode):
     """Rank 1 raises, hangs, or is stopped (SIGSTOP) at iteration 2 while rank 0 waits in a
     collective: the launcher exits non-zero instead of hanging, within the README's bound of the
     collective timeout (3 s here) + torchrun's 30 s grace + start-up. Only the stopped rank needs
-    the grace: it cannot act on torchrun's SIGTERM and is killed when the grace ends. (The 120 s
-    subprocess timeout is only a guard.)"""
-    done, wall = _torchrun(mode, tmp_path)
+    the grace: it cannot act on torchrun's SIGTERM and is killed when the grace ends. The time
+    counts from the fault, which rank 1 prints, so that a slow start-up on a loaded machine does
+    not count. (The 120 s subprocess timeout is only a guard.)"""
+    done, _ = _torchrun(mode, tmp_path)
+    ended = time.time()
     assert done.returncode != 0
-    assert wall < 3.0 + TORCHRUN_GRACE_S + 20.0, wall
     log = done.stdout + done.stderr
+    fault = re.search(r"fault at (\d+\.\d+)", log)
+    assert fault, log[-3000:]
+    assert ended - float(fault.group(1)) < 3.0 + TORCHRUN_GRACE_S + 10.0, ended - float(fault.group(1))
     assert f"rank 0 finished iteration {FAULT_ITERATION - 1}" in log  # the job was running when it failed
     assert f"rank 0 finished iteration {FAULT_ITERATION}" not in log
     if mode == "raise":
