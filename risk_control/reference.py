@@ -5,13 +5,6 @@
 The problem is non-convex: plain descent from v = 0 can stall behind an obstacle.
 We use continuation on the obstacle weight (obstacles off first, then raised),
 each stage solved by L-BFGS from the previous one.
-
-Each L-BFGS evaluation takes its gradient from the discrete adjoint of the Euler
-scheme x_{k+1} = x_k + b(x_k, v_k) Δt (:func:`reference_cost_and_grad`), not from
-autograd through the 200-step loop: the loop's per-step tape of tiny tensors
-costs more than the arithmetic. The linearisations A_k = ∂_x b, B_k = ∂_u b come
-from autograd on one batched call over all steps (per step for a system that is
-not ``autonomous``), and the backward recursion is one matrix-vector product per step.
 """
 from __future__ import annotations
 
@@ -64,66 +57,10 @@ def reference_cost(system: System, feedforward: Tensor, obstacle_scale: float = 
     return cost, states
 
 
-def _linearisation(system: System, states: Tensor, feedforward: Tensor) -> tuple[Tensor, Tensor]:
-    """A_k = ∂_x b (S, n, n) and B_k = ∂_u b (S, n, m) at (x_k, v_k), k < S, by autograd."""
-    x = states[:-1].detach().requires_grad_(True)
-    u = feedforward.detach().requires_grad_(True)
-    n, steps = system.state_dim, system.steps
-    with torch.enable_grad():
-        if system.autonomous:  # each row depends on its own step only: one call for all steps
-            drift = system.drift(0.0, x, u)
-        else:
-            drift = torch.cat([system.drift(k * system.dt, x[k:k + 1], u[k:k + 1]) for k in range(steps)])
-        rows_x, rows_u = [], []
-        for i in range(n):
-            grad_x, grad_u = torch.autograd.grad(drift[:, i].sum(), (x, u), retain_graph=i < n - 1,
-                                                 allow_unused=True)
-            rows_x.append(torch.zeros_like(x) if grad_x is None else grad_x)
-            rows_u.append(torch.zeros_like(u) if grad_u is None else grad_u)
-    return torch.stack(rows_x, 1), torch.stack(rows_u, 1)
-
-
-def reference_cost_and_grad(system: System, feedforward: Tensor, obstacle_scale: float = 1.0
-                            ) -> tuple[Tensor, Tensor, Tensor]:
-    """(cost, ∂cost/∂v (S, m), states) of :func:`reference_cost`, by the discrete adjoint::
-
-        p_S = ∂_x g(x_S),   p_k = ∂_x c_k + (I + Δt A_k)ᵀ p_{k+1},   ∂/∂v_k = 2 c_v Δt v_k + Δt B_kᵀ p_{k+1}
-
-    with c_k the running term of step k. Equal to autograd through :func:`reference_cost`
-    to rounding (tests/test_reference.py).
-    """
-    v = feedforward.detach()
-    dt = system.dt
-    with torch.no_grad():
-        states = deterministic_states(system, v)
-    A, B = _linearisation(system, states, v)
-    with torch.enable_grad():
-        x = states.detach().requires_grad_(True)
-        running = system.reference_running_cost(x[:-1]).sum() * dt
-        terminal = system.reference_terminal_cost(x[-1])
-        state_cost = obstacle_scale * running + terminal
-        # a system whose reference costs ignore the state (no obstacles, no goal weight) has none
-        state_grad = torch.autograd.grad(state_cost, x)[0] if state_cost.requires_grad else torch.zeros_like(x)
-    with torch.no_grad():  # the sum in reference_cost's order, so that the two agree bit for bit
-        cost = system.feedforward_weight * dt * v.square().sum() + obstacle_scale * running + terminal
-        step = (torch.eye(system.state_dim, dtype=v.dtype, device=v.device) + dt * A).transpose(1, 2).contiguous()
-        adjoint = torch.empty_like(states)
-        adjoint[-1] = state_grad[-1]
-        rows, steps, grads = adjoint.unbind(0), step.unbind(0), state_grad.unbind(0)
-        for k in range(system.steps - 1, -1, -1):
-            torch.addmv(grads[k], steps[k], rows[k + 1], out=rows[k])
-        grad = (2.0 * system.feedforward_weight * dt) * v + dt * torch.einsum("kim,ki->km", B, adjoint[1:])
-    return cost, grad, states
-
-
 def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1, 1.0),
                     iterations: int = 100, initial_feedforward: Tensor | None = None,
                     tolerance: float = 1e-10) -> Reference:
-    """Solve the reference problem in the system's dtype; returns v_ref, x_ref and its quality.
-
-    Each continuation stage runs L-BFGS for at most ``iterations`` iterations, with the
-    gradient of :func:`reference_cost_and_grad`.
-    """
+    """Solve the reference problem in the system's dtype; returns v_ref, x_ref and its quality."""
     if not continuation or continuation[-1] != 1.0:
         raise ValueError(f"continuation={list(continuation)} must end at 1.0 (the real obstacle weight)")
     v = (torch.zeros(system.steps, system.control_dim, dtype=system.dtype, device=system.device)
@@ -134,11 +71,12 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
                                 tolerance_change=tolerance * 1e-2, history_size=50, line_search_fn="strong_wolfe")
 
         def closure(scale=scale):
-            cost, v.grad, _ = reference_cost_and_grad(system, v, scale)
+            opt.zero_grad()
+            cost, _ = reference_cost(system, v, scale)
+            cost.backward()
             return cost
 
         opt.step(closure)
-    v = v.detach()
     with torch.no_grad():
         cost, states = reference_cost(system, v)
         if system.obstacles is None:
@@ -152,4 +90,4 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         free = not bool(system.collides(states).any())
     if not math.isfinite(float(cost)):
         raise RuntimeError(f"reference solve diverged: cost {float(cost)}")
-    return Reference(v, states, float(cost), miss, clearance, wall, free)
+    return Reference(v.detach(), states, float(cost), miss, clearance, wall, free)

@@ -26,7 +26,6 @@ class Astrobee(ControlAffineSystem):
     control_dim = 3
     noise_dim = 3
     noise_type = "additive"
-    autonomous = True
 
     def __init__(
         self,

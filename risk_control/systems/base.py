@@ -56,9 +56,6 @@ class System(nn.Module, ABC):
     position_indices: ClassVar[tuple[int, int]] = (0, 1)
     state_names: ClassVar[tuple[str, ...] | None] = None    # for figures; None: x0, x1, ...
     control_names: ClassVar[tuple[str, ...] | None] = None  # for figures; None: u0, u1, ...
-    # True when drift(t, x, u) does not depend on t: the reference solve then linearises all
-    # steps in one batched call (risk_control/reference.py); False is always correct, only slower.
-    autonomous: ClassVar[bool] = False
 
     def __init__(
         self,

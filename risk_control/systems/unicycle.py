@@ -22,7 +22,6 @@ class Unicycle(System):
     control_dim = 1
     noise_dim = 3
     noise_type = "additive"
-    autonomous = True
 
     def __init__(
         self,
