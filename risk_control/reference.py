@@ -38,13 +38,12 @@ class Reference:
 
 def deterministic_states(system: System, feedforward: Tensor) -> Tensor:
     """States (S+1, n) of the noiseless system under the open-loop control v (S, m)."""
-    x = system.x0[None]
+    x = system.x0
     states = [x]
-    controls = feedforward[:, None].unbind(0)  # (1, m) views: no indexing op per step
     for k in range(system.steps):
-        x = x + system.drift(k * system.dt, x, controls[k]) * system.dt
+        x = x + system.drift(k * system.dt, x[None], feedforward[k][None])[0] * system.dt
         states.append(x)
-    return torch.cat(states)
+    return torch.stack(states)
 
 
 def reference_cost(system: System, feedforward: Tensor, obstacle_scale: float = 1.0) -> tuple[Tensor, Tensor]:
