@@ -208,13 +208,14 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
 
 
 def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk: int) -> float:
-    """Fresh noise, costs and collisions over n_paths in chunks; returns the collision rate."""
+    """Fresh noise (drawn on the system's device), costs and collisions over n_paths in chunks;
+    returns the collision rate."""
     source, hits = NoiseSource.for_system(system, EVAL_SEED), 0
     project = method == "adjoint"
     # the project does what evaluate_policy does: the next chunk's noise is drawn on a worker
     # thread, on the core that one torch thread fewer leaves free
     with torch.no_grad(), simulation_threads(system.device) if project else contextlib.nullcontext():
-        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, prefetch=project):
+        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, device=system.device, prefetch=project):
             if method == "noise":  # the increments alone: a floor under every method's time
                 continue
             if method == "adjoint":

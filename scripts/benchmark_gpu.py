@@ -32,7 +32,7 @@ from typing import Callable
 
 import torch
 
-from benchmark import EVAL_SEED, TRAIN_SEED, Plain, make_problem, make_weights, torchsde_rollout, train_step
+from benchmark import EVAL_SEED, TRAIN_SEED, eval_pass, make_problem, make_weights, train_step
 from risk_control.evaluation import evaluate_policy
 from risk_control.sde import NoiseSource
 
@@ -86,15 +86,26 @@ def guarded(measure: Callable[[], dict], device: torch.device) -> dict:
         return {"error": "out of memory"}
 
 
-def plain_evaluation(system, policy, n_paths: int, chunk: int, device: torch.device, noise_only: bool) -> float:
-    """The plain loop without autograd over fresh paths in chunks (or the noise alone); the collision rate."""
-    plain, hits = Plain(system), 0
-    source = NoiseSource.for_system(system, EVAL_SEED)
-    with torch.no_grad():
-        for _, _, dw in source.chunks(n_paths, chunk, dtype=system.dtype, device=device):
-            if not noise_only:
-                hits += int(plain.rollout(policy.feedforward, policy.gain, policy.reference, dw)[1].sum())
-    return hits / n_paths
+def training_rows(system, policy, n_paths: int, methods: list[str], device: torch.device, repeats: int,
+                  agreement: dict) -> dict:
+    """Each method's timed training step on the same n_paths increments and weights (freed on
+    return); its costs' largest relative difference from the adjoint engine's goes into ``agreement``."""
+    noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=system.dtype, device=device)
+    weights = make_weights(n_paths).to(device)
+    reference = train_step("adjoint", system, policy, noise, weights)
+    rows = {}
+    for method in methods:
+        step = lambda method=method: train_step(method, system, policy, noise, weights)  # noqa: E731
+
+        def measure(step=step, method=method):
+            if method != "adjoint":
+                costs = step()
+                agreement[f"{method}@{n_paths}"] = float(((costs - reference).abs() / reference.abs()).max())
+            return {"seconds": timed(step, device, repeats), "peak_bytes": peak_memory(step, device)}
+
+        rows[method] = guarded(measure, device)
+        print(f"training N={n_paths} {method}: {_brief(rows[method])}", flush=True)
+    return rows
 
 
 def run(device: torch.device, sizes: tuple[int, ...], eval_paths: int, eval_chunk: int, steps: int,
@@ -107,29 +118,13 @@ def run(device: torch.device, sizes: tuple[int, ...], eval_paths: int, eval_chun
                "torch": torch.__version__, "steps": steps, "repeats": repeats, "training": {},
                "agreement": {}, "skipped": [m for m in TRAINING if m not in methods]}
     for n_paths in sizes:
-        noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=system.dtype, device=device)
-        weights = make_weights(n_paths).to(device)
-        reference = train_step("adjoint", system, policy, noise, weights)
-        rows = {}
-        for method in methods:
-            step = lambda method=method: train_step(method, system, policy, noise, weights)  # noqa: E731
-
-            def measure(step=step, method=method):
-                if method != "adjoint":
-                    costs = step()
-                    results["agreement"][f"{method}@{n_paths}"] = float(
-                        ((costs - reference).abs() / reference.abs()).max())
-                return {"seconds": timed(step, device, repeats), "peak_bytes": peak_memory(step, device)}
-
-            rows[method] = guarded(measure, device)
-            print(f"training N={n_paths} {method}: {_brief(rows[method])}", flush=True)
-        results["training"][str(n_paths)] = rows
-        del noise, weights, reference
+        results["training"][str(n_paths)] = training_rows(system, policy, n_paths, methods, device, repeats,
+                                                          results["agreement"])
     evaluation = {
         "project": lambda: evaluate_policy(system, policy, n_paths=eval_paths, seed=EVAL_SEED, chunk_size=eval_chunk,
                                            keep_costs=False).collision_rate,
-        "plain": lambda: plain_evaluation(system, policy, eval_paths, eval_chunk, device, noise_only=False),
-        "noise": lambda: plain_evaluation(system, policy, eval_paths, eval_chunk, device, noise_only=True),
+        "plain": lambda: eval_pass("plain", system, policy, eval_paths, eval_chunk),
+        "noise": lambda: eval_pass("noise", system, policy, eval_paths, eval_chunk),
     }
     results["evaluation"] = {"paths": eval_paths, "chunk": eval_chunk, "methods": {}}
     for name, call in evaluation.items():

@@ -143,19 +143,17 @@ def _free_port() -> int:
 
 
 def _launch(script: Path | list[str], *args: str, cwd: Path | None = None,
-            timeout: float = 120.0) -> tuple[subprocess.CompletedProcess, float]:
+            timeout: float = 120.0) -> subprocess.CompletedProcess:
     """``torchrun --nproc_per_node=2 script args`` on loopback (``script`` may be torchrun's
-    ``["-m", module, ...]``); returns the result and the wall time."""
+    ``["-m", module, ...]``)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "PYTHONFAULTHANDLER": "1"}
     program = [str(script)] if isinstance(script, Path) else script
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
            f"--master_port={_free_port()}", *program, *args]
-    began = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
-    return done, time.perf_counter() - began
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
 
 
-def _torchrun(mode: str, out: Path) -> tuple[subprocess.CompletedProcess, float]:
+def _torchrun(mode: str, out: Path) -> subprocess.CompletedProcess:
     """Run ``_worker(mode, out)`` on 2 local processes."""
     return _launch(Path(__file__).resolve(), mode, str(out))
 
@@ -163,9 +161,9 @@ def _torchrun(mode: str, out: Path) -> tuple[subprocess.CompletedProcess, float]
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("dist")
-    done, _ = _torchrun("agree", out)
+    done = _torchrun("agree", out)
     if done.returncode != 0:  # one retry: _free_port's port can be taken between bind and launch
-        done, _ = _torchrun("agree", out)
+        done = _torchrun("agree", out)
     assert done.returncode == 0, done.stderr[-3000:]
     return torch.load(out / "rank0.pt", weights_only=False)
 
@@ -227,11 +225,11 @@ TORCHRUN_GRACE_S = 30.0
 def test_one_failed_rank_ends_the_job(tmp_path, mode):
     """Rank 1 raises, hangs, or is stopped (SIGSTOP) at iteration 2 while rank 0 waits in a
     collective: the launcher exits non-zero instead of hanging, within the README's bound of the
-    collective timeout (3 s here) + torchrun's 30 s grace + start-up. Only the stopped rank needs
+    collective timeout (3 s here) + torchrun's 30 s grace, + 10 s of slack. Only the stopped rank needs
     the grace: it cannot act on torchrun's SIGTERM and is killed when the grace ends. The time
     counts from the fault, which rank 1 prints, so that a slow start-up on a loaded machine does
     not count. (The 120 s subprocess timeout is only a guard.)"""
-    done, _ = _torchrun(mode, tmp_path)
+    done = _torchrun(mode, tmp_path)
     ended = time.time()
     assert done.returncode != 0
     log = done.stdout + done.stderr
@@ -262,8 +260,8 @@ def _compose(name: str, overrides: list[str]):
 
 def _train_2(tmp: Path, name: str, *extra: str) -> Path:
     run_dir = tmp / name
-    done, _ = _launch(ROOT / "scripts" / "train.py", *TINY, *extra, f"output_dir={run_dir}",
-                      f"hydra.run.dir={run_dir}", cwd=tmp)
+    done = _launch(ROOT / "scripts" / "train.py", *TINY, *extra, f"output_dir={run_dir}",
+                   f"hydra.run.dir={run_dir}", cwd=tmp)
     assert done.returncode == 0, done.stderr[-3000:]
     return run_dir
 
@@ -305,8 +303,8 @@ def test_torchrun_module_entry_point_equals_one_process(trained):
     outside = trained["tmp"] / "elsewhere"
     outside.mkdir()
     run_dir = outside / "run"
-    done, _ = _launch(["-m", "risk_control", "train"], *TINY, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}",
-                      cwd=outside)
+    done = _launch(["-m", "risk_control", "train"], *TINY, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}",
+                   cwd=outside)
     assert done.returncode == 0, done.stderr[-3000:]
     got = load_checkpoint(run_dir)
     assert got["world_size"] == 2
@@ -326,8 +324,8 @@ def test_torchrun_evaluation_counts_equal_one_process(trained):
     tmp, checkpoint = trained["tmp"], trained["one"]
     (one,) = evaluation_run.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
                                                    f"output_dir={tmp / 'eval_one'}"]))["results"].values()
-    done, _ = _launch(ROOT / "scripts" / "evaluate.py", *TINY_EVAL, f"checkpoint={checkpoint}",
-                      f"output_dir={tmp / 'eval_two'}", f"hydra.run.dir={tmp / 'eval_two'}", cwd=tmp)
+    done = _launch(ROOT / "scripts" / "evaluate.py", *TINY_EVAL, f"checkpoint={checkpoint}",
+                   f"output_dir={tmp / 'eval_two'}", f"hydra.run.dir={tmp / 'eval_two'}", cwd=tmp)
     assert done.returncode == 0, done.stderr[-3000:]
     (two,) = json.loads((tmp / "eval_two" / "results.json").read_text())["results"].values()
     assert 0 < one["evaluation"]["collisions"] < 400
@@ -402,9 +400,9 @@ def test_a_signal_to_the_launcher_ends_the_job_with_the_shells_status(tmp_path):
     assert "rank 1 of 2 interrupted" in out + err
     stopped = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     assert stopped["interrupted"] and stopped["world_size"] == 2
-    done, _ = _launch(ROOT / "scripts" / "train.py", *TINY, f"algorithm.iterations={stopped['iteration'] + 1}",
-                      f"resume={run_dir}", "allow_config_change=true", f"hydra.run.dir={tmp_path / 'resumed'}",
-                      cwd=tmp_path)
+    done = _launch(ROOT / "scripts" / "train.py", *TINY, f"algorithm.iterations={stopped['iteration'] + 1}",
+                   f"resume={run_dir}", "allow_config_change=true", f"hydra.run.dir={tmp_path / 'resumed'}",
+                   cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert load_checkpoint(run_dir / "checkpoints" / "final.pt")["iteration"] == stopped["iteration"] + 1
 
