@@ -118,8 +118,10 @@ class TrainResult:
         if not self.final:
             return (f"Interrupted before the first iteration; outputs in {self.run_dir}, "
                     f"checkpoint {self.checkpoint or 'none'}.")
-        f, r, lab = self.final, self.reference, self.labels
+        f, r, lab, s0 = self.final, self.reference, self.labels, self.start
         head = "Interrupted" if self.interrupted else "Trained"
+        first = (f" (the first iterate: ρ(J) = {s0['risk']:.4g}, collision rate {100 * s0['collision_rate']:.3g} %)"
+                 if {"risk", "collision_rate"} <= s0.keys() else "")
         verdict = "" if self.convergence is None else (
             f" {'Converged' if self.convergence.converged else 'Not converged'}: {self.convergence.criterion}; "
             f"returned iterate {self.best_iteration}"
@@ -129,7 +131,7 @@ class TrainResult:
                 f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
                 f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
                 f"{self.wall_time_s:.1f} s. Final policy on the training paths: ρ(J) = {f['risk']:.4g}, "
-                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %.{verdict} "
+                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %{first}.{verdict} "
                 f"Reference: terminal miss {r['miss_distance']:.3g} m, min clearance {r['min_clearance']:.3f} r"
                 f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "

@@ -80,6 +80,9 @@ def test_result_and_final_checkpoint(tiny_run):
     assert 0.0 <= result.final["collision_rate"] <= 1.0
     assert (result.run_dir / "checkpoints" / "last.pt").is_file()  # checkpoint_every=1
     assert str(result.run_dir) in result.summary() and "collision rate" in result.summary()
+    # the summary sets the first iterate's figures beside the final ones: what the run learned
+    first = f"the first iterate: ρ(J) = {result.start['risk']:.4g}, collision rate"
+    assert first in result.summary() and result.start["risk"] == result.history["risk"][0]
 
 
 def test_tensorboard_has_every_tag_and_finite_values(tiny_run):
