@@ -41,8 +41,9 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .checks import is_int
 from .policy import Policy
-from .sde import Rollout, _diffusion_term, check_inputs
+from .sde import Rollout, check_inputs, diffusion_term
 from .systems.base import System
 
 # Paths per block × state dimension: one (n, block) float32 tensor of 768 KiB, so that the
@@ -171,7 +172,7 @@ def _forward(system: System, policy: Policy, noise: Tensor, scheme: str, methods
         if additive:
             nxt.addmm_(sigmas[k], noise[k].T)
         else:
-            nxt += _diffusion_term(system, t, x.T, noise[k], scheme, dt).T
+            nxt += diffusion_term(system, t, x.T, noise[k], scheme, dt).T
     return _Sweep(states if keep else states[steps % 2][None], controls if keep else None,
                   cost_grads, running, collided)
 
@@ -190,7 +191,7 @@ def _blocks(system: System, n_paths: int, chunk_size: int | None) -> list[slice]
     """Path blocks of ``chunk_size`` paths; by default ~_BLOCK_ELEMENTS state entries each."""
     if chunk_size is None:
         chunk_size = max(1024, _BLOCK_ELEMENTS // system.state_dim)
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size <= 0:
+    if not is_int(chunk_size) or chunk_size <= 0:
         raise ValueError(f"chunk_size={chunk_size!r} must be a positive integer or None")
     return [slice(start, min(start + chunk_size, n_paths)) for start in range(0, max(n_paths, 1), chunk_size)]
 
@@ -323,7 +324,7 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
             pending["f"] = (lambda x_, u_, t=t, r=x_ref: system.running_cost(t, x_, u_, r), weights_dt)
         if not additive:
             pending["sigma"] = (lambda x_, u_, t=t, dw=noise[k]:
-                                _diffusion_term(system, t, x_, dw, scheme, dt), adjoint.T)
+                                diffusion_term(system, t, x_, dw, scheme, dt), adjoint.T)
         if pending:
             g_x, g_u = _autograd_vjp(pending, x, u)
             if g_x is not None:

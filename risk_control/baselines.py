@@ -26,9 +26,10 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .gda import GDAStep, GradientOracle
+from .checks import is_int, is_real
+from .gda import GDAStep, GradientOracle, descend
 from .policy import Policy
-from .risk import CVaR, RiskMeasure
+from .risk import CVaR, RiskMeasure, var_rank
 from .sde import Rollout
 
 __all__ = ["BaselineStep", "CostOracle", "RockafellarUryasev", "ExactMax", "value_at_risk"]
@@ -55,7 +56,7 @@ def value_at_risk(costs: Tensor, alpha: float) -> float:
         raise ValueError(f"value_at_risk: alpha={alpha!r} must be in (0, 1]")
     if costs.ndim != 1 or costs.numel() == 0:
         raise ValueError(f"value_at_risk: costs must be a non-empty (N,) vector, got shape {tuple(costs.shape)}")
-    j = min(max(math.ceil(costs.numel() * alpha), 1), costs.numel())
+    j = var_rank(costs.numel(), alpha)
     return float(torch.topk(costs.detach(), j).values[-1])
 
 
@@ -71,20 +72,9 @@ def _check_oracle_costs(rollout: Rollout, n_paths: int, where: str) -> Tensor:
 
 def _descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor,
              gradient_oracle: GradientOracle, before_step: Callable[[], None] | None = None) -> tuple[float, float]:
-    """One descent step on E[weights ∇J] in U; returns (gradient norm, step norm) in U.
-    ``before_step`` sets the gradients of any other parameters the optimizer holds."""
-    optimizer.zero_grad(set_to_none=False)
-    gradient_oracle(weights)
-    params = (policy.feedforward, policy.gain)
-    riesz = policy.riesz([p.grad for p in params])
-    for p, g in zip(params, riesz):
-        p.grad.copy_(g)
-    if before_step is not None:
-        before_step()
-    before = policy.flat_parameters()
-    optimizer.step()
-    step = policy.norm([p.detach() - b for p, b in zip(params, before)])
-    return float(policy.norm(riesz)), float(step)
+    """GDA's descent step (:func:`risk_control.gda.descend`); returns (gradient norm, step norm) in U."""
+    _, grad_norm, step_norm = descend(policy, optimizer, weights, gradient_oracle, before_step=before_step)
+    return float(grad_norm), float(step_norm)
 
 
 class RockafellarUryasev:
@@ -97,7 +87,7 @@ class RockafellarUryasev:
 
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, alpha: float, threshold: Tensor,
                  n_paths: int):
-        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < 1:
+        if not is_real(alpha) or not 0 < alpha < 1:
             raise ValueError(f"RockafellarUryasev: alpha={alpha!r} must be in (0, 1)")
         if not isinstance(threshold, Tensor) or threshold.ndim != 0 or not threshold.is_floating_point() \
                 or not threshold.requires_grad:
@@ -105,7 +95,7 @@ class RockafellarUryasev:
         held = {id(p) for group in optimizer.param_groups for p in group["params"]}
         if id(threshold) not in held:
             raise ValueError("RockafellarUryasev: the optimizer does not hold threshold; add it as a parameter")
-        if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths <= 0:
+        if not is_int(n_paths) or n_paths <= 0:
             raise ValueError(f"RockafellarUryasev: n_paths={n_paths!r} must be a positive integer")
         self.policy, self.optimizer, self.alpha, self.threshold = policy, optimizer, float(alpha), threshold
         self.n_paths, self.iteration = n_paths, 0
@@ -145,7 +135,7 @@ class ExactMax:
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int):
         if not isinstance(risk, RiskMeasure):
             raise ValueError(f"ExactMax: risk={risk!r} must be a risk_control RiskMeasure")
-        if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths <= 0:
+        if not is_int(n_paths) or n_paths <= 0:
             raise ValueError(f"ExactMax: n_paths={n_paths!r} must be a positive integer")
         self.policy, self.optimizer, self.risk, self.n_paths, self.iteration = policy, optimizer, risk, n_paths, 0
 
@@ -155,13 +145,12 @@ class ExactMax:
         costs = _check_oracle_costs(roll, self.n_paths, "ExactMax.step")
         zeta = self.risk.argmax(costs)
         grad_norm, step_norm = _descend(self.policy, self.optimizer, zeta, gradient_oracle)
-        upper = self.risk.upper_bound
         record = BaselineStep(
             iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
             risk=float(self.risk.value(costs)), objective=float((zeta * costs).mean()),
             mean_cost=float(costs.mean()), collision_rate=float(roll.collided.double().mean()),
             zeta_max=float(zeta.max()),
-            zeta_at_upper=int((zeta >= upper * (1 - 1e-9)).sum()) if math.isfinite(upper) else 0,
+            zeta_at_upper=int(self.risk.count_at_upper(zeta)),
             costs=costs, zeta=zeta)
         self.iteration += 1
         return record

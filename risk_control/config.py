@@ -355,6 +355,7 @@ ABSENT = "(absent)"
 
 
 def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"a.b": leaf}`` for a nested dict (a list is one leaf)."""
     if isinstance(value, dict):
         out: dict[str, Any] = {}
         for key, item in value.items():
@@ -367,16 +368,18 @@ def _covered(key: str, prefixes: Iterable[str]) -> bool:
     return any(key == p or key.startswith(p + ".") for p in prefixes)
 
 
-def resume_changes(saved: DictConfig | str, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
-    """``(key, old, new)`` for every leaf where ``cfg`` differs from a checkpoint's saved config,
-    leaving out :data:`FREE_ON_RESUME`; a key present on one side only shows :data:`ABSENT`."""
+def resume_changes(saved: DictConfig | str, cfg: DictConfig,
+                   free: Iterable[str] = FREE_ON_RESUME) -> list[tuple[str, Any, Any]]:
+    """``(key, old, new)`` for every leaf where ``cfg`` differs from a saved config (a checkpoint's,
+    or a study run's), leaving out the keys under ``free`` (default :data:`FREE_ON_RESUME`); a key
+    present on one side only shows :data:`ABSENT`."""
     old_cfg = OmegaConf.create(saved) if isinstance(saved, str) else saved
     old = _flatten(OmegaConf.to_container(old_cfg, resolve=True))
     new = _flatten(OmegaConf.to_container(cfg, resolve=True))
     changes = []
     for key in sorted(set(old) | set(new)):
         before, after = old.get(key, ABSENT), new.get(key, ABSENT)
-        if before != after and not _covered(key, FREE_ON_RESUME):
+        if before != after and not _covered(key, free):
             changes.append((key, before, after))
     return changes
 

@@ -24,7 +24,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from .risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, RiskMeasure, WorstCase
+from .checks import is_int
+from .risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, RiskMeasure, WorstCase, var_rank
 
 __all__ = ["Communicator", "DistributedRisk", "BACKENDS", "DEFAULT_TIMEOUT_S"]
 
@@ -110,7 +111,7 @@ class Communicator:
     def shard(self, n_paths: int) -> tuple[int, int]:
         """This rank's contiguous block [start, stop) of path indices 0..n_paths−1; the first
         n_paths mod K ranks take one path more."""
-        if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths < self.world_size:
+        if not is_int(n_paths) or n_paths < self.world_size:
             raise ValueError(f"n_paths={n_paths!r} must be an integer >= world_size={self.world_size}, "
                              "so that every rank has a path")
         size, extra = divmod(n_paths, self.world_size)
@@ -274,7 +275,7 @@ def _kth_largest(comm: Communicator, z: Tensor, j: int) -> float:
 def _cvar_parts(comm: Communicator, z: Tensor, alpha: float) -> tuple[float, float]:
     """(VaR t = the ceil(αN)-th largest sample, N) of the global sample z (float64)."""
     n = int(_sums(comm, z, z.numel())[0])
-    return _kth_largest(comm, z, min(max(math.ceil(n * alpha), 1), n)), float(n)
+    return _kth_largest(comm, z, var_rank(n, alpha)), float(n)
 
 
 def _cvar_value(comm: Communicator, z: Tensor, alpha: float) -> float:

@@ -9,7 +9,6 @@ training seed, so that the paths are fresh and never the training scenarios.
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -20,15 +19,16 @@ from scipy import stats
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from .adjoint import fast_rollout
+from .checks import is_int, is_real
 from .policy import Policy
 from .risk import CVaR, Expectation, RiskMeasure
-from .adjoint import fast_rollout
 from .sde import NoiseSource, simulate
 from .systems.base import System
 
 __all__ = ["simulation_threads", "summary_fields", "Interval", "collision_interval", "mean_interval", "risk_interval", "student_t_quantile",
            "EvaluationResult", "evaluate_policy", "inflation_sweep", "sample_trajectories",
-           "markdown_table", "inflation_table", "format_collision", "format_interval", "QUANTILES"]
+           "markdown", "markdown_table", "inflation_table", "format_collision", "format_interval", "QUANTILES"]
 
 QUANTILES = {"q50": 0.50, "q90": 0.90, "q95": 0.95, "q99": 0.99, "q999": 0.999}
 
@@ -48,13 +48,13 @@ class Interval:
 
 # ------------------------------------------------------------------------- checks
 def _count(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+    if not is_int(value):
         raise ValueError(f"{name}={value!r} must be an integer")
     return int(value)
 
 
 def _confidence(confidence: object) -> float:
-    if isinstance(confidence, bool) or not isinstance(confidence, numbers.Real) or not 0 < confidence < 1:
+    if not is_real(confidence) or not 0 < confidence < 1:
         raise ValueError(f"confidence={confidence!r} must be a number in (0, 1)")
     return float(confidence)
 
@@ -267,7 +267,7 @@ def inflation_sweep(system: System, policy: Policy, inflations: Sequence[float] 
     path that collides at p collides at every p' > p, and the collision count is
     non-decreasing in p path by path, not only in expectation.
     """
-    return [evaluate_policy(system.with_obstacles(system.obstacles.inflated(float(p))), policy, **kw)
+    return [evaluate_policy(system.inflated(p), policy, **kw)
             for p in inflations]
 
 
@@ -342,7 +342,8 @@ def format_interval(iv: Interval) -> str:
     return f"{iv.estimate:.{d}f} [{iv.low:.{d}f}, {iv.high:.{d}f}]"
 
 
-def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub markdown table of string cells, one header row."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
@@ -372,7 +373,7 @@ def markdown_table(results: dict[str, EvaluationResult]) -> str:
                   *(f"{q[k]:.4g}" for k in ("q50", "q90", "q95", "q99", "q999")), f"{res.wall_time_s:.1f}"]
         for name, value in zip(names, values):
             cells[name].append(value)
-    return _markdown(["", *results], [[name, *cells[name]] for name in names])
+    return markdown(["", *results], [[name, *cells[name]] for name in names])
 
 
 def inflation_table(sweeps: dict[str, list[EvaluationResult]]) -> str:
@@ -384,4 +385,4 @@ def inflation_table(sweeps: dict[str, list[EvaluationResult]]) -> str:
     inflations = sorted({p for table in by_label.values() for p in table})
     rows = [[_pct(p), *(format_collision(t[p].collision_rate) if p in t else "–" for t in by_label.values())]
             for p in inflations]
-    return _markdown(["obstacles", *sweeps], rows)
+    return markdown(["obstacles", *sweeps], rows)

@@ -148,7 +148,7 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
             file_log(line)
         result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
         # as inflation_sweep, shard by shard: the same noise at every inflation
-        sweep = [_evaluate_paths(comm, parts.system.with_obstacles(parts.system.obstacles.inflated(float(p))),
+        sweep = [_evaluate_paths(comm, parts.system.inflated(p),
                                  parts.policy, n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)
                  for p in cfg.inflations]
         results[label], sweeps[label] = result, sweep

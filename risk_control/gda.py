@@ -21,6 +21,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .checks import is_int, is_real
 from .distributed import Communicator, DistributedRisk
 from .policy import Policy
 from .risk import RiskMeasure
@@ -30,6 +31,32 @@ from .sde import Rollout
 GradientOracle = Callable[[Tensor], Rollout]
 # How β is read: an absolute step (the paper's), or a step in units of the costs' standard deviation.
 BETA_SCALES = ("absolute", "spread")
+
+
+def descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor, gradient_oracle: GradientOracle, *,
+            reduce: Callable[[tuple[Tensor, ...]], None] | None = None,
+            before_step: Callable[[], None] | None = None) -> tuple[Rollout, Tensor, Tensor]:
+    """One descent step of (v, λ) on E[weights · J] in U, the paper's rule: the gradient's Riesz
+    representative (the U-metric of v, Euclidean for λ), then the optimizer's step.
+
+    ``reduce`` sums the raw gradients across processes first (sharded training); ``before_step``
+    sets the gradients of any other parameters the optimizer holds (Rockafellar–Uryasev's t).
+    Returns the oracle's rollout and the gradient's and the step's norms in U (0-dim tensors).
+    """
+    optimizer.zero_grad(set_to_none=False)
+    rollout = gradient_oracle(weights)
+    params = (policy.feedforward, policy.gain)
+    if reduce is not None:
+        reduce(params)
+    riesz = policy.riesz([p.grad for p in params])
+    for p, g in zip(params, riesz):
+        p.grad.copy_(g)
+    if before_step is not None:
+        before_step()
+    before = policy.flat_parameters()
+    optimizer.step()
+    step_norm = policy.norm([p.detach() - b for p, b in zip(params, before)])
+    return rollout, policy.norm(riesz), step_norm
 
 
 @dataclass
@@ -55,7 +82,7 @@ class GDAStep:
 
 
 def _check_rate(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+    if not is_real(value) or value < 0:
         raise ValueError(f"{name}={value!r} must be a finite number >= 0")
     return float(value)
 
@@ -71,7 +98,7 @@ class GDA:
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int,
                  beta: float, gamma: float = 0.0, zeta: Tensor | None = None,
                  communicator: Communicator | None = None, beta_scale: str = "absolute"):
-        if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths <= 0:
+        if not is_int(n_paths) or n_paths <= 0:
             raise ValueError(f"n_paths={n_paths!r} must be a positive integer")
         self.communicator = communicator if communicator is not None and communicator.distributed else None
         if self.communicator is not None and not isinstance(risk, DistributedRisk):
@@ -95,32 +122,22 @@ class GDA:
         """One simultaneous descent–ascent step; returns the quantities at (u_n, ζ_n)."""
         policy, zeta, gamma = self.policy, self.zeta, self.gamma
         weights = zeta * (1.0 - gamma * zeta)
-        self.optimizer.zero_grad(set_to_none=False)
-        rollout = gradient_oracle(weights)
+        reduce = self._reduce_gradients if self.communicator is not None else None
+        rollout, grad_norm, step_norm = descend(policy, self.optimizer, weights, gradient_oracle, reduce=reduce)
         costs = rollout.costs.detach()
-        params = (policy.feedforward, policy.gain)
-        if self.communicator is not None:
-            self._reduce_gradients(params)
-        riesz = policy.riesz([p.grad for p in params])
-        for p, g in zip(params, riesz):
-            p.grad.copy_(g)
-        before = policy.flat_parameters()
-        self.optimizer.step()
-        step_norm = policy.norm([p.detach() - b for p, b in zip(params, before)])
         self.zeta = self.risk.project(zeta + self.ascent_step(costs) * (1.0 - 2.0 * gamma * zeta) * costs)
-        upper = self.risk.upper_bound
         if self.communicator is not None:
-            return self._global_record(policy.norm(riesz), step_norm, weights, costs, rollout.collided, zeta)
+            return self._global_record(grad_norm, step_norm, weights, costs, rollout.collided, zeta)
         record = GDAStep(
             iteration=self.iteration,
-            grad_norm=float(policy.norm(riesz)),
+            grad_norm=float(grad_norm),
             step_norm=float(step_norm),
             risk=float(self.risk.value(costs)),
             objective=float((weights * costs).mean()),
             mean_cost=float(costs.mean()),
             collision_rate=float(rollout.collided.double().mean()),
             zeta_max=float(zeta.max()),
-            zeta_at_upper=int((zeta >= upper * (1 - 1e-9)).sum()) if math.isfinite(upper) else 0,
+            zeta_at_upper=int(self.risk.count_at_upper(zeta)),
             costs=costs,
             zeta=zeta,
         )
@@ -152,9 +169,8 @@ class GDA:
     def _global_record(self, grad_norm: Tensor, step_norm: Tensor, weights: Tensor, costs: Tensor,
                        collided: Tensor, zeta: Tensor) -> GDAStep:
         """The GDAStep of the sharded iteration: every figure over all N paths."""
-        comm, upper = self.communicator, self.risk.upper_bound
-        at_upper = (zeta >= upper * (1 - 1e-9)).sum() if math.isfinite(upper) else zeta.new_zeros(())
-        local = ((weights * costs).sum(), costs.sum(), collided.sum(), at_upper)
+        comm = self.communicator
+        local = ((weights * costs).sum(), costs.sum(), collided.sum(), self.risk.count_at_upper(zeta))
         sums = comm.all_reduce_sum_(torch.stack([x.double() for x in local]))
         objective, total_cost, hits, n_upper = sums.tolist()
         record = GDAStep(

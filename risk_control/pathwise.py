@@ -47,7 +47,7 @@ from torch import Tensor
 from torch.func import jacrev, vmap
 
 from .policy import Policy
-from .sde import Rollout, _diffusion_term, check_inputs, simulate
+from .sde import Rollout, check_inputs, diffusion_term, simulate
 from .systems.base import System
 
 
@@ -66,7 +66,7 @@ def _step_jacobians(system: System, policy: Policy, k: int, x: Tensor, u: Tensor
     f_x, f_u = vmap(jacrev(cost, argnums=(0, 1)))(x, u)
     if system.noise_type == "additive":
         return b_x, b_u, f_x, f_u, None
-    shock = lambda xi, dwi: _diffusion_term(system, t, xi[None], dwi[None], "euler", system.dt)[0]  # noqa: E731
+    shock = lambda xi, dwi: diffusion_term(system, t, xi[None], dwi[None], "euler", system.dt)[0]  # noqa: E731
     sigma_x = vmap(jacrev(shock, argnums=0))(x, dw)
     return b_x, b_u, f_x, f_u, sigma_x
 

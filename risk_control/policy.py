@@ -1,11 +1,12 @@
 """The feedback policy ``u(t, x) = v(t) + Λ (x − x_ref(t))`` and the inner product of U (docs/method.md §1)."""
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
 from torch import Tensor, nn
+
+from .checks import is_real
 
 
 class Policy(nn.Module):
@@ -74,7 +75,7 @@ class Policy(nn.Module):
         for param, lr, name in ((self.feedforward, lr_feedforward, "lr_feedforward"), (self.gain, lr_gain, "lr_gain")):
             group: dict = {"params": [param]}
             if lr is not None:
-                if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr < 0:
+                if not is_real(lr) or lr < 0:
                     raise ValueError(f"{name}={lr!r}; expected a finite number >= 0 or None")
                 group["lr"] = float(lr)
             groups.append(group)

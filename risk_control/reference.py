@@ -9,6 +9,7 @@ each stage solved by L-BFGS from the previous one.
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -30,10 +31,21 @@ class Reference:
     min_wall_gap: float       # min over time of y_max − |p_y| (> 0: inside the corridor)
     collision_free: bool
 
+    def record(self) -> dict:
+        """The solve as checkpoints and the cache store it: v_ref, x_ref (float64, CPU) and the
+        figures, under the field names (:data:`RECORD_KEYS`)."""
+        return {"feedforward": self.feedforward.detach().cpu().double(), "states": self.states.detach().cpu().double(),
+                "cost": float(self.cost), "miss_distance": float(self.miss_distance),
+                "min_clearance": float(self.min_clearance), "min_wall_gap": float(self.min_wall_gap),
+                "collision_free": bool(self.collision_free)}
+
     def summary(self) -> str:
         return (f"reference: cost {self.cost:.4g}, terminal miss {self.miss_distance:.3g} m, "
                 f"min clearance {self.min_clearance:.3f} r, min wall gap {self.min_wall_gap:.3f} m, "
                 f"{'collision-free' if self.collision_free else 'COLLIDES'}")
+
+
+RECORD_KEYS = tuple(f.name for f in dataclasses.fields(Reference))  # the keys of Reference.record()
 
 
 def deterministic_states(system: System, feedforward: Tensor) -> Tensor:

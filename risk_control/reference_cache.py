@@ -38,12 +38,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import reference as _reference_module
 from .checkpoint import WriteError, atomic_write
+from .reference import RECORD_KEYS
 from .systems.base import System
 
 __all__ = ["reference_for", "reference_digest", "cache_dir", "CACHE_ENV"]
 
 CACHE_ENV = "RISK_CONTROL_CACHE"
-_KEYS = ("feedforward", "states", "cost", "miss_distance", "min_clearance", "min_wall_gap", "collision_free")
 
 
 def cache_dir() -> Path | None:
@@ -84,7 +84,7 @@ def reference_digest(cfg: DictConfig, system: System) -> str:
 
 def _read(path: Path, system: System) -> dict:
     record = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(record, dict) or set(record) != set(_KEYS):
+    if not isinstance(record, dict) or set(record) != set(RECORD_KEYS):
         raise ValueError(f"keys {sorted(record) if isinstance(record, dict) else type(record).__name__}")
     shapes = (tuple(record["feedforward"].shape), tuple(record["states"].shape))
     expected = ((system.steps, system.control_dim), (system.steps + 1, system.state_dim))

@@ -24,7 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from . import risk as _risk
-from .schema import ConfigError, _locate
+from .schema import ConfigError, locate
 from .systems import Astrobee, Unicycle
 from .systems.base import System
 
@@ -107,7 +107,7 @@ def _lookup(kind: str, target: Any, where: str, trusted: bool) -> type:
     if target in table:
         return table[target]
     if trusted and kind == "system":  # the user's own command line names their own class
-        obj = _locate(target)
+        obj = locate(target)
         if isinstance(obj, type) and issubclass(obj, System):
             register_system(obj, name=target)
             return obj

@@ -36,11 +36,32 @@ from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write, atomic_write_text
 from .cli import make_run_dir
-from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
-                     resolve_dtype, validate)
+from .config import (
+    MAX_SEED,
+    MIN_EVALUATION_PATHS,
+    ConfigError,
+    build_system,
+    check_evaluation_memory,
+    describe_changes,
+    resolve_dtype,
+    resume_changes,
+    validate,
+)
 from .evaluation import sample_trajectories, tail_trajectories
-from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
-                               results_markdown, seed_checks, settings_lines, table1, table2)
+from .reproduce_report import (
+    Check,
+    SystemOutcome,
+    alpha_label,
+    baseline_table,
+    csv_text,
+    environment,
+    figures,
+    results_markdown,
+    seed_checks,
+    settings_lines,
+    table1,
+    table2,
+)
 from .reproduce_stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
 from .schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 
@@ -131,12 +152,6 @@ def _common(cfg: DictConfig) -> Common:
                   progress=bool(cfg.progress))
 
 
-def _flat(value, prefix: str = "") -> dict:
-    if isinstance(value, dict):
-        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
-    return {prefix.rstrip("."): value}
-
-
 def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
     """The run directory and whether it resumes; a resumed run must have the same config."""
     here = Path(cfg.run_dir)
@@ -152,12 +167,9 @@ def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
         target = Path(str(cfg.resume))
         if not (target / "config.yaml").is_file():
             raise ConfigError(f"resume={cfg.resume}: not a study run directory (no config.yaml)")
-    old = _flat(OmegaConf.to_container(OmegaConf.load(target / "config.yaml"), resolve=True))
-    new = _flat(OmegaConf.to_container(cfg, resolve=True))
-    changed = [f"{k}: {old.get(k)} → {new.get(k)}" for k in sorted(set(old) | set(new))
-               if old.get(k) != new.get(k) and k.split(".")[0] not in FREE_ON_RESUME]
+    changed = resume_changes(OmegaConf.load(target / "config.yaml"), cfg, free=FREE_ON_RESUME)
     if changed:
-        raise ConfigError(f"resume={cfg.resume}: the config differs from {target}'s ({'; '.join(changed)})")
+        raise ConfigError(f"resume={cfg.resume}: the config differs from {target}'s ({describe_changes(changed)})")
     if here.is_dir() and here != target and not any(here.iterdir()):
         here.rmdir()  # Hydra's fresh, still empty run directory: the work goes on in the old one
     return target, True

@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from torch import Tensor
 
 from . import plots
-from .evaluation import TAIL_ALPHA, EvaluationResult, format_collision, format_interval, markdown_table
+from .evaluation import TAIL_ALPHA, EvaluationResult, format_collision, format_interval, markdown, markdown_table
 from .systems.base import System
 
 
@@ -121,11 +121,6 @@ def seed_checks(per_seed: list[SystemOutcome]) -> list[Check]:
 
 
 # ------------------------------------------------------------------ tables
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
-
-
 def _csv(rows: list[dict]) -> str:
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
@@ -163,7 +158,7 @@ def table1(outcomes: dict[str, list[SystemOutcome]]) -> tuple[str, list[dict]]:
     first = next(iter(outcomes.values()))[0]
     keys = [("open_loop", "open-loop reference (v_ref, λ = 0)")] + \
            [(f"gda_a{a:g}", f"GDA, CVaR_{a:g}" if a < 1 else "GDA, α = 1 (risk-neutral)") for a in first.alphas]
-    md = _markdown(["policy", *(f"{name}: collision % (mean ± sd over {len(per)} seeds)"
+    md = markdown(["policy", *(f"{name}: collision % (mean ± sd over {len(per)} seeds)"
                                 for name, per in outcomes.items())],
                    [[label, *(_collisions([o.evaluations[k] for o in per]) for per in outcomes.values())]
                     for k, label in keys])
@@ -184,7 +179,7 @@ def table2(per_seed: list[SystemOutcome]) -> tuple[str, list[dict]]:
     inflations = [r.inflation for r in first.fixed[alpha_label(first.alphas[0])]]
     lines = [[f"+{100 * p:g}%", *(_collisions([sweep[i] for sweep in sweeps]) for sweeps in columns.values())]
              for i, p in enumerate(inflations)]
-    return _markdown(["obstacles", *columns], lines), rows
+    return markdown(["obstacles", *columns], lines), rows
 
 
 def settling(record: dict, tolerance: float = 0.01) -> tuple[int, float]:
@@ -238,7 +233,7 @@ def baseline_table(per_seed: list[SystemOutcome]) -> tuple[str, list[dict]]:
                              wall_s_to_1pct=secs, training_wall_s=t["wall_time_s"] if t else None,
                              final_training_risk=t["final"]["risk"] if t else None,
                              converged=bool(t["convergence"]["converged"]) if t and t["convergence"] else None))
-    return _markdown(header, lines), rows
+    return markdown(header, lines), rows
 
 
 def baseline_commentary(per_seed: list[SystemOutcome]) -> list[str]:

@@ -172,7 +172,7 @@ class SystemRun:
         return "/".join((self.s.name, f"seed{self.seed}", *parts))
 
     def system_at(self, inflation: float) -> System:
-        return self.system if inflation == 0 else self.system.with_obstacles(self.system.obstacles.inflated(inflation))
+        return self.system if inflation == 0 else self.system.inflated(inflation)
 
     def open_loop(self) -> Policy:
         ref = self.reference

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["RiskMeasure", "Expectation", "CVaR", "WorstCase", "MeanCVaR",
-           "MeanUpperSemideviation", "REGISTRY", "make_risk", "project_box_mean"]
+           "MeanUpperSemideviation", "REGISTRY", "make_risk", "project_box_mean", "var_rank"]
 
 
 # --------------------------------------------------------------------------- checks
@@ -52,7 +52,7 @@ def _check_param(owner: str, pname: str, value: object, lo: float, hi: float,
     """Return ``float(value)`` if it is a real number in the range, else raise ValueError."""
     rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
     # bool is an Integral in Python, but alpha=True is always a bug
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
         raise ValueError(f"{owner}: {pname}={value!r} is not a real number, "
                          f"expected a value in {rng}")
     v = float(value)
@@ -163,10 +163,16 @@ def _project_semideviation(y: Tensor, c: float) -> Tensor:
 
 
 # ----------------------------------------------------------------------- CVaR kernels
+def var_rank(n: int, alpha: float) -> int:
+    """j = ⌈αN⌉ clipped to [1, N]: VaR_α of N equally likely samples is their j-th largest,
+    the t at which t + E[(Z − t)+]/α is least."""
+    return min(max(math.ceil(n * alpha), 1), n)
+
+
 def _cvar_value(z: Tensor, alpha: float) -> Tensor:
     """inf_t t + E[(Z - t)+]/alpha; the inf is attained at the ceil(alpha N)-th largest
     sample. t stays in the graph: it carries the fractional weight of the gradient."""
-    j = min(max(math.ceil(z.numel() * alpha), 1), z.numel())
+    j = var_rank(z.numel(), alpha)
     t = torch.topk(z, j).values[-1]
     return t + torch.relu(z - t).mean() / alpha
 
@@ -220,6 +226,12 @@ class RiskMeasure(abc.ABC):
     @abc.abstractmethod
     def lower_bound(self) -> float:
         """Lower bound on the entries of every zeta in d rho(0)."""
+
+    def count_at_upper(self, zeta: Tensor) -> Tensor:
+        """How many entries of ``zeta`` sit at the upper bound (to a relative 1e-9), as a 0-dim
+        integer tensor on zeta's device; 0 when the bound is infinite."""
+        upper = self.upper_bound
+        return (zeta >= upper * (1 - 1e-9)).sum() if math.isfinite(upper) else zeta.new_zeros((), dtype=torch.int64)
 
     @abc.abstractmethod
     def _value(self, z: Tensor) -> Tensor: ...

@@ -16,15 +16,16 @@ class's constructor signature and its ranges from the constructor itself.
 """
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-
 import importlib
 import inspect
 import math
 import numbers
+from abc import ABC, abstractmethod
 from typing import Any, Sequence
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from .checks import is_int, is_real
 
 __all__ = ["ConfigError", "Field", "Int", "Real", "Bool", "Text", "Choice", "Reals", "RealOrReals", "Discs",
            "Texts", "TextOrTexts", "Node", "Variants", "check", "show", "META_KEYS"]
@@ -45,14 +46,6 @@ def show(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return {True: "true", False: "false", None: "null"}[value]
     return repr(value)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
 
 
 def _is_list(value: Any) -> bool:
@@ -98,7 +91,7 @@ class Int(Field):
         self.lo, self.hi, self.hi_name = lo, hi, hi_name or str(hi)
 
     def accepts(self, value):
-        return _is_int(value) and self.lo <= value <= self.hi
+        return is_int(value) and self.lo <= value <= self.hi
 
     def bound(self):
         if self.lo == 1 and not math.isfinite(self.hi):
@@ -117,7 +110,7 @@ class Real(Field):
         self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
 
     def accepts(self, value):
-        if not _is_real(value):
+        if not is_real(value):
             return False
         v = float(value)
         return (self.lo < v if self.lo_open else self.lo <= v) and (v < self.hi if self.hi_open else v <= self.hi)
@@ -240,7 +233,7 @@ class Discs(Field):
     """A list of obstacles ``[c_x, c_y, r]``: finite numbers, radius r > 0."""
 
     def accepts(self, value):
-        return _is_list(value) and all(_is_list(d) and len(d) == 3 and all(_is_real(v) for v in d) and d[2] > 0
+        return _is_list(value) and all(_is_list(d) and len(d) == 3 and all(is_real(v) for v in d) and d[2] > 0
                                        for d in value)
 
     def bound(self):
@@ -293,7 +286,7 @@ class Variants:
         return Node({"_target_": Text(), **node.fields}, extra=(*node.extra, *META_KEYS))
 
 
-def _locate(target: str) -> Any:
+def locate(target: str) -> Any:
     """The object a dotted ``_target_`` names (module attributes and nested classes), or None."""
     parts = target.split(".")
     for cut in range(len(parts), 0, -1):
@@ -312,7 +305,7 @@ def _locate(target: str) -> Any:
 
 def _signature_node(target: str, where: str) -> Node:
     """A class the schema does not list: its constructor's keyword names, any value (the constructor checks)."""
-    obj = _locate(target)
+    obj = locate(target)
     if not callable(obj):
         raise ConfigError(f"{where}._target_={target!r} must name an importable class")
     try:

@@ -15,6 +15,7 @@ from typing import Iterator
 import torch
 from torch import Tensor
 
+from .checks import is_int
 from .policy import Policy
 from .systems.base import System
 
@@ -39,7 +40,7 @@ class NoiseSource:
     """Brownian increments ``ΔW`` of shape (S, N, d) for path indices [start, stop)."""
 
     def __init__(self, seed: int, steps: int, noise_dim: int, dt: float):
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        if not is_int(seed) or seed < 0:
             raise ValueError(f"seed={seed!r} must be a non-negative integer")
         if steps <= 0 or noise_dim <= 0 or not dt > 0:
             raise ValueError(f"NoiseSource: steps={steps}, noise_dim={noise_dim} and dt={dt} must be > 0")
@@ -173,7 +174,7 @@ def simulate(system: System, policy: Policy, noise: Tensor, *, scheme: str = "eu
         if additive:
             x = x + drift * dt + shocks[k]
         else:
-            x = x + drift * dt + _diffusion_term(system, t, x, noise[k], scheme, dt)
+            x = x + drift * dt + diffusion_term(system, t, x, noise[k], scheme, dt)
         collided = collided | system.collides(x)
         if keep_states:
             states.append(x)
@@ -188,7 +189,7 @@ def simulate(system: System, policy: Policy, noise: Tensor, *, scheme: str = "eu
     )
 
 
-def _diffusion_term(system: System, t: float, x: Tensor, dw: Tensor, scheme: str, dt: float) -> Tensor:
+def diffusion_term(system: System, t: float, x: Tensor, dw: Tensor, scheme: str, dt: float) -> Tensor:
     """σ(t, x) ΔW, plus the Milstein correction ½ σ_i ∂_iσ_i (ΔW_i² − Δt) for diagonal noise."""
     sigma = system.diffusion(t, x)
     if system.noise_type == "diagonal":

@@ -158,11 +158,8 @@ def solve_config_reference(cfg: DictConfig, system=None):
 
 
 def reference_record(ref) -> dict:
-    """The reference solve as a checkpoint stores it: v_ref, x_ref (float64, CPU) and its figures."""
-    return {"feedforward": ref.feedforward.detach().cpu().double(), "states": ref.states.detach().cpu().double(),
-            "cost": float(ref.cost), "miss_distance": float(ref.miss_distance),
-            "min_clearance": float(ref.min_clearance), "min_wall_gap": float(ref.min_wall_gap),
-            "collision_free": bool(ref.collision_free)}
+    """The reference solve as a checkpoint stores it (:meth:`Reference.record`)."""
+    return ref.record()
 
 
 def _check_resume(cfg: DictConfig, parts: Parts, resume: dict) -> None:

@@ -13,7 +13,7 @@ from scipy.optimize import brentq, lsq_linear, minimize
 
 from risk_control.risk import (REGISTRY, CVaR, Expectation, MeanCVaR,
                                MeanUpperSemideviation, RiskMeasure, WorstCase,
-                               make_risk, project_box_mean)
+                               make_risk, project_box_mean, var_rank)
 
 F64 = torch.float64
 
@@ -317,3 +317,29 @@ def test_registry_and_make_risk():
     assert make_risk("semideviation", c=0.3).upper_bound == pytest.approx(1.3)
     with pytest.raises(ValueError, match=r"'nope'.*cvar.*worst_case"):
         make_risk("nope")
+
+
+@pytest.mark.parametrize("n, alpha, j", [(100, 0.05, 5), (100, 1.0, 100), (100, 1e-9, 1), (37, 0.05, 2),
+                                         (20, 0.05, 1), (8, 0.5, 4), (1, 0.3, 1)])
+def test_var_rank_is_the_ceiling_of_alpha_n_within_1_and_n(n, alpha, j):
+    """VaR's rank j = ⌈αN⌉ in [1, N] (known answers), and the j-th largest sample is a minimiser
+    of t + E[(Z − t)+]/α: the dual formula of CVaR at that t gives CVaR's closed form."""
+    assert var_rank(n, alpha) == j
+    z = torch.randn(n, dtype=F64, generator=torch.Generator().manual_seed(n))
+    t = torch.sort(z, descending=True).values[j - 1]
+    objective = lambda s: float(s + torch.relu(z - s).mean() / alpha)  # noqa: E731
+    grid = torch.linspace(float(z.min()) - 1, float(z.max()) + 1, 2001, dtype=F64)
+    assert objective(t) <= min(objective(s) for s in grid) + 1e-12
+    if alpha < 1:
+        torch.testing.assert_close(CVaR(alpha).value(z), torch.tensor(objective(t), dtype=F64))
+
+
+def test_count_at_upper_counts_the_entries_at_the_dual_sets_upper_bound():
+    """CVaR(α)'s maximiser puts 1/α (the upper bound) on ⌊αN⌋ paths; the worst case has no
+    finite bound (0); the expectation's only density is ζ ≡ 1, at its bound everywhere."""
+    z = torch.arange(20, dtype=F64)
+    cvar = CVaR(0.25)
+    assert int(cvar.count_at_upper(cvar.argmax(z))) == 5
+    assert int(cvar.count_at_upper(torch.ones(20, dtype=F64))) == 0
+    assert int(WorstCase().count_at_upper(WorstCase().argmax(z))) == 0
+    assert int(Expectation().count_at_upper(torch.ones(20, dtype=F64))) == 20

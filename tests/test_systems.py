@@ -234,8 +234,10 @@ def test_inflation_scales_radii():
     same = Obstacles([(0.0, 0.0, 0.55), (3.0, 0.0, 0.44)], y_max=1.5)
     torch.testing.assert_close(big.potential(_ring(0.6)), same.potential(_ring(0.6)))
     system = Unicycle()
-    bigger = system.with_obstacles(system.obstacles.inflated(0.1))
+    bigger = system.inflated(0.1)
     assert bigger.obstacles.inflation == 0.1 and system.obstacles.inflation == 0.0
+    torch.testing.assert_close(bigger.obstacles.effective_radii, 1.1 * system.obstacles.radii)
+    assert bigger.obstacles.y_max == system.obstacles.y_max and bigger.x0 is system.x0
 
 
 def test_bad_obstacles_raise():

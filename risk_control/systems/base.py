@@ -22,6 +22,7 @@ from typing import ClassVar, Sequence
 import torch
 from torch import Tensor, nn
 
+from ..checks import is_int
 from .obstacles import Obstacles
 
 NOISE_TYPES = ("additive", "diagonal", "general")
@@ -77,7 +78,7 @@ class System(nn.Module, ABC):
             raise ValueError(f"{type(self).__name__}.noise_type={self.noise_type!r}; expected one of {NOISE_TYPES}")
         if not horizon > 0:
             raise ValueError(f"horizon={horizon} must be > 0")
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+        if not is_int(steps) or steps <= 0:
             raise ValueError(f"steps={steps!r} must be a positive integer")
         for key, value in (("obstacle_weight", obstacle_weight), ("goal_weight", goal_weight),
                            ("feedforward_weight", feedforward_weight), ("gain_weight", gain_weight)):
@@ -142,6 +143,11 @@ class System(nn.Module, ABC):
         clone.obstacles = obstacles
         return clone
 
+    def inflated(self, inflation: float) -> "System":
+        """This system facing its discs with radii × (1 + inflation), relative to the base radii
+        (the paper's robustness sweep); the walls stay."""
+        return self.with_obstacles(self.obstacles.inflated(float(inflation)))
+
     # ----- costs ------------------------------------------------------------
     def obstacle_cost(self, x: Tensor) -> Tensor:
         """w_obs P(p), shape (...,); zero without obstacles."""
@@ -205,7 +211,7 @@ class System(nn.Module, ABC):
         hit = None
         if self.obstacles is not None:
             position = self._position_view(x)
-            potential, hit, slope_x, slope_y = self.obstacles._terms(position[..., 0], position[..., 1], with_grad)
+            potential, hit, slope_x, slope_y = self.obstacles.coordinate_terms(position[..., 0], position[..., 1], with_grad)
             if potential is not None:
                 cost = cost.add_(potential, alpha=self.obstacle_weight)
             i, j = self.position_indices

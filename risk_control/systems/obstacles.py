@@ -108,7 +108,7 @@ class Obstacles(nn.Module):
         component-major, so each component stays a contiguous vector downstream.
         """
         px, py = position[..., 0], position[..., 1]
-        potential, inside, grad_x, grad_y = self._terms(px, py, with_grad)
+        potential, inside, grad_x, grad_y = self.coordinate_terms(px, py, with_grad)
         zeros = lambda: torch.zeros_like(px)  # noqa: E731
         potential = zeros() if potential is None else potential
         inside = torch.zeros_like(px, dtype=torch.bool) if inside is None else inside
@@ -117,7 +117,7 @@ class Obstacles(nn.Module):
         grad_x, grad_y = zeros() if grad_x is None else grad_x, zeros() if grad_y is None else grad_y
         return potential, inside, torch.stack([grad_x, grad_y]).movedim(0, -1)
 
-    def _terms(self, px: Tensor, py: Tensor, with_grad: bool
+    def coordinate_terms(self, px: Tensor, py: Tensor, with_grad: bool
                ) -> tuple[Tensor | None, Tensor | None, Tensor | None, Tensor | None]:
         """P, the collision flags, ∂P/∂p_x and ∂P/∂p_y, each (...,) or None where it is zero."""
         near, wall_near, wall_hit = self._culled(px, py)

@@ -1,0 +1,24 @@
+"""The shared argument predicates: integers and finite reals, never booleans."""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from risk_control.checks import is_int, is_real
+
+
+@pytest.mark.parametrize("value, expected", [(3, True), (0, True), (-2, True), (np.int64(7), True),
+                                             (True, False), (False, False), (3.0, False), ("3", False),
+                                             (None, False), (np.float32(1.0), False)])
+def test_is_int(value, expected):
+    assert is_int(value) is expected
+
+
+@pytest.mark.parametrize("value, expected", [(3, True), (0.5, True), (-1e300, True), (np.float32(2.5), True),
+                                             (Fraction(1, 3), True), (True, False), (math.nan, False),
+                                             (math.inf, False), (-math.inf, False), ("1.0", False), (None, False)])
+def test_is_real(value, expected):
+    assert is_real(value) is expected
