@@ -94,11 +94,7 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
     width = 10.0
     fig = Figure(figsize=(width, min(6.0, max(2.6, width * 2 * y_lim / (x_hi - x_lo)) + 1.1)), layout="constrained")
     ax = fig.add_subplot()
-    for centre, r, r_eff in zip(obstacles.centers.tolist(), obstacles.radii.tolist(),
-                                obstacles.effective_radii.tolist()):
-        ax.add_patch(Circle(centre, r, facecolor="0.75", edgecolor="0.3", zorder=1))
-        if obstacles.inflation > 0:
-            ax.add_patch(Circle(centre, r_eff, fill=False, edgecolor="0.3", linestyle="--", zorder=1))
+    _draw_corridor(ax, obstacles, x_lo, x_hi, y_lim)
     xy, hit, _ = drawn["sample"]
     for i in np.flatnonzero(~hit):
         ax.plot(xy[:, i, 0], xy[:, i, 1], color=SAFE, lw=0.5, alpha=0.25, zorder=2)
@@ -118,10 +114,6 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
         hits += int(hit_g.sum())
     ax.plot(*start, marker="o", color="tab:green", ms=8, ls="none", zorder=5)
     ax.plot(*goal, marker="*", color="tab:orange", mec="black", ms=14, ls="none", zorder=5)
-    for side in (1, -1):  # the walls, with the forbidden region shaded beyond them
-        ax.axhline(side * y_max, color="black", lw=1.5, zorder=1)
-        ax.fill_between([x_lo, x_hi], side * y_max, side * y_lim, color="0.85", hatch="//",
-                        edgecolor="0.6", lw=0, zorder=0)
     ax.set_xlim(x_lo, x_hi)
     ax.set_ylim(-y_lim, y_lim)
     ax.set_aspect("equal")
@@ -131,23 +123,43 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
     if note:
         ax.text(0.005, 0.985, note, transform=ax.transAxes, va="top", ha="left", fontsize="small",
                 bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.85}, zorder=7)
-    n = drawn["sample"][1].size
-    handles = [Line2D([], [], color=SAFE, alpha=0.6, label=f"a sample of {n} paths")]
-    if "tail" in drawn:
-        handles.append(Line2D([], [], color=TAIL, label=tail_label or f"tail ({drawn['tail'][1].size} paths)"))
-    handles.append(Line2D([], [], color=HIT, marker="x", label=f"colliding, × first contact ({hits} drawn)"))
-    if reference is not None:
-        handles.append(Line2D([], [], color=REFERENCE, lw=2.0, label="reference"))
-    handles.append(Patch(facecolor="0.75", edgecolor="0.3", label="obstacle"))
-    if obstacles.inflation > 0:
-        handles.append(Patch(fill=False, edgecolor="0.3", linestyle="--",
-                             label=f"obstacle +{100 * obstacles.inflation:g}%"))
-    handles += [Line2D([], [], marker="o", color="tab:green", ls="none", label="start"),
-                Line2D([], [], marker="*", color="tab:orange", mec="black", ms=12, ls="none", label="goal")]
+    tail_n = drawn["tail"][1].size if "tail" in drawn else None
+    handles = _trajectory_legend(drawn["sample"][1].size, tail_n, tail_label, hits, reference is not None,
+                                 obstacles.inflation)
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4), fontsize="small",
                frameon=False)
     ax.set_title(title)
     return fig
+
+
+def _draw_corridor(ax, obstacles, x_lo: float, x_hi: float, y_lim: float) -> None:
+    """The discs at their true radius (filled) and, when inflated, at the inflated one (dashed);
+    the walls at ±y_max with the forbidden region beyond them shaded up to ±y_lim."""
+    for centre, r, r_eff in zip(obstacles.centers.tolist(), obstacles.radii.tolist(),
+                                obstacles.effective_radii.tolist()):
+        ax.add_patch(Circle(centre, r, facecolor="0.75", edgecolor="0.3", zorder=1))
+        if obstacles.inflation > 0:
+            ax.add_patch(Circle(centre, r_eff, fill=False, edgecolor="0.3", linestyle="--", zorder=1))
+    for side in (1, -1):
+        ax.axhline(side * obstacles.y_max, color="black", lw=1.5, zorder=1)
+        ax.fill_between([x_lo, x_hi], side * obstacles.y_max, side * y_lim, color="0.85", hatch="//",
+                        edgecolor="0.6", lw=0, zorder=0)
+
+
+def _trajectory_legend(n_sample: int, n_tail: int | None, tail_label: str, hits: int, reference: bool,
+                       inflation: float) -> list:
+    """The legend entries of :func:`trajectories_figure`, in drawing order."""
+    handles = [Line2D([], [], color=SAFE, alpha=0.6, label=f"a sample of {n_sample} paths")]
+    if n_tail is not None:
+        handles.append(Line2D([], [], color=TAIL, label=tail_label or f"tail ({n_tail} paths)"))
+    handles.append(Line2D([], [], color=HIT, marker="x", label=f"colliding, × first contact ({hits} drawn)"))
+    if reference:
+        handles.append(Line2D([], [], color=REFERENCE, lw=2.0, label="reference"))
+    handles.append(Patch(facecolor="0.75", edgecolor="0.3", label="obstacle"))
+    if inflation > 0:
+        handles.append(Patch(fill=False, edgecolor="0.3", linestyle="--", label=f"obstacle +{100 * inflation:g}%"))
+    return handles + [Line2D([], [], marker="o", color="tab:green", ls="none", label="start"),
+                      Line2D([], [], marker="*", color="tab:orange", mec="black", ms=12, ls="none", label="goal")]
 
 
 def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:

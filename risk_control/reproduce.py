@@ -36,32 +36,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write, atomic_write_text
 from .cli import make_run_dir
-from .config import (
-    MAX_SEED,
-    MIN_EVALUATION_PATHS,
-    ConfigError,
-    build_system,
-    check_evaluation_memory,
-    describe_changes,
-    resolve_dtype,
-    resume_changes,
-    validate,
-)
+from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
+                     describe_changes, resolve_dtype, resume_changes, validate)
 from .evaluation import sample_trajectories, tail_trajectories
-from .reproduce_report import (
-    Check,
-    SystemOutcome,
-    alpha_label,
-    baseline_table,
-    csv_text,
-    environment,
-    figures,
-    results_markdown,
-    seed_checks,
-    settings_lines,
-    table1,
-    table2,
-)
+from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
+                               results_markdown, seed_checks, settings_lines, table1, table2)
 from .reproduce_stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
 from .schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 

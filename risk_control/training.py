@@ -68,10 +68,11 @@ from .cli import GracefulStop, file_log, make_run_dir
 from .config import (ConfigError, Parts, build_parts, build_system, check_resume_config, check_saved_config,
                      command_line_keys, compose_train, config_on_resume, validate)
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
+from .guards import Rejected
 from .reference import solve_reference
 from .reference_cache import reference_for
 from .schedule import Verdict
-from .training_run import SCALARS, Rejected, TrainingDiverged, TrainingRun, log_final
+from .training_run import SCALARS, TrainingDiverged, TrainingRun
 
 __all__ = ["train", "TrainResult", "TrainingDiverged", "SCALARS", "reference_record", "solve_config_reference"]
 
@@ -218,6 +219,9 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
 
 def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None,
            resume: dict | None = None) -> TrainResult:
+    """One run, from its parts to its result. It is one function past 60 lines because every write
+    in its ``try`` shares one clean-up (the writer closed, the thread hook put back) and one path
+    for a full disk; the iterations themselves are :func:`_iterate`."""
     began = time.perf_counter()
     parts = build_parts(cfg)
     if resume is not None:  # the checkpoint train() read
@@ -229,15 +233,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     labels = {"system": parts.system.name, "risk": repr(parts.risk), "n_paths": int(cfg.scenarios.n_paths),
               "dtype": cfg.scenarios.dtype, "device": str(parts.device), "rank": comm.rank,
               "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
-    writer = None
-    if comm.is_main:
-        make_run_dir(run_dir, "output_dir")
-        remove_stale_temporaries(run_dir / "checkpoints")  # a killed predecessor's half-written files
-        purge_step = None
-        if resume is not None:  # steps >= k were logged after the checkpoint: TensorBoard drops them
-            purge_step = int(resume["iteration"])
-            _wait_for_a_later_second(run_dir / "tb")
-        writer = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
+    writer = _open_writer(run_dir, comm, resume)
     previous_hook = threading.excepthook
     threading.excepthook = _quiet_writer_thread(previous_hook)
     failed: OSError | None = None
@@ -246,50 +242,16 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     checkpoint: Path | None = None
     interrupted = False
     try:
-        if writer is not None:  # at the resumed step: step 0's entries from the first leg stand
-            writer.add_text("config", f"```yaml\n{OmegaConf.to_yaml(cfg, resolve=True)}```",
-                            0 if resume is None else int(resume["iteration"]))
-        if resume is not None:
-            reference = resume["reference"]
-        elif warm is not None:
-            reference = warm["reference"]
+        origin = resume if resume is not None else warm
+        if origin is not None:
+            reference = origin["reference"]
         elif reference is None:  # solved once per system and settings, then read from the cache
             reference = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
                                       say=_say(bool(cfg.logging.progress) and comm.is_main))
-        if writer is not None and resume is None:
-            for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
-                writer.add_scalar(f"reference/{key}", reference[key], 0)
         run = TrainingRun(cfg, parts, run_dir, writer, reference, resume, comm, warm)
-        total = int(cfg.algorithm.iterations)
-        log = cfg.logging
+        run.log.start(None if resume is None else int(resume["iteration"]))
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
-        stopped = False
-        loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
-        with tqdm(total=total, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
-                  desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True) as bar:
-            while run.iteration < total and not run.stopped_early and run.stalled is None:
-                if _stop_requested(stop, comm):
-                    stopped = True
-                    break
-                run.set_step_sizes()
-                iteration = run.iteration
-                try:
-                    step = run.method.step(run.oracle, run.cost_oracle)
-                    run.check_step(step)
-                except Rejected as rejected:
-                    run.recover(str(rejected), iteration, finite=rejected.finite)
-                    continue
-                run.log_step(step, time.perf_counter() - loop_began)
-                done = run.iteration
-                run.metrics = step.scalars()
-                run.stopped_early = run.tracker.converged()
-                if log.figure_every and done % int(log.figure_every) == 0 and done < total:
-                    run.log_figures(step.costs, done)
-                if log.checkpoint_every and done % int(log.checkpoint_every) == 0:
-                    checkpoint = run.save("last.pt")
-                bar.set_postfix_str(f"ρ(J)={step.risk:.4g} |g|={step.grad_norm:.3g} "
-                                    f"coll={100 * step.collision_rate:.2f}%", refresh=False)
-                bar.update(1)
+        stopped, checkpoint = _iterate(run, cfg, comm, stop)
         if stopped:  # every rank agreed to stop after this iteration
             interrupted = True
             final = {k: run.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in run.metrics}
@@ -300,8 +262,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             run.metrics = dict(final)
             run.log_figures(run.final_costs, run.iteration)
             checkpoint = run.save("final.pt")  # the last collective: rank 0's remaining writes keep no one waiting
-            if writer is not None:
-                log_final(cfg, run, final)
+            run.log.final(final, run.iteration, run.verdict, run.returned_iteration, run.tracker.recoveries,
+                          run.history["grad_norm"])
     except KeyboardInterrupt:
         interrupted = True
         if run is not None:
@@ -309,6 +271,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             # see the module docstring: the ranks may be mid-collective; and a half-done step is no state
             if not comm.distributed and not run.mid_step:
                 checkpoint = run.save("last.pt", interrupted=True)
+            elif checkpoint is None and run.saved_iteration is not None:  # the loop's last periodic one
+                checkpoint = run_dir / "checkpoints" / "last.pt"
     except OSError as error:  # TensorBoard's event file or a figure: disk full, a file-size limit
         failed = error
     finally:
@@ -322,12 +286,19 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         kept = (f"checkpoints/last.pt (iteration {run.saved_iteration}) is kept" if run is not None
                 and run.saved_iteration is not None else "no checkpoint was written")
         raise WriteError(run_dir / "tb", f"the run's logs could not be written ({failed.strerror or failed}); {kept}")
+    return _result(run, run_dir, checkpoint, final, interrupted, reference, time.perf_counter() - began, labels,
+                   stop.signum if interrupted else None)
+
+
+def _result(run: TrainingRun | None, run_dir: Path, checkpoint: Path | None, final: dict[str, float],
+            interrupted: bool, reference: dict | None, wall_time_s: float, labels: dict,
+            stop_signal: int | None) -> TrainResult:
+    """The :class:`TrainResult` of a run (``run`` None: stopped before its state was built)."""
     tracker = run.tracker if run is not None else None
     return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=run.iteration if run else 0,
                        final=final, history=run.history if run else {}, interrupted=interrupted,
                        reference={k: v for k, v in (reference or {}).items() if not isinstance(v, Tensor)},
-                       wall_time_s=time.perf_counter() - began, labels=labels,
-                       stop_signal=stop.signum if interrupted else None,
+                       wall_time_s=wall_time_s, labels=labels, stop_signal=stop_signal,
                        convergence=run.verdict if run is not None else None,
                        start=dict(tracker.start) if tracker else {},
                        best_iteration=run.returned_iteration if run else -1,
@@ -335,6 +306,55 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
                        gradient_evaluations=(len(run.history["risk"]) + tracker.recoveries) if run else 0,
                        times=list(run.times) if run else [],
                        rejected_at=list(tracker.rejected_at) if tracker else [])
+
+
+def _open_writer(run_dir: Path, comm: Communicator, resume: dict | None) -> SummaryWriter | None:
+    """Rank 0 makes the run directory, removes a killed predecessor's half-written checkpoint files
+    and opens the TensorBoard writer of ``run_dir/tb``; other ranks write nothing (None). A resume
+    from iteration k drops the steps >= k that were logged after its checkpoint."""
+    if not comm.is_main:
+        return None
+    make_run_dir(run_dir, "output_dir")
+    remove_stale_temporaries(run_dir / "checkpoints")
+    purge_step = None
+    if resume is not None:
+        purge_step = int(resume["iteration"])
+        _wait_for_a_later_second(run_dir / "tb")
+    return SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
+
+
+def _iterate(run: TrainingRun, cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> tuple[bool, Path | None]:
+    """The iterations: until the budget, the stopping rule, a safeguard that gave up on a finite
+    best iterate, or a stop that every rank agreed on. A rejected step is undone (``run.recover``).
+    Returns whether it was stopped, and the last checkpoint it wrote (None if none)."""
+    total, log = int(cfg.algorithm.iterations), cfg.logging
+    checkpoint = None
+    loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
+    with tqdm(total=total, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
+              desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True) as bar:
+        while run.iteration < total and not run.stopped_early and run.stalled is None:
+            if _stop_requested(stop, comm):
+                return True, checkpoint
+            run.set_step_sizes()
+            iteration = run.iteration
+            try:
+                step = run.method.step(run.oracle, run.cost_oracle)
+                run.check_step(step)
+            except Rejected as rejected:
+                run.recover(str(rejected), iteration, finite=rejected.finite)
+                continue
+            run.record_step(step, time.perf_counter() - loop_began)
+            done = run.iteration
+            run.metrics = step.scalars()
+            run.stopped_early = run.tracker.converged()
+            if log.figure_every and done % int(log.figure_every) == 0 and done < total:
+                run.log_figures(step.costs, done)
+            if log.checkpoint_every and done % int(log.checkpoint_every) == 0:
+                checkpoint = run.save("last.pt")
+            bar.set_postfix_str(f"ρ(J)={step.risk:.4g} |g|={step.grad_norm:.3g} "
+                                f"coll={100 * step.collision_rate:.2f}%", refresh=False)
+            bar.update(1)
+    return False, checkpoint
 
 
 def _quiet_writer_thread(previous):

@@ -1,11 +1,11 @@
-"""The live state of one training run and the writes it makes (risk_control.training drives it).
+"""The live state of one training run (risk_control.training drives it).
 
 :class:`TrainingRun` holds the policy, the method (GDA or a baseline, :mod:`risk_control.methods`)
 with its optimizer and ζ, the training scenarios (this rank's shard), the safeguard's
-:class:`~risk_control.schedule.Tracker`, the history, and the TensorBoard writer (rank 0). It
-gives the gradient and cost oracles (each checked: a non-finite value or a blown-up training
-risk raises :class:`Rejected`), the step sizes of each iteration, the recovery from a rejected
-step, the returned iterate, and the checkpoint payloads.
+:class:`~risk_control.schedule.Tracker` and the history. It gives the gradient and cost oracles
+(checked by :mod:`risk_control.guards`), the step sizes of each iteration, the recovery from a
+rejected step and the returned iterate; :func:`checkpoint_payload` is what a checkpoint of it
+holds, and its :class:`~risk_control.training_log.TensorBoardLog` what TensorBoard shows.
 """
 from __future__ import annotations
 
@@ -19,22 +19,22 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import hparams
 from tqdm.auto import tqdm
 
 from .adjoint import fast_rollout
-from .cli import file_log
 from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
+from .cli import file_log
 from .config import Parts
 from .distributed import Communicator, DistributedRisk
-from .evaluation import tail_indices
 from .gda import GDAStep
 from .gradients import weighted_gradient
+from .guards import Rejected, check_costs, check_gradient, check_state
 from .methods import Method
 from .policy import Policy
 from .risk import CVaR
 from .schedule import Tracker, Verdict, lr_factor, problem_scales, scale_steps
 from .sde import NoiseSource, simulate
+from .training_log import TensorBoardLog
 
 SCALARS = ("grad_norm", "step_norm", "risk", "objective", "mean_cost", "collision_rate",
            "zeta_max", "zeta_at_upper")
@@ -47,29 +47,6 @@ class TrainingDiverged(RuntimeError):
 
 
 
-def _hparam_dict(cfg: DictConfig, parts: Parts) -> dict:
-    """The swept-over settings as flat primitives: the HParams tab's columns."""
-    flat = {"system": parts.system.name, "risk": repr(parts.risk), "optimizer": cfg.optimizer._target_}
-    for group in ("risk", "algorithm", "scenarios"):
-        for key, value in OmegaConf.to_container(cfg[group], resolve=True).items():
-            if not key.startswith("_"):
-                flat[f"{group}.{key}"] = value if isinstance(value, (int, float, str, bool)) else str(value)
-    flat["system.steps"] = int(cfg.system.steps)
-    return flat
-
-
-class Rejected(Exception):
-    """The iterate about to be stepped from is unusable (non-finite, or far worse than the best):
-    the loop recovers (:class:`~risk_control.schedule.Tracker`). Without recoveries left, a
-    non-finite iterate is a divergence, and so is a finite one before any iterate improved on the
-    start; a ``finite`` one (only too far above the best) after progress ends the run at its best
-    iterate, not converged: the steps keep overshooting a policy worth keeping."""
-
-    def __init__(self, message: str, finite: bool = False):
-        super().__init__(message)
-        self.finite = finite
-
-
 class TrainingRun:
     """The live state of one training run and the writes it makes."""
 
@@ -77,8 +54,9 @@ class TrainingRun:
                  reference: dict, resume: dict | None, comm: Communicator, warm: dict | None = None):
         """``writer`` is None on every rank but 0: those ranks compute and never write. ``warm``: a
         checkpoint record to start from (policy, ζ, optimizer state) at iteration 0."""
-        self.cfg, self.parts, self.run_dir, self.writer, self.reference = cfg, parts, run_dir, writer, reference
+        self.cfg, self.parts, self.run_dir, self.reference = cfg, parts, run_dir, reference
         self.comm = comm
+        self.log = TensorBoardLog(writer, cfg, parts, reference, comm)
         self.config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
         a = cfg.algorithm
         system, dtype, device = parts.train_system, parts.dtype, parts.device
@@ -214,8 +192,7 @@ class TrainingRun:
             tqdm.write(line, file=sys.stderr)
             file_log(line, logging.WARNING)
             return
-        if self.writer is not None:
-            self.writer.add_scalar("train/recoveries", self.tracker.recoveries, self.iteration)
+        self.log.recovery(self.tracker.recoveries, self.iteration)
         line = (f"iteration {self.iteration}: {reason}; back to iteration {self.tracker.best_iteration} with "
                 f"the steps × {self.tracker.lr_scale:g} (recovery {self.tracker.failures} of "
                 f"{self.tracker.max_recoveries} in a row, {self.tracker.recoveries} in all)")
@@ -234,14 +211,8 @@ class TrainingRun:
         a, s = self.cfg.algorithm, self.cfg.scenarios
         rollout = weighted_gradient(self.parts.train_system, self.policy, self.noise, weights, scheme=s.scheme,
                                     chunk_size=a.chunk_size, engine=a.engine)
-        finite = torch.isfinite(rollout.costs)
-        bad = self.comm.all_reduce_sum_(torch.stack([(~finite).sum().double()]))
-        if int(bad[0]):
-            raise Rejected(f"{int(bad[0])} of {self.method.n_total} path costs are not finite")
-        for name, param in (("feedforward v", self.policy.feedforward), ("gain Λ", self.policy.gain)):
-            bad = int((~torch.isfinite(param.grad)).sum()) if param.grad is not None else 0
-            if bad:
-                raise Rejected(f"the gradient of the {name} has {bad} of {param.numel()} entries not finite")
+        check_costs(rollout.costs, self.comm, self.method.n_total)
+        check_gradient(self.policy)
         risk = float(self.method.risk.value(rollout.costs))
         if not self.tracker.acceptable(risk):
             raise Rejected(f"the training risk ρ(J) = {risk:.4g} is more than {self.tracker.tolerance:g} "
@@ -258,64 +229,20 @@ class TrainingRun:
 
     def check_step(self, step: GDAStep) -> None:
         """After a step: ζ_{n+1}, u_{n+1} and the reported scalars must be finite."""
-        zeta = self.method.zeta
-        bad = int((~torch.isfinite(zeta)).sum())
-        if bad:
-            raise Rejected(f"ζ (the ascent weights) has {bad} of {zeta.numel()} entries not finite")
-        for name, param in (("feedforward v", self.policy.feedforward), ("gain Λ", self.policy.gain)):
-            bad = int((~torch.isfinite(param)).sum())
-            if bad:
-                raise Rejected(f"the step made {bad} of {param.numel()} entries of the {name} not finite")
-        for key, value in step.scalars().items():
-            if key in SCALARS and not math.isfinite(value):
-                raise Rejected(f"the reported {key} is {value}")
+        check_state(self.method.zeta, self.policy, step.scalars(), SCALARS)
         self.mid_step = False
 
-    def log_step(self, step: GDAStep, elapsed_s: float) -> None:
+    def record_step(self, step: GDAStep, elapsed_s: float) -> None:
+        """An accepted iteration: into the history and TensorBoard."""
         scalars = step.scalars()  # built first: the history grows whole
         for key in SCALARS:
             self.history[key].append(scalars[key])
         self.times.append(elapsed_s)
-        if self.writer is not None:
-            for key, value in scalars.items():
-                self.writer.add_scalar(f"train/{key}", value, step.iteration)
-            self.writer.add_scalar("train/best_risk", self.tracker.best_risk, step.iteration)
-            self.writer.add_scalar("train/lr", self.method.optimizer.param_groups[0]["lr"], step.iteration)
-        if step.iteration % int(self.cfg.logging.interval) == 0:
-            costs, zeta = self.comm.all_gather(step.costs), self.comm.all_gather(step.zeta)  # every rank's shard
-            if self.writer is not None:
-                self.writer.add_histogram("train/costs", costs.cpu(), step.iteration)
-                self.writer.add_histogram("train/zeta", zeta.cpu(), step.iteration)
+        self.log.step(step, scalars, self.tracker.best_risk, self.method.optimizer.param_groups[0]["lr"])
 
     def log_figures(self, costs: Tensor, global_step: int) -> None:
         """Figures of the policy now; ``costs`` is this rank's shard (every rank calls this)."""
-        costs = self.comm.all_gather(costs)
-        if self.writer is None:
-            return
-        from . import plots  # matplotlib only once a figure is due
-
-        # rank 0's shard starts at path 0, so these are paths 0..n-1 whatever the number of ranks
-        n = min(int(self.cfg.logging.n_trajectories), self.noise.shape[1])
-        system64 = self.parts.system
-        title = f"{system64.name}, {self.parts.risk!r}, iteration {global_step}"
-        if n > 0:  # a light sample, and the costliest of the 5 % tail on top (this rank's paths)
-            worst = tail_indices(costs[:self.noise.shape[1]])
-            with torch.no_grad():
-                states, tail = (simulate(self.parts.train_system, self.policy, dw, scheme=self.cfg.scenarios.scheme,
-                                         keep_states=True).states for dw in (self.noise[:, :n], self.noise[:, worst]))
-            self.writer.add_figure("figures/trajectories", plots.trajectories_figure(
-                system64, states.cpu().double(), reference=self.reference["states"], title=title,
-                tail=tail.cpu().double(), tail_label=f"the {worst.numel()} costliest training paths"), global_step)
-        positive = costs[costs > 0].cpu()
-        if positive.numel() > 1:
-            self.writer.add_figure("figures/cost_density", plots.cost_density_figure(
-                {"training paths": positive}, title=title), global_step)
-        if positive.numel() == costs.numel() and positive.numel() > 1:
-            self.writer.add_figure("figures/cost_tail", plots.cost_tail_figure(
-                {"training paths": positive}, title=title), global_step)
-        self.writer.add_figure("figures/policy", plots.policy_figure(
-            {f"iteration {global_step}": self.policy}, system64.horizon, v_ref=self.reference["feedforward"],
-            control_names=system64.control_names, state_names=system64.state_names, title=title), global_step)
+        self.log.figures(self.policy, self.noise, costs, global_step)
 
     def evaluate_training_paths(self) -> dict[str, float]:
         """ρ, mean cost and collision rate of the current policy on the N training paths
@@ -366,50 +293,27 @@ class TrainingRun:
         if bad:
             raise self.diverged(f"the state to save holds non-finite values in {', '.join(bad[:3])}")
         tracker = self.tracker_state()  # a collective under torchrun (the best iterate's ζ is gathered)
-        if self.writer is not None:
-            self.writer.flush()
+        self.log.flush()
         if self.comm.is_main:
-            save_checkpoint(path, {
-                "config": self.config_yaml, "system": self.parts.system.name, "iteration": gda_state["iteration"],
-                "policy": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
-                "optimizer": gda_state["optimizer"], "zeta": zeta.cpu(), "world_size": self.comm.world_size,
-                "reference": self.reference, "rng": capture_rng_state(), "history": self.history,
-                "times": list(self.times), "metrics": dict(self.metrics), "interrupted": interrupted,
-                "trainer": tracker,
-                **({"last_policy": {k: v.cpu() for k, v in self.last_policy.items()}}
-                   if self.last_policy is not None else {}), **({"threshold": gda_state["threshold"]}
-                                                    if "threshold" in gda_state else {}),
-                **({"convergence": {**self.verdict.to_dict(), "returned_iteration": self.returned_iteration}}
-                   if self.verdict is not None else {}),
-            })
+            save_checkpoint(path, checkpoint_payload(self, gda_state, zeta, tracker, interrupted))
         if name == "last.pt":
             self.saved_iteration = gda_state["iteration"]
         return path
 
-    def log_hparams(self, cfg: DictConfig, final: dict[str, float], global_step: int) -> None:
-        metrics = {f"hparams/{k}": v for k, v in final.items()}
-        metrics["hparams/reference_miss"] = self.reference["miss_distance"]
-        for summary in hparams(_hparam_dict(cfg, self.parts), metrics):
-            self.writer.file_writer.add_summary(summary, global_step)
-        for key, value in metrics.items():  # the HParams tab reads metrics from scalars of these tags
-            self.writer.add_scalar(key, value, global_step)
 
-
-
-def log_final(cfg: DictConfig, run: TrainingRun, final: dict[str, float]) -> None:
-    """Rank 0's TensorBoard record of the end of the run."""
-    writer = run.writer
-    for key, value in final.items():
-        writer.add_scalar(f"final/{key}", value, run.iteration)
-    if run.verdict is not None:  # whether it converged, by which criterion, which iterate it returned
-        writer.add_scalar("final/converged", float(run.verdict.converged), run.iteration)
-        writer.add_text("convergence", f"{'converged' if run.verdict.converged else 'not converged'}: "
-                                       f"{run.verdict.criterion}; returned iterate {run.returned_iteration}; "
-                                       f"{run.tracker.recoveries} recoveries", run.iteration)
-    if run.history["grad_norm"]:
-        from . import plots
-
-        writer.add_figure("figures/gradient_norm", plots.gradient_norm_figure(
-            {f"γ = {float(cfg.algorithm.gamma):g}": run.history["grad_norm"]}), run.iteration)
-    run.log_hparams(cfg, final, run.iteration)
-
+def checkpoint_payload(run: TrainingRun, method_state: dict, zeta: Tensor, tracker: dict, interrupted: bool) -> dict:
+    """What a checkpoint of ``run`` holds (format: risk_control.checkpoint): the config, the policy
+    (and the last iterate when the returned one is an earlier one), the method's optimizer state,
+    the global ζ, the reference, RNG states, the history, the safeguard's state and the verdict."""
+    return {
+        "config": run.config_yaml, "system": run.parts.system.name, "iteration": method_state["iteration"],
+        "policy": {k: v.detach().cpu() for k, v in run.policy.state_dict().items()},
+        "optimizer": method_state["optimizer"], "zeta": zeta.cpu(), "world_size": run.comm.world_size,
+        "reference": run.reference, "rng": capture_rng_state(), "history": run.history,
+        "times": list(run.times), "metrics": dict(run.metrics), "interrupted": interrupted,
+        "trainer": tracker,
+        **({"last_policy": {k: v.cpu() for k, v in run.last_policy.items()}} if run.last_policy is not None else {}),
+        **({"threshold": method_state["threshold"]} if "threshold" in method_state else {}),
+        **({"convergence": {**run.verdict.to_dict(), "returned_iteration": run.returned_iteration}}
+           if run.verdict is not None else {}),
+    }
