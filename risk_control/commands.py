@@ -28,11 +28,12 @@ from typing import Callable, Sequence
 import hydra
 from omegaconf import DictConfig, open_dict
 
+from .builders import checkpoint_parts
 from .checkpoint import CheckpointError, load_checkpoint, run_directory
 from .cli import (EXIT_ERROR, GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir, make_run_dir,
                   signal_exit_code)
-from .config import (CONF_DIR, EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA, ConfigError, checkpoint_parts,
-                     register_resolvers)
+from .config import CONF_DIR, ConfigError, register_resolvers
+from .config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
 from .schema import Node, check
 
 __all__ = ["main", "run", "COMMANDS"]

@@ -24,10 +24,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from . import plots
+from .builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
 from .checkpoint import atomic_write, atomic_write_text, load_checkpoint
 from .cli import file_log, make_run_dir
-from .config import (MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory, checkpoint_parts,
-                     checkpoint_paths, resolve_device, resolve_dtype, validate_evaluation)
+from .config import ConfigError, check_evaluation_memory, checkpoint_paths, validate_evaluation
+from .config_schema import MIN_EVALUATION_PATHS
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
 from .evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflation_table, markdown_table,
                          sample_trajectories, summary_fields, tail_trajectories)

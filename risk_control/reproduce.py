@@ -34,14 +34,16 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from .builders import build_system, resolve_dtype
 from .checkpoint import atomic_write, atomic_write_text
 from .cli import make_run_dir
-from .config import (MAX_SEED, MIN_EVALUATION_PATHS, ConfigError, build_system, check_evaluation_memory,
-                     describe_changes, resolve_dtype, resume_changes, validate)
+from .config import ConfigError, check_evaluation_memory, validate
+from .config_schema import MAX_SEED, MIN_EVALUATION_PATHS
 from .evaluation import sample_trajectories, tail_trajectories
 from .reproduce_report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
                                results_markdown, seed_checks, settings_lines, table1, table2)
 from .reproduce_stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
+from .resume import describe_changes, resume_changes
 from .schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 
 # Keys that may differ between a run and its resumption: they change no number.

@@ -33,8 +33,9 @@ import torch
 from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
+from .builders import build_system, resolve_dtype
 from .checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
-from .config import ConfigError, build_system, compose_train, resolve_dtype
+from .config import ConfigError, compose_train
 from .evaluation import EvaluationResult, Interval, evaluate_policy, inflation_sweep
 from .policy import Policy
 from .risk import CVaR

@@ -63,14 +63,15 @@ from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
+from .builders import Parts, build_parts, build_system
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop, file_log, make_run_dir
-from .config import (ConfigError, Parts, build_parts, build_system, check_resume_config, check_saved_config,
-                     command_line_keys, compose_train, config_on_resume, validate)
+from .config import ConfigError, compose_train, validate
 from .distributed import DEFAULT_TIMEOUT_S, Communicator
 from .guards import Rejected
 from .reference import solve_reference
 from .reference_cache import reference_for
+from .resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume
 from .schedule import Verdict
 from .training_run import SCALARS, TrainingDiverged, TrainingRun
 

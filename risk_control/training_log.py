@@ -17,7 +17,7 @@ from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
-from .config import Parts
+from .builders import Parts
 from .distributed import Communicator
 from .evaluation import tail_indices
 from .gda import GDAStep

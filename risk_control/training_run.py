@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from .adjoint import fast_rollout
 from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
 from .cli import file_log
-from .config import Parts
+from .builders import Parts
 from .distributed import Communicator, DistributedRisk
 from .gda import GDAStep
 from .gradients import weighted_gradient

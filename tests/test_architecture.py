@@ -21,8 +21,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "engines": ("adjoint", "pathwise", "gradients"),
     "algorithms": ("distributed", "gda", "baselines", "methods"),
     "evaluation": ("evaluation",),
-    "app": ("cli", "memory", "registry", "export", "reference_cache", "config", "plots", "guards", "training_log",
-            "training_run", "training", "evaluation_run", "launch"),
+    "app": ("cli", "memory", "registry", "export", "reference_cache", "builders", "config_schema", "resume", "config",
+            "plots", "guards", "training_log", "training_run", "training", "evaluation_run", "launch"),
     "study": ("reproduce_report", "reproduce_stages", "reproduce"),
     "entry points": ("commands", "__main__", ""),  # "": the package's __init__ (lazy re-exports)
 }
