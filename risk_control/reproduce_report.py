@@ -291,22 +291,40 @@ def figures(per_seed: list[SystemOutcome]) -> dict[str, Figure]:
 
 
 # ------------------------------------------------------------------ results.md
+def _git_dir(folder: Path) -> Path | None:
+    """``folder``'s git directory: ``.git`` itself, or where a worktree's ``.git`` file points."""
+    git = folder / ".git"
+    if git.is_dir():
+        return git
+    if git.is_file():  # a linked worktree (or a submodule): "gitdir: <path>"
+        text = git.read_text().strip()
+        if text.startswith("gitdir: "):
+            target = Path(text[len("gitdir: "):])
+            return target if target.is_absolute() else (folder / target).resolve()
+    return None
+
+
 def _commit(start: Path) -> str:
     """The commit of the checkout holding ``start``, read from .git without running git."""
     for folder in (start, *start.parents):
-        git = folder / ".git"
-        if git.is_dir():
-            head = (git / "HEAD").read_text().strip()
-            if not head.startswith("ref: "):
-                return head
-            ref = head[5:]
-            if (git / ref).is_file():
-                return (git / ref).read_text().strip()
-            packed = git / "packed-refs"
+        git = _git_dir(folder)
+        if git is None:
+            continue
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head
+        ref = head[5:]
+        # a worktree keeps its HEAD, the branches and packed-refs live in the common directory
+        common = git / "commondir"
+        shared = (git / common.read_text().strip()).resolve() if common.is_file() else git
+        for base in dict.fromkeys((git, shared)):
+            if (base / ref).is_file():
+                return (base / ref).read_text().strip()
+            packed = base / "packed-refs"
             for line in packed.read_text().splitlines() if packed.is_file() else []:
                 if line.endswith(" " + ref):
                     return line.split()[0]
-            return f"unknown ({ref} not found)"
+        return f"unknown ({ref} not found)"
     return "unknown (not a git checkout)"
 
 

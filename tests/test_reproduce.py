@@ -22,7 +22,7 @@ from risk_control.checkpoint import load_checkpoint
 from risk_control.config import ConfigError, checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
 from risk_control.reproduce import _validate
-from risk_control.reproduce_report import SystemOutcome, checks, seed_checks, settling
+from risk_control.reproduce_report import SystemOutcome, checks, environment, seed_checks, settling
 from risk_control.reproduce_stages import gamma_values, key_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -345,3 +345,32 @@ def test_settling_is_the_first_iteration_after_which_the_risk_stays_within_one_p
     assert settling(record) == (4, 0.4)
     record["final"]["risk"] = 2.0  # nothing is within 1 % of it but the final policy itself
     assert settling(record) == (6, 0.6)
+
+
+A, B = "a" * 40, "b" * 40
+
+
+@pytest.mark.parametrize("layout", ["branch", "packed", "detached", "worktree_branch", "worktree_detached"])
+def test_the_report_reads_the_commit_of_a_checkout_or_a_linked_worktree(tmp_path, layout):
+    """environment() names the commit without running git: from .git/HEAD through a loose or a
+    packed branch ref, or in a linked worktree (a .git file pointing at its gitdir, whose branch
+    refs live in the common directory)."""
+    main = tmp_path / "main" / ".git"
+    (main / "refs" / "heads").mkdir(parents=True)
+    if layout == "packed":
+        (main / "packed-refs").write_text(f"# pack-refs with: peeled\n{A} refs/heads/main\n")
+    else:
+        (main / "refs" / "heads" / "main").write_text(A + "\n")
+    (main / "HEAD").write_text(B + "\n" if layout == "detached" else "ref: refs/heads/main\n")
+    checkout = tmp_path / "main"
+    if layout.startswith("worktree"):
+        gitdir = main / "worktrees" / "wt"
+        gitdir.mkdir(parents=True)
+        (gitdir / "commondir").write_text("../..\n")
+        (gitdir / "HEAD").write_text(B + "\n" if layout == "worktree_detached" else "ref: refs/heads/main\n")
+        checkout = tmp_path / "wt"
+        checkout.mkdir()
+        (checkout / ".git").write_text(f"gitdir: {gitdir}\n")
+    (checkout / "risk_control").mkdir()
+    expected = B if "detached" in layout else A
+    assert environment(checkout / "risk_control")["commit"] == expected
