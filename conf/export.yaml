@@ -1,6 +1,6 @@
 # Take a trained policy out of the project: python scripts/export.py checkpoint=<file or run dir>
 #   writes policy.pt2 (a torch.export program: u = program(t, x)) and policy.npz (v, Λ, x_ref, the grid);
-#   neither needs risk_control to run (risk_control/export.py says how to use them).
+#   neither needs risk_control to run (risk_control/app/export.py says how to use them).
 checkpoint: null        # a checkpoint file or a training run directory
 formats: [pt2, npz]     # pt2 | npz
 output_dir: null        # null: <the checkpoint's run directory>/export

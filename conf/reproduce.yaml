@@ -8,7 +8,7 @@
 #   python scripts/train.py experiment=astrobee_cvar risk.alpha=0.05 scenarios.seed=2
 # trains exactly the study's α = 0.05 Astrobee policy of seed 2. Change a training knob for the study with
 #   python scripts/reproduce.py 'astrobee.train=["algorithm.iterations=400"]'
-# Writes everything under outputs/reproduce/<run>/ (see risk_control/reproduce.py).
+# Writes everything under outputs/reproduce/<run>/ (see risk_control/study/reproduce.py).
 defaults:
   - _self_
   - reproduce: full          # the size preset: full | quick | test (conf/reproduce/)

@@ -2,7 +2,7 @@
 
 The same commands run as ``python -m risk_control <command> ...`` and as the repository's
 ``python scripts/<command>.py ...`` (thin wrappers of :func:`run`). Each is a Hydra app on the
-configs shipped with the package (:data:`risk_control.config.CONF_DIR`, the repository's
+configs shipped with the package (:data:`risk_control.app.config.CONF_DIR`, the repository's
 conf/), so every override, ``-m`` sweep, ``--help`` and ``--config-dir`` works the same way
 through each door::
 
@@ -28,13 +28,13 @@ from typing import Callable, Sequence
 import hydra
 from omegaconf import DictConfig, open_dict
 
-from .builders import checkpoint_parts
-from .checkpoint import CheckpointError, load_checkpoint, run_directory
-from .cli import (EXIT_ERROR, GracefulStop, StartupErrors, discard_refused_run, file_log, hydra_run_dir, make_run_dir,
-                  signal_exit_code)
-from .config import CONF_DIR, ConfigError, register_resolvers
-from .config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
-from .schema import Node, check
+from .app.builders import checkpoint_parts
+from .app.checkpoint import CheckpointError, load_checkpoint, run_directory
+from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, discard_refused_run, file_log,
+                      hydra_run_dir, make_run_dir, signal_exit_code)
+from .app.config import CONF_DIR, ConfigError, register_resolvers
+from .app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
+from .app.schema import Node, check
 
 __all__ = ["main", "run", "COMMANDS"]
 
@@ -75,7 +75,7 @@ def _interrupt(signum, frame):
 
 @_hydra_app("train")
 def _train(cfg: DictConfig) -> float:
-    from .training import TrainingDiverged, train
+    from .app.training import TrainingDiverged, train
 
     _begin(_exit_now)
     try:
@@ -94,7 +94,7 @@ def _train(cfg: DictConfig) -> float:
 
 @_hydra_app("evaluate")
 def _evaluate(cfg: DictConfig) -> None:
-    from .evaluation_run import evaluate
+    from .app.evaluation_run import evaluate
 
     _begin(_interrupt)
     try:
@@ -111,8 +111,8 @@ def _evaluate(cfg: DictConfig) -> None:
 def _reproduce(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from .reproduce import run_study
-    from .reproduce_stages import StudyDiverged
+    from .study.reproduce import run_study
+    from .study.stages import StudyDiverged
 
     _begin(_interrupt)
     if cfg.command is None:  # how to run this study again, for the report
@@ -131,7 +131,7 @@ def _reproduce(cfg: DictConfig) -> None:
 
 def export(cfg: DictConfig) -> list[Path]:
     """Write the checkpoint's policy in each of ``cfg.formats`` (conf/export.yaml); the paths written."""
-    from .export import export_policy
+    from .app.export import export_policy
 
     check(cfg, EXPORT_SCHEMA)
     if cfg.checkpoint is None:
@@ -157,7 +157,7 @@ def _export(cfg: DictConfig) -> None:
 
 
 def _reproduce_schema() -> Node:
-    from .reproduce import SCHEMA
+    from .study.reproduce import SCHEMA
 
     return SCHEMA
 

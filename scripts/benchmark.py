@@ -44,12 +44,13 @@ for _i, _arg in enumerate(sys.argv[1:], 1):
 
 import torch  # noqa: E402
 
-from risk_control import gradients  # noqa: E402
-from risk_control.adjoint import adjoint_gradient, fast_rollout  # noqa: E402
+from risk_control import engines  # noqa: E402
+from risk_control.engines import weighted_gradient  # noqa: E402
+from risk_control.engines.adjoint import adjoint_gradient  # noqa: E402
 from risk_control.evaluation import simulation_threads  # noqa: E402
-from risk_control.gradients import weighted_gradient  # noqa: E402
 from risk_control.policy import Policy  # noqa: E402
-from risk_control.sde import NoiseSource, simulate  # noqa: E402
+from risk_control.simulation import NoiseSource, simulate  # noqa: E402
+from risk_control.simulation import fast_rollout  # noqa: E402
 from risk_control.systems import Astrobee  # noqa: E402
 
 DTYPE = torch.float32
@@ -189,7 +190,7 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
     params = (policy.feedforward, policy.gain)
     n_paths = noise.shape[1]
     if method == "adjoint":
-        if "adjoint" in gradients.ENGINES:  # the registered engine, once gradients.py knows it
+        if "adjoint" in engines.ENGINES:  # the registered engine
             policy.zero_grad(set_to_none=False)
             return weighted_gradient(system, policy, noise, weights, engine="adjoint").costs
         rollout, _ = adjoint_gradient(system, policy, noise, weights / n_paths)

@@ -34,7 +34,7 @@ import torch
 
 from benchmark import EVAL_SEED, TRAIN_SEED, eval_pass, make_problem, make_weights, train_step
 from risk_control.evaluation import evaluate_policy
-from risk_control.sde import NoiseSource
+from risk_control.simulation import NoiseSource
 
 TRAINING = ("adjoint", "autograd", "torchsde", "plain")
 

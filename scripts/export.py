@@ -1,4 +1,4 @@
-"""Export a trained policy as files that run without risk_control (risk_control/export.py).
+"""Export a trained policy as files that run without risk_control (risk_control/app/export.py).
 
     python scripts/export.py checkpoint=outputs/train/<day>/<run>          # a run dir or a .pt file
     python scripts/export.py checkpoint=<run> 'formats=[npz]' output_dir=robot/

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from risk_control.reference_cache import CACHE_ENV
+from risk_control.app.reference_cache import CACHE_ENV
 
 # The reference-solve cache of the whole session (subprocesses inherit it): never the user's.
 os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="risk_control_test_cache_")

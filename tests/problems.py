@@ -1,4 +1,9 @@
-"""Small benchmark systems the library was never tuned on, for tests of its default training settings.
+"""The tests' shared problems: small systems the library was never tuned on, and the small
+policies on the presets that several test files train, simulate or differentiate.
+
+:func:`grazing_unicycle` is the unicycle with one disc grazing a straight nominal path, under a
+policy with a nonzero gain, so that a fraction of the noisy paths collide and every engine's
+feedback term is exercised; :func:`open_loop` is the policy u = v_ref of a solved reference.
 
 Both are planar vehicles that cross a corridor ``|p_y| <= y_max`` past discs to a goal at rest,
 with random forces on their velocities. Their constants are chosen (see ``tests/test_new_systems.py``)
@@ -16,7 +21,34 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from risk_control.systems import ControlAffineSystem, Obstacles, System
+from risk_control.policy import Policy
+from risk_control.simulation.reference import Reference
+from risk_control.systems import ControlAffineSystem, Obstacles, System, Unicycle
+
+F64 = torch.float64
+
+
+def straight_reference(system: System, dtype: torch.dtype = F64) -> Tensor:
+    """x_ref(t_k) = (t_k, 0, 0), k = 0..S: the unicycle at 1 m/s along y = 0, heading 0."""
+    t = torch.linspace(0, system.horizon, system.steps + 1, dtype=dtype)
+    return torch.stack([t, torch.zeros_like(t), torch.zeros_like(t)], -1)
+
+
+def grazing_unicycle(*, steps: int | None = None, noise_scale: Sequence[float] | None = (0.02, 0.02, 0.05),
+                     gain: Sequence[float] = (0.0, -0.3, -0.5), dtype: torch.dtype = F64) -> tuple[Unicycle, Policy]:
+    """The unicycle with one disc (5, 0.5, r = 0.5) tangent to the straight path y = 0, and the
+    policy v_k = 0.05 sin(t_k) about :func:`straight_reference` with feedback ``gain`` (1 × 3),
+    steering back towards y = 0 and θ = 0. ``steps`` and ``noise_scale`` None keep the preset's."""
+    options = {"steps": steps, "noise_scale": noise_scale}
+    system = Unicycle(discs=((5.0, 0.5, 0.5),), **{k: v for k, v in options.items() if v is not None}).to(dtype)
+    reference = straight_reference(system, dtype)
+    feedforward = 0.05 * torch.sin(reference[:-1, 0])[:, None]
+    return system, Policy(feedforward, reference, system.horizon, torch.tensor([list(gain)], dtype=dtype))
+
+
+def open_loop(system: System, reference: Reference) -> Policy:
+    """u = v_ref along x_ref, no feedback: the policy a solved reference gives before training."""
+    return Policy(reference.feedforward, reference.states, system.horizon)
 
 
 class DoubleIntegrator(System):

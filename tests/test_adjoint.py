@@ -1,4 +1,4 @@
-"""Tests of risk_control.adjoint: the hand-derived discrete adjoint and the forward-only
+"""Tests of risk_control.engines.adjoint: the hand-derived discrete adjoint and the forward-only
 fast path give the numbers of the straightforward implementation (``simulate`` +
 autograd) on both presets, on user systems without analytic derivatives (the
 autograd fallback, state-dependent noise and Milstein included), and the presets'
@@ -8,9 +8,10 @@ a closed-form Milstein recursion and central finite differences.
 import pytest
 import torch
 
-from risk_control.adjoint import _Methods, adjoint_gradient, fast_method, fast_rollout
+from risk_control.engines.adjoint import adjoint_gradient
 from risk_control.policy import Policy
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
+from risk_control.simulation.sweep import Methods, fast_method, fast_rollout
 from risk_control.systems import Astrobee, Obstacles, System, Unicycle
 
 F64 = torch.float64
@@ -92,7 +93,7 @@ def test_adjoint_equals_autograd_on_presets(name, dtype):
     """Costs, collision flags and ∂/∂(v, Λ) of Σ w J equal simulate + autograd (1e-5 f32, 1e-10 f64)."""
     system, policy = _preset_problem(name, dtype)
     assert policy.gain.abs().min() > 0
-    methods = _Methods.of(system)
+    methods = Methods.of(system)
     assert None not in (methods.cost_terms, methods.drift_vjp, methods.cost_grad, methods.terminal_grad)
     noise = NoiseSource.for_system(system, 1).increments(0, N_PATHS, dtype=dtype)
     expected = _assert_same(system, policy, noise, _weights(N_PATHS, dtype))
@@ -220,7 +221,7 @@ def _user_problem(system, seed=0, n_paths=32):
 def test_adjoint_equals_autograd_without_analytic_derivatives(system_class):
     """A user system with no fast methods (or stale ones) still gets simulate + autograd's numbers (1e-10)."""
     system = system_class()
-    methods = _Methods.of(system)
+    methods = Methods.of(system)
     assert methods.drift_vjp is None and methods.drift_columns is None
     if system_class is Pendulum:  # its own f and g make the base fast cost methods stale
         assert (methods.cost_terms, methods.cost_grad, methods.terminal_grad) == (None, None, None)

@@ -14,24 +14,35 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "risk_control"
 
+# A layer is a subpackage (or, for the foundations and the entry points, top-level modules):
+# every module inside ``simulation/`` is in the simulation layer, and so on.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "foundations": ("checks", "schema", "schedule", "checkpoint", "policy", "risk",
-                    "systems", "systems.obstacles", "systems.base", "systems.unicycle", "systems.astrobee"),
-    "simulation": ("sde", "reference"),
-    "engines": ("adjoint", "pathwise", "gradients"),
-    "algorithms": ("distributed", "gda", "baselines", "methods"),
+    "foundations": ("checks", "policy", "systems"),
+    "simulation": ("simulation",),
+    "engines": ("engines",),
+    "risk": ("risk",),
+    "algorithms": ("algorithms",),
     "evaluation": ("evaluation",),
-    "app": ("cli", "memory", "registry", "export", "reference_cache", "builders", "config_schema", "resume", "config",
-            "plots", "guards", "training_log", "training_run", "training", "evaluation_run", "launch"),
-    "study": ("reproduce_report", "reproduce_stages", "reproduce"),
+    "app": ("app",),
+    "study": ("study",),
     "entry points": ("commands", "__main__", ""),  # "": the package's __init__ (lazy re-exports)
 }
-RANK = {module: rank for rank, modules in enumerate(LAYERS.values()) for module in modules}
+_HOME = {home: rank for rank, homes in enumerate(LAYERS.values()) for home in homes}
 
 
 def _module_name(path: Path, root: Path = PACKAGE) -> str:
     parts = path.relative_to(root).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _ranks(root: Path) -> dict[str, int]:
+    """Each module of the package under ``root`` -> the rank of its layer; unlayered ones are left out."""
+    names = [_module_name(p, root) for p in sorted(root.rglob("*.py")) if "__pycache__" not in p.parts]
+    return {m: r for m in names if (r := _HOME.get(m, _HOME.get(m.split(".")[0]))) is not None}
+
+
+MODULES = [p for p in sorted(PACKAGE.rglob("*.py")) if "__pycache__" not in p.parts]
+RANK = _ranks(PACKAGE)
 
 
 def _imports(path: Path, root: Path) -> list[tuple[int, str, list[str]]]:
@@ -102,7 +113,6 @@ def violations(path: Path, root: Path = PACKAGE) -> list[str]:
     return out + _private_attributes(path, root)
 
 
-MODULES = [p for p in sorted(PACKAGE.rglob("*.py")) if "__pycache__" not in p.parts]
 
 
 def test_every_module_has_a_layer():
@@ -116,12 +126,14 @@ def test_imports_run_down_the_layers_and_take_no_private_name(path):
 
 
 @pytest.mark.parametrize("planted, expected", [
-    ("from .training import train", "imports training (app) from layer foundations"),
-    ("from .risk import _private", "takes the private risk._private"),
-    ("from risk_control import reproduce", "imports reproduce (study) from layer foundations"),
+    ("from .app.training import train", "imports app.training (app) from layer foundations"),
+    ("from .engines import ENGINES", "imports engines (engines) from layer foundations"),
+    ("from .checks import _private", "takes the private checks._private"),
+    ("from risk_control.study import reproduce", "imports study.reproduce (study) from layer foundations"),
+    ("import risk_control.sde", "imports risk_control.sde, which has no layer"),  # an old, moved name
     ("import risk_control.commands", "imports commands (entry points) from layer foundations"),
     ("from .nowhere import x", "imports risk_control.nowhere, which has no layer"),
-    ("from . import risk as r; r._private", "takes the private risk._private"),
+    ("from . import checks as c; c._private", "takes the private checks._private"),
 ])
 def test_the_checker_finds_a_planted_violation(tmp_path, planted, expected):
     """The parser is not vacuous: each kind of bad import, planted in a copy of policy.py

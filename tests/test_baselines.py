@@ -1,4 +1,4 @@
-"""The two baselines of risk_control.baselines: Rockafellar–Uryasev joint descent and exact max."""
+"""The two baselines of risk_control.algorithms.baselines: Rockafellar–Uryasev joint descent and exact max."""
 from __future__ import annotations
 
 import math
@@ -6,12 +6,12 @@ import math
 import pytest
 import torch
 
-from risk_control.baselines import BaselineStep, ExactMax, RockafellarUryasev, value_at_risk
-from risk_control.gradients import weighted_gradient
-from risk_control.policy import Policy
-from risk_control.reference import solve_reference
+from problems import open_loop
+from risk_control.algorithms.baselines import BaselineStep, ExactMax, RockafellarUryasev, value_at_risk
+from risk_control.engines import weighted_gradient
 from risk_control.risk import CVaR
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
+from risk_control.simulation.reference import solve_reference
 from risk_control.systems import Unicycle
 
 N = 100          # training paths; with ALPHA = 0.2, αN = 20 is an integer, so VaR and CVaR are exact
@@ -27,8 +27,7 @@ def problem():
     return system, ref, noise
 
 
-def _policy(system, ref):
-    return Policy(ref.feedforward, ref.states, system.horizon)
+_policy = open_loop
 
 
 def _oracles(system, policy, noise):

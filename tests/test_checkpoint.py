@@ -1,4 +1,4 @@
-"""Tests of risk_control.checkpoint: round trips under weights_only, the documented file
+"""Tests of risk_control.app.checkpoint: round trips under weights_only, the documented file
 layout, refusal of every flipped byte and every truncation, no code run from a malicious
 file, run-directory resolution, one-line errors naming the file, atomic replacement,
 stale temporary files and RNG states."""
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from risk_control.checkpoint import (FORMAT_VERSION, CheckpointError, atomic_write, atomic_write_text,
-                                     capture_rng_state, load_checkpoint, non_finite_entries,
-                                     remove_stale_temporaries, restore_rng_state, save_checkpoint, seal, unseal)
+from risk_control.app.checkpoint import (FORMAT_VERSION, CheckpointError, atomic_write, atomic_write_text,
+                                         capture_rng_state, load_checkpoint, non_finite_entries,
+                                         remove_stale_temporaries, restore_rng_state, save_checkpoint, seal, unseal)
 
 
 def _payload(iteration=3):

@@ -1,4 +1,4 @@
-"""The shared argument predicates: integers and finite reals, never booleans."""
+"""The shared argument predicates: integers and finite reals, never booleans; the count of non-finite entries."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,9 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+import torch
 
-from risk_control.checks import is_int, is_real
+from risk_control.checks import is_int, is_real, non_finite
 
 
 @pytest.mark.parametrize("value, expected", [(3, True), (0, True), (-2, True), (np.int64(7), True),
@@ -22,3 +23,12 @@ def test_is_int(value, expected):
                                              (math.inf, False), (-math.inf, False), ("1.0", False), (None, False)])
 def test_is_real(value, expected):
     assert is_real(value) is expected
+
+
+def test_non_finite_counts_nan_and_both_infinities():
+    """The count is exact for each kind of non-finite entry, 0 for a finite tensor, of any shape."""
+    x = torch.tensor([[0.0, float("nan"), 1.0], [float("inf"), -float("inf"), 2.0]])
+    assert non_finite(x) == 3
+    assert non_finite(torch.zeros(4)) == 0
+    assert non_finite(torch.tensor([1e308, -1e308], dtype=torch.float64)) == 0  # large is not infinite
+    assert non_finite(torch.tensor(float("nan"))) == 1

@@ -1,4 +1,4 @@
-"""Tests of risk_control.distributed: sharded GDA over 2 gloo processes equals one process.
+"""Tests of risk_control.risk.distributed: sharded GDA over 2 gloo processes equals one process.
 
 The multi-process tests launch this very file with torchrun (loopback only, a free port):
 ``python -m torch.distributed.run --nproc_per_node=2 tests/test_distributed.py <mode> <dir>``
@@ -24,17 +24,16 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from risk_control.checkpoint import load_checkpoint
-from risk_control.distributed import Communicator, DistributedRisk
+from problems import grazing_unicycle
+from risk_control.algorithms.gda import GDA
+from risk_control.app import evaluation_run
+from risk_control.app.checkpoint import load_checkpoint
+from risk_control.app.training import SCALARS, train
+from risk_control.engines import weighted_gradient
 from risk_control.evaluation import evaluate_policy
-from risk_control.gda import GDA
-from risk_control.gradients import weighted_gradient
-from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, RiskMeasure, WorstCase
-from risk_control.sde import NoiseSource
-from risk_control.systems import Unicycle
-from risk_control.training import SCALARS, train
-from risk_control import evaluation_run
+from risk_control.risk.distributed import Communicator, DistributedRisk
+from risk_control.simulation import NoiseSource
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,11 +54,7 @@ RISKS = {"expectation": Expectation(), "cvar": CVaR(ALPHA), "cvar_tiny": CVaR(0.
 
 def _problem():
     """The 20-step unicycle of test_gda's setup: one disc grazing the straight path, a nonzero gain."""
-    system = Unicycle(steps=20, discs=((5.0, 0.5, 0.5),), noise_scale=(0.02, 0.02, 0.05))
-    t = torch.linspace(0, system.horizon, system.steps + 1, dtype=F64)
-    reference = torch.stack([t, torch.zeros_like(t), torch.zeros_like(t)], -1)
-    policy = Policy(0.05 * torch.sin(t[:-1])[:, None], reference, system.horizon,
-                    torch.tensor([[0.0, -0.3, -0.5]], dtype=F64))
+    system, policy = grazing_unicycle(steps=20)
     return system, policy, NoiseSource.for_system(system, SEED)
 
 
@@ -381,12 +376,12 @@ def test_every_rank_stopped_by_a_signal_exits_with_the_shells_status(tmp_path, s
 
 
 def test_a_signal_to_the_launcher_ends_the_job_with_the_shells_status(tmp_path):
-    """``python -m risk_control.launch`` (torchrun's arguments): SIGTERM to it reaches both ranks,
+    """``python -m risk_control.app.launch`` (torchrun's arguments): SIGTERM to it reaches both ranks,
     which stop after an iteration and keep last.pt; the job exits 143 (torchrun's own status is 1)
     with one line, no traceback, and resume= goes on from last.pt."""
     run_dir = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
-    launcher = subprocess.Popen([sys.executable, "-m", "risk_control.launch", "--nproc_per_node=2",
+    launcher = subprocess.Popen([sys.executable, "-m", "risk_control.app.launch", "--nproc_per_node=2",
                                  "--master_addr=127.0.0.1", f"--master_port={_free_port()}", *_train_args(run_dir)],
                                 cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -423,8 +418,8 @@ def test_ranks_agree_to_stop_even_when_the_signal_lands_during_the_vote():
     """The stop vote is one all-reduce of each rank's flag. A signal that reaches this rank while
     the all-reduce is in flight (after its 0 was sent; the peers saw 0 too) must not make this
     rank stop alone: it answers with the reduced flag, like its peers, and stops at the next vote."""
-    from risk_control.cli import GracefulStop
-    from risk_control.training import _stop_requested
+    from risk_control.app.cli import GracefulStop
+    from risk_control.app.training import _stop_requested
 
     stop = GracefulStop()
 

@@ -12,13 +12,14 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
-from risk_control.checkpoint import CheckpointError, load_checkpoint
-from risk_control.config import ConfigError, build_system
+from risk_control.app import evaluation_run
+from risk_control.app.checkpoint import CheckpointError, load_checkpoint
+from risk_control.app.config import ConfigError, build_system
+from risk_control.app.training import train
 from risk_control.policy import Policy
-from risk_control.sde import NoiseSource, simulate
-from risk_control.training import train
-from risk_control import evaluation_run
+from risk_control.simulation import NoiseSource, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, SCRIPT = ROOT / "conf", ROOT / "scripts" / "evaluate.py"
@@ -138,7 +139,7 @@ def test_a_sweep_folder_stands_for_its_runs_in_job_order(tmp_path, runs):
     for job, risk in (("10_unicycle_cvar", "cvar"), ("9_unicycle_expectation", "expectation")):
         shutil.copytree(runs[risk], sweep / job)
     (sweep / "multirun.yaml").write_text("hydra: {}\n")
-    from risk_control.config import checkpoint_paths
+    from risk_control.app.config import checkpoint_paths
     assert checkpoint_paths(_compose("evaluate", [f"checkpoint={sweep}"])) == [
         str(sweep / "9_unicycle_expectation"), str(sweep / "10_unicycle_cvar")]
     proc = _run(tmp_path, f"checkpoint={sweep}", "inflations=[]")
@@ -151,3 +152,30 @@ def test_a_sweep_folder_stands_for_its_runs_in_job_order(tmp_path, runs):
     proc = _run(tmp_path, f"checkpoint={empty}")
     assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1
     assert "without checkpoints/final.pt" in proc.stderr
+
+
+FORMAT2_FILE = ROOT / "tests" / "data" / "format2_8fb4b20_unicycle.pt"
+
+
+def test_a_format_2_checkpoint_written_by_8fb4b20_still_loads_and_evaluates(tmp_path):
+    """tests/data holds a checkpoint that commit 8fb4b20 (the flat layout, before the layer
+    subpackages) wrote: ``python scripts/train.py algorithm.iterations=3 scenarios.n_paths=64
+    system.steps=20``. It loads, names the same classes, and evaluates; the collision count and
+    mean cost equal a direct simulation of its stored weights on the same fresh paths."""
+    record = load_checkpoint(FORMAT2_FILE)
+    assert record["format_version"] == 2 and record["kind"] == "risk_control.checkpoint"
+    saved = OmegaConf.create(record["config"])  # the run's config, as YAML text
+    assert saved.system._target_ == "risk_control.systems.Unicycle" and saved.risk._target_ == "risk_control.risk.CVaR"
+    cfg = _compose("evaluate", [*TINY_EVAL, f"checkpoint={FORMAT2_FILE}", f"output_dir={tmp_path}"])
+    (entry,) = evaluation_run.evaluate(cfg)["results"].values()
+    system = build_system(_compose("train", ["system.steps=20"]).system, dtype=torch.float32)
+    state = record["policy"]
+    policy = Policy(state["feedforward"], state["reference"], system.horizon, gain=state["gain"])
+    noise = NoiseSource.for_system(system, SEED_OFFSET).increments(0, 400, dtype=torch.float32)
+    with torch.no_grad():
+        rollout = simulate(system, policy, noise)
+    assert entry["evaluation"]["n_paths"] == 400
+    assert entry["evaluation"]["collisions"] == int(rollout.collided.sum())
+    assert entry["evaluation"]["mean_cost"]["estimate"] == pytest.approx(float(rollout.costs.double().mean()),
+                                                                         rel=1e-5)
+    assert (tmp_path / "results.json").is_file()

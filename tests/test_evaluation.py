@@ -1,4 +1,4 @@
-"""Tests of risk_control.evaluation and risk_control.plots.
+"""Tests of risk_control.evaluation and risk_control.app.plots.
 
 Known answers come from closed forms (the Wilson and the zero-hit Clopper–Pearson
 intervals), a printed Student-t table, scipy's quantiles, closed forms for Exp(1) costs, from direct simulation on the same
@@ -16,15 +16,15 @@ import pytest
 import torch
 from scipy import stats
 
-from risk_control.evaluation import (TABLE_ROWS, collision_interval,
-                                     evaluate_policy, format_collision, inflation_sweep, inflation_table,
-                                     markdown_table, mean_interval, risk_interval, sample_trajectories,
-                                     simulation_threads, student_t_quantile, tail_trajectories)
-from risk_control.plots import (cost_density_figure, cost_tail_figure, gradient_norm_figure, policy_figure,
-                                trajectories_figure)
+from risk_control.app.plots import (cost_density_figure, cost_tail_figure, gradient_norm_figure, policy_figure,
+                                    trajectories_figure)
+from risk_control.evaluation import (TABLE_ROWS, EvaluationResult, collision_interval, evaluate_policy,
+                                     format_collision, inflation_sweep, inflation_table, markdown_table,
+                                     mean_interval, risk_interval, sample_trajectories, simulation_threads,
+                                     student_t_quantile, tail_trajectories)
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanUpperSemideviation
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
 from risk_control.systems import Unicycle
 
 F64 = torch.float64
@@ -483,3 +483,15 @@ def test_simulation_threads_leaves_one_cpu_thread_to_the_noise_worker_and_restor
             assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_result_survives_its_json_round_trip():
+    """from_dict(to_dict(r)) gives r back, field for field, without the costs: what the study's
+    stage files store and read when a study resumes."""
+    import json
+
+    system, policy = _setup()
+    result = evaluate_policy(system, policy, n_paths=400, seed=3, chunk_size=128, risk=CVaR(0.1))
+    back = EvaluationResult.from_dict(json.loads(json.dumps(result.to_dict())))
+    assert back.to_dict() == result.to_dict() and back.costs is None
+    assert back.collision_rate == result.collision_rate and back.quantiles == result.quantiles

@@ -1,4 +1,4 @@
-"""Export (risk_control/export.py, scripts/export.py): the files reproduce the trained Policy and
+"""Export (risk_control/app/export.py, scripts/export.py): the files reproduce the trained Policy and
 run without risk_control."""
 import subprocess
 import sys
@@ -9,11 +9,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from risk_control.checkpoint import load_checkpoint
-from risk_control.config import checkpoint_parts
-from risk_control.export import FeedbackLaw, export_policy
+from risk_control.app.checkpoint import load_checkpoint
+from risk_control.app.config import checkpoint_parts
+from risk_control.app.export import FeedbackLaw, export_policy
+from risk_control.app.training import train
 from risk_control.policy import Policy
-from risk_control.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "export.py"

@@ -1,4 +1,4 @@
-"""Tests of risk_control.gda: one step of the paper's (γ-modified) GDA against an independent
+"""Tests of risk_control.algorithms.gda: one step of the paper's (γ-modified) GDA against an independent
 autograd computation of E[w ∇J] and of the projected ascent (docs/method.md §3), its reports, Adam as
 the descent player, checkpoint round trips and input checks."""
 import io
@@ -6,12 +6,12 @@ import io
 import pytest
 import torch
 
-from risk_control.gda import GDA
-from risk_control.gradients import weighted_gradient
+from problems import grazing_unicycle
+from risk_control.algorithms.gda import GDA
+from risk_control.engines import weighted_gradient
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation
-from risk_control.sde import NoiseSource, simulate
-from risk_control.systems import Unicycle
+from risk_control.simulation import NoiseSource, simulate
 
 F64 = torch.float64
 N_PATHS, ALPHA = 64, 0.25
@@ -22,11 +22,7 @@ BETA = 0.05  # costs spread over ~0.4..30, so ζ + βJ moves ζ by O(1): the pro
 def _setup(seed=0):
     """A 40-step unicycle with one disc grazing the straight path (so ~70% of paths collide,
     not all), stronger noise, a nonzero gain; and 64 fixed scenarios."""
-    system = Unicycle(steps=40, discs=((5.0, 0.5, 0.5),), noise_scale=(0.02, 0.02, 0.05))
-    t = torch.linspace(0, system.horizon, system.steps + 1, dtype=F64)
-    reference = torch.stack([t, torch.zeros_like(t), torch.zeros_like(t)], -1)
-    policy = Policy(0.05 * torch.sin(t[:-1])[:, None], reference, system.horizon,
-                    torch.tensor([[0.0, -0.3, -0.5]], dtype=F64))
+    system, policy = grazing_unicycle(steps=40)
     noise = NoiseSource.for_system(system, seed).increments(0, N_PATHS)
     return system, policy, noise
 

@@ -1,5 +1,5 @@
 """Tests of the gradient engines: the pathwise fundamental-matrix formula
-(risk_control.pathwise) against reverse mode through the Euler scheme, both
+(risk_control.engines.pathwise) against reverse mode through the Euler scheme, both
 against central finite differences with the same noise on both sides (float64),
 on both presets, on state-dependent noise and on a u-dependent running cost.
 """
@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import Tensor
 
-from risk_control.gradients import weighted_gradient
-from risk_control.pathwise import pathwise_gradient
+from risk_control.engines import weighted_gradient
+from risk_control.engines.pathwise import pathwise_gradient
 from risk_control.policy import Policy
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
 from risk_control.systems import Astrobee, ControlAffineSystem, Obstacles, Unicycle
 
 F64 = torch.float64

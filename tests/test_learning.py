@@ -7,12 +7,12 @@ import pytest
 import torch
 from scipy import optimize, stats
 
-from risk_control.gda import GDA
-from risk_control.gradients import weighted_gradient
+from risk_control.algorithms.gda import GDA
+from risk_control.engines import weighted_gradient
 from risk_control.policy import Policy
-from risk_control.reference import solve_reference
 from risk_control.risk import CVaR, Expectation
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
+from risk_control.simulation.reference import solve_reference
 from risk_control.systems import System, Unicycle
 
 

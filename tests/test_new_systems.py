@@ -14,12 +14,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from problems import DoubleIntegrator, PlanarQuadrotor
-from risk_control.adjoint import fast_rollout
-from risk_control.policy import Policy
-from risk_control.reference import solve_reference
-from risk_control.sde import NoiseSource
-from risk_control.training import train
+from problems import DoubleIntegrator, PlanarQuadrotor, open_loop
+from risk_control.app.training import train
+from risk_control.simulation import NoiseSource, fast_rollout
+from risk_control.simulation.reference import solve_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = ["scenarios.n_paths=512", "algorithm.iterations=150", "scenarios.device=cpu", "logging.progress=false",
@@ -69,7 +67,7 @@ def test_system_is_a_sound_benchmark(name, references):
     assert ref.miss_distance < 0.05
     assert float(ref.states[-1, VELOCITIES[name]].norm()) < 0.05
     noise = NoiseSource.for_system(system, 0).increments(0, 2000)
-    rollout = fast_rollout(system, Policy(ref.feedforward, ref.states, system.horizon), noise)
+    rollout = fast_rollout(system, open_loop(system, ref), noise)
     rate = float(rollout.collided.double().mean())
     # seen: 49.5 % (double integrator), 30.8 % (quadrotor)
     assert 0.10 <= rate <= 0.60, rate

@@ -5,12 +5,12 @@ import math
 import pytest
 import torch
 
-from risk_control.gda import GDA
-from risk_control.gradients import weighted_gradient
+from risk_control.algorithms.gda import GDA
+from risk_control.engines import weighted_gradient
 from risk_control.policy import Policy
-from risk_control.reference import deterministic_states
 from risk_control.risk import Expectation
-from risk_control.sde import NoiseSource
+from risk_control.simulation import NoiseSource
+from risk_control.simulation.reference import deterministic_states
 from risk_control.systems import Unicycle
 
 F64 = torch.float64

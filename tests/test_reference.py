@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from risk_control.reference import reference_cost, solve_reference
+from risk_control.simulation.reference import reference_cost, solve_reference
 from risk_control.systems import Unicycle
 
 

@@ -18,12 +18,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from risk_control.checkpoint import load_checkpoint
-from risk_control.config import ConfigError, checkpoint_parts
+from risk_control.app.checkpoint import load_checkpoint
+from risk_control.app.config import ConfigError, checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
-from risk_control.reproduce import _validate
-from risk_control.reproduce_report import SystemOutcome, checks, environment, seed_checks, settling
-from risk_control.reproduce_stages import gamma_values, key_of
+from risk_control.study.report import SystemOutcome, checks, environment, seed_checks, settling
+from risk_control.study.reproduce import _validate
+from risk_control.study.stages import gamma_values, key_of
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")

@@ -1,5 +1,5 @@
-"""What keeps training converging without hand-tuning (risk_control/schedule.py, the trainer's
-use of it, and the relative ζ step of risk_control/gda.py), each against a known answer:
+"""What keeps training converging without hand-tuning (risk_control/algorithms/schedule.py, the trainer's
+use of it, and the relative ζ step of risk_control/algorithms/gda.py), each against a known answer:
 the step schedules' values, Adam with scaled updates against Adam with per-entry learning
 rates, the ζ step against an independent projection, the safeguard recovering a step that
 would blow the run up, the returned iterate against the history, the stopping rule, the
@@ -16,13 +16,13 @@ from omegaconf import OmegaConf
 from pathlib import Path
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from risk_control.checkpoint import load_checkpoint
-from risk_control.config import ConfigError
-from risk_control.gda import GDA
+from risk_control.algorithms.gda import GDA
+from risk_control.algorithms.schedule import Tracker, lr_factor, problem_scales, scale_steps
+from risk_control.app.checkpoint import load_checkpoint
+from risk_control.app.config import ConfigError
+from risk_control.app.training import train
 from risk_control.policy import Policy
 from risk_control.risk import CVaR
-from risk_control.schedule import Tracker, lr_factor, problem_scales, scale_steps
-from risk_control.training import train
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=0", "logging.checkpoint_every=0",
@@ -186,7 +186,7 @@ def test_the_spread_scaled_ascent_step_is_beta_over_the_costs_standard_deviation
         def oracle(w, policy=policy):
             for p in policy.parameters():
                 p.grad = torch.zeros_like(p)
-            from risk_control.sde import Rollout
+            from risk_control.simulation import Rollout
             return Rollout(costs=costs, running=costs, terminal=costs * 0, collided=costs > 1e9)
 
         gda.step(oracle)

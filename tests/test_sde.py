@@ -1,4 +1,4 @@
-"""Tests of risk_control.sde: convergence orders against exact SDE solutions, the
+"""Tests of risk_control.simulation.sde: convergence orders against exact SDE solutions, the
 (seed, path)-keyed noise, batch/chunk invariance, dtypes, memory and input checks.
 
 Known answers: geometric Brownian motion and Ornstein–Uhlenbeck have closed-form
@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 import torch
 
+from problems import grazing_unicycle
 from risk_control.policy import Policy
-from risk_control.sde import BLOCK, NoiseSource, block_seed, simulate
-from risk_control.systems import Obstacles, System, Unicycle
+from risk_control.simulation import BLOCK, NoiseSource, block_seed, simulate
+from risk_control.systems import Obstacles, System
 
 F64 = torch.float64
 # sde.simulate starts from x0.expand(N, n); torch.func.jvp (the Milstein derivative)
@@ -222,13 +223,7 @@ def test_increments_have_brownian_moments():
 def _grazing_unicycle(dtype):
     """The unicycle preset with one disc tangent to the straight nominal path (y = 0), so
     about half the noisy paths collide and the collision flags carry information."""
-    system = Unicycle(discs=((5.0, 0.5, 0.5),)).to(dtype)
-    steps = system.steps
-    t = torch.linspace(0, system.horizon, steps + 1, dtype=dtype)
-    reference = torch.stack([t, torch.zeros_like(t), torch.zeros_like(t)], -1)  # V = 1 m/s along x
-    feedforward = 0.05 * torch.sin(t[:-1])[:, None]
-    gain = torch.tensor([[0.0, -0.5, -1.0]], dtype=dtype)  # steer back towards y = 0, θ = 0
-    return system, Policy(feedforward, reference, system.horizon, gain)
+    return grazing_unicycle(noise_scale=None, gain=(0.0, -0.5, -1.0), dtype=dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
@@ -302,7 +297,7 @@ def test_milstein_equals_euler_for_constant_diagonal_noise():
 _MEMORY_PROBE = textwrap.dedent("""
     import torch
     from risk_control.policy import Policy
-    from risk_control.sde import NoiseSource, simulate
+    from risk_control.simulation import NoiseSource, simulate
     from risk_control.systems import Unicycle
 
     def status(key):

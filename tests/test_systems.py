@@ -5,12 +5,12 @@ import math
 import pytest
 import torch
 
-from risk_control.gda import GDA
-from risk_control.gradients import weighted_gradient
-from risk_control.policy import Policy
-from risk_control.reference import solve_reference
+from problems import open_loop
+from risk_control.algorithms.gda import GDA
+from risk_control.engines import weighted_gradient
 from risk_control.risk import CVaR
-from risk_control.sde import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, simulate
+from risk_control.simulation.reference import solve_reference
 from risk_control.systems import SYSTEMS, Astrobee, ControlAffineSystem, Obstacles, System, Unicycle
 
 F64 = torch.float64
@@ -47,7 +47,7 @@ def test_user_defined_system_runs_end_to_end():
     assert ref.collision_free and ref.miss_distance < 0.3 and ref.min_clearance > 1.0
     n_paths = 256
     noise = NoiseSource.for_system(system, 0).increments(0, n_paths)
-    policy = Policy(ref.feedforward, ref.states, system.horizon)
+    policy = open_loop(system, ref)
     with torch.no_grad():
         start = simulate(system, policy, noise)
     assert torch.isfinite(start.costs).all() and start.collided.any()  # noise matters here

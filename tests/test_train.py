@@ -1,4 +1,4 @@
-"""Tests of risk_control.training and scripts/train.py on tiny runs: the data flow
+"""Tests of risk_control.app.training and scripts/train.py on tiny runs: the data flow
 (scenarios keyed by the seed, the reference as the start), TensorBoard contents read
 back with TensorBoard's own reader, checkpoints, resume, Ctrl-C, run directories,
 multirun and the command line's exit codes.
@@ -18,12 +18,12 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.training_run as training_run
-from risk_control.checkpoint import load_checkpoint
-from risk_control.config import build_risk, build_system
+import risk_control.app.training_run as training_run
+from risk_control.app.checkpoint import load_checkpoint
+from risk_control.app.config import build_risk, build_system
+from risk_control.app.training import SCALARS, TrainingDiverged, train
 from risk_control.policy import Policy
-from risk_control.sde import NoiseSource, simulate
-from risk_control.training import SCALARS, TrainingDiverged, train
+from risk_control.simulation import NoiseSource, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, SCRIPT = ROOT / "conf", ROOT / "scripts" / "train.py"

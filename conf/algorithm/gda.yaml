@@ -1,5 +1,5 @@
 # The γ-modified gradient descent–ascent (γ = 0: the plain rule), and what keeps it converging
-# without hand-tuning (risk_control/schedule.py). The baselines run through the same trainer:
+# without hand-tuning (risk_control/algorithms/schedule.py). The baselines run through the same trainer:
 #   python scripts/train.py algorithm.method=ru      # Rockafellar–Uryasev joint descent on (u, t)
 #   python scripts/train.py algorithm.method=exact   # exact inner maximisation (ζ = argmax)
 method: gda           # gda | ru | exact

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's plain update rules and nothing else (risk_control/gda.py states them):
+# The paper's plain update rules and nothing else (risk_control/algorithms/gda.py states them):
 # a constant SGD step η in the units of v and Λ, the absolute ζ step β, the last iterate, no
 # schedule, no safeguard, no stopping rule. Gradients in U are large (hundreds), so η is small.
 #   python scripts/train.py experiment=paper_gda system=unicycle algorithm.eta=1e-4

@@ -82,7 +82,7 @@ class Astrobee(ControlAffineSystem):
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         return self.sigma
 
-    # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
+    # ----- fast paths for risk_control.engines.adjoint (same values as drift, analytic derivative) ----
     def drift_columns(self, t: float, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
         """The 6 components of :meth:`drift` = b0 + Σ u_i b_i, each (N,), without the (N, 6, 3) fields."""
         theta = x[..., 2]

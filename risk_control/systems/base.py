@@ -177,14 +177,14 @@ class System(nn.Module, ABC):
         err = x - self.goal
         return self.goal_weight * (err * err * self.goal_metric).sum(-1)
 
-    # ----- optional fast paths (used by risk_control.adjoint) ---------------
+    # ----- optional fast paths (used by risk_control.engines.adjoint) ---------------
     # A system may implement any of ``drift_columns`` (the n components of the
     # drift, each (N,): no (N, n) tensor to assemble), ``drift_vjp``,
     # ``running_cost_terms``, ``running_cost_grad`` and ``terminal_cost_grad``;
     # other shapes follow the methods they stand for, and the returned tensors
     # may have any strides. The engine uses one only while no
     # subclass below its defining class overrides a method it reproduces
-    # (``risk_control.adjoint.fast_method``), so a user system that changes a
+    # (``risk_control.simulation.sweep.fast_method``), so a user system that changes a
     # cost falls back to autograd instead of getting a stale derivative.
     def _position_view(self, x: Tensor) -> Tensor:
         """:meth:`position` as a view when the two indices are adjacent (no copy), (..., 2)."""

@@ -74,7 +74,7 @@ class Obstacles(nn.Module):
         inside = (self._normalised_sq_distance(position) < 1.0).any(-1)
         return inside | (position[..., 1].abs() > self.y_max)
 
-    # ----- fast paths for risk_control.adjoint: the same values, fewer and larger ops ----
+    # ----- fast paths for risk_control.engines.adjoint: the same values, fewer and larger ops ----
     # A Python loop over the few discs on (...,) vectors: far cheaper than the
     # (..., J, 2) broadcast, whose reductions run over tiny trailing dimensions.
     # Each |p − c_j|²/r_j² is formed with the same float operations as

@@ -68,7 +68,7 @@ class Unicycle(System):
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         return self.sigma
 
-    # ----- fast paths for risk_control.adjoint (same values as drift, analytic derivative) ----
+    # ----- fast paths for risk_control.engines.adjoint (same values as drift, analytic derivative) ----
     def drift_columns(self, t: float, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
         """The 3 components of :meth:`drift`, each (N,)."""
         theta = x[..., 2]

@@ -1,0 +1,157 @@
+"""Two baselines for risk-averse training, on the same gradient oracle as GDA (docs/method.md §3).
+
+Rockafellar–Uryasev joint descent (Rockafellar & Uryasev 2000; Miller & Yang 2017)
+minimises, jointly over the policy u and a scalar threshold t,
+
+    F(u, t) = t + E[(J(u) − t)+] / α,      min_t F(u, t) = CVaR_α(J(u)),
+
+by gradient descent: ``∇_u F = E[1{J > t} ∇J] / α`` and ``∂_t F = 1 − P(J > t) / α``.
+At a minimiser P(J > t) = α (up to the 1/N granularity): t is the VaR_α of J.
+
+Exact inner maximisation takes ``ζ_n = argmax_{ζ ∈ ∂ρ(0)} E[ζ J(u_n)]`` (for CVaR the
+sorted top-αN subgradient) and ``u_{n+1} = u_n − η E[ζ_n ∇J(u_n)]``: a subgradient step
+on ρ(J(u)).
+
+Both need the costs J(u_n) before the weighted gradient at u_n, so each iteration
+makes two passes: a forward pass without gradient (a :data:`CostOracle`), then the
+gradient oracle of :mod:`risk_control.algorithms.gda` with those weights. GDA needs one: its
+ζ_n comes from J_{n−1}. ``forward_passes`` in each step records this.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..checks import is_int, is_real, non_finite
+from ..policy import Policy
+from ..risk import CVaR, RiskMeasure, var_rank
+from ..simulation import Rollout
+from .gda import GDAStep, GradientOracle, descend
+
+__all__ = ["BaselineStep", "CostOracle", "RockafellarUryasev", "ExactMax", "value_at_risk"]
+
+# () -> Rollout of the current policy on the training paths, without gradient (costs (N,), collided (N,)).
+CostOracle = Callable[[], Rollout]
+
+
+@dataclass
+class BaselineStep(GDAStep):
+    """A baseline's iteration n, in GDAStep's terms (``zeta`` = the weights on ∇J), plus
+    ``threshold`` t_n (Rockafellar–Uryasev; NaN for exact max) and the passes it cost."""
+
+    threshold: float = math.nan
+    forward_passes: int = 2   # simulations of the N paths this iteration (gradient passes included)
+
+    def scalars(self) -> dict[str, float]:
+        return {**super().scalars(), "threshold": float(self.threshold)}
+
+
+def value_at_risk(costs: Tensor, alpha: float) -> float:
+    """VaR_α of costs (N,): the ⌈αN⌉-th largest, the t at which t + E[(J − t)+]/α is minimal."""
+    if not 0 < alpha <= 1:
+        raise ValueError(f"value_at_risk: alpha={alpha!r} must be in (0, 1]")
+    if costs.ndim != 1 or costs.numel() == 0:
+        raise ValueError(f"value_at_risk: costs must be a non-empty (N,) vector, got shape {tuple(costs.shape)}")
+    j = var_rank(costs.numel(), alpha)
+    return float(torch.topk(costs.detach(), j).values[-1])
+
+
+def _check_oracle_costs(rollout: Rollout, n_paths: int, where: str) -> Tensor:
+    costs = rollout.costs.detach()
+    if costs.shape != (n_paths,):
+        raise ValueError(f"{where}: the cost oracle returned costs of shape {tuple(costs.shape)}, "
+                         f"expected ({n_paths},)")
+    bad = non_finite(costs)
+    if bad:
+        raise ValueError(f"{where}: {bad} of {n_paths} path costs are not finite")
+    return costs
+
+
+def _descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor,
+             gradient_oracle: GradientOracle, before_step: Callable[[], None] | None = None) -> tuple[float, float]:
+    """GDA's descent step (:func:`risk_control.algorithms.gda.descend`); returns (gradient norm, step norm) in U."""
+    _, grad_norm, step_norm = descend(policy, optimizer, weights, gradient_oracle, before_step=before_step)
+    return float(grad_norm), float(step_norm)
+
+
+class RockafellarUryasev:
+    """Joint gradient descent on (u, t) for F(u, t) = t + E[(J − t)+]/α (module docstring).
+
+    ``threshold`` is a 0-dim floating leaf tensor t that ``optimizer`` holds beside the
+    policy's (v, λ), usually in its own parameter group (its own step size): t's scale is
+    the cost's, not the policy's. Start it near VaR_α(J(u_0)) (:func:`value_at_risk`).
+    """
+
+    def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, alpha: float, threshold: Tensor,
+                 n_paths: int):
+        if not is_real(alpha) or not 0 < alpha < 1:
+            raise ValueError(f"RockafellarUryasev: alpha={alpha!r} must be in (0, 1)")
+        if not isinstance(threshold, Tensor) or threshold.ndim != 0 or not threshold.is_floating_point() \
+                or not threshold.requires_grad:
+            raise ValueError("RockafellarUryasev: threshold must be a 0-dim floating tensor with requires_grad=True")
+        held = {id(p) for group in optimizer.param_groups for p in group["params"]}
+        if id(threshold) not in held:
+            raise ValueError("RockafellarUryasev: the optimizer does not hold threshold; add it as a parameter")
+        if not is_int(n_paths) or n_paths <= 0:
+            raise ValueError(f"RockafellarUryasev: n_paths={n_paths!r} must be a positive integer")
+        self.policy, self.optimizer, self.alpha, self.threshold = policy, optimizer, float(alpha), threshold
+        self.n_paths, self.iteration = n_paths, 0
+        self._risk = CVaR(self.alpha)
+
+    def objective(self, costs: Tensor) -> float:
+        """F(u, t) = t + E[(J − t)+]/α at the current t, for costs J (N,)."""
+        t = float(self.threshold.detach())
+        return t + float(torch.relu(costs.detach().double() - t).mean()) / self.alpha
+
+    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle) -> BaselineStep:
+        """One joint descent step from (u_n, t_n); returns the quantities at (u_n, t_n)."""
+        roll = cost_oracle()
+        costs = _check_oracle_costs(roll, self.n_paths, "RockafellarUryasev.step")
+        t = self.threshold.detach().clone()
+        above = costs > t
+        weights = above.to(costs.dtype) / self.alpha
+        objective = self.objective(costs)
+        d_threshold = 1.0 - float(above.double().mean()) / self.alpha
+
+        def set_threshold_grad() -> None:
+            self.threshold.grad = torch.full_like(self.threshold, d_threshold)
+
+        grad_norm, step_norm = _descend(self.policy, self.optimizer, weights, gradient_oracle, set_threshold_grad)
+        record = BaselineStep(
+            iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
+            risk=float(self._risk.value(costs)), objective=objective, mean_cost=float(costs.mean()),
+            collision_rate=float(roll.collided.double().mean()), zeta_max=float(weights.max()),
+            zeta_at_upper=int(above.sum()), costs=costs, zeta=weights, threshold=float(t))
+        self.iteration += 1
+        return record
+
+
+class ExactMax:
+    """Subgradient descent on ρ(J(u)) with the exact inner maximiser ζ_n = ``risk.argmax(J(u_n))``."""
+
+    def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int):
+        if not isinstance(risk, RiskMeasure):
+            raise ValueError(f"ExactMax: risk={risk!r} must be a risk_control RiskMeasure")
+        if not is_int(n_paths) or n_paths <= 0:
+            raise ValueError(f"ExactMax: n_paths={n_paths!r} must be a positive integer")
+        self.policy, self.optimizer, self.risk, self.n_paths, self.iteration = policy, optimizer, risk, n_paths, 0
+
+    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle) -> BaselineStep:
+        """One step from u_n; returns the quantities at u_n (``objective`` = E[ζ_n J_n] = ρ(J_n))."""
+        roll = cost_oracle()
+        costs = _check_oracle_costs(roll, self.n_paths, "ExactMax.step")
+        zeta = self.risk.argmax(costs)
+        grad_norm, step_norm = _descend(self.policy, self.optimizer, zeta, gradient_oracle)
+        record = BaselineStep(
+            iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
+            risk=float(self.risk.value(costs)), objective=float((zeta * costs).mean()),
+            mean_cost=float(costs.mean()), collision_rate=float(roll.collided.double().mean()),
+            zeta_max=float(zeta.max()),
+            zeta_at_upper=int(self.risk.count_at_upper(zeta)),
+            costs=costs, zeta=zeta)
+        self.iteration += 1
+        return record

@@ -1,0 +1,131 @@
+"""From config nodes to the run's objects: the system, the risk measure, the optimizer partial.
+
+Each is built from its ``_target_`` node by registered name only (:mod:`risk_control.app.registry`:
+no ``instantiate``, so a config, least of all one read from a checkpoint, cannot name code to
+run), and library constructors only ever see plain numbers and lists. :func:`build_parts` builds
+what a validated training config needs, :func:`checkpoint_parts` what evaluating a checkpoint
+needs (no retraining, no reference solve).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..policy import Policy
+from ..risk import RiskMeasure
+from ..systems.base import System
+from . import registry
+from .schema import ConfigError
+
+__all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk", "build_optimizer",
+           "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts", "checkpoint_parts"]
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+DEVICES = ("cpu", "cuda", "auto")
+OptimizerFactory = Callable[[Iterable[torch.Tensor]], torch.optim.Optimizer]
+
+
+def one_line(error: BaseException) -> str:
+    """An exception's message on one line; Hydra wraps constructor errors in
+    InstantiationException, so the cause is what says what is wrong."""
+    cause = error.__cause__ or error
+    return " ".join(str(cause).split())
+
+
+def build_system(node: DictConfig, *, dtype: torch.dtype = torch.float64,
+                 device: torch.device | str = "cpu", trusted: bool = True) -> System:
+    """The system a ``system`` node names (a registered ``_target_`` + plain constructor arguments,
+    :mod:`risk_control.app.registry`), moved to dtype/device. ``trusted=False`` for a config read
+    from a checkpoint: registered classes only, no interpolation."""
+    system = registry.build("system", node, trusted=trusted)
+    if not isinstance(system, System):
+        raise ConfigError(f"system._target_={node.get('_target_')!r} does not build a risk_control System")
+    return system.to(dtype=dtype, device=device)
+
+
+def build_risk(node: DictConfig, *, trusted: bool = True) -> RiskMeasure:
+    risk = registry.build("risk", node, trusted=trusted)
+    if not isinstance(risk, RiskMeasure):
+        raise ConfigError(f"risk._target_={node.get('_target_')!r} does not build a risk_control RiskMeasure")
+    return risk
+
+
+def build_optimizer(node: DictConfig, *, trusted: bool = True) -> OptimizerFactory:
+    """``params -> Optimizer`` (the node has ``_partial_: true``): a registered torch.optim class."""
+    return registry.build("optimizer", node, trusted=trusted)
+
+
+def resolve_dtype(name: str) -> torch.dtype:
+    return DTYPES[name]
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` is cuda when available, else cpu."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@dataclass
+class Parts:
+    """What a training config builds. ``system`` is float64 on the CPU (the reference solve and
+    the figures use it); ``train_system`` is the same system in the run's dtype and device."""
+
+    system: System
+    train_system: System
+    risk: RiskMeasure
+    optimizer: OptimizerFactory
+    dtype: torch.dtype
+    device: torch.device
+
+
+def build_parts(cfg: DictConfig) -> Parts:
+    """Build the parts of a validated training config."""
+    dtype = resolve_dtype(cfg.scenarios.dtype)
+    device = resolve_device(cfg.scenarios.device)
+    return Parts(system=build_system(cfg.system), train_system=build_system(cfg.system, dtype=dtype, device=device),
+                 risk=build_risk(cfg.risk), optimizer=build_optimizer(cfg.optimizer), dtype=dtype, device=device)
+
+
+@dataclass
+class CheckpointParts:
+    """What a training checkpoint rebuilds for evaluation: no retraining, no reference re-solve."""
+
+    config: DictConfig        # the training config, as saved
+    system: System            # in the evaluation dtype and device
+    plot_system: System       # float64 on the CPU, for figures
+    policy: Policy
+    risk: RiskMeasure         # the training risk measure
+    training_seed: int
+    scheme: str
+
+
+def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
+                     device: torch.device | str = "cpu") -> CheckpointParts:
+    """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.app.checkpoint`).
+
+    ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable.
+    """
+    where = f"checkpoint {record.get('path', '?')}"
+    try:
+        # the file's config names classes by registered name only: nothing in it is imported or run,
+        # and no interpolation in it is resolved (a resolver is code too)
+        config = OmegaConf.create(record["config"])
+        registry.check_plain_tree(OmegaConf.to_container(config, resolve=False), "config")
+        dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
+        system = build_system(config.system, dtype=dtype, device=device, trusted=False)
+        plot_system = build_system(config.system, trusted=False)
+        risk = build_risk(config.risk, trusted=False)
+        state = record["policy"]
+        policy = Policy.from_state(state, system.horizon, dtype, device)
+        seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+    except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
+        raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None
+    if system.name != record["system"]:
+        raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {record['system']!r}")
+    return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme)

@@ -1,0 +1,188 @@
+"""The evaluation driver: every checkpoint a config (conf/evaluate.yaml) names, on fresh paths.
+
+:func:`evaluate` loads each checkpoint (every check before any simulation), simulates
+``n_paths`` fresh paths per policy (and ``inflation_n_paths`` per obstacle inflation), and
+writes under ``output_dir``: results.json, results.md (one column per checkpoint, like the
+paper's Tables 1-2), cost_density.png and trajectories_<label>.png. Every file is written
+atomically at the end, so a stopped evaluation leaves none half-written; run again (the fresh
+paths are keyed by seed and path index) it gives the same result.
+
+Under ``torchrun --nproc_per_node=K`` each process simulates a contiguous shard of the fresh
+paths; collision counts are all-reduced (exactly the single-process counts) and the costs
+gathered for the statistics; rank 0 writes. The command line is ``risk-control evaluate``
+(risk_control/commands.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflation_table, markdown_table,
+                          sample_trajectories, summary_fields, tail_trajectories)
+from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
+from . import plots
+from .builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
+from .checkpoint import atomic_write, atomic_write_text, load_checkpoint
+from .cli import file_log, make_run_dir
+from .config import ConfigError, check_evaluation_memory, checkpoint_paths, validate_evaluation
+from .config_schema import MIN_EVALUATION_PATHS
+
+__all__ = ["evaluate", "SEED_OFFSET"]
+
+SEED_OFFSET = 1_000_003  # default evaluation seed = training seed + this: fresh paths, reproducibly
+
+
+def _slug(label: str, taken: set[str]) -> str:
+    """A file-name-safe form of ``label``, distinct from those already ``taken``."""
+    base = re.sub(r"[^\w.=-]+", "_", label).strip("_") or "policy"
+    slug, n = base, 1
+    while slug in taken:
+        n += 1
+        slug = f"{base}_{n}"
+    taken.add(slug)
+    return slug
+
+
+def _save_figure(path: Path, figure) -> None:
+    atomic_write(path, lambda handle: figure.savefig(handle, format="png", dpi=150))
+
+
+def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
+    """(label, checkpoint record, parts) for every checkpoint; every check before any simulation."""
+    requested = build_system(cfg.system).name if cfg.get("system") else None
+    dtype = resolve_dtype(cfg.dtype) if cfg.dtype else None
+    device = resolve_device(cfg.device)
+    loaded = []
+    for i, path in enumerate(checkpoint_paths(cfg)):
+        record = load_checkpoint(path)
+        if requested is not None and record["system"] != requested:
+            raise ConfigError(f"system={requested} does not match checkpoint {record['path']}, "
+                              f"which was trained on {record['system']!r}")
+        parts = checkpoint_parts(record, dtype=dtype, device=device)
+        for key, chunk_key in (("n_paths", "chunk_size"), ("inflation_n_paths", "chunk_size")):
+            check_evaluation_memory(int(cfg[key]), int(cfg.chunk_size), parts.system, key=key, chunk_key=chunk_key)
+        if cfg.seed is not None and int(cfg.seed) == parts.training_seed:
+            raise ConfigError(f"seed={cfg.seed} is the training seed of {record['path']}; evaluation needs fresh "
+                              f"paths: pass another seed (or null for {parts.training_seed + SEED_OFFSET})")
+        label = str(cfg.labels[i]) if cfg.labels else repr(parts.risk)
+        loaded.append((label, record, parts))
+    labels = [label for label, _, _ in loaded]
+    # Two checkpoints with the same risk measure: tell them apart by their run directory.
+    return [(label if labels.count(label) == 1 else f"{label} [{Path(record['path']).parent.parent.name}]",
+             record, parts) for label, record, parts in loaded]
+
+
+def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_costs: bool = True, **common):
+    """``evaluate_policy`` over paths 0..n_paths-1; under torchrun each rank simulates its shard.
+
+    The collision count is all-reduced and the costs gathered, so every statistic is over all
+    n_paths. The gathered costs are evaluate_policy's float32 copies: exact for a float32 run,
+    rounded to float32 (the statistics to ~1e-7 relative) for a float64 one.
+    """
+    if not comm.distributed:
+        return evaluate_policy(system, policy, n_paths=n_paths, keep_costs=keep_costs, **common)
+    start, stop = comm.shard(n_paths)
+    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, **common)
+    collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
+    costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
+    wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
+    return dataclasses.replace(
+        local, n_paths=n_paths, start=0, wall_time_s=wall, costs=costs.float() if keep_costs else None,
+        **summary_fields(costs, collisions, common["risk"], local.collision_rate.confidence))
+
+
+def _trajectories(parts, result, label: str, system_name: str, n: int, seed: int, scheme: str):
+    """A light sample of ``n`` fresh paths, the costliest of the α-tail on top, collisions marked."""
+    sample = sample_trajectories(parts.system, parts.policy, n=n, seed=seed, scheme=scheme)
+    tail, tail_label = tail_trajectories(parts.system, parts.policy, result.costs, seed=seed, scheme=scheme)
+    rate = format_collision(result.collision_rate)
+    return plots.trajectories_figure(
+        parts.plot_system, sample.cpu().double(), reference=parts.policy.reference.cpu().double(),
+        tail=tail.cpu().double(), tail_label=tail_label,
+        title=f"{system_name}, {label}: collisions {rate} on {result.n_paths:,} fresh paths")
+
+
+def _by_system(entries) -> dict[str, list]:
+    """The loaded checkpoints grouped by system (one policy figure per system: same shapes)."""
+    groups: dict[str, list] = {}
+    for entry in entries:
+        groups.setdefault(str(entry[1]["system"]), []).append(entry)
+    return groups
+
+
+def evaluate(cfg: DictConfig) -> dict:
+    """Evaluate every checkpoint the config names; write (rank 0) and return the results."""
+    validate_evaluation(cfg)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    # before _load: under torchrun with CUDA it makes "cuda" mean this rank's GPU
+    with Communicator.from_env(timeout_s=float(OmegaConf.select(cfg, "distributed.timeout_s",
+                                                                default=DEFAULT_TIMEOUT_S)),
+                               device=str(cfg.device)) as comm:
+        return _evaluate_all(cfg, comm)
+
+
+def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
+    for key in ("n_paths", "inflation_n_paths"):
+        if int(cfg[key]) // comm.world_size < MIN_EVALUATION_PATHS:
+            raise ConfigError(f"{key}={cfg[key]} gives {int(cfg[key]) // comm.world_size} paths to some of the "
+                              f"{comm.world_size} processes; expected at least {MIN_EVALUATION_PATHS} each")
+    out = Path(cfg.output_dir)
+    if comm.is_main:
+        make_run_dir(out, "output_dir")
+    entries = _load(cfg)
+    results, sweeps, report, slugs = {}, {}, {}, set()
+    for label, record, parts in entries:
+        seed = int(cfg.seed) if cfg.seed is not None else parts.training_seed + SEED_OFFSET
+        scheme = cfg.scheme or parts.scheme
+        common = dict(seed=seed, chunk_size=int(cfg.chunk_size), risk=parts.risk, scheme=scheme,
+                      progress=bool(cfg.progress) and comm.is_main)
+        if comm.is_main:
+            line = f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}"
+            print(line, file=sys.stderr)
+            file_log(line)
+        result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
+        # as inflation_sweep, shard by shard: the same noise at every inflation
+        sweep = [_evaluate_paths(comm, parts.system.inflated(p),
+                                 parts.policy, n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)
+                 for p in cfg.inflations]
+        results[label], sweeps[label] = result, sweep
+        report[label] = {"checkpoint": record["path"], "system": record["system"],
+                         "training_iterations": int(record["iteration"]), "training_seed": parts.training_seed,
+                         "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
+        if int(cfg.n_trajectories) > 0 and comm.is_main:
+            _save_figure(out / f"trajectories_{_slug(label, slugs)}.png",
+                         _trajectories(parts, result, label, record["system"], int(cfg.n_trajectories), seed, scheme))
+    payload = {"config": OmegaConf.to_container(cfg, resolve=True), "results": report}
+    if not comm.is_main:
+        return payload
+    costs = {label: r.costs for label, r in results.items()}
+    positive = all(bool((c > 0).all()) for c in costs.values())
+    _save_figure(out / "cost_density.png", plots.cost_density_figure(
+        costs, title=f"cost density on {int(cfg.n_paths):,} fresh paths", log_x=positive))
+    if positive:
+        _save_figure(out / "cost_tail.png", plots.cost_tail_figure(
+            costs, alpha=TAIL_ALPHA, title=f"the cost's tail on {int(cfg.n_paths):,} fresh paths"))
+    for system_name, group in _by_system(entries).items():
+        _save_figure(out / f"policy_{system_name}.png", plots.policy_figure(
+            {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
+            v_ref=group[0][1]["reference"]["feedforward"], control_names=group[0][2].system.control_names,
+            state_names=group[0][2].system.state_names, title=f"{system_name}: the learned feedforward and gain"))
+    table = markdown_table(results)
+    markdown = f"# Evaluation on fresh paths\n\n{table}"
+    if any(sweeps.values()):
+        markdown += f"\n## Collision rate as the obstacles grow\n\n{inflation_table(sweeps)}"
+    atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(out / "results.md", markdown)
+    print(markdown)
+    done = (f"results in {out}: results.json, results.md, cost_tail.png, cost_density.png, policy_*.png, "
+            "trajectories_*.png")
+    print(done)
+    file_log(done)
+    return payload

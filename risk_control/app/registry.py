@@ -1,0 +1,146 @@
+"""What a config may build, by registered name: systems, risk measures, ``torch.optim`` optimizers.
+
+Nothing read from a file names code to run. A ``_target_`` is looked up in these tables and
+the class is called with the node's plain arguments (numbers, strings, booleans, None and
+lists of them); there is no ``hydra.utils.instantiate``, so neither a nested ``_target_`` nor
+``_args_``/``_recursive_`` can reach an import or a call. A target outside the tables, a
+mapping among the arguments or an interpolation left in a checkpoint's config is refused
+with one :class:`~risk_control.app.schema.ConfigError` line before anything is built.
+
+One exception, for the user's own command line: a *trusted* system node (composed from
+conf/ by Hydra, i.e. written by whoever runs the command) may name a class that is not
+registered yet; its module is imported and the class registered if it is a
+:class:`~risk_control.systems.base.System`. A checkpoint's config is never trusted: to
+evaluate a checkpoint of your own system, register the class first (``register_system``, as
+a decorator in your module), or name it in the command's own ``system=`` config.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Callable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .. import risk as _risk
+from ..systems import Astrobee, Unicycle
+from ..systems.base import System
+from .schema import ConfigError, locate
+
+__all__ = ["register_system", "register_risk", "build", "registered", "check_plain", "check_plain_tree"]
+
+_SYSTEMS: dict[str, type] = {"risk_control.systems.Unicycle": Unicycle, "risk_control.systems.Astrobee": Astrobee}
+_RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
+    _risk.Expectation, _risk.CVaR, _risk.WorstCase, _risk.MeanCVaR, _risk.MeanUpperSemideviation)}
+_OPTIMIZERS: dict[str, type] = {f"torch.optim.{name}": cls for name, cls in vars(torch.optim).items()
+                                if isinstance(cls, type) and issubclass(cls, torch.optim.Optimizer)
+                                and cls is not torch.optim.Optimizer}
+_TABLES = {"system": _SYSTEMS, "risk": _RISKS, "optimizer": _OPTIMIZERS}
+_META = {"system": ("_target_",), "risk": ("_target_",), "optimizer": ("_target_", "_partial_")}
+_PLAIN = (str, int, float, bool, type(None))
+
+
+def _target_of(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def register_system(cls: type | None = None, *, name: str | None = None) -> Callable | type:
+    """Register a :class:`System` subclass under its dotted path (and ``name``, if given), so that
+    a checkpoint that names it can be rebuilt. Usable as ``@register_system``."""
+    def add(klass: type) -> type:
+        if not (isinstance(klass, type) and issubclass(klass, System)):
+            raise TypeError(f"register_system: {klass!r} is not a risk_control System subclass")
+        for key in (_target_of(klass), name):
+            if key:
+                _SYSTEMS[key] = klass
+        return klass
+    return add if cls is None else add(cls)
+
+
+def register_risk(cls: type) -> type:
+    """Register a :class:`~risk_control.risk.RiskMeasure` subclass under its dotted path."""
+    if not (isinstance(cls, type) and issubclass(cls, _risk.RiskMeasure)):
+        raise TypeError(f"register_risk: {cls!r} is not a risk_control RiskMeasure subclass")
+    _RISKS[_target_of(cls)] = cls
+    return cls
+
+
+def registered(kind: str) -> list[str]:
+    """The names a ``kind`` ("system", "risk", "optimizer") node may build."""
+    return sorted(_TABLES[kind])
+
+
+def check_plain(value: Any, where: str) -> None:
+    """Raise ConfigError unless ``value`` is plain data: scalars and (nested) lists of them, with no
+    interpolation; ``where`` is its full key."""
+    if isinstance(value, str) and "${" in value:
+        raise ConfigError(f"{where}={value!r} is an interpolation; a config read from a file holds plain values")
+    if isinstance(value, float) and not math.isfinite(value):
+        return  # inf and nan are data (the constructor judges them)
+    if isinstance(value, _PLAIN):
+        return
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            check_plain(item, f"{where}[{i}]")
+        return
+    kind = "a mapping" if isinstance(value, dict) else type(value).__name__
+    raise ConfigError(f"{where} is {kind}; a registered class takes plain numbers, strings and lists")
+
+
+def check_plain_tree(value: Any, where: str) -> None:
+    """Like :func:`check_plain`, through nested mappings too (a whole config read from a file)."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            check_plain_tree(item, f"{where}.{key}")
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            check_plain_tree(item, f"{where}[{i}]")
+    else:
+        check_plain(value, where)
+
+
+def _lookup(kind: str, target: Any, where: str, trusted: bool) -> type:
+    table = _TABLES[kind]
+    if not isinstance(target, str) or not target:
+        raise ConfigError(f"{where}._target_={target!r} must name a registered {kind}")
+    if target in table:
+        return table[target]
+    if trusted and kind == "system":  # the user's own command line names their own class
+        obj = locate(target)
+        if isinstance(obj, type) and issubclass(obj, System):
+            register_system(obj, name=target)
+            return obj
+    hint = ("; register your own with risk_control.app.registry.register_system, or pass its config as system=..."
+            if kind == "system" else "")
+    raise ConfigError(f"{where}._target_={target!r} is not a registered {kind}; expected one of "
+                      f"{', '.join(registered(kind))}{hint}")
+
+
+def build(kind: str, node: DictConfig | dict, *, trusted: bool, where: str | None = None) -> Any:
+    """The object a ``kind`` node names: ``cls(**arguments)`` (an optimizer: ``partial(cls, **arguments)``).
+
+    ``trusted``: the node comes from the command's own composed config, whose interpolations
+    are resolved here; otherwise (a checkpoint's config) none may be left.
+    """
+    where = where or kind
+    if isinstance(node, DictConfig):
+        node = OmegaConf.to_container(node, resolve=trusted)
+    if not isinstance(node, dict):
+        raise ConfigError(f"{where}={node!r} must be a group of keys with a _target_")
+    cls = _lookup(kind, node.get("_target_"), where, trusted)
+    arguments = {}
+    for key, value in node.items():
+        key = str(key)
+        if key.startswith("_"):
+            if key not in _META[kind]:
+                raise ConfigError(f"{where}.{key} is not allowed; a {kind} node takes {', '.join(_META[kind])} "
+                                  "and the class's arguments")
+            continue
+        check_plain(value, f"{where}.{key}")
+        arguments[key] = value
+    if kind == "optimizer":
+        if node.get("_partial_") is not True:
+            raise ConfigError(f"{where}._partial_ must be true: the optimizer is built once its parameters are known")
+        return functools.partial(cls, **arguments)
+    return cls(**arguments)

@@ -1,0 +1,75 @@
+"""Gradient engines: E[w ∇J] over a fixed scenario set, chunk by chunk, by a registered method.
+
+Three engines compute the same gradient of the descent step, and agree to rounding:
+
+* ``adjoint`` (:mod:`.adjoint`): the hand-derived discrete adjoint, the fast default (no
+  autograd tape; the forward sweep keeps the states, O(S N n) memory);
+* ``reverse`` (:mod:`.reverse`): autograd through the Euler–Maruyama scheme;
+* ``pathwise`` (:mod:`.pathwise`): the paper's fundamental-matrix formula.
+
+:data:`ENGINE_REGISTRY` maps the config's ``algorithm.engine`` to one of them;
+:func:`weighted_gradient` runs it chunk by chunk (the objective is a mean over paths, so chunk
+gradients add, and chunking bounds memory). The layer sits above the simulation and may import
+only it and the foundations.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..policy import Policy
+from ..simulation import Rollout
+from ..systems.base import System
+from .adjoint import adjoint_gradient
+from .pathwise import pathwise_gradient
+from .reverse import reverse_gradient
+
+__all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "weighted_gradient"]
+
+# f(system, policy, noise chunk (S, n, d), weights (n,) already divided by N, scheme)
+#   -> (rollout, (∂/∂v, ∂/∂λ))
+Engine = Callable[[System, Policy, Tensor, Tensor, str], "tuple[Rollout, tuple[Tensor, Tensor]]"]
+
+# The engine registry: the config's algorithm.engine names one of these.
+ENGINE_REGISTRY: dict[str, Engine] = {"adjoint": adjoint_gradient, "reverse": reverse_gradient,
+                                      "pathwise": pathwise_gradient}
+ENGINES = tuple(ENGINE_REGISTRY)
+
+
+def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
+                      scheme: str = "euler", chunk_size: int | None = None,
+                      engine: str = "adjoint") -> Rollout:
+    """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into ``policy``'s ``.grad``.
+
+    noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
+    (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
+    fastest (the trainer's default too); the three agree to rounding.
+    """
+    if engine not in ENGINE_REGISTRY:
+        raise ValueError(f"engine={engine!r}; expected one of {', '.join(ENGINE_REGISTRY)}")
+    run_engine = ENGINE_REGISTRY[engine]
+    n_paths = noise.shape[1]
+    if weights.shape != (n_paths,):
+        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
+    chunk = n_paths if chunk_size is None else int(chunk_size)
+    if chunk <= 0:
+        raise ValueError(f"chunk_size={chunk_size} must be > 0")
+    params = (policy.feedforward, policy.gain)
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    parts = []
+    for start in range(0, n_paths, chunk):
+        sl = slice(start, min(start + chunk, n_paths))
+        rollout, grads = run_engine(system, policy, noise[:, sl], weights[sl] / n_paths, scheme)
+        for p, g in zip(params, grads):
+            p.grad.add_(g)
+        parts.append(rollout.detach())
+    return Rollout(
+        costs=torch.cat([r.costs for r in parts]),
+        running=torch.cat([r.running for r in parts]),
+        terminal=torch.cat([r.terminal for r in parts]),
+        collided=torch.cat([r.collided for r in parts]),
+    )

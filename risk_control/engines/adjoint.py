@@ -1,0 +1,189 @@
+"""The adjoint engine: a hand-derived discrete adjoint of the Euler scheme, for training.
+
+It differentiates exactly what :func:`risk_control.simulation.sde.simulate` computes
+(docs/method.md §3, §4)::
+
+    u_k     = v_k + Λ (x_k − x_ref_k)
+    x_{k+1} = x_k + b(t_k, x_k, u_k) Δt + σ(t_k, x_k) ΔW_k                     k = 0..S−1
+    J       = Σ_{k<S} f(t_k, x_k, u_k) Δt + g(x_S) + c_v Δt Σ_k |v_k|² + c_λ |Λ|²
+
+:func:`adjoint_gradient` runs the buffered forward sweep of
+:mod:`risk_control.simulation.sweep` without autograd, storing only x_k (S+1, n, N), u_k
+(S, m, N) and, where the system computes it with f, ∂_x f_k (S, n, N), then the reverse-mode
+recursion of L = Σ_i w_i J_i by hand (p_k = ∂L/∂x_k per path, a row vector)::
+
+    p_S = w ∂_x g(x_S)
+    q_k = [p_{k+1} ∂_u b_k + w ∂_u f_k] Δt                          (N, m): ∂L/∂u_k
+    p_k = p_{k+1} + [p_{k+1} ∂_x b_k + w ∂_x f_k] Δt + p_{k+1} ∂_x(σ_k ΔW_k) + q_k Λ
+    ∂L/∂v_k = Σ_paths q_k + 2 c_v Δt v_k Σw
+    ∂L/∂Λ   = Σ_k Σ_paths q_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ Σw
+
+This is what autograd does through the Euler scheme, without its tape. Speed comes from the
+system's optional fast methods (``drift_vjp``, ``running_cost_grad``, ``terminal_cost_grad``
+and the obstacles' ``potential_grad``: see systems/base.py), used only where
+:func:`~risk_control.simulation.sweep.fast_method` finds them valid. Whatever a system lacks is
+differentiated with autograd per step, so any user system works, the diffusion term of
+state-dependent noise included (Milstein too). The adjoint runs in the sweep's component-major
+(n, N) layout and its path blocks. May import the simulation and the foundations.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..policy import Policy
+from ..simulation import Rollout, check_inputs
+from ..simulation.scheme import diffusion_term
+from ..simulation.sweep import Methods, concatenate, finish, forward_sweep, path_blocks
+from ..systems.base import System
+
+__all__ = ["adjoint_gradient"]
+
+
+def _autograd_vjp(parts: dict[str, tuple[Callable, Tensor]], x: Tensor,
+                  u: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    """Σ over parts of cotangent · ∂(part(x, u))/∂(x, u), by one autograd call; None where zero.
+
+    parts: name -> (function of (x (N, n), u (N, m)), cotangent shaped like its output).
+    """
+    with torch.enable_grad():
+        x_leaf = x.detach().requires_grad_(True)
+        u_leaf = u.detach().requires_grad_(True)
+        outputs, cotangents = [], []
+        for function, cotangent in parts.values():
+            out = function(x_leaf, u_leaf)
+            if out.requires_grad:
+                outputs.append(out)
+                cotangents.append(cotangent)
+        if not outputs:
+            return None, None
+        return torch.autograd.grad(outputs, (x_leaf, u_leaf), cotangents, allow_unused=True)
+
+
+def _terminal_adjoint(system: System, policy: Policy, methods: Methods, x_final: Tensor,
+                      weights: Tensor) -> Tensor:
+    """p_S = w ∂_x g(x_S) as a fresh contiguous (n, N) tensor, for x_final (n, N)."""
+    x_ref = policy.reference[-1]
+    if methods.terminal_grad is not None:
+        return (methods.terminal_grad(x_final.T, x_ref).T * weights).contiguous()
+    terminal = lambda x, u: system.terminal_cost(x, x_ref)  # noqa: E731
+    no_control = x_final.new_empty(x_final.shape[1], 0)
+    grad, _ = _autograd_vjp({"g": (terminal, weights)}, x_final.T, no_control)
+    return x_final.new_zeros(x_final.shape) if grad is None else grad.T.contiguous()
+
+
+def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor,
+                     scheme: str = "euler", *, chunk_size: int | None = None
+                     ) -> tuple[Rollout, tuple[Tensor, Tensor]]:
+    """∂/∂(v, Λ) of ``sum(weights * J)`` by the discrete adjoint (module docstring).
+
+    noise: (S, N, d) Brownian increments; weights: (N,). Returns the detached rollout
+    (costs, running, terminal, collided; no states) and the Euclidean derivatives
+    shaped like (feedforward (S, m), gain (m, n)). Policy ``.grad`` is not touched.
+    ``chunk_size`` paths go through at once (default: a cache-sized block), which
+    also bounds the memory: O(S · chunk · (2n + m)).
+    """
+    check_inputs(system, policy, noise, scheme)
+    n_paths = noise.shape[1]
+    if weights.shape != (n_paths,):
+        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
+    weights = weights.detach().to(noise)
+    methods = Methods.of(system)
+    grad_v = noise.new_zeros(policy.feedforward.shape)
+    grad_gain = noise.new_zeros(policy.gain.shape)
+    parts = []
+    with torch.no_grad():
+        for block in path_blocks(system, n_paths, chunk_size):
+            rollout, (block_v, block_gain) = _adjoint_block(system, policy, noise[:, block], weights[block],
+                                                            scheme, methods)
+            grad_v += block_v
+            grad_gain += block_gain
+            parts.append(rollout)
+        # the penalty c_v Δt Σ|v_k|² + c_λ |Λ|² sits in every path's J
+        total = weights.sum()
+        grad_v += (2.0 * system.feedforward_weight * system.dt * total) * policy.feedforward.detach()
+        grad_gain += (2.0 * system.gain_weight * total) * policy.gain.detach()
+    return concatenate(parts), (grad_v, grad_gain)
+
+
+def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str,
+                   methods: Methods) -> tuple[Rollout, tuple[Tensor, Tensor]]:
+    """One block of paths: its rollout and Σ_paths of the path terms of ∂(Σ w J)/∂(v, Λ), penalty excluded."""
+    steps, n_paths, _ = noise.shape
+    dt = system.dt
+    sweep = forward_sweep(system, policy, noise, scheme, methods, keep=True)
+    rollout = finish(system, policy, sweep)
+    states, controls, cost_grads = sweep.states, sweep.controls, sweep.cost_grads
+    gain, reference = policy.gain.detach(), policy.reference
+    additive = system.noise_type == "additive"
+    weights_dt = weights * dt
+    adjoint = _terminal_adjoint(system, policy, methods, states[-1], weights)  # p_S (n, N)
+    # reused buffers (a fresh (n, N) tensor per step costs its page faults): p_k alternates
+    # between two, so that p_{k+1}, which a system's vjp may return views of, stays intact
+    spare, deviation = torch.empty_like(adjoint), noise.new_empty(system.state_dim, n_paths)
+    grad_v = noise.new_empty(steps, system.control_dim)
+    grad_gain = torch.zeros_like(gain)
+    for k in reversed(range(steps)):
+        t = k * dt
+        x, u, x_ref = states[k].T, controls[k].T, reference[k]
+        # a_x = [p ∂_x b + w ∂_x f] Δt (+ p ∂_x(σ ΔW)); q = [p ∂_u b + w ∂_u f] Δt: this step's
+        # contributions, analytic where the system has them, else by one autograd call
+        a_x, q, pending = [], [], {}
+        if methods.drift_vjp is not None:
+            b_x, b_u = methods.drift_vjp(t, x, u, adjoint.T)
+            a_x.append((b_x.T, dt))
+            q.append((b_u.T, dt))
+        else:
+            pending["b"] = (lambda x_, u_, t=t: system.drift(t, x_, u_), adjoint.T * dt)
+        if cost_grads is not None:
+            a_x.append((cost_grads[k], weights_dt))
+        elif methods.cost_grad is not None:
+            f_x, f_u = methods.cost_grad(t, x, u, x_ref)
+            a_x.append((f_x.T, weights_dt))
+            if f_u is not None:
+                q.append((f_u.T, weights_dt))
+        else:
+            pending["f"] = (lambda x_, u_, t=t, r=x_ref: system.running_cost(t, x_, u_, r), weights_dt)
+        if not additive:
+            pending["sigma"] = (lambda x_, u_, t=t, dw=noise[k]:
+                                diffusion_term(system, t, x_, dw, scheme, dt), adjoint.T)
+        if pending:
+            g_x, g_u = _autograd_vjp(pending, x, u)
+            if g_x is not None:
+                a_x.append((g_x.T, 1.0))
+            if g_u is not None:
+                q.append((g_u.T, 1.0))
+        q_k = _combine(q, (system.control_dim, n_paths), noise)
+        grad_v[k] = q_k.sum(1)
+        grad_gain.addmm_(q_k, torch.sub(states[k], x_ref[:, None], out=deviation).T)
+        # p_k = p_{k+1} + a_x + Λᵀ q: u_k depends on x_k through the gain
+        adjoint, spare = _combine([(adjoint, 1.0)] + a_x, adjoint.shape, adjoint, out=spare).addmm_(gain.T, q_k), \
+            adjoint
+    return rollout, (grad_v, grad_gain)
+
+
+def _accumulate(out: Tensor, term: Tensor, scale: float | Tensor) -> Tensor:
+    """out += scale · term in place; scale a number or a per-path vector (N,)."""
+    if isinstance(scale, Tensor):
+        return out.addcmul_(term, scale)
+    return out.add_(term, alpha=scale)
+
+
+def _combine(terms: list[tuple[Tensor, float | Tensor]], shape: tuple[int, ...], like: Tensor,
+             out: Tensor | None = None) -> Tensor:
+    """Σ scale · term over ``terms`` into ``out`` (aliasing no term) or a fresh tensor of ``shape``."""
+    if not terms:
+        return like.new_zeros(shape) if out is None else out.zero_()
+    (first, scale), rest = terms[0], terms[1:]
+    if rest and not isinstance(scale, Tensor) and scale == 1.0:
+        # first + scale·second in one op (p_{k+1} comes with scale 1)
+        (second, scale), rest = rest[0], rest[1:]
+        total = torch.addcmul(first, second, scale, out=out) if isinstance(scale, Tensor) \
+            else torch.add(first, second, alpha=scale, out=out)
+    else:
+        total = torch.mul(first, scale, out=out)
+    for term, scale in rest:
+        _accumulate(total, term, scale)
+    return total

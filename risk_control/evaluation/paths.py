@@ -1,0 +1,186 @@
+"""Out-of-sample evaluation of a trained policy on fresh paths (docs/method.md §6): pure computation.
+
+Simulates a policy on n fresh noise paths, chunk by chunk, and summarises them with the
+statistics of :mod:`.statistics`: the collision rate, the mean cost and ρ(J) with confidence
+intervals, the quantiles; the obstacle-inflation sweep (the paper's Table 2); and the paths the
+figures draw, the costliest tail first. Nothing here writes files (the evaluation command in
+:mod:`risk_control.app.evaluation_run` does). The caller chooses the evaluation ``seed``: it
+must differ from the training seed, so that the paths are fresh and never the training
+scenarios. May import the engines, the simulation, the risk measures and the foundations.
+"""
+from __future__ import annotations
+
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from ..policy import Policy
+from ..risk import Expectation, RiskMeasure
+from ..simulation import fast_rollout
+from ..simulation import NoiseSource, simulate
+from ..systems.base import System
+from .statistics import Interval, as_count, summary_fields
+
+__all__ = ["EvaluationResult", "simulation_threads", "evaluate_policy", "inflation_sweep", "sample_trajectories",
+           "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories"]
+
+
+@dataclass
+class EvaluationResult:
+    """Statistics of one policy on ``n_paths`` fresh paths (noise paths start..start+n_paths of ``seed``)."""
+
+    n_paths: int
+    seed: int
+    inflation: float
+    collisions: int
+    collision_rate: Interval
+    mean_cost: Interval
+    risk_name: str
+    risk: Interval
+    cvar_05: Interval  # CVaR_0.05 of J always, so that policies compare on one scale
+    quantiles: dict[str, float]  # keys of QUANTILES
+    costs: Tensor | None  # (n_paths,) float32 on CPU when keep_costs
+    wall_time_s: float
+    start: int = 0
+    scheme: str = "euler"
+
+    def to_dict(self) -> dict:
+        """JSON-ready (plain floats, ints, strings), without the costs."""
+        return {
+            "n_paths": self.n_paths, "seed": self.seed, "start": self.start, "scheme": self.scheme,
+            "inflation": self.inflation, "collisions": self.collisions,
+            "collision_rate": self.collision_rate.to_dict(), "mean_cost": self.mean_cost.to_dict(),
+            "risk_name": self.risk_name, "risk": self.risk.to_dict(), "cvar_05": self.cvar_05.to_dict(),
+            "quantiles": dict(self.quantiles), "wall_time_s": self.wall_time_s,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "EvaluationResult":
+        """The result that :meth:`to_dict` wrote (without the costs)."""
+        interval = lambda key: Interval(**data[key])  # noqa: E731
+        return cls(n_paths=data["n_paths"], seed=data["seed"], inflation=data["inflation"],
+                   collisions=data["collisions"], collision_rate=interval("collision_rate"),
+                   mean_cost=interval("mean_cost"), risk_name=data["risk_name"], risk=interval("risk"),
+                   cvar_05=interval("cvar_05"), quantiles=dict(data["quantiles"]), costs=None,
+                   wall_time_s=data["wall_time_s"], start=data.get("start", 0), scheme=data.get("scheme", "euler"))
+
+
+@contextmanager
+def simulation_threads(device: torch.device | str) -> Iterator[None]:
+    """On the CPU, one torch thread fewer while inside (at least one): the core it frees draws
+    the next chunk's noise (``NoiseSource.chunks(prefetch=True)``), so drawing and simulating
+    overlap instead of competing for the same cores (more busy threads than cores is slower
+    than either alone). Elsewhere (CUDA) it changes nothing."""
+    threads = torch.get_num_threads()
+    if torch.device(device).type != "cpu" or threads <= 1:
+        yield
+        return
+    torch.set_num_threads(threads - 1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000, seed: int,
+                    chunk_size: int = 32768, risk: RiskMeasure | None = None, scheme: str = "euler",
+                    keep_costs: bool = True, progress: bool = False, start: int = 0,
+                    confidence: float = 0.95, batches: int = 20) -> EvaluationResult:
+    """Simulate paths ``start .. start + n_paths`` of noise stream ``seed`` and summarise them.
+
+    Runs under ``torch.no_grad`` in chunks of ``chunk_size`` paths, so the working
+    memory is O(chunk_size · n) whatever n_paths; only the costs (n_paths,) are kept.
+    The noise of a path depends on (seed, path index) only, so the result does not
+    depend on ``chunk_size``. ``risk`` defaults to the expectation; ``cvar_05`` is
+    reported whatever it is. ``progress`` shows a tqdm bar that disappears when done.
+    """
+    n_paths, chunk_size = as_count("n_paths", n_paths), as_count("chunk_size", chunk_size)
+    start = as_count("start", start)
+    if n_paths < 2 or chunk_size <= 0 or start < 0:
+        raise ValueError(f"evaluate_policy: need n_paths >= 2, chunk_size > 0, start >= 0; "
+                         f"got n_paths={n_paths}, chunk_size={chunk_size}, start={start}")
+    risk = Expectation() if risk is None else risk
+    noise = NoiseSource.for_system(system, seed)
+    costs = torch.empty(n_paths, dtype=torch.float64)
+    collisions = 0
+    began = time.perf_counter()
+    bar = tqdm(total=n_paths, unit="path", unit_scale=True, leave=False, disable=not progress, desc="evaluate")
+    with torch.no_grad(), simulation_threads(system.device), bar:
+        for lo, hi, dw in noise.chunks(n_paths, chunk_size, offset=start, prefetch=True,
+                                       dtype=system.dtype, device=system.device):
+            rollout = fast_rollout(system, policy, dw, scheme=scheme)  # = simulate, without autograd overhead
+            costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
+            collisions += int(rollout.collided.sum())
+            bar.update(hi - lo)
+    wall = time.perf_counter() - began
+    return EvaluationResult(
+        n_paths=n_paths, seed=seed, inflation=system.obstacles.inflation,
+        **summary_fields(costs, collisions, risk, confidence, batches),
+        costs=costs.to(torch.float32) if keep_costs else None,
+        wall_time_s=wall, start=start, scheme=scheme,
+    )
+
+
+def inflation_sweep(system: System, policy: Policy, inflations: Sequence[float] = (0.0, 0.05, 0.10, 0.15, 0.20),
+                    **kw) -> list[EvaluationResult]:
+    """Evaluate ``policy`` against obstacles inflated by each p in ``inflations`` (0.1 = +10 %).
+
+    Every inflation sees the same noise (same seed and path indices: common random
+    numbers). The policy does not look at the obstacles, so each path's states are
+    identical across inflations; an inflated disc contains the smaller one, so a
+    path that collides at p collides at every p' > p, and the collision count is
+    non-decreasing in p path by path, not only in expectation.
+    """
+    return [evaluate_policy(system.inflated(p), policy, **kw)
+            for p in inflations]
+
+
+def sample_trajectories(system: System, policy: Policy, *, n: int = 100, seed: int,
+                        scheme: str = "euler", indices: Sequence[int] | None = None) -> Tensor:
+    """States (S+1, n, n_state) of the noise paths 0..n−1 of ``seed`` (or of the paths
+    ``indices``, in that order), detached."""
+    source = NoiseSource.for_system(system, seed)
+    if indices is None:
+        n = as_count("n", n)
+        if n <= 0:
+            raise ValueError(f"sample_trajectories: n={n} must be > 0")
+        dw = source.increments(0, n, dtype=system.dtype, device=system.device)
+    else:
+        picked = [as_count("indices[]", int(i)) for i in indices]
+        if not picked:
+            raise ValueError("sample_trajectories: indices is empty; expected at least one path index")
+        dw = torch.cat([source.increments(i, i + 1, dtype=system.dtype, device=system.device) for i in picked], dim=1)
+    with torch.no_grad():
+        return simulate(system, policy, dw, scheme=scheme, keep_states=True).states
+
+
+TAIL_ALPHA = 0.05  # the tail the figures show: the costliest 5 % of the paths
+TAIL_LIMIT = 30    # at most this many of them drawn
+
+
+def tail_indices(costs: Tensor, alpha: float = TAIL_ALPHA, limit: int = TAIL_LIMIT) -> Tensor:
+    """Indices of the k = min(⌈α N⌉, ``limit``) (at least 1) largest of ``costs`` (N,), worst first."""
+    n = int(costs.numel())
+    if n == 0:
+        raise ValueError("tail_indices: costs is empty")
+    k = max(1, min(math.ceil(alpha * n - 1e-9), int(limit)))
+    return torch.topk(costs.detach().float().cpu(), k).indices
+
+
+def tail_trajectories(system: System, policy: Policy, costs: Tensor, *, seed: int, alpha: float = TAIL_ALPHA,
+                      limit: int = TAIL_LIMIT, start: int = 0, scheme: str = "euler") -> tuple[Tensor, str]:
+    """The paths a risk-averse reader looks at: the :func:`tail_indices` of the N paths
+    ``start .. start + N − 1`` of ``seed`` whose ``costs`` (N,) are given, worst first, as states
+    (S+1, k, n), with a legend label saying what they are."""
+    worst = tail_indices(costs, alpha, limit)
+    states = sample_trajectories(system, policy, seed=seed, scheme=scheme, indices=(worst + int(start)).tolist())
+    n, k, tail = int(costs.numel()), worst.numel(), math.ceil(alpha * costs.numel() - 1e-9)
+    label = (f"the {k} costliest of {n:,} paths" if k == tail else
+             f"the {k} costliest of the {tail:,} in the {100 * alpha:g} % tail of {n:,} paths")
+    return states, label

@@ -1,0 +1,202 @@
+"""The buffered forward sweep: the fast rollout that evaluation runs and the adjoint engine starts from.
+
+It makes simulate's float operations on the states (:mod:`.scheme`), without autograd: the
+states are kept component-major, (n, N), each component one contiguous vector that the
+system's methods see as an (N, n) view; paths go through in cache-sized blocks, which bounds the
+memory; and buffers are reused from step to step. With ``keep`` it stores what the adjoint's
+backward sweep reads (x_k, u_k and, where the system computes it with f, ∂_x f_k); without, it
+ping-pongs two state buffers, O(N) memory, and :func:`fast_rollout` returns the costs and
+collision flags of :func:`.sde.simulate` (to float rounding).
+
+Speed comes from the system's optional fast methods (``drift_columns``, ``running_cost_terms``
+and the others of systems/base.py), used only where :func:`fast_method` finds them valid: a
+subclass that overrides a method a fast one reproduces makes the fast one stale. May import the
+simulation's other modules and the foundations.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..checks import is_int
+from ..policy import Policy
+from ..systems.base import System
+from .scheme import additive_diffusions, diffusion_term, euler_step
+from .sde import Rollout, check_inputs
+
+__all__ = ["BLOCK_ELEMENTS", "fast_method", "Methods", "Sweep", "forward_sweep", "finish", "path_blocks",
+           "concatenate", "fast_rollout"]
+
+# Paths per block × state dimension: one (n, block) float32 tensor of 768 KiB, so that the
+# few of them alive at a step stay in a 2 MiB L2 (larger blocks spill out of it and run slower).
+BLOCK_ELEMENTS = 6 * 32768
+
+# fast method -> the methods whose values or derivatives it reproduces
+_SYSTEM_PRIMALS = {
+    "drift_columns": ("drift", "b0", "control_fields"),
+    "drift_vjp": ("drift", "b0", "control_fields"),
+    "running_cost_terms": ("running_cost", "obstacle_cost", "position", "collides"),
+    "running_cost_grad": ("running_cost", "obstacle_cost", "position"),
+    "terminal_cost_grad": ("terminal_cost",),
+}
+_OBSTACLE_PRIMALS = {
+    "potential_terms": ("potential", "collides", "_normalised_sq_distance", "effective_radii"),
+    "potential_grad": ("potential", "_normalised_sq_distance", "effective_radii"),
+}
+_NEEDS_OBSTACLES = {"running_cost_terms": "potential_terms", "running_cost_grad": "potential_grad"}
+
+
+def _owner_index(mro: tuple[type, ...], name: str) -> int | None:
+    for index, klass in enumerate(mro):
+        if name in vars(klass):
+            return index
+    return None
+
+
+def _valid(module: object, name: str, primals: tuple[str, ...]) -> bool:
+    """True if ``name`` is defined at or below every class that defines one of ``primals``."""
+    mro = type(module).__mro__
+    own = _owner_index(mro, name)
+    if own is None:
+        return False
+    return all(i is None or own <= i for i in (_owner_index(mro, p) for p in primals))
+
+
+def fast_method(system: System, name: str) -> Callable | None:
+    """The system's bound fast method ``name``, or None where it is missing or stale.
+
+    Stale: a subclass below the class that defines ``name`` overrides a method that
+    ``name`` reproduces (say ``running_cost``), so its values would no longer agree.
+    """
+    if name not in _SYSTEM_PRIMALS:
+        raise ValueError(f"fast method {name!r}; expected one of {tuple(_SYSTEM_PRIMALS)}")
+    if not _valid(system, name, _SYSTEM_PRIMALS[name]):
+        return None
+    needed = _NEEDS_OBSTACLES.get(name)
+    if needed is not None and system.obstacles is not None \
+            and not _valid(system.obstacles, needed, _OBSTACLE_PRIMALS[needed]):
+        return None
+    return getattr(system, name)
+
+
+@dataclass
+class Methods:
+    """What one run calls: each fast method, or None where autograd stands in."""
+
+    drift_columns: Callable | None
+    cost_terms: Callable | None
+    drift_vjp: Callable | None
+    cost_grad: Callable | None
+    terminal_grad: Callable | None
+
+    @classmethod
+    def of(cls, system: System) -> "Methods":
+        return cls(fast_method(system, "drift_columns"),
+                   fast_method(system, "running_cost_terms"),
+                   fast_method(system, "drift_vjp"), fast_method(system, "running_cost_grad"),
+                   fast_method(system, "terminal_cost_grad"))
+
+
+@dataclass
+class Sweep:
+    """What the forward sweep leaves: states (S+1, n, N), or only x_S as (1, n, N);
+    controls (S, m, N) and ∂_x f (S of (n, N)) when kept; Σ_k f_k (N,); collisions at t_0..t_{S−1} (N,)."""
+
+    states: Tensor
+    controls: Tensor | None
+    cost_grads: list[Tensor] | None
+    running: Tensor
+    collided: Tensor
+
+
+def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, methods: Methods,
+             keep: bool) -> Sweep:
+    """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs."""
+    steps, n_paths, _ = noise.shape
+    n, dt = system.state_dim, system.dt
+    feedforward, gain, reference = policy.feedforward.detach(), policy.gain.detach(), policy.reference
+    # ping-pong buffers when nothing is kept: memory O(N)
+    states = noise.new_empty(steps + 1 if keep else 2, n, n_paths)
+    controls = noise.new_empty(steps if keep else 1, system.control_dim, n_paths)
+    # ∂_x f comes almost free with f (shared distances), so the adjoint sweep reads it back
+    cost_grads = [] if keep and methods.cost_terms is not None else None
+    states[0] = system.x0[:, None]
+    additive = system.noise_type == "additive"
+    if additive:
+        sigmas = additive_diffusions(system, system.x0.expand(n_paths, n))  # (S, n, d)
+    running, scratch = noise.new_zeros(n_paths), noise.new_empty(n_paths)
+    deviation = noise.new_empty(n, n_paths)  # reused: a fresh (n, N) tensor per step costs its page faults
+    collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
+    for k in range(steps):
+        t = k * dt
+        x = states[k if keep else k % 2]
+        u = controls[k if keep else 0]
+        torch.sub(x, reference[k, :, None], out=deviation)
+        torch.addmm(feedforward[k, :, None], gain, deviation, out=u)
+        if methods.cost_terms is not None:
+            cost, hit, grad_x, _ = methods.cost_terms(t, x.T, u.T, reference[k], cost_grads is not None,
+                                                      deviation=deviation.T)
+            if cost_grads is not None:
+                cost_grads.append(grad_x.T)  # a list, not a buffer: no copy
+        else:
+            cost, hit = system.running_cost(t, x.T, u.T, reference[k]), system.collides(x.T)
+        running += cost
+        collided |= hit
+        nxt = states[k + 1 if keep else (k + 1) % 2]
+        # the scheme's step: b Δt, then + x (a fused alpha-add would round once, not twice), then the noise
+        if methods.drift_columns is not None:  # per component: no (n, N) temporaries
+            for i, column in enumerate(methods.drift_columns(t, x.T, u.T)):
+                euler_step(x[i], column, dt, out=nxt[i], scratch=scratch)
+        else:
+            euler_step(x, system.drift(t, x.T, u.T).T, dt, out=nxt)
+        if additive:
+            nxt.addmm_(sigmas[k], noise[k].T)  # + σ(t_k) ΔW_k, fused: the increment with no temporary
+        else:
+            nxt += diffusion_term(system, t, x.T, noise[k], scheme, dt).T
+    return Sweep(states if keep else states[steps % 2][None], controls if keep else None,
+                  cost_grads, running, collided)
+
+
+def finish(system: System, policy: Policy, sweep: Sweep) -> Rollout:
+    """Collision at x_S, the terminal cost and the penalty: the Rollout that simulate returns."""
+    x_final = sweep.states[-1].T
+    collided = sweep.collided | system.collides(x_final)
+    running = sweep.running * system.dt
+    terminal = system.terminal_cost(x_final, policy.reference[-1])
+    penalty = policy.regularization(system.feedforward_weight, system.gain_weight).detach()
+    return Rollout(costs=running + terminal + penalty, running=running, terminal=terminal, collided=collided)
+
+
+def path_blocks(system: System, n_paths: int, chunk_size: int | None) -> list[slice]:
+    """Path blocks of ``chunk_size`` paths; by default ~BLOCK_ELEMENTS state entries each."""
+    if chunk_size is None:
+        chunk_size = max(1024, BLOCK_ELEMENTS // system.state_dim)
+    if not is_int(chunk_size) or chunk_size <= 0:
+        raise ValueError(f"chunk_size={chunk_size!r} must be a positive integer or None")
+    return [slice(start, min(start + chunk_size, n_paths)) for start in range(0, max(n_paths, 1), chunk_size)]
+
+
+def concatenate(parts: list[Rollout]) -> Rollout:
+    if len(parts) == 1:
+        return parts[0]
+    return Rollout(*(torch.cat([getattr(r, name) for r in parts])
+                     for name in ("costs", "running", "terminal", "collided")))
+
+
+def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "euler", *,
+                 chunk_size: int | None = None) -> Rollout:
+    """Forward-only simulation of the paths whose increments are ``noise`` (S, N, d).
+
+    The same costs (N,) and collision flags (N,) as :func:`simulate` (up to float
+    rounding), without autograd and in O(chunk) memory; states are not kept.
+    ``chunk_size`` paths go through at once (default: a cache-sized block).
+    """
+    check_inputs(system, policy, noise, scheme)
+    methods = Methods.of(system)
+    with torch.no_grad():
+        return concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme, methods,
+                                                                 keep=False))
+                            for block in path_blocks(system, noise.shape[1], chunk_size)])

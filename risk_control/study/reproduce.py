@@ -1,0 +1,318 @@
+"""The paper's study in one call (conf/reproduce.yaml; ``python scripts/reproduce.py``).
+
+For each system: solve the reference; train GDA for every α with γ = 0 and for α =
+``gamma_alpha`` with every γ; train the two baselines (:mod:`risk_control.algorithms.baselines`)
+at ``baselines.alpha`` on the same scenarios and budget; evaluate every policy and the
+open loop on the same fresh paths; sweep the obstacle inflation for each α, fixed and
+after a warm-started retraining. Then write, under the run directory::
+
+    config.yaml                    the resolved study config
+    <system>/...                   stage files (see risk_control.study.stages)
+    tables/table1.{md,csv,json}    collision % by α, both systems
+    tables/table2.{md,csv,json}    collision % by inflation and α
+    tables/baselines.{md,csv,json}
+    checks.json                    every pass/fail check with its numbers
+    figures/fig{1,2,3}_*_<system>.png
+    results.md                     all of it, with machine, versions, commit and command
+
+``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``. ``resume=true`` (the
+latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import signal
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..app.builders import build_system, resolve_dtype
+from ..app.checkpoint import atomic_write, atomic_write_text
+from ..app.cli import make_run_dir
+from ..app.config import ConfigError, check_evaluation_memory, validate
+from ..app.config_schema import MAX_SEED, MIN_EVALUATION_PATHS
+from ..app.resume import describe_changes, resume_changes
+from ..app.schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
+from ..evaluation import sample_trajectories, tail_trajectories
+from .report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
+                     results_markdown, seed_checks, settings_lines, table1, table2)
+from .stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
+
+# Keys that may differ between a run and its resumption: they change no number.
+FREE_ON_RESUME = ("resume", "publish", "docs_dir", "progress", "num_threads", "jobs", "strict", "run_dir", "command")
+
+
+class Gammas(Field):
+    """A non-empty list of numbers >= 0 or the word ``eps`` (the dtype's machine epsilon)."""
+
+    def accepts(self, value):
+        if not (isinstance(value, (list, tuple)) or OmegaConf.is_list(value)) or len(value) == 0:
+            return False
+        return all(v == "eps" or (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < math.inf)
+                   for v in value)
+
+    def bound(self):
+        return "a non-empty list of numbers >= 0 or eps"
+
+
+SYSTEM_BLOCK = Node({
+    "experiment": Text(), "train": Texts(), "retrain": Texts(), "gammas": Gammas(),
+    "n_eval": Int(MIN_EVALUATION_PATHS), "inflation_n_eval": Int(MIN_EVALUATION_PATHS),
+})
+SCHEMA = Node({
+    "size": Text(), "systems": Texts(), "alphas": Reals(min_length=2, lo=0.0, hi=1.0, lo_open=True),
+    "gamma_alpha": Real(0.0, 1.0, lo_open=True), "inflations": Reals(min_length=1, lo=0.0),
+    "training_seeds": Ints(min_length=1, lo=0, hi=MAX_SEED), "gamma_seeds": Int(0),
+    "evaluation": Node({"seed": Int(0, MAX_SEED), "chunk_size": Int(1), "n_trajectories": Int(1)}),
+    "baselines": Node({"alpha": Real(0.0, 1.0, lo_open=True, hi_open=True)}),
+    "num_threads": Int(1, nullable=True), "jobs": Int(1), "progress": Bool(), "publish": Bool(),
+    "docs_dir": Text(), "strict": Bool(), "run_dir": Text(), "command": Text(nullable=True),
+})  # and resume and the per-system blocks, see _validate
+
+
+def _validate(cfg: DictConfig) -> None:
+    blocks = [str(k) for k in cfg if OmegaConf.is_dict(cfg[k]) and "experiment" in cfg[k]]  # unicycle, astrobee, ...
+    check(cfg, Node(SCHEMA.fields, extra=("resume", *blocks)))
+    if not (cfg.resume is None or isinstance(cfg.resume, (bool, str))):
+        raise ConfigError(f"resume={cfg.resume!r} must be false, true or a run directory")
+    for name in cfg.systems:
+        if name not in cfg:
+            raise ConfigError(f"systems lists {name!r} but the config has no {name} block")
+        check(cfg[name], SYSTEM_BLOCK, f"{name}.")
+        settings = _settings(cfg, name)
+        for seed in (None, int(cfg.training_seeds[0])):  # the composed training config, checked like train.py's
+            try:
+                train_cfg = settings.config(seed)
+                validate(train_cfg)
+                system = build_system(train_cfg.system, dtype=resolve_dtype(train_cfg.scenarios.dtype))
+                for key in ("n_eval", "inflation_n_eval"):
+                    check_evaluation_memory(int(cfg[name][key]), int(cfg.evaluation.chunk_size), system,
+                                            key=f"{name}.{key}", chunk_key="evaluation.chunk_size")
+            except ConfigError as error:
+                raise ConfigError(f"{name} (experiment={settings.experiment}, train={list(settings.train)}): "
+                                  f"{error}") from None
+            except Exception as error:  # noqa: BLE001 - Hydra's composition errors (an unknown override)
+                raise ConfigError(f"{name}.train={list(settings.train)}: {' '.join(str(error).split())}") from None
+    alphas = list(cfg.alphas)
+    if alphas != sorted(alphas, reverse=True) or len(set(alphas)) != len(alphas):
+        raise ConfigError(f"alphas={alphas} must be distinct and in decreasing order (the first is risk-neutral)")
+    if 1.0 not in alphas:
+        raise ConfigError(f"alphas={alphas} must contain 1 (the risk-neutral baseline)")
+    if cfg.gamma_alpha not in alphas:
+        raise ConfigError(f"gamma_alpha={cfg.gamma_alpha} must be one of alphas={alphas}")
+    if cfg.baselines.alpha not in alphas:
+        raise ConfigError(f"baselines.alpha={cfg.baselines.alpha} must be one of alphas={alphas}")
+    seeds = list(cfg.training_seeds)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"training_seeds={seeds} must be distinct")
+    if cfg.evaluation.seed in seeds:
+        raise ConfigError(f"evaluation.seed={cfg.evaluation.seed} is a training seed; evaluation needs fresh paths")
+
+
+def _settings(cfg: DictConfig, name: str) -> Settings:
+    b = cfg[name]
+    return Settings(name=name, experiment=str(b.experiment), train=[str(o) for o in b.train],
+                    retrain=[str(o) for o in b.retrain], gammas=list(b.gammas), n_eval=int(b.n_eval),
+                    inflation_n_eval=int(b.inflation_n_eval))
+
+
+def _common(cfg: DictConfig) -> Common:
+    return Common(alphas=[float(a) for a in cfg.alphas], gamma_alpha=float(cfg.gamma_alpha),
+                  baseline_alpha=float(cfg.baselines.alpha), inflations=[float(p) for p in cfg.inflations],
+                  training_seeds=[int(s) for s in cfg.training_seeds], gamma_seeds=int(cfg.gamma_seeds),
+                  eval_seed=int(cfg.evaluation.seed),
+                  eval_chunk=int(cfg.evaluation.chunk_size), n_trajectories=int(cfg.evaluation.n_trajectories),
+                  progress=bool(cfg.progress))
+
+
+def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
+    """The run directory and whether it resumes; a resumed run must have the same config."""
+    here = Path(cfg.run_dir)
+    if cfg.resume in (False, None):
+        return here, False
+    if cfg.resume is True:
+        runs = sorted((p for p in here.parent.glob("*") if p != here and (p / "config.yaml").is_file()
+                       and OmegaConf.load(p / "config.yaml").get("size") == cfg.size), key=lambda p: p.stat().st_mtime)
+        if not runs:
+            raise ConfigError(f"resume=true: no earlier run of size {cfg.size} under {here.parent}")
+        target = runs[-1]
+    else:
+        target = Path(str(cfg.resume))
+        if not (target / "config.yaml").is_file():
+            raise ConfigError(f"resume={cfg.resume}: not a study run directory (no config.yaml)")
+    changed = resume_changes(OmegaConf.load(target / "config.yaml"), cfg, free=FREE_ON_RESUME)
+    if changed:
+        raise ConfigError(f"resume={cfg.resume}: the config differs from {target}'s ({describe_changes(changed)})")
+    if here.is_dir() and here != target and not any(here.iterdir()):
+        here.rmdir()  # Hydra's fresh, still empty run directory: the work goes on in the old one
+    return target, True
+
+
+def study_system(run: SystemRun) -> SystemOutcome:
+    """Every stage of one system at one training seed, in order of importance (Table 1 first)."""
+    c, s = run.c, run.s
+    o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
+                      reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
+                      reference_states=run.reference["states"], seed=run.seed,
+                      settings={"n_paths": int(run.cfg.scenarios.n_paths), "iterations": int(run.cfg.algorithm.iterations),
+                                "gamma_alpha": c.gamma_alpha, "retrain": list(s.retrain),
+                                "beta": float(run.cfg.algorithm.beta)})
+    o.labels["open_loop"] = "open loop"
+    o.evaluations["open_loop"] = run.evaluate_open_loop()
+    policies = {}
+    with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]  # Fig. 1's γ variants: the first seeds only
+    jobs = [("gda", a, 0.0) for a in c.alphas] + \
+           [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0 and with_gammas] + \
+           [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
+    for method, alpha, gamma in jobs:
+        key = key_of(method, alpha, gamma)
+        policies[key], o.trainings[key] = run.train(method, alpha, gamma)
+        o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
+            (f" γ={gamma:.3g}" if gamma else "")
+        o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
+    o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas if with_gammas or g == 0}
+    for alpha in c.alphas:
+        key, label = key_of("gda", alpha), alpha_label(alpha)
+        o.fixed[label] = run.sweep(key, policies[key], alpha)
+        o.retrained[label] = []
+        for p in c.inflations:
+            rkey = key_of("gda", alpha, inflation=p)
+            retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=key)
+            o.retrained[label].append(run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=s.inflation_n_eval))
+    smallest = key_of("gda", c.alphas[-1])
+    o.trajectories = sample_trajectories(run.system, policies[smallest], n=c.n_trajectories,
+                                         seed=c.eval_seed, scheme=run.scheme)
+    o.tail, o.tail_label = tail_trajectories(run.system, policies[smallest], o.evaluations[smallest].costs,
+                                             seed=c.eval_seed, scheme=run.scheme)
+    o.policies = {alpha_label(a): policies[key_of("gda", a)] for a in c.alphas}
+    o.reference_feedforward = run.reference["feedforward"]
+    return o
+
+
+def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
+    """A worker's initializer: a daemon thread ends the worker once ``parent`` is gone (killed,
+    crashed, stopped by a signal), so no orphan keeps computing and writing; the stage files it
+    finished remain. SIGINT and SIGTERM are the parent's to handle (a terminal's Ctrl-C reaches
+    the whole process group): the worker ignores them and ends with its parent."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool, began: float) -> None:
+    """One system's reference (``seed`` None) or its stages at one seed, in a worker process
+    (``jobs`` > 1); everything it makes goes to disk."""
+    cfg = OmegaConf.create(config_yaml)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    common = _common(cfg)
+    common.progress = False  # the workers' bars would overwrite each other; the one-line logs remain
+    stages = Stages(Path(root), resumed, began)
+    if seed is None:
+        solve_system_reference(_settings(cfg, name), stages)
+    else:
+        study_system(SystemRun(_settings(cfg, name), common, stages, seed))
+
+
+def run_study(cfg: DictConfig) -> dict:
+    """Run (or resume) the study the config describes and write its outputs; returns a summary.
+
+    With ``jobs`` > 1 the (system, seed) pairs run in that many worker processes (spawned, one
+    torch thread each by default), the references first; this process then reads their stage
+    files and writes the report.
+    """
+    _validate(cfg)
+    began = time.time()
+    threads = torch.get_num_threads()
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    try:
+        root, resumed = _run_directory(cfg)
+        make_run_dir(root, "run_dir")
+        if not resumed:
+            atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        stages = Stages(root, resumed, began)
+        common = _common(cfg)
+        stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}: systems "
+                   f"{', '.join(cfg.systems)} at training seeds {', '.join(map(str, common.training_seeds))}")
+        settings = [_settings(cfg, name) for name in cfg.systems]
+        if int(cfg.jobs) > 1:
+            config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+            pool = ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_exit_with_parent, initargs=(os.getpid(),))
+            finished = False
+            try:
+                for wave in ([(s.name, None) for s in settings],
+                             # the longest first, so that the last wave is short (Astrobee's are the longest)
+                             sorted([(s.name, seed) for s in settings for seed in common.training_seeds],
+                                    key=lambda job: job[0] != "astrobee")):
+                    futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began)
+                               for name, seed in wave]
+                    for future in futures:
+                        future.result()  # a worker's error is raised here
+                finished = True
+            finally:
+                # on an error or a signal the stages in progress are abandoned: this process exits at
+                # once and its workers follow within a second (_exit_with_parent); finished stages stay
+                pool.shutdown(wait=finished, cancel_futures=True)
+            stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
+        outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
+                    for s in settings}
+        return _write(cfg, root, stages, outcomes, time.time() - began)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutcome]], wall_s: float) -> dict:
+    all_checks: list[Check] = [c for name, per_seed in outcomes.items() for c in seed_checks(per_seed)]
+    (root / "tables").mkdir(exist_ok=True)
+    t1_md, t1_rows = table1(outcomes)
+    tables, t2_rows, b_rows = {"table1": t1_md}, [], []
+    for name, per_seed in outcomes.items():
+        tables[f"table2_{name}"], rows = table2(per_seed)
+        t2_rows += rows
+        tables[f"baselines_{name}"], rows = baseline_table(per_seed)
+        b_rows += rows
+    per_system = lambda kind: "\n".join(f"### {n}\n\n{tables[f'{kind}_{n}']}" for n in outcomes)  # noqa: E731
+    for name, md, rows in (("table1", t1_md, t1_rows), ("table2", per_system("table2"), t2_rows),
+                           ("baselines", per_system("baselines"), b_rows)):
+        atomic_write_text(root / "tables" / f"{name}.md", md)
+        atomic_write_text(root / "tables" / f"{name}.csv", csv_text(rows))
+        atomic_write_text(root / "tables" / f"{name}.json", json.dumps(rows, indent=1) + "\n")
+    atomic_write_text(root / "checks.json", json.dumps([c.__dict__ for c in all_checks], indent=1) + "\n")
+    names = []
+    for per_seed in outcomes.values():
+        for name, figure in figures(per_seed).items():
+            atomic_write(root / "figures" / name, lambda handle, f=figure: f.savefig(handle, format="png", dpi=80))
+            names.append(name)
+    command = cfg.command or "risk-control reproduce"
+    markdown = results_markdown(outcomes, all_checks, environment(Path(__file__).resolve().parent), command, wall_s,
+                                tables, settings_lines(cfg, outcomes), OmegaConf.to_yaml(cfg, resolve=True))
+    atomic_write_text(root / "results.md", markdown)
+    for c in all_checks:
+        stages.log(c.line())
+    if cfg.publish:
+        docs = Path(cfg.docs_dir)
+        (docs / "figures").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(root / "results.md", docs / "results.md")
+        for name in names:
+            shutil.copyfile(root / "figures" / name, docs / "figures" / name)
+        (docs / "tables").mkdir(exist_ok=True)  # every seed's values, behind the mean ± sd cells
+        for table in sorted((root / "tables").iterdir()):
+            shutil.copyfile(table, docs / "tables" / table.name)
+        stages.log(f"published results.md, the tables and {len(names)} figures to {docs}")
+    passed = sum(c.passed for c in all_checks)
+    stages.log(f"done: {passed} of {len(all_checks)} checks pass at every seed; results in {root / 'results.md'}")
+    return {"run_dir": str(root), "checks": all_checks, "passed": passed, "wall_time_s": wall_s}
