@@ -275,6 +275,9 @@ def _compose(*overrides: str):
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),
     ('astrobee.train=["algorithm.eta=-1"]', "algorithm.eta=-1 must be a number in [0, inf)"),
     ('astrobee.train=["algorithm.etaa=1"]', "astrobee.train="),
+    # 8fb4b20 accepted evaluation.engine and passed it to evaluate_policy, which has no such
+    # parameter (a TypeError mid-study): the key is gone, and a config that sets it is refused
+    ("+evaluation.engine=adjoint", "evaluation.engine='adjoint' is not a config key; evaluation has chunk_size"),
 ])
 def test_bad_settings_are_refused_with_one_line(override, message):
     """Each bad setting raises ConfigError naming the key before anything runs."""
