@@ -216,7 +216,7 @@ def test_sharded_evaluation_counts_equal_one_process(two_ranks):
 TORCHRUN_GRACE_S = 30.0
 
 
-@pytest.mark.parametrize("mode", ["raise", "hang", "stop"])
+@pytest.mark.parametrize("mode", ["raise", "hang", pytest.param("stop", marks=pytest.mark.slow)])  # stop: 45 s
 def test_one_failed_rank_ends_the_job(tmp_path, mode):
     """Rank 1 raises, hangs, or is stopped (SIGSTOP) at iteration 2 while rank 0 waits in a
     collective: the launcher exits non-zero instead of hanging, within the README's bound of the
@@ -349,7 +349,7 @@ def _train_args(run_dir: Path) -> list[str]:
     return [str(ROOT / "scripts" / "train.py"), *ENDLESS, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}"]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("signum", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_every_rank_stopped_by_a_signal_exits_with_the_shells_status(tmp_path, signum):
     """Both ranks of a 2-process training (started as torchrun starts them: RANK, WORLD_SIZE and
     the master's address in the environment) get the signal torchrun forwards. Each finishes its

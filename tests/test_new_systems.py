@@ -85,7 +85,8 @@ def test_quadrotor_hovers_at_zero_control():
     assert drift[1, 3] == pytest.approx(-9.81 * math.sin(0.2)) and drift[1, 4] < 0
 
 
-@pytest.mark.parametrize("name", list(SYSTEM_NODES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "planar_quadrotor" else n
+                                  for n in SYSTEM_NODES])  # the quadrotor's run: 20 s
 def test_default_training_settings_work_on_an_untuned_system(name, tmp_path):
     """With the library's default algorithm, optimizer and risk (CVaR_0.05, Adam, GDA), training
     does not diverge (no exception) and every reported number is finite; the returned policy is

@@ -126,7 +126,8 @@ def test_killing_the_study_leaves_no_worker_behind(tmp_path):
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
-@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+@pytest.mark.parametrize("signum, code", [pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow),  # 90 s
+                                          (signal.SIGINT, 130)])
 def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signum, code):
     """SIGTERM, or SIGINT to a study launched with SIGINT ignored (as a background shell does):
     exit 128 + signal once the workers end what they are in, one line saying so, no worker left; the stages finished
