@@ -100,7 +100,7 @@ class RockafellarUryasev:
             raise ValueError(f"RockafellarUryasev: n_paths={n_paths!r} must be a positive integer")
         self.policy, self.optimizer, self.alpha, self.threshold = policy, optimizer, float(alpha), threshold
         self.n_paths, self.iteration = n_paths, 0
-        self._risk = CVaR(self.alpha)
+        self.risk = CVaR(self.alpha)  # the measure it minimises, for reports: ρ(J) of each iterate
 
     def objective(self, costs: Tensor) -> float:
         """F(u, t) = t + E[(J − t)+]/α at the current t, for costs J (N,)."""
@@ -123,7 +123,7 @@ class RockafellarUryasev:
         grad_norm, step_norm = _descend(self.policy, self.optimizer, weights, gradient_oracle, set_threshold_grad)
         record = BaselineStep(
             iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
-            risk=float(self._risk.value(costs)), objective=objective, mean_cost=float(costs.mean()),
+            risk=float(self.risk.value(costs)), objective=objective, mean_cost=float(costs.mean()),
             collision_rate=float(roll.collided.double().mean()), zeta_max=float(weights.max()),
             zeta_at_upper=int(above.sum()), costs=costs, zeta=weights, threshold=float(t))
         self.iteration += 1

@@ -71,7 +71,7 @@ class Method:
 
     @property
     def risk(self) -> RiskMeasure:
-        return self.runner.risk if self.name != "ru" else self.runner._risk
+        return self.runner.risk
 
     @property
     def n_total(self) -> int:
