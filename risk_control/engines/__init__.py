@@ -67,9 +67,4 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
         for p, g in zip(params, grads):
             p.grad.add_(g)
         parts.append(rollout.detach())
-    return Rollout(
-        costs=torch.cat([r.costs for r in parts]),
-        running=torch.cat([r.running for r in parts]),
-        terminal=torch.cat([r.terminal for r in parts]),
-        collided=torch.cat([r.collided for r in parts]),
-    )
+    return Rollout.concatenate(parts)

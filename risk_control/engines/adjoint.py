@@ -36,7 +36,7 @@ from torch import Tensor
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs
 from ..simulation.scheme import diffusion_term
-from ..simulation.sweep import Methods, concatenate, finish, forward_sweep, path_blocks
+from ..simulation.sweep import Methods, finish, forward_sweep, path_blocks
 from ..systems.base import System
 
 __all__ = ["adjoint_gradient"]
@@ -105,7 +105,7 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
         total = weights.sum()
         grad_v += (2.0 * system.feedforward_weight * system.dt * total) * policy.feedforward.detach()
         grad_gain += (2.0 * system.gain_weight * total) * policy.gain.detach()
-    return concatenate(parts), (grad_v, grad_gain)
+    return Rollout.concatenate(parts), (grad_v, grad_gain)
 
 
 def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str,

@@ -57,13 +57,13 @@ def euler_step(x: Tensor, drift: Tensor, dt: float, increment: Tensor | None = N
                out: Tensor | None = None, scratch: Tensor | None = None) -> Tensor:
     """x + b Δt (+ ``increment``, the noise term), rounded as (x + b Δt) + increment.
 
-    Without ``out`` it returns a new tensor (autograd follows it). With ``out`` it writes there,
-    ``scratch`` holding b Δt, so that a sweep over reused buffers allocates nothing.
+    Without ``out`` it returns a new tensor (autograd follows it). With ``out`` it writes x + b Δt
+    there, ``scratch`` holding b Δt, so that a sweep over reused buffers allocates nothing; the
+    sweep then adds its noise term in place, fused where it can be.
     """
     if out is None:
         stepped = x + drift * dt
         return stepped if increment is None else stepped + increment
-    torch.add(x, drift * dt if scratch is None else torch.mul(drift, dt, out=scratch), out=out)
     if increment is not None:
-        out += increment
-    return out
+        raise ValueError("euler_step: with out=, add the increment to out afterwards")
+    return torch.add(x, drift * dt if scratch is None else torch.mul(drift, dt, out=scratch), out=out)

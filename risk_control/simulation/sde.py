@@ -40,6 +40,14 @@ class Rollout:
         return Rollout(d(self.costs), d(self.running), d(self.terminal), self.collided,
                        d(self.states), d(self.controls))
 
+    @staticmethod
+    def concatenate(parts: "list[Rollout]") -> "Rollout":
+        """One rollout of the paths of ``parts`` (path blocks or chunks), in order; states are not kept."""
+        if len(parts) == 1:
+            return parts[0]
+        return Rollout(*(torch.cat([getattr(r, name) for r in parts])
+                         for name in ("costs", "running", "terminal", "collided")))
+
 
 def check_inputs(system: System, policy: Policy, noise: Tensor, scheme: str) -> None:
     """The one contract check at the simulator's entry point."""

@@ -28,7 +28,7 @@ from .scheme import additive_diffusions, diffusion_term, euler_step
 from .sde import Rollout, check_inputs
 
 __all__ = ["BLOCK_ELEMENTS", "fast_method", "Methods", "Sweep", "forward_sweep", "finish", "path_blocks",
-           "concatenate", "fast_rollout"]
+           "fast_rollout"]
 
 # Paths per block × state dimension: one (n, block) float32 tensor of 768 KiB, so that the
 # few of them alive at a step stay in a 2 MiB L2 (larger blocks spill out of it and run slower).
@@ -179,13 +179,6 @@ def path_blocks(system: System, n_paths: int, chunk_size: int | None) -> list[sl
     return [slice(start, min(start + chunk_size, n_paths)) for start in range(0, max(n_paths, 1), chunk_size)]
 
 
-def concatenate(parts: list[Rollout]) -> Rollout:
-    if len(parts) == 1:
-        return parts[0]
-    return Rollout(*(torch.cat([getattr(r, name) for r in parts])
-                     for name in ("costs", "running", "terminal", "collided")))
-
-
 def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "euler", *,
                  chunk_size: int | None = None) -> Rollout:
     """Forward-only simulation of the paths whose increments are ``noise`` (S, N, d).
@@ -197,6 +190,6 @@ def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "e
     check_inputs(system, policy, noise, scheme)
     methods = Methods.of(system)
     with torch.no_grad():
-        return concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme, methods,
+        return Rollout.concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme, methods,
                                                                  keep=False))
                             for block in path_blocks(system, noise.shape[1], chunk_size)])
