@@ -1,10 +1,11 @@
 # Training: python scripts/train.py [group=option ...] [key=value ...]
-#   groups: system, risk, optimizer, algorithm, scenarios, logging, experiment
+#   groups: system, policy, risk, optimizer, algorithm, scenarios, logging, experiment
 #   e.g.   python scripts/train.py system=astrobee risk=cvar risk.alpha=0.05 algorithm.gamma=1e-8
 #          python scripts/train.py -m risk.alpha=1,0.2,0.05
 defaults:
   - _self_
   - system: unicycle
+  - policy: linear       # the feedback K_λ: linear | time_varying | mlp
   - risk: cvar
   - optimizer: adam
   - algorithm: gda
@@ -54,7 +55,7 @@ hydra:
       == Configuration groups ==
       Compose your configuration from those groups (group=option)
 
-      ${config_groups:system,risk,optimizer,algorithm,scenarios,logging,experiment}
+      ${config_groups:system,policy,risk,optimizer,algorithm,scenarios,logging,experiment}
 
       == Config ==
       Override anything in the config (foo.bar=value)

@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "risk_control"
 # A layer is a subpackage (or, for the foundations and the entry points, top-level modules):
 # every module inside ``simulation/`` is in the simulation layer, and so on.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "foundations": ("checks", "policy", "systems"),
+    "foundations": ("checks", "feedback", "policy", "systems"),
     "simulation": ("simulation",),
     "engines": ("engines",),
     "risk": ("risk",),

@@ -36,7 +36,7 @@ def test_round_trip_loads_with_weights_only(tmp_path):
     save_checkpoint(tmp_path / "a.pt", payload)
     data = unseal((tmp_path / "a.pt").read_bytes(), tmp_path / "a.pt")
     raw = torch.load(io.BytesIO(data), weights_only=True)  # would raise on any non-allowlisted object
-    assert raw["format_version"] == FORMAT_VERSION == 2
+    assert raw["format_version"] == FORMAT_VERSION == 3
     loaded = load_checkpoint(tmp_path / "a.pt")
     assert loaded["path"] == str(tmp_path / "a.pt")
     for key in ("feedforward", "gain", "reference"):

@@ -272,7 +272,7 @@ def trained(tmp_path_factory) -> dict:
 
 
 def _assert_same_run(got: dict, want: dict) -> None:
-    for key in ("feedforward", "gain"):
+    for key in ("feedforward", "feedback.gain"):
         assert _close(got["policy"][key], want["policy"][key]), key
     assert _close(got["zeta"], want["zeta"])
     for key in SCALARS:

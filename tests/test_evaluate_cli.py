@@ -80,7 +80,7 @@ def test_result_matches_an_independent_rollout_on_the_default_seed(tmp_path, run
     assert entry["evaluation"]["seed"] == entry["training_seed"] + SEED_OFFSET == SEED_OFFSET
     system = build_system(_compose("train", TINY_TRAIN).system, dtype=torch.float32)
     state = record["policy"]
-    policy = Policy(state["feedforward"], state["reference"], system.horizon, gain=state["gain"])
+    policy = Policy(state["feedforward"], state["reference"], system.horizon, gain=state["feedback.gain"])
     noise = NoiseSource.for_system(system, SEED_OFFSET).increments(0, 400, dtype=torch.float32)
     with torch.no_grad():
         rollout = simulate(system, policy, noise)

@@ -23,10 +23,12 @@ def _random_policy(steps=7, m=2, n=3, horizon=2.5, seed=0):
 
 
 def test_parameters_are_exactly_feedforward_and_gain():
-    """named_parameters is exactly [feedforward (S, m), gain (m, n)]; the reference is a buffer."""
+    """named_parameters is exactly [feedforward (S, m), the linear feedback's gain (m, n)]; the
+    reference is a buffer."""
     policy = _random_policy()
     assert [(name, tuple(p.shape)) for name, p in policy.named_parameters()] == [
-        ("feedforward", (7, 2)), ("gain", (2, 3))]
+        ("feedforward", (7, 2)), ("feedback.gain", (2, 3))]
+    assert policy.params() == (policy.feedforward, policy.gain)
     assert [name for name, _ in policy.named_buffers()] == ["reference"]
     assert policy.steps == 7 and policy.dt == pytest.approx(2.5 / 7)
     zero = Policy(torch.zeros(7, 2, dtype=F64), torch.zeros(8, 3, dtype=F64), 2.5)

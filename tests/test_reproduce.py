@@ -237,7 +237,7 @@ def test_the_command_line_trains_exactly_the_studys_policy(study, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     mine = load_checkpoint(out / "checkpoints" / "final.pt")
     theirs = load_checkpoint(run_dir / "astrobee" / "seed12" / "runs" / "gda_a0.05" / "checkpoints" / "final.pt")
-    for key in ("feedforward", "gain"):
+    for key in ("feedforward", "feedback.gain"):
         assert torch.equal(mine["policy"][key], theirs["policy"][key]), key
     assert torch.equal(mine["zeta"], theirs["zeta"]) and mine["history"] == theirs["history"]
 

@@ -291,5 +291,5 @@ def test_a_warm_start_begins_at_iteration_zero_from_the_checkpoints_policy(tmp_p
     assert warm.iterations == len(warm.history["risk"]) == 2
     record = load_checkpoint(warm.checkpoint)
     assert OmegaConf.create(record["config"]).system.inflation == 0.1
-    trained = load_checkpoint(first.checkpoint)["policy"]["gain"]
+    trained = load_checkpoint(first.checkpoint)["policy"]["feedback.gain"]
     assert not torch.equal(trained, torch.zeros_like(trained))

@@ -149,7 +149,7 @@ def test_zero_iterations_saves_the_reference_policy(tmp_path):
     record = load_checkpoint(result.checkpoint)
     assert record["iteration"] == 0 and torch.equal(record["policy"]["feedforward"],
                                                     record["reference"]["feedforward"])
-    assert torch.count_nonzero(record["policy"]["gain"]) == 0
+    assert torch.count_nonzero(record["policy"]["feedback.gain"]) == 0
 
 
 # ----------------------------------------------------------------------- the command line

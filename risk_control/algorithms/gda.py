@@ -45,7 +45,7 @@ def descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor, g
     """
     optimizer.zero_grad(set_to_none=False)
     rollout = gradient_oracle(weights)
-    params = (policy.feedforward, policy.gain)
+    params = policy.params()
     if reduce is not None:
         reduce(params)
     riesz = policy.riesz([p.grad for p in params])

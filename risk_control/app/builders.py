@@ -1,4 +1,4 @@
-"""From config nodes to the run's objects: the system, the risk measure, the optimizer partial.
+"""From config nodes to the run's objects: the system, the risk measure, the optimizer partial, the feedback.
 
 Each is built from its ``_target_`` node by registered name only (:mod:`risk_control.app.registry`:
 no ``instantiate``, so a config, least of all one read from a checkpoint, cannot name code to
@@ -14,13 +14,15 @@ from typing import Callable, Iterable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..feedback import LINEAR_NODE, check_feedback
 from ..policy import Policy
 from ..risk import RiskMeasure
 from ..systems.base import System
 from . import registry
 from .schema import ConfigError
 
-__all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk", "build_optimizer",
+__all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk",
+           "build_optimizer", "build_feedback",
            "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts", "checkpoint_parts"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -56,6 +58,23 @@ def build_risk(node: DictConfig, *, trusted: bool = True) -> RiskMeasure:
 def build_optimizer(node: DictConfig, *, trusted: bool = True) -> OptimizerFactory:
     """``params -> Optimizer`` (the node has ``_partial_: true``): a registered torch.optim class."""
     return registry.build("optimizer", node, trusted=trusted)
+
+
+def build_feedback(node: DictConfig | dict | None, system: System, *, trusted: bool = True) -> torch.nn.Module:
+    """The feedback K_λ a ``policy`` node names (None: the linear gain), built as
+    ``cls(state_dim, control_dim, horizon, **keys, dtype=...)`` in the system's dtype and device."""
+    context = {"state_dim": system.state_dim, "control_dim": system.control_dim, "horizon": system.horizon,
+               "dtype": system.dtype}
+    try:
+        feedback = registry.build("feedback", LINEAR_NODE if node is None else node, trusted=trusted,
+                                  where="policy", context=context)
+        feedback = feedback.to(device=system.x0.device)
+        check_feedback(feedback, system.state_dim, system.control_dim, system.x0)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as error:  # the constructor's own one-line complaint
+        raise ConfigError(f"policy: {one_line(error)}") from None
+    return feedback
 
 
 def resolve_dtype(name: str) -> torch.dtype:
@@ -120,7 +139,8 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
         plot_system = build_system(config.system, trusted=False)
         risk = build_risk(config.risk, trusted=False)
         state = record["policy"]
-        policy = Policy.from_state(state, system.horizon, dtype, device)
+        feedback = build_feedback(config.get("policy"), system, trusted=False)
+        policy = Policy.from_state(state, system.horizon, dtype, device, feedback=feedback)
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None

@@ -3,7 +3,7 @@
 A training run writes ``<run>/checkpoints/last.pt`` every ``logging.checkpoint_every``
 iterations (and when stopped by a signal) and ``<run>/checkpoints/final.pt`` at the end.
 
-File layout (format version 2), all of it covered by the digest::
+File layout (the container of format versions 2 and 3), all of it covered by the digest::
 
     bytes 0..7      MAGIC  b"RCCKPT2\n"
     bytes 8..15     L, the payload's length, unsigned little-endian
@@ -22,13 +22,16 @@ archive, no digest) cannot be verified and are refused.
 The record — keys:
 
 ==================  ===========================================================
-``format_version``  int, 2
+``format_version``  int, 3 (2: before the policy group; loads as the linear feedback)
 ``kind``            ``"risk_control.checkpoint"``
-``config``          str, the resolved training config as YAML (every group)
+``config``          str, the resolved training config as YAML (every group; its
+                    ``policy`` node names the feedback module)
 ``system``          str, the system's name (``"unicycle"``, ``"astrobee"``)
 ``iteration``       int, GDA iterations done: the policy is u_n, n = iteration
 ``policy``          ``Policy.state_dict()``: ``feedforward`` v (S, m),
-                    ``gain`` Λ (m, n), ``reference`` x_ref (S+1, n), run dtype
+                    ``reference`` x_ref (S+1, n) and the feedback's state
+                    ``feedback.*`` (the linear one: ``feedback.gain`` Λ (m, n);
+                    format 2: ``gain``), run dtype
 ``optimizer``       the torch optimizer's ``state_dict()`` (Adam moments, ...)
 ``zeta``            ζ_n, (N,): the ascent player's weights for the next step
 ``reference``       dict: ``feedforward`` v_ref (S, m) and ``states`` x_ref
@@ -75,8 +78,12 @@ from typing import Any, Callable, IO
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
-FORMAT_VERSION = 2
+from ..feedback import LINEAR_NODE
+from ..policy import upgrade_state
+
+FORMAT_VERSION = 3
 KIND = "risk_control.checkpoint"  # the file format's name: fixed, whatever module writes it
 REQUIRED_KEYS = ("config", "system", "iteration", "policy")
 MAGIC = b"RCCKPT2\n"
@@ -340,8 +347,20 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     missing = [k for k in REQUIRED_KEYS if k not in record]
     if missing:
         raise CheckpointError(file, f"lacks the keys {missing}")
+    if version < 3:
+        _upgrade_format2(record)
     record["path"] = str(file)
     return record
+
+
+def _upgrade_format2(record: dict) -> None:
+    """A format-2 record in format 3's terms: its policy is the linear feedback (config and state keys)."""
+    for key in ("policy", "last_policy"):
+        if isinstance(record.get(key), dict):
+            record[key] = upgrade_state(record[key])
+    config = record["config"]
+    if isinstance(config, str) and "\npolicy:" not in "\n" + config:
+        record["config"] = config + OmegaConf.to_yaml(OmegaConf.create({"policy": LINEAR_NODE}))
 
 
 # ----------------------------------------------------------------- RNG states

@@ -8,13 +8,15 @@ from ..algorithms.gda import BETA_SCALES
 from ..algorithms.methods import METHODS
 from ..algorithms.schedule import SCHEDULES, SELECTIONS, STEP_SCALES
 from ..engines import ENGINES
+from ..feedback import INTERPOLATIONS
 from ..simulation import SCHEMES
 from .builders import DEVICES, DTYPES
 from .export import FORMATS as EXPORT_FORMATS
 from .schema import (Bool, Choice, Choices, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts, Texts,
                      Variants)
 
-__all__ = ["TRAIN_SCHEMA", "EVALUATE_SCHEMA", "EXPORT_SCHEMA", "SYSTEM_SCHEMA", "RISK_SCHEMA", "OPTIMIZER_SCHEMA",
+__all__ = ["TRAIN_SCHEMA", "EVALUATE_SCHEMA", "EXPORT_SCHEMA", "SYSTEM_SCHEMA", "POLICY_SCHEMA", "RISK_SCHEMA",
+           "OPTIMIZER_SCHEMA",
            "MIN_EVALUATION_PATHS", "MAX_SEED", "POSITIVE", "NON_NEGATIVE"]
 
 # evaluate_policy's ρ interval cuts the paths into 20 sections (its default ``batches``).
@@ -50,6 +52,15 @@ SYSTEM_SCHEMA = Variants({
     "risk_control.systems.Astrobee": Node({
         "mass": Real(**POSITIVE), "inertia": Real(**POSITIVE), "velocity_noise": Real(**NON_NEGATIVE),
         "rate_noise": Real(**NON_NEGATIVE), **_system_fields(6)}),
+})
+POLICY_SCHEMA = Variants({
+    "risk_control.feedback.LinearFeedback": Node({}),
+    "risk_control.feedback.TimeVaryingFeedback": Node({
+        "segments": Int(1), "interpolation": Choice(INTERPOLATIONS),
+        "penalty_scale": Real(**NON_NEGATIVE, nullable=True, required=False)}),
+    "risk_control.feedback.MLPFeedback": Node({
+        "hidden": Int(1), "depth": Int(1), "scale": RealOrReals(None, **POSITIVE, min_length=1),
+        "penalty_scale": Real(**NON_NEGATIVE, required=False), "seed": Int(0, required=False)}),
 })
 # Below 1e-9 the dual set's bound 1/α overflows float32 (and below 1/N CVaR is the worst case: risk=worst_case).
 _ALPHA = Real(1e-9, 1.0)
@@ -95,6 +106,7 @@ TRAIN_SCHEMA = Node({
     "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0),
                            "cache": Bool(required=False)}),
     "system": SYSTEM_SCHEMA,
+    "policy": POLICY_SCHEMA,
     "risk": RISK_SCHEMA,
     "optimizer": OPTIMIZER_SCHEMA,
     "resume": Text(nullable=True),

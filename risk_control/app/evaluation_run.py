@@ -174,6 +174,10 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
             {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
             v_ref=group[0][1]["reference"]["feedforward"], control_names=group[0][2].system.control_names,
             state_names=group[0][2].system.state_names, title=f"{system_name}: the learned feedforward and gain"))
+        _save_figure(out / f"gain_{system_name}.png", plots.gain_figure(
+            {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
+            control_names=group[0][2].system.control_names, state_names=group[0][2].system.state_names,
+            title=f"{system_name}: the feedback gain along the path"))
     table = markdown_table(results)
     markdown = f"# Evaluation on fresh paths\n\n{table}"
     if any(sweeps.values()):
@@ -181,7 +185,7 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)
-    done = (f"results in {out}: results.json, results.md, cost_tail.png, cost_density.png, policy_*.png, "
+    done = (f"results in {out}: results.json, results.md, cost_tail.png, cost_density.png, policy_*.png, gain_*.png, "
             "trajectories_*.png")
     print(done)
     file_log(done)

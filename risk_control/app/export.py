@@ -1,4 +1,4 @@
-"""A trained policy taken out of the project: u(t, x) = v(t) + Λ (x − x_ref(t)) as files that run
+"""A trained policy taken out of the project: u(t, x) = v(t) + K(t, x − x_ref(t)) as files that run
 without risk_control.
 
 * ``policy.pt2`` -- a :mod:`torch.export` program of :class:`FeedbackLaw`: ``u = program(t, x)``
@@ -6,7 +6,9 @@ without risk_control.
   ``torch.export.load("policy.pt2").module()(t, x)``.
 * ``policy.npz`` -- the plain arrays (numpy, or any language that reads .npz): ``feedforward``
   v (S, m), ``gain`` Λ (m, n), ``reference`` x_ref (S+1, n), the grid ``times`` (S+1,) and the
-  ``horizon``; u(t, x) = v[k] + Λ (x − x_ref[k]) with k = ⌊t / Δt⌋ clamped to 0..S−1.
+  ``horizon``; u(t, x) = v[k] + Λ (x − x_ref[k]) with k = ⌊t / Δt⌋ clamped to 0..S−1. A
+  time-varying gain is written as ``gains`` Λ(t_k) (S, m, n) instead: u = v[k] + Λ_k (x − x_ref[k]).
+  A feedback that is not linear in the state (the MLP) has no such arrays: export it as pt2.
 
 Time is mapped to the grid step the way the simulator applies the policy: step k holds on
 [t_k, t_{k+1}); a t within 10⁻⁶ Δt below a grid point takes the later step, so that
@@ -14,6 +16,7 @@ t = k·Δt computed in floating point lands on step k; t < 0 takes step 0 and t 
 """
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -28,19 +31,32 @@ _ROUNDING = 1e-6  # of a step: t = k·Δt in floating point lands on step k, not
 
 
 class FeedbackLaw(nn.Module):
-    """u(t, x) for a batch: buffers only, so that its exported program carries the numbers."""
+    """u(t, x) for a batch: buffers only (a gain, or the gains Λ(t_k)), so that its exported
+    program carries the numbers; a feedback without a gain schedule is carried as a copy of the
+    module, called with each path's grid time."""
 
     def __init__(self, policy: Policy):
         super().__init__()
         self.register_buffer("feedforward", policy.feedforward.detach().clone())
-        self.register_buffer("gain", policy.gain.detach().clone())
         self.register_buffer("reference", policy.reference.detach().clone())
+        with torch.no_grad():
+            schedule = policy.gain_schedule()
+        self.kind = "module" if schedule is None else "gain" if schedule.dim() == 2 else "gains"
+        if schedule is None:
+            self.feedback = copy.deepcopy(policy.feedback).requires_grad_(False)
+        else:
+            self.register_buffer(self.kind, schedule.detach().clone())
         self.dt = float(policy.dt)
         self.last = int(policy.steps) - 1
 
     def forward(self, t: Tensor, x: Tensor) -> Tensor:
         k = torch.clamp(torch.floor(t / self.dt + _ROUNDING), 0, self.last).long()
-        return self.feedforward[k] + (x - self.reference[k]) @ self.gain.T
+        deviation = x - self.reference[k]
+        if self.kind == "gain":
+            return self.feedforward[k] + deviation @ self.gain.T
+        if self.kind == "gains":
+            return self.feedforward[k] + (self.gains[k] @ deviation.unsqueeze(-1)).squeeze(-1)
+        return self.feedforward[k] + self.feedback(k * self.dt, deviation)
 
 
 def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, system: str = "") -> list[Path]:
@@ -52,21 +68,31 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     law = FeedbackLaw(policy).cpu().eval()  # its own copies: the caller's policy stays where it is
+    if "npz" in formats and law.kind == "module":
+        raise ValueError(f"export: formats={list(formats)}; npz holds gain matrices and the feedback "
+                         f"{type(policy.feedback).__name__} is not linear in the state: export it as pt2")
     written = []
     if "pt2" in formats:
         n = law.reference.shape[1]
-        example = (torch.zeros(2, dtype=law.gain.dtype), torch.zeros(2, n, dtype=law.gain.dtype))
+        dtype = law.feedforward.dtype
+        example = (torch.zeros(2, dtype=dtype), torch.zeros(2, n, dtype=dtype))
         paths = torch.export.Dim("paths")
-        program = torch.export.export(law, example, dynamic_shapes=({0: paths}, {0: paths}))
+        try:
+            program = torch.export.export(law, example, dynamic_shapes=({0: paths}, {0: paths}))
+        except Exception as error:  # noqa: BLE001 - a user's module torch.export cannot trace
+            raise ValueError(f"export: the feedback {type(policy.feedback).__name__} does not export as a torch "
+                             f"program with per-path times ({type(error).__name__}: "
+                             f"{' '.join(str(error).split())[:200]})") from None
         path = directory / "policy.pt2"
         atomic_write(path, lambda handle: torch.export.save(program, handle))
         written.append(path)
     if "npz" in formats:
         steps = law.feedforward.shape[0]
-        arrays = {"feedforward": law.feedforward.numpy(), "gain": law.gain.numpy(),
+        gain = "gain" if law.kind == "gain" else "gains[k]"
+        arrays = {"feedforward": law.feedforward.numpy(), law.kind: getattr(law, law.kind).numpy(),
                   "reference": law.reference.numpy(), "times": np.linspace(0.0, law.dt * steps, steps + 1),
                   "horizon": np.float64(law.dt * steps), "system": np.str_(system),
-                  "formula": np.str_("u(t, x) = feedforward[k] + gain @ (x - reference[k]), "
+                  "formula": np.str_(f"u(t, x) = feedforward[k] + {gain} @ (x - reference[k]), "
                                      "k = clip(floor(t / (horizon / S)), 0, S - 1)")}
         path = directory / "policy.npz"
         atomic_write(path, lambda handle: np.savez(handle, **arrays))

@@ -33,7 +33,9 @@ class Rejected(Exception):
 
 
 def _named_parameters(policy: Policy) -> tuple[tuple[str, Tensor], ...]:
-    return (("feedforward v", policy.feedforward), ("gain Λ", policy.gain))
+    return (("feedforward v", policy.feedforward),
+            *(("gain Λ" if name == "gain" else f"feedback {name}", param)
+              for name, param in policy.feedback.named_parameters()))
 
 
 def check_costs(costs: Tensor, comm: Communicator, n_total: int) -> None:

@@ -277,14 +277,16 @@ def cost_tail_figure(costs: dict[str, Tensor | np.ndarray], alpha: float = 0.05,
 def policy_figure(policies: dict[str, "object"], horizon: float, v_ref: Tensor | None = None,
                   control_names: Sequence[str] | None = None, state_names: Sequence[str] | None = None,
                   title: str = "") -> Figure:
-    """What each policy u(t, x) = v(t) + Λ (x − x_ref(t)) learned: the feedforward v(t) per
+    """What each policy u(t, x) = v(t) + K(t, x − x_ref(t)) learned: the feedforward v(t) per
     control against the reference's ``v_ref`` (S, m; dotted), and the feedback gain Λ (m × n) as
-    a heat map per label, on one colour scale. ``policies`` maps label ->
+    a heat map per label, on one colour scale (its mean over time where it varies:
+    :func:`gain_figure` shows it along t). ``policies`` maps label ->
     :class:`~risk_control.policy.Policy`."""
     if not policies:
         raise ValueError("policy_figure: policies is empty; expected at least one label")
     first = next(iter(policies.values()))
-    m, n = first.gain.shape
+    profiles = {label: p.gain_profile().cpu().double().numpy() for label, p in policies.items()}
+    m, n = next(iter(profiles.values())).shape[1:]
     controls = list(control_names or [f"u{j}" for j in range(m)])
     states = list(state_names or [f"x{j}" for j in range(n)])
     fig = Figure(figsize=(4.0 + 3.2 * len(policies), 2.1 * m + 0.6), layout="constrained")
@@ -305,15 +307,45 @@ def policy_figure(policies: dict[str, "object"], horizon: float, v_ref: Tensor |
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize="x-small", ncol=2)
     axes[-1].set_xlabel("t [s]")
-    gains = {label: p.gain.detach().cpu().double().numpy() for label, p in policies.items()}
+    gains = {label: profile.mean(0) for label, profile in profiles.items()}
     bound = max(float(np.abs(g).max()) for g in gains.values()) or 1.0
     for i, (label, gain) in enumerate(gains.items()):
         ax = fig.add_subplot(grid[:, 1 + i])
         image = ax.imshow(gain, cmap="RdBu_r", vmin=-bound, vmax=bound, aspect="auto")
         ax.set_xticks(range(n), states, rotation=90, fontsize="x-small")
         ax.set_yticks(range(m), controls, fontsize="x-small")
-        ax.set_title(f"Λ, {label}", fontsize="small")
+        varies = bool(np.ptp(profiles[label], axis=0).max() > 0)
+        ax.set_title(f"{'mean Λ(t)' if varies else 'Λ'}, {label}", fontsize="small")
     fig.colorbar(image, ax=fig.axes[-1], shrink=0.8, label="gain")
+    fig.suptitle(title)
+    return fig
+
+
+def gain_figure(policies: dict[str, "object"], horizon: float, control_names: Sequence[str] | None = None,
+                state_names: Sequence[str] | None = None, title: str = "") -> Figure:
+    """The feedback gain over time, ∂u/∂x along x_ref (:meth:`~risk_control.policy.Policy.gain_profile`):
+    one panel per control, one line per state entry Λ_ij(t), one line style per label. A constant
+    gain is flat; a time-varying one shows where along the path the feedback works hardest."""
+    if not policies:
+        raise ValueError("gain_figure: policies is empty; expected at least one label")
+    profiles = {label: p.gain_profile().cpu().double().numpy() for label, p in policies.items()}
+    steps, m, n = next(iter(profiles.values())).shape
+    controls = list(control_names or [f"u{j}" for j in range(m)])
+    states = list(state_names or [f"x{j}" for j in range(n)])
+    t = np.arange(steps + 1) * horizon / steps
+    fig = Figure(figsize=(8, 2.2 * m + 0.8), layout="constrained")
+    axes = fig.subplots(m, 1, sharex=True, squeeze=False)[:, 0]
+    styles = ("-", "--", ":", "-.")
+    for i, (label, profile) in enumerate(profiles.items()):
+        for row, ax in enumerate(axes):
+            for col in range(n):
+                ax.step(t, np.append(profile[:, row, col], profile[-1, row, col]), where="post", color=f"C{col}",
+                        ls=styles[i % len(styles)], lw=1.2, label=f"{states[col]}, {label}" if row == 0 else None)
+    for row, ax in enumerate(axes):
+        ax.set_ylabel(f"∂{controls[row]}/∂x")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize="x-small", ncol=min(n, 4))
+    axes[-1].set_xlabel("t [s]")
     fig.suptitle(title)
     return fig
 

@@ -1,4 +1,5 @@
-"""What a config may build, by registered name: systems, risk measures, ``torch.optim`` optimizers.
+"""What a config may build, by registered name: systems, risk measures, ``torch.optim`` optimizers
+and feedback modules.
 
 Nothing read from a file names code to run. A ``_target_`` is looked up in these tables and
 the class is called with the node's plain arguments (numbers, strings, booleans, None and
@@ -7,12 +8,13 @@ lists of them); there is no ``hydra.utils.instantiate``, so neither a nested ``_
 mapping among the arguments or an interpolation left in a checkpoint's config is refused
 with one :class:`~risk_control.app.schema.ConfigError` line before anything is built.
 
-One exception, for the user's own command line: a *trusted* system node (composed from
-conf/ by Hydra, i.e. written by whoever runs the command) may name a class that is not
+One exception, for the user's own command line: a *trusted* system or policy node (composed
+from conf/ by Hydra, i.e. written by whoever runs the command) may name a class that is not
 registered yet; its module is imported and the class registered if it is a
-:class:`~risk_control.systems.base.System`. A checkpoint's config is never trusted: to
-evaluate a checkpoint of your own system, register the class first (``register_system``, as
-a decorator in your module), or name it in the command's own ``system=`` config.
+:class:`~risk_control.systems.base.System` (a system) or an ``nn.Module`` (a feedback). A
+checkpoint's config is never trusted: to evaluate a checkpoint of your own system or feedback,
+register the class first (``register_system`` / ``register_feedback``, as a decorator in your
+module), or name it in the command's own ``system=`` config.
 """
 from __future__ import annotations
 
@@ -22,13 +24,15 @@ from typing import Any, Callable
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 
 from .. import risk as _risk
+from ..feedback import LinearFeedback, MLPFeedback, TimeVaryingFeedback
 from ..systems import Astrobee, Unicycle
 from ..systems.base import System
 from .schema import ConfigError, locate
 
-__all__ = ["register_system", "register_risk", "build", "registered", "check_plain", "check_plain_tree"]
+__all__ = ["register_system", "register_risk", "register_feedback", "build", "registered", "check_plain", "check_plain_tree"]
 
 _SYSTEMS: dict[str, type] = {"risk_control.systems.Unicycle": Unicycle, "risk_control.systems.Astrobee": Astrobee}
 _RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
@@ -36,8 +40,11 @@ _RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
 _OPTIMIZERS: dict[str, type] = {f"torch.optim.{name}": cls for name, cls in vars(torch.optim).items()
                                 if isinstance(cls, type) and issubclass(cls, torch.optim.Optimizer)
                                 and cls is not torch.optim.Optimizer}
-_TABLES = {"system": _SYSTEMS, "risk": _RISKS, "optimizer": _OPTIMIZERS}
-_META = {"system": ("_target_",), "risk": ("_target_",), "optimizer": ("_target_", "_partial_")}
+_FEEDBACKS: dict[str, type] = {f"risk_control.feedback.{c.__name__}": c
+                               for c in (LinearFeedback, TimeVaryingFeedback, MLPFeedback)}
+_TABLES = {"system": _SYSTEMS, "risk": _RISKS, "optimizer": _OPTIMIZERS, "feedback": _FEEDBACKS}
+_META = {"system": ("_target_",), "risk": ("_target_",), "optimizer": ("_target_", "_partial_"),
+         "feedback": ("_target_",)}
 _PLAIN = (str, int, float, bool, type(None))
 
 
@@ -66,8 +73,17 @@ def register_risk(cls: type) -> type:
     return cls
 
 
+def register_feedback(cls: type) -> type:
+    """Register a feedback ``nn.Module`` class, built as ``cls(state_dim, control_dim, horizon,
+    **keys, dtype=...)``, under its dotted path, so that a checkpoint that names it can be rebuilt."""
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        raise TypeError(f"register_feedback: {cls!r} is not an nn.Module subclass")
+    _FEEDBACKS[_target_of(cls)] = cls
+    return cls
+
+
 def registered(kind: str) -> list[str]:
-    """The names a ``kind`` ("system", "risk", "optimizer") node may build."""
+    """The names a ``kind`` ("system", "risk", "optimizer", "feedback") node may build."""
     return sorted(_TABLES[kind])
 
 
@@ -106,19 +122,26 @@ def _lookup(kind: str, target: Any, where: str, trusted: bool) -> type:
         raise ConfigError(f"{where}._target_={target!r} must name a registered {kind}")
     if target in table:
         return table[target]
-    if trusted and kind == "system":  # the user's own command line names their own class
+    if trusted and kind in ("system", "feedback"):  # the user's own command line names their own class
         obj = locate(target)
-        if isinstance(obj, type) and issubclass(obj, System):
+        if kind == "system" and isinstance(obj, type) and issubclass(obj, System):
             register_system(obj, name=target)
             return obj
-    hint = ("; register your own with risk_control.app.registry.register_system, or pass its config as system=..."
-            if kind == "system" else "")
+        if kind == "feedback" and isinstance(obj, type) and issubclass(obj, nn.Module):
+            _FEEDBACKS[target] = obj
+            return obj
+    hint = {"system": "; register your own with risk_control.app.registry.register_system, or pass its config "
+                      "as system=...",
+            "feedback": "; register your own with risk_control.app.registry.register_feedback"}.get(kind, "")
     raise ConfigError(f"{where}._target_={target!r} is not a registered {kind}; expected one of "
                       f"{', '.join(registered(kind))}{hint}")
 
 
-def build(kind: str, node: DictConfig | dict, *, trusted: bool, where: str | None = None) -> Any:
-    """The object a ``kind`` node names: ``cls(**arguments)`` (an optimizer: ``partial(cls, **arguments)``).
+def build(kind: str, node: DictConfig | dict, *, trusted: bool, where: str | None = None,
+          context: dict | None = None) -> Any:
+    """The object a ``kind`` node names: ``cls(**arguments, **context)`` (an optimizer:
+    ``partial(cls, **arguments)``); ``context`` holds what the run fixes and the node may not set
+    (a feedback's dimensions, horizon and dtype).
 
     ``trusted``: the node comes from the command's own composed config, whose interpolations
     are resolved here; otherwise (a checkpoint's config) none may be left.
@@ -137,10 +160,12 @@ def build(kind: str, node: DictConfig | dict, *, trusted: bool, where: str | Non
                 raise ConfigError(f"{where}.{key} is not allowed; a {kind} node takes {', '.join(_META[kind])} "
                                   "and the class's arguments")
             continue
+        if context and key in context:
+            raise ConfigError(f"{where}.{key} is set by the run ({', '.join(context)}); remove it from the config")
         check_plain(value, f"{where}.{key}")
         arguments[key] = value
     if kind == "optimizer":
         if node.get("_partial_") is not True:
             raise ConfigError(f"{where}._partial_ must be true: the optimizer is built once its parameters are known")
         return functools.partial(cls, **arguments)
-    return cls(**arguments)
+    return cls(**arguments, **(context or {}))

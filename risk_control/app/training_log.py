@@ -3,7 +3,7 @@
 Per iteration: every :class:`~risk_control.algorithms.gda.GDAStep` scalar, the best risk and the step
 size; histograms of the costs and of ζ every ``logging.interval`` iterations. Every
 ``logging.figure_every`` iterations and at the end: the trajectories (a light sample with the
-costliest of the 5 % tail on top), the cost density and tail, and v(t) with the gain. At the
+costliest of the 5 % tail on top), the cost density and tail, v(t) with the gain, and the gain over time. At the
 end: the final figures, the convergence verdict, the gradient norm and the HParams summary.
 
 Every rank makes the same calls: the histograms and figures gather every rank's shard first (a
@@ -107,6 +107,9 @@ class TensorBoardLog:
         self.writer.add_figure("figures/policy", plots.policy_figure(
             {f"iteration {global_step}": policy}, system64.horizon, v_ref=self.reference["feedforward"],
             control_names=system64.control_names, state_names=system64.state_names, title=title), global_step)
+        self.writer.add_figure("figures/gain", plots.gain_figure(
+            {f"iteration {global_step}": policy}, system64.horizon, control_names=system64.control_names,
+            state_names=system64.state_names, title=title), global_step)
 
     def final(self, final: dict[str, float], iteration: int, verdict: Verdict | None, returned_iteration: int,
               recoveries: int, grad_norms: list[float]) -> None:

@@ -30,7 +30,7 @@ from ..risk import CVaR
 from ..risk.distributed import Communicator, DistributedRisk
 from ..simulation import fast_rollout
 from ..simulation import NoiseSource, simulate
-from .builders import Parts
+from .builders import Parts, build_feedback
 from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
 from .cli import file_log
 from .guards import Rejected, check_costs, check_gradient, check_state
@@ -62,7 +62,8 @@ class TrainingRun:
         system, dtype, device = parts.train_system, parts.dtype, parts.device
         start, stop = comm.shard(int(cfg.scenarios.n_paths))  # this rank's paths; all N in one process
         self.policy = Policy(reference["feedforward"].to(dtype=dtype, device=device),
-                             reference["states"].to(dtype=dtype, device=device), system.horizon)
+                             reference["states"].to(dtype=dtype, device=device), system.horizon,
+                             feedback=build_feedback(cfg.get("policy"), system))
         origin = resume if resume is not None else warm
         if origin is not None:  # a resume goes on from the last iterate; a warm start from the returned policy
             state = origin.get("last_policy", origin["policy"]) if resume is not None else origin["policy"]
@@ -73,10 +74,11 @@ class TrainingRun:
         self.method = Method(str(a.method), self.policy, parts.optimizer, groups, parts.risk, stop - start,
                              beta=float(a.beta), gamma=float(a.gamma), beta_scale=str(a.beta_scale),
                              communicator=comm, cost_oracle=self.cost_oracle, threshold_lr=float(a.ru_threshold_lr))
-        if str(a.step_scale) != "absolute":  # steps relative to the control's and the deviations' scales
-            self.step_scales = self._problem_scales(reference, min(int(cfg.scenarios.n_paths), 256),
-                                                    per_state=str(a.step_scale) == "problem")
-            scale_steps(self.method.optimizer, [self.policy.feedforward, self.policy.gain], list(self.step_scales))
+        v_scale, gain_scale = self._step_scales(reference, str(a.step_scale), min(int(cfg.scenarios.n_paths), 256))
+        if v_scale is not None or gain_scale is not None:
+            params = list(self.policy.params())
+            scale_steps(self.method.optimizer, params,
+                        [v_scale if v_scale is not None else torch.ones_like(params[0])] + gain_scale)
         # the configured steps, before any loaded optimizer state replaces the groups' lr
         self.base_lrs = [float(g["lr"]) for g in self.method.optimizer.param_groups[:self.method.step_groups]]
         self.tracker = Tracker(selection=str(a.selection), window=int(a.stopping.window), rtol=float(a.stopping.rtol),
@@ -106,12 +108,29 @@ class TrainingRun:
         elif warm is not None:
             self.method.load_state_dict({**warm, "zeta": warm["zeta"][start:stop]}, iteration=0)
         with torch.no_grad():  # every rank starts from rank 0's u_0, whatever rounding its own solve had
-            for tensor in (self.policy.feedforward, self.policy.gain, self.policy.reference):
+            for tensor in (*self.policy.params(), *self.policy.buffers()):
                 comm.broadcast_(tensor)
 
     @property
     def iteration(self) -> int:
         return self.method.iteration
+
+    def _step_scales(self, reference: dict, step_scale: str, n: int) -> tuple[Tensor | None, list[Tensor] | None]:
+        """Per-entry step multipliers of v and of each feedback parameter, or (None, None): none at all.
+
+        ``step_scale`` other than absolute scales v and each gain matrix of a feedback linear in δ
+        (Λ_j, (.., m, n)) by the problem's scales; the parameters of any other feedback step by the
+        module's ``step_scale`` (1 unless it says otherwise), in every mode."""
+        feedback = self.policy.feedback_params()
+        module_scale = float(getattr(self.policy.feedback, "step_scale", 1.0))
+        affine = self.policy.gain_schedule() is not None
+        if step_scale == "absolute":
+            if affine or module_scale == 1.0:
+                return None, None
+            return None, [torch.full_like(p, module_scale) for p in feedback]
+        v_scale, gain_scale = self._problem_scales(reference, n, per_state=step_scale == "problem")
+        return v_scale, [gain_scale if affine and p.shape[-2:] == gain_scale.shape else torch.full_like(p, module_scale)
+                         for p in feedback]
 
     def _problem_scales(self, reference: dict, n: int, per_state: bool = True) -> tuple[Tensor, Tensor]:
         """:func:`~risk_control.algorithms.schedule.problem_scales` of the open loop (v_ref, Λ = 0) on training

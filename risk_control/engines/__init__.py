@@ -29,8 +29,8 @@ from .reverse import reverse_gradient
 __all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "weighted_gradient"]
 
 # f(system, policy, noise chunk (S, n, d), weights (n,) already divided by N, scheme)
-#   -> (rollout, (∂/∂v, ∂/∂λ))
-Engine = Callable[[System, Policy, Tensor, Tensor, str], "tuple[Rollout, tuple[Tensor, Tensor]]"]
+#   -> (rollout, (∂/∂v, ∂/∂λ...)), shaped like policy.params()
+Engine = Callable[[System, Policy, Tensor, Tensor, str], "tuple[Rollout, tuple[Tensor, ...]]"]
 
 # The engine registry: the config's algorithm.engine names one of these.
 ENGINE_REGISTRY: dict[str, Engine] = {"adjoint": adjoint_gradient, "reverse": reverse_gradient,
@@ -41,7 +41,7 @@ ENGINES = tuple(ENGINE_REGISTRY)
 def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
                       scheme: str = "euler", chunk_size: int | None = None,
                       engine: str = "adjoint") -> Rollout:
-    """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into ``policy``'s ``.grad``.
+    """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into the ``.grad`` of ``policy.params()``.
 
     noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
     (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
@@ -56,7 +56,7 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     chunk = n_paths if chunk_size is None else int(chunk_size)
     if chunk <= 0:
         raise ValueError(f"chunk_size={chunk_size} must be > 0")
-    params = (policy.feedforward, policy.gain)
+    params = policy.params()
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)

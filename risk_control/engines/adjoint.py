@@ -3,9 +3,9 @@
 It differentiates exactly what :func:`risk_control.simulation.sde.simulate` computes
 (docs/method.md §3, §4)::
 
-    u_k     = v_k + Λ (x_k − x_ref_k)
+    u_k     = v_k + K_λ(t_k, x_k − x_ref_k)
     x_{k+1} = x_k + b(t_k, x_k, u_k) Δt + σ(t_k, x_k) ΔW_k                     k = 0..S−1
-    J       = Σ_{k<S} f(t_k, x_k, u_k) Δt + g(x_S) + c_v Δt Σ_k |v_k|² + c_λ |Λ|²
+    J       = Σ_{k<S} f(t_k, x_k, u_k) Δt + g(x_S) + c_v Δt Σ_k |v_k|² + c_λ |λ|²
 
 :func:`adjoint_gradient` runs the buffered forward sweep of
 :mod:`risk_control.simulation.sweep` without autograd, storing only x_k (S+1, n, N), u_k
@@ -14,11 +14,14 @@ recursion of L = Σ_i w_i J_i by hand (p_k = ∂L/∂x_k per path, a row vector)
 
     p_S = w ∂_x g(x_S)
     q_k = [p_{k+1} ∂_u b_k + w ∂_u f_k] Δt                          (N, m): ∂L/∂u_k
-    p_k = p_{k+1} + [p_{k+1} ∂_x b_k + w ∂_x f_k] Δt + p_{k+1} ∂_x(σ_k ΔW_k) + q_k Λ
+    p_k = p_{k+1} + [p_{k+1} ∂_x b_k + w ∂_x f_k] Δt + p_{k+1} ∂_x(σ_k ΔW_k) + q_k ∂_δ K_k
     ∂L/∂v_k = Σ_paths q_k + 2 c_v Δt v_k Σw
-    ∂L/∂Λ   = Σ_k Σ_paths q_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ Σw
+    ∂L/∂λ   = Σ_k Σ_paths q_k ∂_λ K_k + 2 c_λ λ Σw
 
-This is what autograd does through the Euler scheme, without its tape. Speed comes from the
+For a feedback linear in δ with a gain schedule (:mod:`risk_control.feedback`), ∂_δ K_k = Λ_k
+and ∂L/∂Λ_k = Σ_paths q_k ⊗ (x_k − x_ref_k), mapped to λ by one autograd call at the end (for
+the constant Λ, the identity); any other feedback gets both terms from one autograd call per
+step. This is what autograd does through the Euler scheme, without its tape. Speed comes from the
 system's optional fast methods (``drift_vjp``, ``running_cost_grad``, ``terminal_cost_grad``
 and the obstacles' ``potential_grad``: see systems/base.py), used only where
 :func:`~risk_control.simulation.sweep.fast_method` finds them valid. Whatever a system lacks is
@@ -33,6 +36,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from ..feedback import penalty_scale
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs
 from ..simulation.scheme import diffusion_term
@@ -76,14 +80,14 @@ def _terminal_adjoint(system: System, policy: Policy, methods: Methods, x_final:
 
 def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor,
                      scheme: str = "euler", *, chunk_size: int | None = None
-                     ) -> tuple[Rollout, tuple[Tensor, Tensor]]:
-    """∂/∂(v, Λ) of ``sum(weights * J)`` by the discrete adjoint (module docstring).
+                     ) -> tuple[Rollout, tuple[Tensor, ...]]:
+    """∂/∂(v, λ) of ``sum(weights * J)`` by the discrete adjoint (module docstring).
 
     noise: (S, N, d) Brownian increments; weights: (N,). Returns the detached rollout
     (costs, running, terminal, collided; no states) and the Euclidean derivatives
-    shaped like (feedforward (S, m), gain (m, n)). Policy ``.grad`` is not touched.
-    ``chunk_size`` paths go through at once (default: a cache-sized block), which
-    also bounds the memory: O(S · chunk · (2n + m)).
+    shaped like ``policy.params()`` (feedforward (S, m), then the feedback's parameters: the
+    gain (m, n) by default). Policy ``.grad`` is not touched. ``chunk_size`` paths go through
+    at once (default: a cache-sized block), which also bounds the memory: O(S · chunk · (2n + m)).
     """
     check_inputs(system, policy, noise, scheme)
     n_paths = noise.shape[1]
@@ -91,32 +95,59 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
         raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
     weights = weights.detach().to(noise)
     methods = Methods.of(system)
+    feedback_params = policy.feedback_params()
+    with torch.enable_grad():  # Λ(t_k) as a function of λ, for the one autograd call at the end
+        schedule = policy.gain_schedule()
+    gains = None if schedule is None else schedule.detach()
     grad_v = noise.new_zeros(policy.feedforward.shape)
-    grad_gain = noise.new_zeros(policy.gain.shape)
+    # ∂L/∂Λ(t_k) where there is a schedule, else ∂L/∂λ directly
+    grad_k = [noise.new_zeros(schedule.shape)] if schedule is not None else \
+        [torch.zeros_like(p) for p in feedback_params]
     parts = []
     with torch.no_grad():
         for block in path_blocks(system, n_paths, chunk_size):
-            rollout, (block_v, block_gain) = _adjoint_block(system, policy, noise[:, block], weights[block],
-                                                            scheme, methods)
+            rollout, (block_v, *block_k) = _adjoint_block(system, policy, noise[:, block], weights[block],
+                                                          scheme, methods, gains)
             grad_v += block_v
-            grad_gain += block_gain
+            for total, part in zip(grad_k, block_k):
+                total += part
             parts.append(rollout)
-        # the penalty c_v Δt Σ|v_k|² + c_λ |Λ|² sits in every path's J
+    if schedule is None:
+        grad_feedback = grad_k
+    elif len(feedback_params) == 1 and schedule is feedback_params[0]:
+        grad_feedback = grad_k  # the constant gain: ∂L/∂Λ is ∂L/∂λ
+    else:
+        grad_feedback = list(torch.autograd.grad(schedule, feedback_params, grad_k[0], allow_unused=True))
+        grad_feedback = [torch.zeros_like(p) if g is None else g for p, g in zip(feedback_params, grad_feedback)]
+    with torch.no_grad():
+        # the penalty c_v Δt Σ|v_k|² + c_λ |λ|² sits in every path's J
         total = weights.sum()
         grad_v += (2.0 * system.feedforward_weight * system.dt * total) * policy.feedforward.detach()
-        grad_gain += (2.0 * system.gain_weight * total) * policy.gain.detach()
-    return Rollout.concatenate(parts), (grad_v, grad_gain)
+        gain_factor = 2.0 * system.gain_weight * penalty_scale(policy.feedback)
+        for grad, param in zip(grad_feedback, feedback_params):
+            grad += (gain_factor * total) * param.detach()
+    return Rollout.concatenate(parts), (grad_v, *grad_feedback)
+
+
+def _feedback_vjp(policy: Policy, t: float, deviation: Tensor, cotangent: Tensor) -> tuple[Tensor, ...]:
+    """(cotangent · ∂_δ K (N, n), cotangent · ∂_λ K per parameter) at time t, by one autograd call."""
+    params = policy.feedback_params()
+    with torch.enable_grad():
+        leaf = deviation.detach().requires_grad_(True)
+        grads = torch.autograd.grad(policy.feedback(t, leaf), (leaf, *params), cotangent, allow_unused=True)
+    return tuple(torch.zeros_like(p) if g is None else g for p, g in zip((leaf, *params), grads))
 
 
 def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str,
-                   methods: Methods) -> tuple[Rollout, tuple[Tensor, Tensor]]:
-    """One block of paths: its rollout and Σ_paths of the path terms of ∂(Σ w J)/∂(v, Λ), penalty excluded."""
+                   methods: Methods, gains: Tensor | None) -> tuple[Rollout, tuple[Tensor, ...]]:
+    """One block of paths: its rollout, Σ_paths of ∂(Σ w J)/∂v (penalty excluded), and the same of
+    ∂/∂Λ(t_k) (shaped like ``gains``) or, without a schedule, of ∂/∂λ per feedback parameter."""
     steps, n_paths, _ = noise.shape
     dt = system.dt
-    sweep = forward_sweep(system, policy, noise, scheme, methods, keep=True)
+    sweep = forward_sweep(system, policy, noise, scheme, methods, keep=True, gains=gains)
     rollout = finish(system, policy, sweep)
     states, controls, cost_grads = sweep.states, sweep.controls, sweep.cost_grads
-    gain, reference = policy.gain.detach(), policy.reference
+    reference = policy.reference
     additive = system.noise_type == "additive"
     weights_dt = weights * dt
     adjoint = _terminal_adjoint(system, policy, methods, states[-1], weights)  # p_S (n, N)
@@ -124,7 +155,8 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
     # between two, so that p_{k+1}, which a system's vjp may return views of, stays intact
     spare, deviation = torch.empty_like(adjoint), noise.new_empty(system.state_dim, n_paths)
     grad_v = noise.new_empty(steps, system.control_dim)
-    grad_gain = torch.zeros_like(gain)
+    grad_feedback = [torch.zeros_like(gains)] if gains is not None else \
+        [torch.zeros_like(p) for p in policy.feedback_params()]
     for k in reversed(range(steps)):
         t = k * dt
         x, u, x_ref = states[k].T, controls[k].T, reference[k]
@@ -157,11 +189,20 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
                 q.append((g_u.T, 1.0))
         q_k = _combine(q, (system.control_dim, n_paths), noise)
         grad_v[k] = q_k.sum(1)
-        grad_gain.addmm_(q_k, torch.sub(states[k], x_ref[:, None], out=deviation).T)
-        # p_k = p_{k+1} + a_x + Λᵀ q: u_k depends on x_k through the gain
-        adjoint, spare = _combine([(adjoint, 1.0)] + a_x, adjoint.shape, adjoint, out=spare).addmm_(gain.T, q_k), \
-            adjoint
-    return rollout, (grad_v, grad_gain)
+        torch.sub(states[k], x_ref[:, None], out=deviation)
+        if gains is not None:
+            # p_k = p_{k+1} + a_x + Λ_kᵀ q: u_k depends on x_k through the gain
+            gain = gains if gains.dim() == 2 else gains[k]
+            (grad_feedback[0] if gains.dim() == 2 else grad_feedback[0][k]).addmm_(q_k, deviation.T)
+            adjoint, spare = _combine([(adjoint, 1.0)] + a_x, adjoint.shape, adjoint, out=spare).addmm_(
+                gain.T, q_k), adjoint
+        else:
+            through_state, *through_params = _feedback_vjp(policy, t, deviation.T, q_k.T)
+            for total, part in zip(grad_feedback, through_params):
+                total += part
+            adjoint, spare = _combine([(adjoint, 1.0)] + a_x + [(through_state.T, 1.0)], adjoint.shape, adjoint,
+                                      out=spare), adjoint
+    return rollout, (grad_v, *grad_feedback)
 
 
 def _accumulate(out: Tensor, term: Tensor, scale: float | Tensor) -> Tensor:

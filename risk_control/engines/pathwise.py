@@ -1,31 +1,35 @@
 """The paper's pathwise gradient (its Proposition on the computation of gradients, docs/method.md §3) on the grid.
 
-Discrete formula. Euler–Maruyama with ``u_k = v_k + Λ (x_k − x_ref_k)`` reads::
+Discrete formula. Euler–Maruyama with ``u_k = v_k + K_λ(t_k, x_k − x_ref_k)`` reads::
 
     x_{k+1} = x_k + b(t_k, x_k, u_k) Δt + σ(t_k, x_k) ΔW_k,      k = 0..S−1
-    J       = Σ_{k<S} f(t_k, x_k, u_k) Δt + g(x_S) + c_v Δt Σ_k |v_k|² + c_λ |Λ|²
+    J       = Σ_{k<S} f(t_k, x_k, u_k) Δt + g(x_S) + c_v Δt Σ_k |v_k|² + c_λ |λ|²
 
-Its one-step Jacobian along the closed loop (K' = Λ) and fundamental matrix are::
+Its one-step Jacobian along the closed loop (K'_k = ∂_δ K(t_k, ·), Λ for a constant gain) and
+fundamental matrix are::
 
-    A_k = I + (∂_x b_k + ∂_u b_k Λ) Δt + ∂_x(σ_k ΔW_k),   φ_0 = I,  φ_{k+1} = A_k φ_k
+    A_k = I + (∂_x b_k + ∂_u b_k K'_k) Δt + ∂_x(σ_k ΔW_k),   φ_0 = I,  φ_{k+1} = A_k φ_k
 
 and, with the row vector (a reverse cumulative sum)::
 
-    I_s = ∂_x g(x_S) φ_S + Σ_{j=s}^{S−1} (∂_x f_j + ∂_u f_j Λ) φ_j Δt,
+    I_s = ∂_x g(x_S) φ_S + Σ_{j=s}^{S−1} (∂_x f_j + ∂_u f_j K'_j) φ_j Δt,
 
 the derivatives are::
 
     g_k      = I_{k+1} φ_{k+1}^{-1} ∂_u b_k Δt + ∂_u f_k Δt           (m,), per path
     ∂J/∂v_k  = g_k + 2 c_v Δt v_k
-    ∂J/∂Λ    = Σ_k g_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ
+    ∂J/∂λ    = Σ_k g_k ∂_λ K(t_k, x_k − x_ref_k) + 2 c_λ λ
+             = Σ_k g_k ⊗ (x_k − x_ref_k) + 2 c_λ Λ          (a constant gain)
 
 Why this is reverse mode on the Euler scheme: v_k moves x_{k+1} by ∂_u b_k Δt,
 and x_j (j > k) then by A_{j−1}⋯A_{k+1} = φ_j φ_{k+1}^{-1}. The chain rule summed
 over every later cost term is I_{k+1} φ_{k+1}^{-1} ∂_u b_k Δt; u_k also enters
 f_k directly, hence ∂_u f_k Δt (the paper's printed ∇_v J leaves that term out).
 So ``I_{k+1} φ_{k+1}^{-1}`` is the adjoint row vector p_{k+1} that backpropagation
-carries, and both engines give the same number up to rounding. Λ enters step k only
-through u_k, with ∂u_k/∂Λ = · ⊗ (x_k − x_ref_k), so its derivative is the Σ above.
+carries, and both engines give the same number up to rounding. λ enters step k only
+through u_k, hence the Σ above: for a gain schedule Λ(t_k) it is Σ_paths g_k ⊗ δ_k per step,
+mapped to λ by one autograd call; for any other feedback, K'_k comes from ``jacrev`` per path
+and ∂_λ from one autograd call over all steps.
 The paper's Riesz gradient in U is ``∂J/∂v_k / Δt``; this module returns the
 Euclidean derivatives, like autograd, and :meth:`Policy.riesz` converts.
 
@@ -46,6 +50,7 @@ import torch
 from torch import Tensor
 from torch.func import jacrev, vmap
 
+from ..feedback import penalty_scale
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs, diffusion_term, simulate
 from ..systems.base import System
@@ -72,13 +77,13 @@ def _step_jacobians(system: System, policy: Policy, k: int, x: Tensor, u: Tensor
 
 
 def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor,
-                      scheme: str = "euler") -> tuple[Rollout, tuple[Tensor, Tensor]]:
-    """∂/∂(v, Λ) of ``sum(weights * J)`` by the fundamental-matrix formula (module docstring).
+                      scheme: str = "euler") -> tuple[Rollout, tuple[Tensor, ...]]:
+    """∂/∂(v, λ) of ``sum(weights * J)`` by the fundamental-matrix formula (module docstring).
 
     noise: (S, N, d) Brownian increments; weights: (N,). Returns the detached rollout
     of these paths (with states (S+1, N, n) and controls (S, N, m)) and the Euclidean
-    derivatives shaped like (feedforward (S, m), gain (m, n)). Policy ``.grad`` is not
-    touched. Milstein is accepted only for additive noise, where it is Euler.
+    derivatives shaped like ``policy.params()``. Policy ``.grad`` is not touched. Milstein is
+    accepted only for additive noise, where it is Euler.
     """
     if scheme == "milstein" and system.noise_type != "additive":
         raise ValueError(f"pathwise_gradient: scheme='milstein' differs from Euler for "
@@ -93,19 +98,23 @@ def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     with torch.no_grad():
         rollout = simulate(system, policy, noise, scheme=scheme, keep_states=True).detach()
     states, controls = rollout.states, rollout.controls
-    gain = policy.gain.detach()
+    deviation = states[:-1] - policy.reference[:-1, None, :]  # (S, N, n)
+    with torch.enable_grad():
+        schedule = policy.gain_schedule()
     n = system.state_dim
     eye = torch.eye(n, dtype=states.dtype, device=states.device)
 
-    # Forward sweep: φ_{k+1} = A_k φ_k and the integrand rows (∂_x f + ∂_u f Λ) φ_k Δt.
+    # Forward sweep: φ_{k+1} = A_k φ_k and the integrand rows (∂_x f + ∂_u f K') φ_k Δt.
     phi = [eye.expand(n_paths, n, n)]
     b_u_all, f_u_all, integrand = [], [], []
     for k in range(steps):
         b_x, b_u, f_x, f_u, sigma_x = _step_jacobians(system, policy, k, states[k], controls[k], noise[k])
-        a_k = eye + (b_x + b_u @ gain) * dt
+        closed = _state_jacobian(policy, schedule, k, deviation[k])  # K'_k: (m, n), or (N, m, n) per path
+        a_k = eye + (b_x + b_u @ closed) * dt
         if sigma_x is not None:
             a_k = a_k + sigma_x
-        integrand.append(((f_x + f_u @ gain).unsqueeze(-2) @ phi[k]).squeeze(-2) * dt)
+        through = f_u @ closed if closed.dim() == 2 else (f_u.unsqueeze(-2) @ closed).squeeze(-2)
+        integrand.append(((f_x + through).unsqueeze(-2) @ phi[k]).squeeze(-2) * dt)
         phi.append(a_k @ phi[k])
         b_u_all.append(b_u)
         f_u_all.append(f_u)
@@ -121,10 +130,35 @@ def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     adjoint = torch.linalg.solve(phi_t[1:], rows.unsqueeze(-2), left=False)  # (S, N, 1, n)
     g = ((adjoint @ b_u_t).squeeze(-2) + f_u_t) * dt  # (S, N, m)
 
-    deviation = states[:-1] - policy.reference[:-1, None, :]  # (S, N, n)
     total = weights.sum()
     grad_v = torch.einsum("i,kim->km", weights, g) \
         + total * 2.0 * system.feedforward_weight * dt * policy.feedforward.detach()
-    grad_gain = torch.einsum("i,kim,kin->mn", weights, g, deviation) \
-        + total * 2.0 * system.gain_weight * gain
-    return rollout, (grad_v, grad_gain)
+    feedback_params = policy.feedback_params()
+    if schedule is not None and schedule.dim() == 2 and len(feedback_params) == 1 \
+            and schedule is feedback_params[0]:  # the constant gain
+        grads = [torch.einsum("i,kim,kin->mn", weights, g, deviation)]
+    elif schedule is not None:  # ∂/∂Λ(t_k), then to λ
+        per_step = torch.einsum("i,kim,kin->kmn", weights, g, deviation)
+        grads = torch.autograd.grad(schedule, feedback_params, per_step.sum(0) if schedule.dim() == 2 else per_step,
+                                    allow_unused=True)
+    else:
+        grads = _feedback_parameter_grads(policy, deviation, weights[None, :, None] * g)
+    factor = total * 2.0 * system.gain_weight * penalty_scale(policy.feedback)
+    grads = [(torch.zeros_like(p) if d is None else d) + factor * p.detach() for p, d in zip(feedback_params, grads)]
+    return rollout, (grad_v, *grads)
+
+
+def _state_jacobian(policy: Policy, schedule: Tensor | None, k: int, deviation: Tensor) -> Tensor:
+    """∂_δ K(t_k, δ) at this step's deviations (N, n): Λ_k (m, n) from a gain schedule, else per path by jacrev."""
+    if schedule is not None:
+        return (schedule if schedule.dim() == 2 else schedule[k]).detach()
+    t = k * policy.dt
+    with torch.no_grad():
+        return vmap(jacrev(lambda d: policy.feedback(t, d[None])[0]))(deviation)
+
+
+def _feedback_parameter_grads(policy: Policy, deviation: Tensor, cotangent: Tensor) -> tuple[Tensor | None, ...]:
+    """Σ_k cotangent_k · ∂_λ K(t_k, δ_k) for deviations (S, N, n) and cotangents (S, N, m), by one autograd call."""
+    with torch.enable_grad():
+        outputs = [policy.feedback(k * policy.dt, deviation[k]) for k in range(deviation.shape[0])]
+        return torch.autograd.grad(outputs, policy.feedback_params(), list(cotangent), allow_unused=True)

@@ -18,7 +18,10 @@ __all__ = ["reverse_gradient"]
 
 
 def reverse_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor,
-                     scheme: str = "euler") -> tuple[Rollout, tuple[Tensor, Tensor]]:
-    """The rollout of ``noise`` (S, N, d) and ∂/∂(v, λ) of Σ_i weights_i J_i, by autograd."""
+                     scheme: str = "euler") -> tuple[Rollout, tuple[Tensor, ...]]:
+    """The rollout of ``noise`` (S, N, d) and ∂/∂(v, λ) of Σ_i weights_i J_i, by autograd
+    (shaped like ``policy.params()``; a parameter the costs do not reach gets zeros)."""
     rollout = simulate(system, policy, noise, scheme=scheme)
-    return rollout, torch.autograd.grad((weights * rollout.costs).sum(), (policy.feedforward, policy.gain))
+    params = policy.params()
+    grads = torch.autograd.grad((weights * rollout.costs).sum(), params, allow_unused=True)
+    return rollout, tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))

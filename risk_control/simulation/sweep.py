@@ -113,11 +113,15 @@ class Sweep:
 
 
 def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, methods: Methods,
-             keep: bool) -> Sweep:
-    """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs."""
+                  keep: bool, gains: Tensor | None) -> Sweep:
+    """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs.
+
+    ``gains``: ``policy.gain_schedule()`` (detached: Λ (m, n) or Λ(t_k) (S, m, n)), applied by one
+    fused matrix product per step; None calls the policy's feedback module at every step.
+    """
     steps, n_paths, _ = noise.shape
     n, dt = system.state_dim, system.dt
-    feedforward, gain, reference = policy.feedforward.detach(), policy.gain.detach(), policy.reference
+    feedforward, reference = policy.feedforward.detach(), policy.reference
     # ping-pong buffers when nothing is kept: memory O(N)
     states = noise.new_empty(steps + 1 if keep else 2, n, n_paths)
     controls = noise.new_empty(steps if keep else 1, system.control_dim, n_paths)
@@ -135,7 +139,10 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
         x = states[k if keep else k % 2]
         u = controls[k if keep else 0]
         torch.sub(x, reference[k, :, None], out=deviation)
-        torch.addmm(feedforward[k, :, None], gain, deviation, out=u)
+        if gains is None:
+            torch.add(feedforward[k, :, None], policy.feedback(t, deviation.T).T, out=u)
+        else:
+            torch.addmm(feedforward[k, :, None], gains if gains.dim() == 2 else gains[k], deviation, out=u)
         if methods.cost_terms is not None:
             cost, hit, grad_x, _ = methods.cost_terms(t, x.T, u.T, reference[k], cost_grads is not None,
                                                       deviation=deviation.T)
@@ -190,6 +197,7 @@ def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "e
     check_inputs(system, policy, noise, scheme)
     methods = Methods.of(system)
     with torch.no_grad():
-        return Rollout.concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme, methods,
-                                                                 keep=False))
-                            for block in path_blocks(system, noise.shape[1], chunk_size)])
+        gains = policy.gain_schedule()
+        return Rollout.concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme,
+                                                                         methods, keep=False, gains=gains))
+                                    for block in path_blocks(system, noise.shape[1], chunk_size)])

@@ -1,0 +1,140 @@
+"""Linear vs time-varying vs MLP feedback at α = 0.05, on both systems, over training seeds.
+
+Each policy is the study's α = 0.05 run (``risk-control train experiment=<system>_cvar``) with
+``policy=<feedback>`` and the per-system feedback settings below, trained by the same trainer
+as the CLI; each is then evaluated on the study's fresh paths (evaluation seed 1000003,
+10^6 paths by default): collisions with 95 % intervals, mean cost, out-of-sample CVaR_0.05 and
+the training wall time. Every finished (system, feedback, seed) writes its own result.json
+atomically, and a rerun skips it, so a stopped comparison goes on where it stopped.
+
+    python scripts/compare_feedback.py                          # seeds 11..15, 10^6 paths
+    python scripts/compare_feedback.py --seeds 0 --paths 100000 # a tuning seed, quickly
+
+Writes ``<out>/<system>/<feedback>/seed<k>/`` (the run and its result.json), then
+``<out>/results.json`` and ``<out>/table.md`` (mean ± sd over the seeds, and every seed's
+intervals).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from risk_control.app.builders import checkpoint_parts
+from risk_control.app.checkpoint import atomic_write_text, load_checkpoint
+from risk_control.app.config import compose_train
+from risk_control.app.training import train
+from risk_control.evaluation import EvaluationResult, evaluate_policy
+from risk_control.risk import CVaR
+
+SYSTEMS = ("unicycle", "astrobee")
+FEEDBACKS = ("linear", "time_varying", "mlp")
+# What each feedback adds to the system's experiment preset (tuned on training seed 0, which
+# the report does not use). Astrobee's controls are forces of ~0.06 N and a torque of ~1e-4 N·m:
+# the MLP's bound is a few times each.
+SETTINGS = {
+    ("astrobee", "mlp"): ["policy.scale=[0.2,0.2,0.002]"],
+}
+EVALUATION_SEED = 1000003  # the study's (conf/reproduce.yaml)
+
+
+def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dict:
+    """Train and evaluate one (system, feedback, seed), or read its finished result."""
+    run_dir = root / system / feedback / f"seed{seed}"
+    done = run_dir / "result.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    overrides = [f"experiment={system}_cvar", f"policy={feedback}", f"scenarios.seed={seed}",
+                 "logging.progress=false", "logging.figure_every=0", f"output_dir={run_dir / 'run'}",
+                 *SETTINGS.get((system, feedback), [])]
+    print(f"{system} {feedback} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
+    start = time.perf_counter()
+    result = train(compose_train(overrides))
+    train_s = time.perf_counter() - start
+    parts = checkpoint_parts(load_checkpoint(result.checkpoint))
+    evaluation = evaluate_policy(parts.system, parts.policy, n_paths=n_paths, seed=EVALUATION_SEED,
+                                 risk=CVaR(0.05), scheme=parts.scheme, keep_costs=False)
+    record = {"system": system, "feedback": feedback, "seed": seed, "overrides": overrides,
+              "train_wall_s": train_s, "iterations": len(result.history["risk"]),
+              "evaluation": evaluation.to_dict()}
+    atomic_write_text(done, json.dumps(record, indent=1))
+    rate = evaluation.collision_rate
+    print(f"  trained in {train_s:.0f} s; collisions {100 * rate.estimate:.3f} % "
+          f"[{100 * rate.low:.3f}, {100 * rate.high:.3f}], CVaR_0.05 {evaluation.cvar_05.estimate:.4g}", flush=True)
+    return record
+
+
+def _spread(values: list[float], digits: int = 3) -> str:
+    mean = statistics.fmean(values)
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{mean:.{digits}g} ± {sd:.{digits - 1}g}" if len(values) > 1 else f"{mean:.{digits}g}"
+
+
+def table(records: list[dict]) -> str:
+    """Markdown: per system, one row per feedback (mean ± sd over seeds), then every seed's intervals."""
+    lines = []
+    for system in SYSTEMS:
+        mine = [r for r in records if r["system"] == system]
+        if not mine:
+            continue
+        seeds = sorted({r["seed"] for r in mine})
+        n_paths = mine[0]["evaluation"]["n_paths"]
+        lines += [f"### {system}: α = 0.05, training seeds {', '.join(map(str, seeds))}, {n_paths:,} fresh paths each",
+                  "", "| feedback | collision % | mean cost | CVaR_0.05 (out of sample) | training wall time (s) |"
+                  " iterations |", "|---|---|---|---|---|---|"]
+        for feedback in FEEDBACKS:
+            rows = [r for r in mine if r["feedback"] == feedback]
+            if not rows:
+                continue
+            pick = lambda key: [r["evaluation"][key]["estimate"] for r in rows]  # noqa: E731
+            lines.append(f"| {feedback} | {_spread([100 * v for v in pick('collision_rate')])} | "
+                         f"{_spread(pick('mean_cost'), 4)} | {_spread(pick('cvar_05'), 4)} | "
+                         f"{_spread([r['train_wall_s'] for r in rows])} | {_spread([r['iterations'] for r in rows])} |")
+        lines += ["", "Per seed, collision % with its 95 % interval:", "",
+                  "| feedback | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
+        for feedback in FEEDBACKS:
+            cells = []
+            for seed in seeds:
+                row = [r for r in mine if r["feedback"] == feedback and r["seed"] == seed]
+                if row:
+                    rate = EvaluationResult.from_dict(row[0]["evaluation"]).collision_rate
+                    cells.append(f"{100 * rate.estimate:.3f} [{100 * rate.low:.3f}, {100 * rate.high:.3f}]")
+                else:
+                    cells.append("—")
+            lines.append(f"| {feedback} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--systems", nargs="+", choices=SYSTEMS, default=list(SYSTEMS))
+    parser.add_argument("--feedbacks", nargs="+", choices=FEEDBACKS, default=list(FEEDBACKS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[11, 12, 13, 14, 15])
+    parser.add_argument("--paths", type=int, default=1_000_000, help="fresh evaluation paths per policy")
+    parser.add_argument("--out", type=Path, default=Path("outputs/feedback_comparison"))
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.paths < 20:
+        parser.error(f"--paths={args.paths}; expected at least 20 (the risk interval's 20 sections)")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    records = []
+    for seed in args.seeds:  # seed-major: an early stop still compares every feedback
+        for system in args.systems:
+            for feedback in args.feedbacks:
+                records.append(_run(system, feedback, seed, args.out, args.paths))
+    atomic_write_text(args.out / "results.json", json.dumps(records, indent=1))
+    markdown = table(records)
+    atomic_write_text(args.out / "table.md", markdown)
+    print(markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
