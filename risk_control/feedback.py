@@ -6,8 +6,9 @@ seconds) and deviations (N, n) to controls (N, m); its parameters are λ. Three 
 * :class:`LinearFeedback`: one constant matrix Λ (m, n), K = Λ δ (the paper's runs, the default);
 * :class:`TimeVaryingFeedback`: a matrix Λ(t), piecewise constant on M equal segments of
   [0, T] or linearly interpolated between M + 1 knots, K = Λ(t) δ;
-* :class:`MLPFeedback`: a small network on (t/T, δ) with output ``scale · tanh(·)``, so K is
-  bounded and Lipschitz (the paper's assumptions on K_λ).
+* :class:`MLPFeedback`: a small network on (t/T, δ) that gives a gain matrix G(t, δ), with
+  K = ``scale · tanh(G δ)``, so K is bounded and Lipschitz (the paper's assumptions on K_λ) and
+  K(t, 0) = 0.
 
 A module that is linear in δ can say so with ``gain_schedule(times) -> Tensor``: the matrix
 Λ(t_k) at each given time, (S, m, n), or one (m, n) matrix when it is constant, differentiable
@@ -109,10 +110,13 @@ class TimeVaryingFeedback(nn.Module):
 
 
 class MLPFeedback(nn.Module):
-    """K(t, δ) = scale · tanh(net(t/T, δ)): ``depth`` hidden layers of ``hidden`` tanh units.
+    """K(t, δ) = scale · tanh(G(t/T, δ) δ): a network G with ``depth`` hidden layers of ``hidden``
+    tanh units gives a state- and time-dependent gain matrix (m, n).
 
-    The output layer starts at zero, so K ≡ 0 at the start as a zero gain is; the output is
-    bounded by ``scale`` (a number, or one per control) and K is smooth and Lipschitz in δ.
+    So K(t, 0) = 0: the network never shifts the control along the reference, which stays v's
+    job (a constant shift of 0.1 rad/s already steers the unicycle into a wall); near x_ref, K is
+    the time-varying gain G(t, 0). The output layer starts at zero, so K ≡ 0 at the start as a zero
+    gain is; |K_i| < ``scale`` (a number, or one per control), and K is smooth and Lipschitz in δ.
     ``penalty_scale`` defaults to 0.01: a light weight decay, as the hidden layers' random start
     alone has |λ|² ≈ 25. ``step_scale``: the trainer steps the weights by η × 0.1, as a
     network's weights take smaller steps than a gain's entries.
@@ -131,6 +135,7 @@ class MLPFeedback(nn.Module):
                                        and math.isfinite(s) for s in scales):
             raise ValueError(f"scale={scale!r}; expected a number > 0 or {m} of them (one per control)")
         self.penalty_scale = _scale("penalty_scale", penalty_scale)
+        self.shape = (m, n)
         generator = torch.Generator().manual_seed(int(seed))
         layers: list[nn.Module] = []
         width = n + 1
@@ -142,19 +147,23 @@ class MLPFeedback(nn.Module):
                 layer.bias.uniform_(-bound, bound, generator=generator)
             layers += [layer, nn.Tanh()]
             width = hidden
-        out = nn.Linear(width, m, dtype=dtype)
+        out = nn.Linear(width, m * n, dtype=dtype)
         nn.init.zeros_(out.weight)
         nn.init.zeros_(out.bias)
         self.net = nn.Sequential(*layers, out)
         self.register_buffer("scale", torch.tensor(scales, dtype=dtype))
 
-    def forward(self, t: float | Tensor, deviation: Tensor) -> Tensor:
-        """K at time ``t`` (a float, or one time per path (N,), as an exported law takes it)."""
+    def gain(self, t: float | Tensor, deviation: Tensor) -> Tensor:
+        """G(t/T, δ): (N, m, n)."""
         if isinstance(t, Tensor):
             phase = (t / self.horizon).to(deviation).reshape(-1, 1).expand(deviation.shape[0], 1)
         else:
             phase = deviation.new_full((deviation.shape[0], 1), t / self.horizon)
-        return self.scale * torch.tanh(self.net(torch.cat([phase, deviation], dim=1)))
+        return self.net(torch.cat([phase, deviation], dim=1)).reshape(-1, *self.shape)
+
+    def forward(self, t: float | Tensor, deviation: Tensor) -> Tensor:
+        """K at time ``t`` (a float, or one time per path (N,), as an exported law takes it)."""
+        return self.scale * torch.tanh((self.gain(t, deviation) @ deviation.unsqueeze(-1)).squeeze(-1))
 
 
 def _scale(name: str, value: object) -> float:

@@ -7,7 +7,8 @@ One run measures, interleaved on the same machine and the same work (Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
 
 - training: forward + backward sample-steps/s of (a) the project's adjoint
-  engine and its autograd ``simulate``; (b) ``torchsde.sdeint(method="euler")``
+  engine (with the constant gain, and with a time-varying gain of 10 segments, each equal to
+  the constant one, as ``policy=time_varying`` trains) and its autograd ``simulate``; (b) ``torchsde.sdeint(method="euler")``
   fed our pre-drawn increments, costs from its returned states, backward through
   its output; (c) a per-step autograd loop written the obvious way;
 - evaluation: forward-only sample-steps/s over 10^6 fresh paths in chunks,
@@ -48,6 +49,7 @@ from risk_control import engines  # noqa: E402
 from risk_control.engines import weighted_gradient  # noqa: E402
 from risk_control.engines.adjoint import adjoint_gradient  # noqa: E402
 from risk_control.evaluation import simulation_threads  # noqa: E402
+from risk_control.feedback import TimeVaryingFeedback  # noqa: E402
 from risk_control.policy import Policy  # noqa: E402
 from risk_control.simulation import NoiseSource, simulate  # noqa: E402
 from risk_control.simulation import fast_rollout  # noqa: E402
@@ -184,11 +186,25 @@ def torchsde_rollout(plain: Plain, policy: Policy, noise: torch.Tensor):
     return running + plain.penalty(policy.feedforward, policy.gain), collided
 
 
+def time_varying(policy: Policy, segments: int = 10) -> Policy:
+    """``policy`` with its gain as a time-varying one: ``segments`` matrices, each equal to it
+    (the same closed loop and, with the default penalty scale 1/M, the same costs)."""
+    m, n = policy.gain.shape
+    feedback = TimeVaryingFeedback(n, m, policy.horizon, segments=segments, dtype=policy.gain.dtype)
+    with torch.no_grad():
+        feedback.gains.copy_(policy.gain.detach().expand(segments, m, n))
+    return Policy(policy.feedforward.detach(), policy.reference, policy.horizon, feedback=feedback)
+
+
 # ----- the methods, each one training step on (noise, weights) -----------------
 def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
     """One forward + backward; returns the costs (N,) for the agreement check."""
     params = (policy.feedforward, policy.gain)
     n_paths = noise.shape[1]
+    if method == "adjoint_tv":
+        varying = _TIME_VARYING.setdefault(id(policy), time_varying(policy))
+        varying.zero_grad(set_to_none=False)
+        return weighted_gradient(system, varying, noise, weights, engine="adjoint").costs
     if method == "adjoint":
         if "adjoint" in engines.ENGINES:  # the registered engine
             policy.zero_grad(set_to_none=False)
@@ -206,6 +222,9 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
         raise ValueError(f"method={method!r}")
     torch.autograd.grad((weights * costs).sum() / n_paths, params)
     return costs.detach()
+
+
+_TIME_VARYING: dict[int, Policy] = {}  # the time-varying copy of each policy, built once
 
 
 def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk: int) -> float:
@@ -306,7 +325,8 @@ def _ratio(value: float, base: float | None, higher_is_better: bool = True) -> s
 
 
 def table(results: dict) -> str:
-    names = {"adjoint": "project: adjoint engine", "autograd": "project: simulate + autograd",
+    names = {"adjoint": "project: adjoint engine", "adjoint_tv": "project: adjoint, time-varying gain",
+             "autograd": "project: simulate + autograd",
              "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop"}
     eval_names = {"adjoint": "project: fast_rollout", "autograd": "project: simulate, no_grad",
                   "plain": "(c) plain loop, no_grad", "noise": "NoiseSource increments alone (a ceiling)"}
@@ -318,8 +338,11 @@ def table(results: dict) -> str:
         lines.append(f"training, N = {n_paths} (M sample-steps/s, forward + backward)")
         for method, row in rows.items():
             b, c = rows.get("torchsde", {}).get("rate"), rows.get("plain", {}).get("rate")
+            constant = rows.get("adjoint", {}).get("rate")
+            share = f"  ({row['rate'] / constant:.2f} of the constant gain's rate)" \
+                if method == "adjoint_tv" and constant else ""
             lines.append(f"  {names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}"
-                         f"{_ratio(row['rate'], b):>9}{_ratio(row['rate'], c):>9}")
+                         f"{_ratio(row['rate'], b):>9}{_ratio(row['rate'], c):>9}{share}")
     ev = results["evaluation"]
     lines.append(f"evaluation, N = {ev['paths']} in chunks of {ev['chunk']} (M sample-steps/s, noise included)")
     for method, row in ev["methods"].items():
@@ -361,7 +384,7 @@ def main(argv=None) -> int:
     sizes = (1024, 4096) if args.quick else (4096, 32768)
     repeats = args.repeats or (2 if args.quick else 5)
     eval_paths = args.eval_paths or (65536 if args.quick else 10**6)
-    methods = ("adjoint", "autograd", "torchsde", "plain")
+    methods = ("adjoint", "adjoint_tv", "autograd", "torchsde", "plain")
     system, policy = make_problem(args.steps)
     results = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
                "machine": machine(), "torch": torch.__version__, "threads": torch.get_num_threads(),

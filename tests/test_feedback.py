@@ -62,6 +62,8 @@ def _problem(preset: str, kind: str):
             draw = torch.randn(param.shape, generator=g, dtype=F64)
             if name == "net.0.weight":  # inputs (t/T, δ)
                 param.copy_(draw / torch.cat([spread.new_ones(1), spread]))
+            elif kind == "mlp" and name.startswith(f"net.{len(feedback.net) - 1}."):  # scale · G about Λ's size
+                param.copy_(draw * float(size.mean() / feedback.scale.mean()) / 6**0.5)
             elif name == "quadratic":  # B δ⊙δ about a tenth of Λ δ
                 param.copy_(0.1 * draw * size[:, None] / spread[None, :])
             elif param.dim() >= 2 and param.shape[-2:] == (system.control_dim, system.state_dim):

@@ -1,5 +1,6 @@
-# The feedback K_λ(t, δ) = scale · tanh(net(t / T, δ)): a small network, bounded and Lipschitz
-# (the paper's assumptions on K), zero at the start (its output layer starts at 0).
+# The feedback K_λ(t, δ) = scale · tanh(G(t / T, δ) δ): a small network G gives a gain matrix that
+# depends on the time and the state; K is bounded and Lipschitz (the paper's assumptions on K),
+# K(t, 0) = 0, and K = 0 at the start (the network's output layer starts at 0).
 #   python scripts/train.py policy=mlp policy.hidden=64 algorithm.eta_gain=0.003
 # algorithm.step_scale applies to v only: the network's weights step by 0.1 × eta_gain (or eta).
 _target_: risk_control.feedback.MLPFeedback
