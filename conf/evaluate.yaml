@@ -3,6 +3,7 @@
 defaults:
   - _self_
   - system: null         # optional check: system=astrobee errors on a unicycle checkpoint
+  - policy: null         # your own feedback's config (--config-dir my_conf policy=mine): admits its class, so that a checkpoint naming it loads
 
 checkpoint: null         # a checkpoint file, a training run directory, or a -m sweep folder (each of its jobs)
 checkpoints: []          # or several, evaluated on the same fresh paths

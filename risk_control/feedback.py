@@ -117,14 +117,14 @@ class MLPFeedback(nn.Module):
     job (a constant shift of 0.1 rad/s already steers the unicycle into a wall); near x_ref, K is
     the time-varying gain G(t, 0). The output layer starts at zero, so K ≡ 0 at the start as a zero
     gain is; |K_i| < ``scale`` (a number, or one per control), and K is smooth and Lipschitz in δ.
-    ``penalty_scale`` defaults to 0.01: a light weight decay, as the hidden layers' random start
-    alone has |λ|² ≈ 25. ``step_scale``: the trainer steps the weights by η × 0.1, as a
+    ``penalty_scale`` defaults to 0.01: a light weight decay, as the hidden layer's random start
+    alone has |λ|² ≈ 6. ``step_scale``: the trainer steps the weights by η × 0.1, as a
     network's weights take smaller steps than a gain's entries.
     """
 
     step_scale = 0.1
 
-    def __init__(self, state_dim: int, control_dim: int, horizon: float, hidden: int = 32, depth: int = 2,
+    def __init__(self, state_dim: int, control_dim: int, horizon: float, hidden: int = 16, depth: int = 1,
                  scale: float | Sequence[float] = 1.0, penalty_scale: float = 0.01, seed: int = 0,
                  dtype: torch.dtype = torch.float64):
         super().__init__()

@@ -40,6 +40,9 @@ FEEDBACKS = ("linear", "time_varying", "mlp")
 SETTINGS = {
     ("astrobee", "mlp"): ["policy.scale=[0.2,0.2,0.002]"],
 }
+# The same iteration budget for every feedback of a system: the unicycle preset's linear gain
+# stops by its rule after ~300 iterations (its budget is 3000); Astrobee's preset runs 1000.
+BUDGET = {"unicycle": ["algorithm.iterations=600"], "astrobee": []}
 EVALUATION_SEED = 1000003  # the study's (conf/reproduce.yaml)
 
 
@@ -51,7 +54,7 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
         return json.loads(done.read_text())
     overrides = [f"experiment={system}_cvar", f"policy={feedback}", f"scenarios.seed={seed}",
                  "logging.progress=false", "logging.figure_every=0", f"output_dir={run_dir / 'run'}",
-                 *SETTINGS.get((system, feedback), [])]
+                 *BUDGET[system], *SETTINGS.get((system, feedback), [])]
     print(f"{system} {feedback} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
     start = time.perf_counter()
     result = train(compose_train(overrides))

@@ -31,6 +31,8 @@ from risk_control.app.checkpoint import load_checkpoint
 from risk_control.app.training import SCALARS, train
 from risk_control.engines import weighted_gradient
 from risk_control.evaluation import evaluate_policy
+from risk_control.feedback import MLPFeedback
+from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, RiskMeasure, WorstCase
 from risk_control.risk.distributed import Communicator, DistributedRisk
 from risk_control.simulation import NoiseSource
@@ -52,9 +54,16 @@ RISKS = {"expectation": Expectation(), "cvar": CVaR(ALPHA), "cvar_tiny": CVaR(0.
          "mean_cvar": MeanCVaR(0.5, 0.1), "semideviation": MeanUpperSemideviation(0.7)}
 
 
-def _problem():
-    """The 20-step unicycle of test_gda's setup: one disc grazing the straight path, a nonzero gain."""
+def _problem(feedback: str = "linear"):
+    """The 20-step unicycle of test_gda's setup: one disc grazing the straight path, a nonzero gain;
+    ``feedback="mlp"``: an MLP feedback instead, its output layer set off zero (every weight trains)."""
     system, policy = grazing_unicycle(steps=20)
+    if feedback == "mlp":
+        network = MLPFeedback(3, 1, system.horizon, hidden=4, depth=1, scale=0.5)
+        with torch.no_grad():
+            network.net[-1].weight.copy_(0.3 * torch.randn(3, 4, generator=torch.Generator().manual_seed(1),
+                                                           dtype=F64))
+        policy = Policy(policy.feedforward.detach(), policy.reference, system.horizon, feedback=network)
     return system, policy, NoiseSource.for_system(system, SEED)
 
 
@@ -66,10 +75,10 @@ def _projection_inputs() -> list[torch.Tensor]:
     return [ties, gauss, torch.full((N_PATHS,), 2.5, dtype=F64), ties * 3.0 + 1e6]
 
 
-def _run_gda(comm: Communicator, fault: str | None = None) -> list[dict]:
+def _run_gda(comm: Communicator, fault: str | None = None, feedback: str = "linear") -> list[dict]:
     """ITERATIONS GDA steps on this rank's shard; per iteration the parameters, the global ζ
     and costs (gathered) and the scalars."""
-    system, policy, source = _problem()
+    system, policy, source = _problem(feedback)
     start, stop = comm.shard(N_PATHS)
     noise = source.increments(start, stop)
     gda = GDA(policy, torch.optim.SGD(policy.parameters(), lr=ETA), CVaR(ALPHA), stop - start, beta=BETA,
@@ -84,9 +93,8 @@ def _run_gda(comm: Communicator, fault: str | None = None) -> list[dict]:
                 os.kill(os.getpid(), signal.SIGSTOP)
             time.sleep(300)  # "hang": a stuck rank; the peer's collective must time out
         step = gda.step(lambda w: weighted_gradient(system, policy, noise, w))
-        trace.append({"scalars": step.scalars(), "feedforward": policy.feedforward.detach().clone(),
-                      "gain": policy.gain.detach().clone(), "zeta": comm.all_gather(gda.zeta),
-                      "costs": comm.all_gather(step.costs)})
+        trace.append({"scalars": step.scalars(), "zeta": comm.all_gather(gda.zeta), "costs": comm.all_gather(step.costs),
+                      **{name: p.detach().clone() for name, p in policy.named_parameters()}})
         print(f"rank {comm.rank} finished iteration {it}", flush=True)
     return trace
 
@@ -124,6 +132,8 @@ def _worker(mode: str, out: Path) -> None:
     with Communicator.from_env(backend="gloo", timeout_s=timeout, device="cpu") as comm:
         result = {"world_size": comm.world_size, "shard": comm.shard(N_PATHS)}
         result["trace"] = _run_gda(comm, fault=None if mode == "agree" else mode)
+        if mode == "agree":  # every parameter of a network feedback is all-reduced too
+            result["trace_mlp"] = _run_gda(comm, feedback="mlp")
         result["risks"] = _risk_checks(comm)
         result["collisions"] = _evaluation_collisions(comm)
         if comm.is_main:
@@ -177,12 +187,25 @@ def test_sharded_gda_iterates_equal_one_process(two_ranks):
     single = _run_gda(Communicator())
     assert len(two_ranks["trace"]) == len(single) == ITERATIONS
     for it, (dist_it, one_it) in enumerate(zip(two_ranks["trace"], single)):
-        for key in ("feedforward", "gain", "zeta", "costs"):
+        for key in ("feedforward", "feedback.gain", "zeta", "costs"):
             assert _close(dist_it[key], one_it[key]), (it, key)
         for key, value in one_it["scalars"].items():
             assert dist_it["scalars"][key] == pytest.approx(value, rel=RTOL, abs=1e-12), (it, key)
     at_bound = int((single[-1]["zeta"] >= 1 / ALPHA - 1e-9).sum())
     assert 0 < at_bound < N_PATHS and single[-1]["scalars"]["step_norm"] > 0
+
+
+def test_sharded_gda_with_an_mlp_feedback_equals_one_process(two_ranks):
+    """With an MLP feedback, 2 ranks take one process's steps too: every network weight, ζ and the
+    costs agree to 1e-6 relative at every iteration, and every weight moved."""
+    single = _run_gda(Communicator(), feedback="mlp")
+    names = [name for name in single[0] if name.startswith("feedback.")]
+    assert len(names) == 4  # two layers' weights and biases
+    for it, (dist_it, one_it) in enumerate(zip(two_ranks["trace_mlp"], single)):
+        for key in ("feedforward", "zeta", "costs", *names):
+            assert _close(dist_it[key], one_it[key]), (it, key)
+    initial = dict(_problem("mlp")[1].named_parameters())
+    assert all(not torch.equal(single[-1][name], initial[name]) for name in names)
 
 
 @pytest.mark.parametrize("name", list(RISKS))

@@ -207,3 +207,56 @@ def test_format2_state_loads_as_linear():
     policy = Policy.from_state(state, 1.0)
     assert isinstance(policy.feedback, LinearFeedback) and torch.equal(policy.gain, state["gain"])
     assert math.isclose(float(policy(0, torch.ones(1, 3, dtype=F64)).detach()[0, 0]), 7.0)
+
+
+@pytest.mark.parametrize("choice, target, keys", [
+    ("time_varying", "risk_control.feedback.TimeVaryingFeedback", {"feedback.gains"}),
+    ("mlp", "risk_control.feedback.MLPFeedback", {"feedback.net.0.weight", "feedback.net.2.bias", "feedback.scale"}),
+])
+def test_the_cli_trains_saves_reloads_and_exports_each_feedback(tmp_path, choice, target, keys):
+    """``policy=<choice>`` trains end to end; the checkpoint carries the module's config node and
+    state; checkpoint_parts rebuilds a policy with the same controls; the exported program agrees."""
+    from risk_control.app.builders import checkpoint_parts
+    from risk_control.app.checkpoint import load_checkpoint
+    from risk_control.app.config import compose_train
+    from risk_control.app.export import export_policy
+    from risk_control.app.training import train
+
+    cfg = compose_train([f"policy={choice}", "policy.hidden=4" if choice == "mlp" else "policy.segments=3",
+                         "system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=3", "logging.progress=false",
+                         "logging.figure_every=0", "reference.iterations=20", "reference.cache=false",
+                         f"output_dir={tmp_path / 'run'}"])
+    result = train(cfg)
+    record = load_checkpoint(result.checkpoint)
+    assert keys <= set(record["policy"]) and "gain" not in record["policy"]
+    parts = checkpoint_parts(record)
+    assert type(parts.policy.feedback).__module__ + "." + type(parts.policy.feedback).__name__ == target
+    for name, value in record["policy"].items():
+        assert torch.equal(parts.policy.state_dict()[name], value), name
+    moved = [name for name in keys if name != "feedback.scale"
+             and float(record["policy"][name].abs().max()) > 0]
+    assert moved, "training moved none of the feedback's parameters"
+    x = parts.policy.reference[5] + 0.05 * torch.randn(7, parts.system.state_dim, dtype=parts.policy.reference.dtype)
+    (program,) = export_policy(parts.policy, tmp_path / "export", ("pt2",))
+    exported = torch.export.load(program).module()
+    times = torch.full((7,), 5 * parts.policy.dt, dtype=x.dtype)
+    with torch.no_grad():
+        assert torch.allclose(exported(times, x), parts.policy(5, x), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["policy=time_varying", "policy.segments=0"], "policy.segments=0 must be a positive integer"),
+    (["policy=time_varying", "policy.interpolation=cubic"], "policy.interpolation='cubic'"),
+    (["policy=mlp", "policy.scale=[1,2]"], "policy: scale=[1, 2]; expected a number > 0 or 1 of them"),
+    (["policy=mlp", "+policy.state_dim=4"], "policy.state_dim"),
+])
+def test_a_bad_policy_config_is_one_line_before_any_simulation(tmp_path, overrides, message):
+    from risk_control.app.builders import build_feedback, build_system
+    from risk_control.app.config import compose_train, validate
+    from risk_control.app.schema import ConfigError
+
+    with pytest.raises(ConfigError) as error:
+        cfg = compose_train([*overrides, f"output_dir={tmp_path}"])
+        validate(cfg)
+        build_feedback(cfg.policy, build_system(cfg.system))
+    assert message in str(error.value) and "\n" not in str(error.value)

@@ -102,7 +102,7 @@ def test_tensorboard_has_every_tag_and_finite_values(tiny_run):
     assert [e.step for e in acc.Histograms("train/costs")] == [0, 2]  # logging.interval=2
     # figure_every=2 gives step 2; the end gives step 3.
     assert [e.step for e in acc.Images("figures/trajectories")] == [2, 3]
-    assert {"figures/cost_density", "figures/gradient_norm"} <= set(tags["images"])
+    assert {"figures/cost_density", "figures/gradient_norm", "figures/policy", "figures/gain"} <= set(tags["images"])
     text = acc.Tensors("config/text_summary")[0].tensor_proto.string_val[0].decode()
     assert text.startswith("```yaml") and "n_paths: 64" in text
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(acc.PluginTagToContent("hparams"))

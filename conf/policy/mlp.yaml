@@ -4,8 +4,8 @@
 #   python scripts/train.py policy=mlp policy.hidden=64 algorithm.eta_gain=0.003
 # algorithm.step_scale applies to v only: the network's weights step by 0.1 × eta_gain (or eta).
 _target_: risk_control.feedback.MLPFeedback
-hidden: 32                 # units per hidden layer
-depth: 2                   # hidden layers (tanh)
+hidden: 16                 # units per hidden layer
+depth: 1                   # hidden layers (tanh); each one more costs about as much again per step
 scale: 1.0                 # the bound on |K_i|: one number, or one per control (in the control's units)
-penalty_scale: 0.01        # c_λ · penalty_scale · |weights|² (a light weight decay: the random start alone has |weights|² ≈ 25)
+penalty_scale: 0.01        # c_λ · penalty_scale · |weights|² (a light weight decay: the random start alone has |weights|² ≈ 6)
 seed: 0                    # the first layers' initial weights (the same on every rank)

@@ -119,6 +119,7 @@ TRAIN_SCHEMA = Node({
 
 EVALUATE_SCHEMA = Node({
     "system": Variants(SYSTEM_SCHEMA.schemas, required=False, nullable=True),
+    "policy": Variants(POLICY_SCHEMA.schemas, required=False, nullable=True),
     "checkpoint": TextOrTexts(nullable=True),
     "checkpoints": Texts(),
     "labels": Texts(names=True),

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflation_table, markdown_table,
                           sample_trajectories, summary_fields, tail_trajectories)
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
-from . import plots
+from . import plots, registry
 from .builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
 from .checkpoint import atomic_write, atomic_write_text, load_checkpoint
 from .cli import file_log, make_run_dir
@@ -56,6 +56,8 @@ def _save_figure(path: Path, figure) -> None:
 def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
     """(label, checkpoint record, parts) for every checkpoint; every check before any simulation."""
     requested = build_system(cfg.system).name if cfg.get("system") else None
+    if cfg.get("policy"):  # the user's own feedback class, named by the command's own config
+        registry.admit("feedback", cfg.policy)
     dtype = resolve_dtype(cfg.dtype) if cfg.dtype else None
     device = resolve_device(cfg.device)
     loaded = []

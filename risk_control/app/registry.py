@@ -32,7 +32,7 @@ from ..systems import Astrobee, Unicycle
 from ..systems.base import System
 from .schema import ConfigError, locate
 
-__all__ = ["register_system", "register_risk", "register_feedback", "build", "registered", "check_plain", "check_plain_tree"]
+__all__ = ["register_system", "register_risk", "register_feedback", "admit", "build", "registered", "check_plain", "check_plain_tree"]
 
 _SYSTEMS: dict[str, type] = {"risk_control.systems.Unicycle": Unicycle, "risk_control.systems.Astrobee": Astrobee}
 _RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
@@ -80,6 +80,16 @@ def register_feedback(cls: type) -> type:
         raise TypeError(f"register_feedback: {cls!r} is not an nn.Module subclass")
     _FEEDBACKS[_target_of(cls)] = cls
     return cls
+
+
+def admit(kind: str, node: DictConfig | dict) -> type:
+    """Register the class a *trusted* node names (the command's own config), without building it,
+    so that a checkpoint naming the same class can be rebuilt; returns the class."""
+    if isinstance(node, DictConfig):
+        node = OmegaConf.to_container(node, resolve=True)
+    if not isinstance(node, dict):
+        raise ConfigError(f"{kind}={node!r} must be a group of keys with a _target_")
+    return _lookup(kind, node.get("_target_"), "policy" if kind == "feedback" else kind, trusted=True)
 
 
 def registered(kind: str) -> list[str]:
