@@ -39,7 +39,7 @@ hydra:
       == Configuration groups ==
       Compose your configuration from those groups (group=option)
 
-      ${config_groups:system}
+      ${config_groups:system,policy}
 
       == Config ==
       Override anything in the config (foo.bar=value)

@@ -161,16 +161,20 @@ def test_a_format_2_checkpoint_written_by_8fb4b20_still_loads_and_evaluates(tmp_
     """tests/data holds a checkpoint that commit 8fb4b20 (the flat layout, before the layer
     subpackages) wrote: ``python scripts/train.py algorithm.iterations=3 scenarios.n_paths=64
     system.steps=20``. It loads, names the same classes, and evaluates; the collision count and
-    mean cost equal a direct simulation of its stored weights on the same fresh paths."""
+    mean cost equal a direct simulation of its stored weights on the same fresh paths. Loading reads
+    it in format 3's terms: its top-level ``gain`` is the linear feedback's, and its config (which
+    predates the policy group) gains the linear policy node."""
     record = load_checkpoint(FORMAT2_FILE)
     assert record["format_version"] == 2 and record["kind"] == "risk_control.checkpoint"
     saved = OmegaConf.create(record["config"])  # the run's config, as YAML text
     assert saved.system._target_ == "risk_control.systems.Unicycle" and saved.risk._target_ == "risk_control.risk.CVaR"
+    assert saved.policy._target_ == "risk_control.feedback.LinearFeedback"
+    assert "gain" not in record["policy"] and record["policy"]["feedback.gain"].shape == (1, 3)
     cfg = _compose("evaluate", [*TINY_EVAL, f"checkpoint={FORMAT2_FILE}", f"output_dir={tmp_path}"])
     (entry,) = evaluation_run.evaluate(cfg)["results"].values()
     system = build_system(_compose("train", ["system.steps=20"]).system, dtype=torch.float32)
     state = record["policy"]
-    policy = Policy(state["feedforward"], state["reference"], system.horizon, gain=state["gain"])
+    policy = Policy(state["feedforward"], state["reference"], system.horizon, gain=state["feedback.gain"])
     noise = NoiseSource.for_system(system, SEED_OFFSET).increments(0, 400, dtype=torch.float32)
     with torch.no_grad():
         rollout = simulate(system, policy, noise)

@@ -100,9 +100,11 @@ def test_every_target_a_config_names_is_a_registered_class():
 
     from risk_control.app import registry
     targets = {m for p in (ROOT / "conf").rglob("*.yaml") for m in re.findall(r"_target_:\s*([\w.]+)", p.read_text())}
-    assert {"risk_control.risk.CVaR", "risk_control.systems.Unicycle", "risk_control.systems.Astrobee"} <= targets
+    assert {"risk_control.risk.CVaR", "risk_control.systems.Unicycle", "risk_control.systems.Astrobee",
+            "risk_control.feedback.TimeVaryingFeedback"} <= targets
     for target in sorted(targets):
-        kind = "optimizer" if target.startswith("torch.") else "system" if ".systems." in target else "risk"
+        kind = "optimizer" if target.startswith("torch.") else "system" if ".systems." in target \
+            else "feedback" if ".feedback." in target else "risk"
         assert target in registry.registered(kind), target
         module, _, name = target.rpartition(".")
         assert isinstance(getattr(importlib.import_module(module), name), type)

@@ -238,8 +238,8 @@ def test_thread_setting_does_not_leak(tmp_path):
 
 
 @pytest.mark.parametrize("script,groups", [
-    ("train", ["system", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"]),
-    ("evaluate", ["system"]),
+    ("train", ["system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"]),
+    ("evaluate", ["system", "policy"]),
     ("reproduce", ["reproduce"]),
 ])
 def test_help_lists_only_the_scripts_own_config_groups(script, groups):
