@@ -49,12 +49,26 @@ BUDGET = {"unicycle": ["algorithm.iterations=600"], "astrobee": []}
 EVALUATION_SEED = 1000003  # the study's (conf/reproduce.yaml)
 
 
+def _feedback_figures(checkpoint: Path) -> dict:
+    """What the feedback does, for the table's "why": the gain ∂u/∂x along x_ref (its Frobenius
+    norm, mean and max over t) and the penalty c_λ·penalty_scale·|λ|² it pays in every path's J."""
+    parts = checkpoint_parts(load_checkpoint(checkpoint))
+    norms = parts.policy.gain_profile().double().square().sum((1, 2)).sqrt()
+    with torch.no_grad():
+        penalty = float(parts.policy.feedback_penalty()) * parts.system.gain_weight
+    return {"gain_norm_mean": float(norms.mean()), "gain_norm_max": float(norms.max()), "gain_penalty": penalty}
+
+
 def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dict:
     """Train and evaluate one (system, feedback, seed), or read its finished result."""
     run_dir = root / system / feedback / f"seed{seed}"
     done = run_dir / "result.json"
     if done.exists():
-        return json.loads(done.read_text())
+        record = json.loads(done.read_text())
+        if "gain_norm_mean" not in record:  # written before these figures were recorded
+            record.update(_feedback_figures(run_dir / "run" / "checkpoints" / "final.pt"))
+            atomic_write_text(done, json.dumps(record, indent=1))
+        return record
     overrides = [f"experiment={system}_cvar", f"policy={feedback}", f"scenarios.seed={seed}",
                  "logging.progress=false", "logging.figure_every=0", f"output_dir={run_dir / 'run'}",
                  *BUDGET[system], *SETTINGS.get((system, feedback), [])]
@@ -67,7 +81,7 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
                                  risk=CVaR(0.05), scheme=parts.scheme, keep_costs=False)
     record = {"system": system, "feedback": feedback, "seed": seed, "overrides": overrides,
               "train_wall_s": train_s, "iterations": len(result.history["risk"]),
-              "evaluation": evaluation.to_dict()}
+              "evaluation": evaluation.to_dict(), **_feedback_figures(result.checkpoint)}
     atomic_write_text(done, json.dumps(record, indent=1))
     rate = evaluation.collision_rate
     print(f"  trained in {train_s:.0f} s; collisions {100 * rate.estimate:.3f} % "
@@ -92,7 +106,8 @@ def table(records: list[dict]) -> str:
         n_paths = mine[0]["evaluation"]["n_paths"]
         lines += [f"### {system}: α = 0.05, training seeds {', '.join(map(str, seeds))}, {n_paths:,} fresh paths each",
                   "", "| feedback | collision % | mean cost | CVaR_0.05 (out of sample) | training wall time (s) |"
-                  " iterations |", "|---|---|---|---|---|---|"]
+                  " iterations, per seed | gain ‖∂u/∂x‖ along x_ref: mean / max over t | its penalty in J |",
+                  "|---|---|---|---|---|---|---|---|"]
         for feedback in FEEDBACKS:
             rows = [r for r in mine if r["feedback"] == feedback]
             if not rows:
@@ -100,7 +115,10 @@ def table(records: list[dict]) -> str:
             pick = lambda key: [r["evaluation"][key]["estimate"] for r in rows]  # noqa: E731
             lines.append(f"| {feedback} | {_spread([100 * v for v in pick('collision_rate')])} | "
                          f"{_spread(pick('mean_cost'), 4)} | {_spread(pick('cvar_05'), 4)} | "
-                         f"{_spread([r['train_wall_s'] for r in rows])} | {_spread([r['iterations'] for r in rows])} |")
+                         f"{_spread([r['train_wall_s'] for r in rows])} | "
+                         f"{' / '.join(str(r['iterations']) for r in rows)} | "
+                         f"{_spread([r['gain_norm_mean'] for r in rows])} / {_spread([r['gain_norm_max'] for r in rows])} | "
+                         f"{_spread([r['gain_penalty'] for r in rows])} |")
         lines += ["", "Per seed, collision % with its 95 % interval:", "",
                   "| feedback | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
         for feedback in FEEDBACKS:
@@ -148,8 +166,38 @@ def main(argv: list[str] | None = None) -> int:
                   f"{platform.python_version()}, torch {torch.__version__}, risk_control {risk_control.__version__}. "
                   "Each run is `risk-control train` with the overrides in results.json "
                   f"(`{args.out}/results.json`); the evaluation paths are the study's (seed {EVALUATION_SEED}).\n\n")
-        atomic_write_text(args.publish / "feedback_comparison.md", header + markdown)
+        figures = _gain_figures(records, args.out, args.publish)
+        links = "".join(f"\n![the feedback gains of {name}]({path.name})\n" for name, path in figures.items())
+        atomic_write_text(args.publish / "feedback_comparison.md", header + markdown + links)
     return 0
+
+
+def _gain_figures(records: list[dict], root: Path, folder: Path) -> dict[str, Path]:
+    """Per system, the gain along x_ref of each feedback at the first seed (plots.gain_figure)."""
+    from risk_control.app import plots
+    from risk_control.app.checkpoint import atomic_write
+
+    written = {}
+    for system in SYSTEMS:
+        mine = [r for r in records if r["system"] == system]
+        if not mine:
+            continue
+        seed = min(r["seed"] for r in mine)
+        policies, parts = {}, None
+        for feedback in FEEDBACKS:
+            file = root / system / feedback / f"seed{seed}" / "run" / "checkpoints" / "final.pt"
+            if file.exists():
+                parts = checkpoint_parts(load_checkpoint(file))
+                policies[feedback] = parts.policy
+        if parts is None:
+            continue
+        figure = plots.gain_figure(policies, parts.system.horizon, control_names=parts.system.control_names,
+                                   state_names=parts.system.state_names,
+                                   title=f"{system}, training seed {seed}: ∂u/∂x along x_ref, by feedback")
+        path = folder / f"feedback_gain_{system}.png"
+        atomic_write(path, lambda handle: figure.savefig(handle, format="png", dpi=110))
+        written[system] = path
+    return written
 
 
 if __name__ == "__main__":

@@ -333,7 +333,7 @@ def gain_figure(policies: dict[str, "object"], horizon: float, control_names: Se
     controls = list(control_names or [f"u{j}" for j in range(m)])
     states = list(state_names or [f"x{j}" for j in range(n)])
     t = np.arange(steps + 1) * horizon / steps
-    fig = Figure(figsize=(8, 2.2 * m + 0.8), layout="constrained")
+    fig = Figure(figsize=(8 + 1.5 * len(profiles), 2.2 * m + 0.8), layout="constrained")
     axes = fig.subplots(m, 1, sharex=True, squeeze=False)[:, 0]
     styles = ("-", "--", ":", "-.")
     for i, (label, profile) in enumerate(profiles.items()):
@@ -344,7 +344,7 @@ def gain_figure(policies: dict[str, "object"], horizon: float, control_names: Se
     for row, ax in enumerate(axes):
         ax.set_ylabel(f"∂{controls[row]}/∂x")
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize="x-small", ncol=min(n, 4))
+    fig.legend(fontsize="x-small", loc="outside right upper")  # beside the panels: the lines stay visible
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title)
     return fig
