@@ -41,7 +41,7 @@ def test_forward_is_feedforward_plus_linear_feedback():
     x = torch.randn(5, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
     v, gain, ref = policy.feedforward.detach(), policy.gain.detach(), policy.reference
     for k in (0, 3, 6):
-        u = policy(k, x)
+        u = policy(k, x).detach()
         assert u.shape == (5, 2)
         for i in range(5):
             for a in range(2):
