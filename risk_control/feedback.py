@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["LinearFeedback", "TimeVaryingFeedback", "MLPFeedback", "LINEAR_NODE", "INTERPOLATIONS",
-           "gain_schedule", "penalty_scale", "check_feedback"]
+           "gain_schedule", "penalty_scale", "check_feedback", "grads_or_zeros"]
 
 INTERPOLATIONS = ("constant", "linear")
 
@@ -180,6 +180,13 @@ def gain_schedule(feedback: nn.Module, times: Sequence[float]) -> Tensor | None:
     """Λ(t_k) (S, m, n), or (m, n) when constant, where the module is linear in δ and says so; else None."""
     method = getattr(feedback, "gain_schedule", None)
     return None if method is None else method(times)
+
+
+def grads_or_zeros(outputs, inputs: Sequence[Tensor], cotangents) -> list[Tensor]:
+    """``torch.autograd.grad`` of ``outputs`` (with ``cotangents``) in each of ``inputs``, zeros for
+    an input they do not reach (a feedback parameter a path never uses, say)."""
+    grads = torch.autograd.grad(outputs, tuple(inputs), cotangents, allow_unused=True)
+    return [torch.zeros_like(x) if g is None else g for x, g in zip(inputs, grads)]
 
 
 def penalty_scale(feedback: nn.Module) -> float:

@@ -36,7 +36,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from ..feedback import penalty_scale
+from ..feedback import grads_or_zeros, penalty_scale
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs
 from ..simulation.scheme import diffusion_term
@@ -100,9 +100,7 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
         schedule = policy.gain_schedule()
     gains = None if schedule is None else schedule.detach()
     grad_v = noise.new_zeros(policy.feedforward.shape)
-    # ∂L/∂Λ(t_k) where there is a schedule, else ∂L/∂λ directly
-    grad_k = [noise.new_zeros(schedule.shape)] if schedule is not None else \
-        [torch.zeros_like(p) for p in feedback_params]
+    grad_k = _feedback_accumulators(policy, gains)
     parts = []
     with torch.no_grad():
         for block in path_blocks(system, n_paths, chunk_size):
@@ -112,13 +110,8 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
             for total, part in zip(grad_k, block_k):
                 total += part
             parts.append(rollout)
-    if schedule is None:
-        grad_feedback = grad_k
-    elif len(feedback_params) == 1 and schedule is feedback_params[0]:
-        grad_feedback = grad_k  # the constant gain: ∂L/∂Λ is ∂L/∂λ
-    else:
-        grad_feedback = list(torch.autograd.grad(schedule, feedback_params, grad_k[0], allow_unused=True))
-        grad_feedback = [torch.zeros_like(p) if g is None else g for p, g in zip(feedback_params, grad_feedback)]
+    # ∂L/∂Λ(t_k) to ∂L/∂λ (for the constant gain, the identity)
+    grad_feedback = grad_k if schedule is None else grads_or_zeros(schedule, feedback_params, grad_k[0])
     with torch.no_grad():
         # the penalty c_v Δt Σ|v_k|² + c_λ |λ|² sits in every path's J
         total = weights.sum()
@@ -129,13 +122,16 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
     return Rollout.concatenate(parts), (grad_v, *grad_feedback)
 
 
-def _feedback_vjp(policy: Policy, t: float, deviation: Tensor, cotangent: Tensor) -> tuple[Tensor, ...]:
-    """(cotangent · ∂_δ K (N, n), cotangent · ∂_λ K per parameter) at time t, by one autograd call."""
-    params = policy.feedback_params()
+def _feedback_accumulators(policy: Policy, gains: Tensor | None) -> list[Tensor]:
+    """Zeros for Σ ∂L/∂Λ(t_k), shaped like ``gains``, or without a schedule for ∂L/∂λ per feedback parameter."""
+    return [torch.zeros_like(gains)] if gains is not None else [torch.zeros_like(p) for p in policy.feedback_params()]
+
+
+def _feedback_vjp(policy: Policy, t: float, deviation: Tensor, cotangent: Tensor) -> list[Tensor]:
+    """[cotangent · ∂_δ K (N, n), cotangent · ∂_λ K per parameter] at time t, by one autograd call."""
     with torch.enable_grad():
         leaf = deviation.detach().requires_grad_(True)
-        grads = torch.autograd.grad(policy.feedback(t, leaf), (leaf, *params), cotangent, allow_unused=True)
-    return tuple(torch.zeros_like(p) if g is None else g for p, g in zip((leaf, *params), grads))
+        return grads_or_zeros(policy.feedback(t, leaf), (leaf, *policy.feedback_params()), cotangent)
 
 
 def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str,
@@ -155,8 +151,7 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
     # between two, so that p_{k+1}, which a system's vjp may return views of, stays intact
     spare, deviation = torch.empty_like(adjoint), noise.new_empty(system.state_dim, n_paths)
     grad_v = noise.new_empty(steps, system.control_dim)
-    grad_feedback = [torch.zeros_like(gains)] if gains is not None else \
-        [torch.zeros_like(p) for p in policy.feedback_params()]
+    grad_feedback = _feedback_accumulators(policy, gains)
     for k in reversed(range(steps)):
         t = k * dt
         x, u, x_ref = states[k].T, controls[k].T, reference[k]

@@ -50,7 +50,7 @@ import torch
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from ..feedback import penalty_scale
+from ..feedback import grads_or_zeros, penalty_scale
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs, diffusion_term, simulate
 from ..systems.base import System
@@ -134,18 +134,13 @@ def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     grad_v = torch.einsum("i,kim->km", weights, g) \
         + total * 2.0 * system.feedforward_weight * dt * policy.feedforward.detach()
     feedback_params = policy.feedback_params()
-    if schedule is not None and schedule.dim() == 2 and len(feedback_params) == 1 \
-            and schedule is feedback_params[0]:  # the constant gain
-        grads = [torch.einsum("i,kim,kin->mn", weights, g, deviation)]
-    elif schedule is not None:  # ∂/∂Λ(t_k), then to λ
-        per_step = torch.einsum("i,kim,kin->kmn", weights, g, deviation)
-        grads = torch.autograd.grad(schedule, feedback_params, per_step.sum(0) if schedule.dim() == 2 else per_step,
-                                    allow_unused=True)
+    if schedule is not None:  # ∂/∂Λ (constant) or ∂/∂Λ(t_k), then to λ (for the constant gain, the identity)
+        shape = "mn" if schedule.dim() == 2 else "kmn"
+        grads = grads_or_zeros(schedule, feedback_params, torch.einsum(f"i,kim,kin->{shape}", weights, g, deviation))
     else:
         grads = _feedback_parameter_grads(policy, deviation, weights[None, :, None] * g)
     factor = total * 2.0 * system.gain_weight * penalty_scale(policy.feedback)
-    grads = [(torch.zeros_like(p) if d is None else d) + factor * p.detach() for p, d in zip(feedback_params, grads)]
-    return rollout, (grad_v, *grads)
+    return rollout, (grad_v, *(d + factor * p.detach() for p, d in zip(feedback_params, grads)))
 
 
 def _state_jacobian(policy: Policy, schedule: Tensor | None, k: int, deviation: Tensor) -> Tensor:
@@ -157,8 +152,8 @@ def _state_jacobian(policy: Policy, schedule: Tensor | None, k: int, deviation: 
         return vmap(jacrev(lambda d: policy.feedback(t, d[None])[0]))(deviation)
 
 
-def _feedback_parameter_grads(policy: Policy, deviation: Tensor, cotangent: Tensor) -> tuple[Tensor | None, ...]:
+def _feedback_parameter_grads(policy: Policy, deviation: Tensor, cotangent: Tensor) -> list[Tensor]:
     """Σ_k cotangent_k · ∂_λ K(t_k, δ_k) for deviations (S, N, n) and cotangents (S, N, m), by one autograd call."""
     with torch.enable_grad():
         outputs = [policy.feedback(k * policy.dt, deviation[k]) for k in range(deviation.shape[0])]
-        return torch.autograd.grad(outputs, policy.feedback_params(), list(cotangent), allow_unused=True)
+        return grads_or_zeros(outputs, policy.feedback_params(), list(cotangent))

@@ -7,9 +7,9 @@ simulation and the foundations.
 """
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
+from ..feedback import grads_or_zeros
 from ..policy import Policy
 from ..simulation import Rollout, simulate
 from ..systems.base import System
@@ -22,6 +22,4 @@ def reverse_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
     """The rollout of ``noise`` (S, N, d) and ∂/∂(v, λ) of Σ_i weights_i J_i, by autograd
     (shaped like ``policy.params()``; a parameter the costs do not reach gets zeros)."""
     rollout = simulate(system, policy, noise, scheme=scheme)
-    params = policy.params()
-    grads = torch.autograd.grad((weights * rollout.costs).sum(), params, allow_unused=True)
-    return rollout, tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
+    return rollout, tuple(grads_or_zeros((weights * rollout.costs).sum(), policy.params(), None))
