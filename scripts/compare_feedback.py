@@ -12,8 +12,10 @@ atomically, and a rerun skips it, so a stopped comparison goes on where it stopp
 
 Writes ``<out>/<system>/<feedback>/seed<k>/`` (the run and its result.json), then
 ``<out>/results.json`` and ``<out>/table.md`` (mean ± sd over the seeds, and every seed's
-intervals); ``--publish docs`` also writes ``docs/feedback_comparison.md``: the table with the
-machine, the versions and the command.
+intervals); ``--publish docs`` also writes ``docs/feedback_comparison.md`` (which feedback wins
+and why, the table with the machine, the versions and the command, the gain figures) and the
+feedback section of ``docs/results.md`` (replaced in place; ``risk-control reproduce
+publish=true`` keeps it).
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ from risk_control.app.config import compose_train
 from risk_control.app.training import train
 from risk_control.evaluation import EvaluationResult, evaluate_policy
 from risk_control.risk import CVaR
+from risk_control.study.report import FEEDBACK_HEADING, spread, with_section
 
 SYSTEMS = ("unicycle", "astrobee")
 FEEDBACKS = ("linear", "time_varying", "mlp")
@@ -89,12 +92,6 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
     return record
 
 
-def _spread(values: list[float], digits: int = 3) -> str:
-    mean = statistics.fmean(values)
-    sd = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:.{digits}g} ± {sd:.{digits - 1}g}" if len(values) > 1 else f"{mean:.{digits}g}"
-
-
 def table(records: list[dict]) -> str:
     """Markdown: per system, one row per feedback (mean ± sd over seeds), then every seed's intervals."""
     lines = []
@@ -113,12 +110,12 @@ def table(records: list[dict]) -> str:
             if not rows:
                 continue
             pick = lambda key: [r["evaluation"][key]["estimate"] for r in rows]  # noqa: E731
-            lines.append(f"| {feedback} | {_spread([100 * v for v in pick('collision_rate')])} | "
-                         f"{_spread(pick('mean_cost'), 4)} | {_spread(pick('cvar_05'), 4)} | "
-                         f"{_spread([r['train_wall_s'] for r in rows])} | "
+            lines.append(f"| {feedback} | {spread([100 * v for v in pick('collision_rate')])} | "
+                         f"{spread(pick('mean_cost'), 4)} | {spread(pick('cvar_05'), 4)} | "
+                         f"{spread([r['train_wall_s'] for r in rows])} | "
                          f"{' / '.join(str(r['iterations']) for r in rows)} | "
-                         f"{_spread([r['gain_norm_mean'] for r in rows])} / {_spread([r['gain_norm_max'] for r in rows])} | "
-                         f"{_spread([r['gain_penalty'] for r in rows])} |")
+                         f"{spread([r['gain_norm_mean'] for r in rows])} / {spread([r['gain_norm_max'] for r in rows])} | "
+                         f"{spread([r['gain_penalty'] for r in rows])} |")
         lines += ["", "Per seed, collision % with its 95 % interval:", "",
                   "| feedback | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
         for feedback in FEEDBACKS:
@@ -133,6 +130,69 @@ def table(records: list[dict]) -> str:
             lines.append(f"| {feedback} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+# What each feedback pays (the registry's defaults, which the comparison keeps): the "price" of a gain.
+PENALTIES = {
+    "linear": "c_λ·|Λ|², the paper's",
+    "time_varying": "c_λ·(1/M)·Σ_j |Λ_j|², so a constant profile costs what the linear gain costs",
+    "mlp": "c_λ·0.01·|w|² on the network's weights, which does not price the gain the network makes",
+}
+
+
+def verdict(records: list[dict]) -> list[str]:
+    """Which feedback wins on each system, and the figures that say why: markdown bullets.
+
+    The winner is the lowest out-of-sample CVaR_0.05 (the risk every policy was trained on),
+    with the seeds at which it beats the linear gain; each other feedback's gain along x_ref,
+    penalty and training time are given as multiples of the linear gain's."""
+    lines = []
+    for system in SYSTEMS:
+        mine = [r for r in records if r["system"] == system]
+        by = {f: [r for r in mine if r["feedback"] == f] for f in FEEDBACKS}
+        by = {f: rows for f, rows in by.items() if rows}
+        if not by:
+            continue
+        mean = lambda f, get: statistics.fmean(get(r) for r in by[f])  # noqa: E731
+        cvar = lambda r: r["evaluation"]["cvar_05"]["estimate"]  # noqa: E731
+        collisions = lambda r: 100 * r["evaluation"]["collision_rate"]["estimate"]  # noqa: E731
+        best = min(by, key=lambda f: mean(f, cvar))
+        fewest = min(by, key=lambda f: mean(f, collisions))
+        n_seeds = len({r["seed"] for r in mine})
+        text = (f"- **{system}** ({n_seeds} seed{'s' * (n_seeds > 1)}): the lowest out-of-sample CVaR₀.₀₅ is "
+                f"**{best}**'s, {mean(best, cvar):.4g}")
+        if "linear" in by and best != "linear":
+            linear = {r["seed"]: cvar(r) for r in by["linear"]}
+            pairs = [(cvar(r), linear[r["seed"]]) for r in by[best] if r["seed"] in linear]
+            text += (f" (linear {mean('linear', cvar):.4g}; lower at {sum(a < b for a, b in pairs)} of "
+                     f"{len(pairs)} seeds)")
+        text += f"; the fewest collisions, **{fewest}**'s: {mean(fewest, collisions):.3g} %"
+        text += f" (linear {mean('linear', collisions):.3g} %)." if "linear" in by and fewest != "linear" else "."
+        lines.append(text)
+        if "linear" not in by:
+            continue
+        for f in by:
+            if f == "linear":
+                continue
+            ratio = lambda key: mean(f, lambda r: r[key]) / mean("linear", lambda r: r[key])  # noqa: E731
+            lines.append(f"  - {f}: its gain ‖∂u/∂x‖ along x_ref averages {ratio('gain_norm_mean'):.2g}× the linear "
+                         f"gain's (peak {ratio('gain_norm_max'):.2g}×), for {ratio('gain_penalty'):.2g}× its penalty "
+                         f"in J; it trains in {ratio('train_wall_s'):.2g}× the linear gain's time.")
+    lines += ["", "What each pays for its gain (c_λ·penalty_scale·|λ|² in every path's cost): "
+              + "; ".join(f"{f}, {text}" for f, text in PENALTIES.items()) + ". A feedback that wins with a gain "
+              "several times the linear one's, for less penalty, wins on a gain its price does not charge."]
+    return lines
+
+
+def results_section(records: list[dict], command: str) -> str:
+    """docs/results.md's feedback section (report.FEEDBACK_HEADING): the verdict, then the table."""
+    return "\n".join([
+        FEEDBACK_HEADING, "",
+        f"Generated by `{command}`, not by the study's run above (whose publishing keeps this section). "
+        "Every policy is the study's α = 0.05 policy of its system and training seed, with `policy=<feedback>`; "
+        f"the evaluation paths are the study's (seed {EVALUATION_SEED}). The gain figures are in "
+        "[feedback_comparison.md](feedback_comparison.md).", "",
+        *verdict(records), "", table(records)]).rstrip() + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,15 +220,20 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown)
     if args.publish is not None:
         import risk_control
+        command = f"python scripts/compare_feedback.py {' '.join(sys.argv[1:] if argv is None else argv)}".rstrip()
         header = ("# Feedback comparison: linear vs time-varying vs MLP at α = 0.05\n\n"
-                  f"Generated by `python scripts/compare_feedback.py {' '.join(sys.argv[1:])}` on "
+                  f"Generated by `{command}` on "
                   f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; python "
                   f"{platform.python_version()}, torch {torch.__version__}, risk_control {risk_control.__version__}. "
                   "Each run is `risk-control train` with the overrides in results.json "
                   f"(`{args.out}/results.json`); the evaluation paths are the study's (seed {EVALUATION_SEED}).\n\n")
         figures = _gain_figures(records, args.out, args.publish)
         links = "".join(f"\n![the feedback gains of {name}]({path.name})\n" for name, path in figures.items())
-        atomic_write_text(args.publish / "feedback_comparison.md", header + markdown + links)
+        atomic_write_text(args.publish / "feedback_comparison.md", header + "\n".join(verdict(records)) + "\n\n"
+                          + markdown + links)
+        results = args.publish / "results.md"
+        atomic_write_text(results, with_section(results.read_text() if results.is_file() else "", FEEDBACK_HEADING,
+                                                results_section(records, command)))
     return 0
 
 

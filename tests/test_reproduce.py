@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 from risk_control.app.checkpoint import load_checkpoint
 from risk_control.app.config import ConfigError, checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
-from risk_control.study.report import SystemOutcome, checks, environment, seed_checks, settling
+from risk_control.study.report import FEEDBACK_HEADING, SystemOutcome, checks, environment, seed_checks, settling
 from risk_control.study.reproduce import _validate
 from risk_control.study.stages import gamma_values, key_of
 
@@ -31,6 +31,7 @@ SEEDS = (11, 12)  # conf/reproduce/test.yaml's training_seeds
 FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
            for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"), (4, "cost_tail"),
                            (5, "policy"))]
+FEEDBACK_SECTION = f"{FEEDBACK_HEADING}\n\nwritten by scripts/compare_feedback.py --publish\n\n### a table\n\n| a |"
 TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
 
 
@@ -45,6 +46,8 @@ def study(tmp_path_factory):
     """One tiny study, published to a temporary docs folder."""
     base = tmp_path_factory.mktemp("reproduce")
     run_dir, docs = base / "run", base / "docs"
+    docs.mkdir()  # an earlier publication: a stale study, and the section the feedback comparison owns
+    (docs / "results.md").write_text(f"# an old study\n\n## Checks\n\nstale\n\n{FEEDBACK_SECTION}\n")
     proc = _run(f"hydra.run.dir={run_dir}", "publish=true", f"docs_dir={docs}", "jobs=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     return run_dir, docs, proc
@@ -196,9 +199,11 @@ def test_table_numbers_are_the_stage_files_numbers(study):
 
 
 def test_publish_copies_results_and_figures(study):
-    """publish=true puts the same results.md, tables and figures under docs_dir."""
+    """publish=true puts the same results.md, tables and figures under docs_dir; the published
+    results.md replaces the old study's sections and keeps the feedback comparison's, at its end."""
     run_dir, docs, _ = study
-    assert (docs / "results.md").read_text() == (run_dir / "results.md").read_text()
+    published, own = (docs / "results.md").read_text(), (run_dir / "results.md").read_text()
+    assert "stale" not in published and published == own.rstrip() + "\n\n" + FEEDBACK_SECTION + "\n"
     for table in (run_dir / "tables").iterdir():
         assert (docs / "tables" / table.name).read_bytes() == table.read_bytes()
     for name in FIGURES:

@@ -434,3 +434,42 @@ def results_markdown(outcomes: dict[str, list[SystemOutcome]], all_checks: list[
 
 def csv_text(rows: list[dict]) -> str:
     return _csv(rows)
+
+
+# ------------------------------------------------------------------ sections other commands own
+# A results.md section that another command writes (scripts/compare_feedback.py --publish), which
+# publishing the study keeps: the study's own sections are rewritten, this one is carried over.
+FEEDBACK_HEADING = "## Feedback: linear vs time-varying vs MLP at α = 0.05"
+CARRIED_SECTIONS = (FEEDBACK_HEADING,)
+
+
+def markdown_section(text: str, heading: str) -> str | None:
+    """The section of ``text`` that starts at the line ``heading`` (a ``## `` heading), up to the
+    next ``## `` heading or the end, without trailing blank lines; None when ``text`` has none."""
+    lines = text.splitlines()
+    if heading not in lines:
+        return None
+    start = lines.index(heading)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[start:end]).rstrip()
+
+
+def with_section(text: str, heading: str, section: str) -> str:
+    """``text`` with its ``heading`` section replaced by ``section`` (which starts with
+    ``heading``), or with ``section`` appended when ``text`` has none. Ends with one newline."""
+    if not section.startswith(heading + "\n"):
+        raise ValueError(f"section starts with {section.splitlines()[0]!r}; expected the heading {heading!r}")
+    old = markdown_section(text, heading)
+    if old is None:
+        return text.rstrip() + "\n\n" + section.rstrip() + "\n"
+    return text.replace(old, section.rstrip(), 1).rstrip() + "\n"
+
+
+def carry_sections(old: str, new: str) -> str:
+    """``new`` (the study's results.md) with every CARRIED_SECTIONS section that ``old`` (the
+    published file it replaces) has and ``new`` lacks."""
+    for heading in CARRIED_SECTIONS:
+        section = markdown_section(old, heading)
+        if section is not None and markdown_section(new, heading) is None:
+            new = with_section(new, heading, section)
+    return new

@@ -15,7 +15,8 @@ after a warm-started retraining. Then write, under the run directory::
     figures/fig{1,2,3}_*_<system>.png
     results.md                     all of it, with machine, versions, commit and command
 
-``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``. ``resume=true`` (the
+``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``; the published
+results.md keeps the sections another command writes there (report.CARRIED_SECTIONS: the feedback comparison). ``resume=true`` (the
 latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
 """
 from __future__ import annotations
@@ -42,8 +43,8 @@ from ..app.config_schema import MAX_SEED, MIN_EVALUATION_PATHS
 from ..app.resume import describe_changes, resume_changes
 from ..app.schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 from ..evaluation import sample_trajectories, tail_trajectories
-from .report import (Check, SystemOutcome, alpha_label, baseline_table, csv_text, environment, figures,
-                     results_markdown, seed_checks, settings_lines, table1, table2)
+from .report import (Check, SystemOutcome, alpha_label, baseline_table, carry_sections, csv_text, environment,
+                     figures, results_markdown, seed_checks, settings_lines, table1, table2)
 from .stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
 
 # Keys that may differ between a run and its resumption: they change no number.
@@ -306,7 +307,8 @@ def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutco
     if cfg.publish:
         docs = Path(cfg.docs_dir)
         (docs / "figures").mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(root / "results.md", docs / "results.md")
+        published = docs / "results.md"  # keeps the sections another command owns (report.CARRIED_SECTIONS)
+        atomic_write_text(published, carry_sections(published.read_text() if published.is_file() else "", markdown))
         for name in names:
             shutil.copyfile(root / "figures" / name, docs / "figures" / name)
         (docs / "tables").mkdir(exist_ok=True)  # every seed's values, behind the mean ± sd cells

@@ -1,0 +1,117 @@
+"""scripts/compare_feedback.py's publishing, and the results.md sections it shares with the study.
+
+The comparison's verdict is computed from its records (which feedback has the lowest
+out-of-sample CVaR_0.05, at how many seeds it beats the linear gain, and each gain, penalty and
+training time as a multiple of the linear one's); these tests check it on records whose answer
+is known by construction. Its section of docs/results.md is replaced in place, and the study's
+publishing (risk_control.study.reproduce) keeps it; the section helpers are checked here, the
+study's use of them in tests/test_reproduce.py.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from risk_control.evaluation import EvaluationResult, Interval
+from risk_control.study.report import FEEDBACK_HEADING, carry_sections, markdown_section, with_section
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("compare_feedback", ROOT / "scripts" / "compare_feedback.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _record(system: str, feedback: str, seed: int, cvar: float, collision: float, gain: float = 1.0,
+            penalty: float = 1.0, wall: float = 10.0) -> dict:
+    point = lambda x: Interval(x, x * 0.9, x * 1.1)  # noqa: E731
+    evaluation = EvaluationResult(n_paths=1000, seed=1000003, inflation=0.0, collisions=int(collision * 1000),
+                                  collision_rate=point(collision), mean_cost=point(cvar / 2), risk_name="CVaR",
+                                  risk=point(cvar), cvar_05=point(cvar), quantiles={}, costs=None, wall_time_s=1.0)
+    return {"system": system, "feedback": feedback, "seed": seed, "overrides": [], "train_wall_s": wall,
+            "iterations": 100, "evaluation": evaluation.to_dict(), "gain_norm_mean": gain,
+            "gain_norm_max": 2 * gain, "gain_penalty": penalty}
+
+
+# The unicycle: time_varying has the lowest mean CVaR and beats linear at seeds 1 and 2, not at 3;
+# the MLP has the fewest collisions with 3× the linear gain for half its penalty.
+RECORDS = [
+    _record("unicycle", "linear", 1, 1.00, 0.0020), _record("unicycle", "linear", 2, 1.00, 0.0020),
+    _record("unicycle", "linear", 3, 1.00, 0.0020),
+    _record("unicycle", "time_varying", 1, 0.80, 0.0015), _record("unicycle", "time_varying", 2, 0.80, 0.0015),
+    _record("unicycle", "time_varying", 3, 1.10, 0.0015),
+    *(_record("unicycle", "mlp", s, 0.95, 0.0001, gain=3.0, penalty=0.5, wall=40.0) for s in (1, 2, 3)),
+]
+
+
+def test_verdict_names_the_winner_its_seeds_and_the_ratios():
+    lines = _script().verdict(RECORDS)
+    head = lines[0]
+    assert head.startswith("- **unicycle** (3 seeds): the lowest out-of-sample CVaR₀.₀₅ is **time_varying**'s, 0.9 ")
+    assert "(linear 1; lower at 2 of 3 seeds)" in head
+    assert "the fewest collisions, **mlp**'s: 0.01 % (linear 0.2 %)" in head
+    mlp = next(line for line in lines if line.startswith("  - mlp:"))
+    assert "averages 3× the linear gain's (peak 3×), for 0.5× its penalty in J; it trains in 4×" in mlp
+    assert not any("astrobee" in line for line in lines)  # no records, no verdict
+    assert "does not price the gain the network makes" in lines[-1]
+
+
+def test_verdict_without_a_linear_row_names_the_winner_only():
+    lines = _script().verdict([r for r in RECORDS if r["feedback"] != "linear"])
+    assert lines[0].endswith("the fewest collisions, **mlp**'s: 0.01 %.") and "linear" not in lines[0]
+    assert not any(line.startswith("  - ") for line in lines)
+
+
+def test_section_helpers_replace_append_and_refuse():
+    study = "# Results\n\n## Checks\n\nok\n\n## Figures\n\n![f](f.png)\n"
+    section = f"{FEEDBACK_HEADING}\n\nfirst\n\n### unicycle\n\n| a |"
+    once = with_section(study, FEEDBACK_HEADING, section)
+    assert once == study + "\n" + section + "\n"
+    assert with_section(once, FEEDBACK_HEADING, section) == once  # idempotent
+    # in the middle: replaced where it stands; the sections around it stay byte for byte
+    middle = "# R\n\n## A\n\na\n\n" + section + "\n\n## B\n\nb\n"
+    replaced = with_section(middle, FEEDBACK_HEADING, f"{FEEDBACK_HEADING}\n\nsecond")
+    assert replaced == "# R\n\n## A\n\na\n\n" + f"{FEEDBACK_HEADING}\n\nsecond" + "\n\n## B\n\nb\n"
+    assert markdown_section(replaced, "## B") == "## B\n\nb" and markdown_section(replaced, "## C") is None
+    with pytest.raises(ValueError, match="expected the heading"):
+        with_section(study, FEEDBACK_HEADING, "## Something else\n\nx")
+
+
+def test_carry_sections_keeps_the_comparison_and_drops_the_old_study():
+    old = f"# old\n\n## Checks\n\nstale\n\n{FEEDBACK_HEADING}\n\nkept\n"
+    new = "# new\n\n## Checks\n\nfresh\n"
+    assert carry_sections(old, new) == new + f"\n{FEEDBACK_HEADING}\n\nkept\n"
+    assert carry_sections("", new) == new  # nothing published before
+    own = new + f"\n{FEEDBACK_HEADING}\n\nits own\n"
+    assert carry_sections(old, own) == own  # a section the new file has is not overwritten
+
+
+def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
+    """--publish replaces docs/results.md's feedback section (the rest stays byte for byte) and
+    writes feedback_comparison.md, from the finished records (no training here: _run is the
+    records' lookup); a second publish gives the same file."""
+    module = _script()
+    lookup = {(r["system"], r["feedback"], r["seed"]): r for r in RECORDS}
+    monkeypatch.setattr(module, "_run", lambda system, feedback, seed, root, n_paths: lookup[(system, feedback, seed)])
+    docs, out = tmp_path / "docs", tmp_path / "out"
+    docs.mkdir()
+    study = "# Results\n\n## Checks\n\nok\n"
+    (docs / "results.md").write_text(study + f"\n{FEEDBACK_HEADING}\n\nan old comparison\n")
+    args = ["--systems", "unicycle", "--seeds", "1", "2", "3", "--out", str(out), "--publish", str(docs)]
+    assert module.main(args) == 0
+    results = (docs / "results.md").read_text()
+    assert results.startswith(study + "\n" + FEEDBACK_HEADING) and "an old comparison" not in results
+    section = markdown_section(results, FEEDBACK_HEADING)
+    assert f"`python scripts/compare_feedback.py {' '.join(args)}`" in section
+    assert "**time_varying**'s, 0.9" in section and "| time_varying | 0.15 ± 0 |" in section
+    assert "**time_varying**'s, 0.9" in (docs / "feedback_comparison.md").read_text()
+    assert json.loads((out / "results.json").read_text()) == [lookup[(s, f, k)] for k in (1, 2, 3)
+                                                              for s in ("unicycle",)
+                                                              for f in ("linear", "time_varying", "mlp")]
+    assert module.main(args) == 0 and (docs / "results.md").read_text() == results
