@@ -54,7 +54,7 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
     lines = _script().verdict(RECORDS)
     head = lines[0]
     assert head.startswith("- **unicycle** (3 seeds): the lowest out-of-sample CVaR₀.₀₅ is **time_varying**'s, 0.9 ")
-    assert "(linear 1; lower at 2 of 3 seeds)" in head
+    assert "(linear 1, lower at 2 of 3 seeds; mlp 0.95, lower at 2 of 3 seeds)" in head
     assert "the fewest collisions, **mlp**'s: 0.01 % (linear 0.2 %)" in head
     mlp = next(line for line in lines if line.startswith("  - mlp:"))
     assert "averages 3× the linear gain's (peak 3×), for 0.5× its penalty in J; it trains in 4×" in mlp
@@ -64,8 +64,23 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
 
 def test_verdict_without_a_linear_row_names_the_winner_only():
     lines = _script().verdict([r for r in RECORDS if r["feedback"] != "linear"])
+    assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]
     assert lines[0].endswith("the fewest collisions, **mlp**'s: 0.01 %.") and "linear" not in lines[0]
     assert not any(line.startswith("  - ") for line in lines)
+
+
+def test_the_linear_rows_are_checked_against_the_studys_table():
+    """Equal collision counts and CVaR at both (system, seed) pairs the study has; one changed
+    count makes it 1 of 2; no shared pair, no line."""
+    module = _script()
+    linear = [r for r in RECORDS if r["feedback"] == "linear"]
+    table1 = [{"system": "unicycle", "seed": seed, "key": "gda_a0.05", "collisions": 2,
+               "cvar_05": 1.0} for seed in (1, 2)] + [{"system": "unicycle", "seed": 1, "key": "gda_a1",
+                                                      "collisions": 99, "cvar_05": 3.0}]
+    assert module.study_agreement(linear, table1).endswith("at 2 of 2 (system, seed) pairs.")
+    table1[1]["collisions"] = 3
+    assert module.study_agreement(linear, table1).endswith("at 1 of 2 (system, seed) pairs.")
+    assert module.study_agreement(linear, []) is None
 
 
 def test_section_helpers_replace_append_and_refuse():
@@ -100,7 +115,9 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     lookup = {(r["system"], r["feedback"], r["seed"]): r for r in RECORDS}
     monkeypatch.setattr(module, "_run", lambda system, feedback, seed, root, n_paths: lookup[(system, feedback, seed)])
     docs, out = tmp_path / "docs", tmp_path / "out"
-    docs.mkdir()
+    (docs / "tables").mkdir(parents=True)
+    (docs / "tables" / "table1.json").write_text(json.dumps(
+        [{"system": "unicycle", "seed": s, "key": "gda_a0.05", "collisions": 2, "cvar_05": 1.0} for s in (1, 2, 3)]))
     study = "# Results\n\n## Checks\n\nok\n"
     (docs / "results.md").write_text(study + f"\n{FEEDBACK_HEADING}\n\nan old comparison\n")
     args = ["--systems", "unicycle", "--seeds", "1", "2", "3", "--out", str(out), "--publish", str(docs)]
@@ -110,6 +127,7 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     section = markdown_section(results, FEEDBACK_HEADING)
     assert f"`python scripts/compare_feedback.py {' '.join(args)}`" in section
     assert "**time_varying**'s, 0.9" in section and "| time_varying | 0.15 ± 0 |" in section
+    assert "equal tables/table1.json's at 3 of 3 (system, seed) pairs" in section
     assert "**time_varying**'s, 0.9" in (docs / "feedback_comparison.md").read_text()
     assert json.loads((out / "results.json").read_text()) == [lookup[(s, f, k)] for k in (1, 2, 3)
                                                               for s in ("unicycle",)
