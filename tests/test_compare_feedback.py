@@ -31,7 +31,7 @@ def _script():
 def _record(system: str, feedback: str, seed: int, cvar: float, collision: float, gain: float = 1.0,
             penalty: float = 1.0, wall: float = 10.0) -> dict:
     point = lambda x: Interval(x, x * 0.9, x * 1.1)  # noqa: E731
-    evaluation = EvaluationResult(n_paths=1000, seed=1000003, inflation=0.0, collisions=int(collision * 1000),
+    evaluation = EvaluationResult(n_paths=1000, seed=1000003, inflation=0.0, collisions=round(collision * 1000),
                                   collision_rate=point(collision), mean_cost=point(cvar / 2), risk_name="CVaR",
                                   risk=point(cvar), cvar_05=point(cvar), quantiles={}, costs=None, wall_time_s=1.0)
     return {"system": system, "feedback": feedback, "seed": seed, "overrides": [], "train_wall_s": wall,
@@ -46,7 +46,7 @@ RECORDS = [
     _record("unicycle", "linear", 3, 1.00, 0.0020),
     _record("unicycle", "time_varying", 1, 0.80, 0.0015), _record("unicycle", "time_varying", 2, 0.80, 0.0015),
     _record("unicycle", "time_varying", 3, 1.10, 0.0015),
-    *(_record("unicycle", "mlp", s, 0.95, 0.0001, gain=3.0, penalty=0.5, wall=40.0) for s in (1, 2, 3)),
+    *(_record("unicycle", "mlp", s, 0.95, 0.001, gain=3.0, penalty=0.5, wall=40.0) for s in (1, 2, 3)),
 ]
 
 
@@ -55,7 +55,7 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
     head = lines[0]
     assert head.startswith("- **unicycle** (3 seeds): the lowest out-of-sample CVaR₀.₀₅ is **time_varying**'s, 0.9 ")
     assert "(linear 1, lower at 2 of 3 seeds; mlp 0.95, lower at 2 of 3 seeds)" in head
-    assert "the fewest collisions, **mlp**'s: 0.01 % (linear 0.2 %)" in head
+    assert "the fewest collisions, **mlp**'s: 0.1 % (3 of 3,000 paths; linear 0.2 %)" in head
     mlp = next(line for line in lines if line.startswith("  - mlp:"))
     assert "averages 3× the linear gain's (peak 3×), for 0.5× its penalty in J; it trains in 4×" in mlp
     assert not any("astrobee" in line for line in lines)  # no records, no verdict
@@ -65,7 +65,8 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
 def test_verdict_without_a_linear_row_names_the_winner_only():
     lines = _script().verdict([r for r in RECORDS if r["feedback"] != "linear"])
     assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]
-    assert lines[0].endswith("the fewest collisions, **mlp**'s: 0.01 %.") and "linear" not in lines[0]
+    assert lines[0].endswith("the fewest collisions, **mlp**'s: 0.1 % (3 of 3,000 paths).")
+    assert "linear" not in lines[0]
     assert not any(line.startswith("  - ") for line in lines)
 
 
