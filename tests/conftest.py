@@ -12,8 +12,12 @@ import pytest
 from risk_control.app.reference_cache import CACHE_ENV
 
 # The reference-solve cache of the whole session (subprocesses inherit it): never the user's.
-os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="risk_control_test_cache_")
-atexit.register(shutil.rmtree, os.environ[CACHE_ENV], True)
+# Under pytest-xdist the controller makes it and removes it at exit; its workers, which it
+# starts after loading this file, inherit it, so that each reference is solved once per run.
+_PREFIX = "risk_control_test_cache_"
+if not (os.environ.get("PYTEST_XDIST_WORKER") and Path(os.environ.get(CACHE_ENV, "")).name.startswith(_PREFIX)):
+    os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix=_PREFIX)
+    atexit.register(shutil.rmtree, os.environ[CACHE_ENV], True)
 
 ROOT = Path(__file__).resolve().parents[1]
 
