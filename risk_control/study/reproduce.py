@@ -16,8 +16,8 @@ after a warm-started retraining. Then write, under the run directory::
     results.md                     all of it, with machine, versions, commit and command
 
 ``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``; the published
-results.md keeps the sections another command writes there (report.CARRIED_SECTIONS: the feedback comparison). ``resume=true`` (the
-latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
+results.md keeps the sections another command writes there (report.CARRIED_SECTIONS: the feedback comparison).
+``resume=true`` (the latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
 """
 from __future__ import annotations
 
