@@ -36,7 +36,8 @@ def _record(system: str, feedback: str, seed: int, cvar: float, collision: float
                                   risk=point(cvar), cvar_05=point(cvar), quantiles={}, costs=None, wall_time_s=1.0)
     return {"system": system, "feedback": feedback, "seed": seed, "overrides": [], "train_wall_s": wall,
             "iterations": 100, "evaluation": evaluation.to_dict(), "gain_norm_mean": gain,
-            "gain_norm_max": 2 * gain, "gain_penalty": penalty}
+            "gain_norm_max": 2 * gain, "gain_penalty": penalty,
+            "penalty_scale": {"linear": 1.0, "time_varying": 0.1, "mlp": 0.01}[feedback]}
 
 
 # The unicycle: time_varying has the lowest mean CVaR and beats linear at seeds 1 and 2, not at 3;
@@ -59,7 +60,8 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
     mlp = next(line for line in lines if line.startswith("  - mlp:"))
     assert "averages 3× the linear gain's (peak 3×), for 0.5× its penalty in J; it trains in 4×" in mlp
     assert not any("astrobee" in line for line in lines)  # no records, no verdict
-    assert "does not price the gain the network makes" in lines[-1]
+    assert "time_varying, c_λ·0.1·|λ|² on Λ_j summed over the segments (1/M," in lines[-1]
+    assert "mlp, c_λ·0.01·|λ|² on the network's weights (which does not price the gain the network makes)" in lines[-1]
 
 
 def test_verdict_without_a_linear_row_names_the_winner_only():
@@ -129,6 +131,7 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     assert f"`python scripts/compare_feedback.py {' '.join(args)}`" in section
     assert "**time_varying**'s, 0.9" in section and "| time_varying | 0.15 ± 0 |" in section
     assert "equal tables/table1.json's at 3 of 3 (system, seed) pairs" in section
+    assert "(unicycle: `algorithm.iterations=600`; astrobee mlp: `policy.scale=[0.2,0.2,0.002]`)" in section
     assert "**time_varying**'s, 0.9" in (docs / "feedback_comparison.md").read_text()
     assert json.loads((out / "results.json").read_text()) == [lookup[(s, f, k)] for k in (1, 2, 3)
                                                               for s in ("unicycle",)
