@@ -11,7 +11,7 @@ labels: []               # column names for `checkpoints` (default: the training
 
 n_paths: 1000000         # fresh evaluation paths
 seed: null               # null: the training seed + 1000003; the training seed itself is refused
-chunk_size: 32768        # paths simulated at once (bounds memory)
+chunk_size: 65536        # paths simulated at once by each of the (two) workers (bounds memory)
 scheme: null             # null: the training scheme
 dtype: null              # null: the training dtype (float32 | float64)
 device: auto             # cpu | cuda | auto

@@ -23,7 +23,6 @@ method's costs are checked against the adjoint engine's first.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import importlib.util
 import json
@@ -33,6 +32,7 @@ import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 # OpenMP reads its wait policy once, at start-up: set it before torch loads. On a shared
 # machine libgomp's default spin-waiting lets idle worker threads steal the cores (every
@@ -48,15 +48,15 @@ import torch  # noqa: E402
 from risk_control import engines  # noqa: E402
 from risk_control.engines import weighted_gradient  # noqa: E402
 from risk_control.engines.adjoint import adjoint_gradient  # noqa: E402
-from risk_control.evaluation import simulation_threads  # noqa: E402
+from risk_control.evaluation import chunk_rollouts, default_workers, simulation_threads  # noqa: E402
 from risk_control.feedback import TimeVaryingFeedback  # noqa: E402
 from risk_control.policy import Policy  # noqa: E402
 from risk_control.simulation import NoiseSource, simulate  # noqa: E402
-from risk_control.simulation import fast_rollout  # noqa: E402
 from risk_control.systems import Astrobee  # noqa: E402
 
 DTYPE = torch.float32
 TRAIN_SEED, EVAL_SEED = 0, 1
+SECTIONS = ("training", "evaluation", "memory")
 
 
 # ----- the problem ------------------------------------------------------------
@@ -230,17 +230,32 @@ _TIME_VARYING: dict[int, Policy] = {}  # the time-varying copy of each policy, b
 def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk: int) -> float:
     """Fresh noise (drawn on the system's device), costs and collisions over n_paths in chunks;
     returns the collision rate."""
-    source, hits = NoiseSource.for_system(system, EVAL_SEED), 0
-    project = method == "adjoint"
-    # the project does what evaluate_policy does: the next chunk's noise is drawn on a worker
-    # thread, on the core that one torch thread fewer leaves free
-    with torch.no_grad(), simulation_threads(system.device) if project else contextlib.nullcontext():
-        for _, _, dw in source.chunks(n_paths, chunk, dtype=DTYPE, device=system.device, prefetch=project):
+    if method == "adjoint":  # what evaluate_policy runs, without its statistics
+        hits = sum(int(rollout.collided.sum()) for *_, rollout in
+                   chunk_rollouts(system, policy, n_paths=n_paths, seed=EVAL_SEED, chunk_size=chunk))
+        return hits / n_paths
+    source = NoiseSource.for_system(system, EVAL_SEED)
+    draw = dict(dtype=DTYPE, device=system.device)
+    if method == "noise_workers":  # the increments alone, drawn by evaluate_policy's workers at once
+        workers = default_workers(system.device)
+        free = [torch.empty(system.steps, chunk, system.noise_dim, **draw) for _ in range(workers)]
+
+        def fill(bounds: tuple[int, int]) -> None:
+            lo, hi = bounds
+            buffer = free.pop()  # never empty: at most `workers` fills run at once
+            source.increments(lo, hi, **draw, out=buffer if hi - lo == chunk else None)
+            free.append(buffer)
+
+        with simulation_threads(system.device, workers), ThreadPoolExecutor(workers) as pool:
+            list(pool.map(fill, [(lo, min(lo + chunk, n_paths)) for lo in range(0, n_paths, chunk)]))
+        return 0.0
+    hits = 0
+    # the noise alone is drawn as one stream into reused buffers, the ceiling of one drawing thread
+    with torch.no_grad():
+        for _, _, dw in source.chunks(n_paths, chunk, **draw, reuse=method == "noise"):
             if method == "noise":  # the increments alone: a floor under every method's time
                 continue
-            if method == "adjoint":
-                collided = fast_rollout(system, policy, dw).collided
-            elif method == "autograd":
+            if method == "autograd":
                 collided = simulate(system, policy, dw).collided
             else:
                 collided = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, dw)[1]
@@ -328,8 +343,9 @@ def table(results: dict) -> str:
     names = {"adjoint": "project: adjoint engine", "adjoint_tv": "project: adjoint, time-varying gain",
              "autograd": "project: simulate + autograd",
              "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop"}
-    eval_names = {"adjoint": "project: fast_rollout", "autograd": "project: simulate, no_grad",
-                  "plain": "(c) plain loop, no_grad", "noise": "NoiseSource increments alone (a ceiling)"}
+    eval_names = {"adjoint": "project: evaluate_policy's chunk_rollouts", "autograd": "project: simulate, no_grad",
+                  "plain": "(c) plain loop, no_grad", "noise": "NoiseSource increments alone (a ceiling)",
+                  "noise_workers": "the increments alone, by the same workers"}
     lines = [f"{results['machine']['cpu']}, {results['machine']['cores']} cores, {results['threads']} threads, "
              f"OMP_WAIT_POLICY {results['omp_wait_policy']}, torch {results['torch']}, {results['date']}, "
              f"load average {results['load_average_start'][0]:.1f} at start",
@@ -343,21 +359,28 @@ def table(results: dict) -> str:
                 if method == "adjoint_tv" and constant else ""
             lines.append(f"  {names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}"
                          f"{_ratio(row['rate'], b):>9}{_ratio(row['rate'], c):>9}{share}")
-    ev = results["evaluation"]
-    lines.append(f"evaluation, N = {ev['paths']} in chunks of {ev['chunk']} (M sample-steps/s, noise included)")
-    for method, row in ev["methods"].items():
-        c = ev["methods"].get("plain", {}).get("rate")
+    ev = results.get("evaluation")
+    if ev:
+        lines.append(f"evaluation, N = {ev['paths']} in chunks of {ev['chunk']}, {ev.get('workers', 1)} worker(s) "
+                     "(M sample-steps/s, noise included)")
         noise = ev["methods"].get("noise", {}).get("rate")
-        share = f"  ({row['rate'] / noise:.2f} of the noise rate)" if noise and method != "noise" else ""
-        lines.append(f"  {eval_names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}{'—':>9}"
-                     f"{_ratio(row['rate'], c):>9}{share}")
-    mem = results["memory"]
-    lines.append(f"training memory, N = {mem['paths']} (peak bytes per sample-step; ratio = saving)")
-    for method, row in mem["methods"].items():
-        b, c = mem["methods"].get("torchsde", {}).get("bytes_per_sample_step"), \
-            mem["methods"].get("plain", {}).get("bytes_per_sample_step")
-        v = row["bytes_per_sample_step"]
-        lines.append(f"  {names[method]:<46}{v:>10.1f}{'—':>14}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
+        both = ev["methods"].get("noise_workers", {}).get("rate")
+        for method, row in ev["methods"].items():
+            c = ev["methods"].get("plain", {}).get("rate")
+            share = ""
+            if noise and not method.startswith("noise"):
+                share = f"  ({row['rate'] / noise:.2f} of the noise rate" + \
+                    (f", {row['rate'] / both:.2f} of the workers' noise rate)" if both and method == "adjoint" else ")")
+            lines.append(f"  {eval_names[method]:<46}{row['rate'] / 1e6:>10.2f}{_spread(row):>14}{'—':>9}"
+                         f"{_ratio(row['rate'], c):>9}{share}")
+    mem = results.get("memory")
+    if mem:
+        lines.append(f"training memory, N = {mem['paths']} (peak bytes per sample-step; ratio = saving)")
+        for method, row in mem["methods"].items():
+            b, c = mem["methods"].get("torchsde", {}).get("bytes_per_sample_step"), \
+                mem["methods"].get("plain", {}).get("bytes_per_sample_step")
+            v = row["bytes_per_sample_step"]
+            lines.append(f"  {names[method]:<46}{v:>10.1f}{'—':>14}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
     return "\n".join(lines)
 
 
@@ -372,6 +395,8 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-chunk", type=int, default=65536)
     parser.add_argument("--omp-wait", choices=("active", "passive"), default=None,
                         help="OMP_WAIT_POLICY for this run and its memory probes (default: the environment's)")
+    parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
+                        help="what to measure (default: all); e.g. --sections evaluation for the evaluation alone")
     parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--probe-paths", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -391,7 +416,7 @@ def main(argv=None) -> int:
                "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset (libgomp spins)"),
                "load_average_start": os.getloadavg(), "steps": args.steps, "dtype": str(DTYPE),
                "repeats": repeats, "training": {}, "agreement": {}}
-    for n_paths in sizes:
+    for n_paths in sizes if "training" in args.sections else ():
         noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
         weights = make_weights(n_paths)
         reference = train_step("adjoint", system, policy, noise, weights)
@@ -402,28 +427,33 @@ def main(argv=None) -> int:
         results["training"][n_paths] = {m: _summary(t, n_paths * args.steps) for m, t in times.items()}
         print(f"training N={n_paths}: " + ", ".join(f"{m} {r['seconds']:.3f}s (cpu {r['cpu_seconds']:.3f}s)"
                                                     for m, r in results["training"][n_paths].items()), flush=True)
-    del noise
-    eval_methods = ("adjoint", "autograd", "plain", "noise")
-    rates = {}
-    times = interleaved({m: (lambda m=m: rates.__setitem__(m, eval_pass(m, system, policy, eval_paths,
-                                                                         args.eval_chunk)))
-                         for m in eval_methods}, 2 if args.quick else 3,
-                        warmups={m: (lambda m=m: eval_pass(m, system, policy, 4096, 4096)) for m in eval_methods})
-    results["evaluation"] = {"paths": eval_paths, "chunk": args.eval_chunk, "collision_rate": rates,
-                             "methods": {m: _summary(t, eval_paths * args.steps) for m, t in times.items()}}
-    print("evaluation: " + ", ".join(f"{m} {r['seconds']:.2f}s (cpu {r['cpu_seconds']:.2f}s)"
-                                     for m, r in results["evaluation"]["methods"].items()), flush=True)
-    mem_paths = sizes[-1]
-    results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads)
-                                                         for m in methods}}
+        del noise
+    if "evaluation" in args.sections:
+        eval_methods = ("adjoint", "autograd", "plain", "noise", "noise_workers")
+        rates = {}
+        times = interleaved({m: (lambda m=m: rates.__setitem__(m, eval_pass(m, system, policy, eval_paths,
+                                                                             args.eval_chunk)))
+                             for m in eval_methods}, 2 if args.quick else 3,
+                            warmups={m: (lambda m=m: eval_pass(m, system, policy, 4096, 4096)) for m in eval_methods})
+        results["evaluation"] = {"paths": eval_paths, "chunk": args.eval_chunk, "collision_rate": rates,
+                                 "workers": default_workers(system.device),
+                                 "methods": {m: _summary(t, eval_paths * args.steps) for m, t in times.items()}}
+        print("evaluation: " + ", ".join(f"{m} {r['seconds']:.2f}s (cpu {r['cpu_seconds']:.2f}s)"
+                                         for m, r in results["evaluation"]["methods"].items()), flush=True)
+    if "memory" in args.sections:
+        mem_paths = sizes[-1]
+        results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads)
+                                                             for m in methods}}
     results["load_average_end"] = os.getloadavg()
     results["table"] = table(results)
     print(results["table"])
     print("cost agreement with the adjoint engine (max relative):",
           ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()))
-    if args.out:
-        with open(args.out, "w") as out:
+    if args.out:  # atomically: an interrupted write leaves no half file
+        partial = f"{args.out}.partial"
+        with open(partial, "w") as out:
             json.dump(results, out, indent=2)
+        os.replace(partial, args.out)
     return 0
 
 

@@ -10,6 +10,7 @@ from statistics import NormalDist
 import subprocess
 import sys
 import textwrap
+import threading
 
 import numpy as np
 import pytest
@@ -18,13 +19,13 @@ from scipy import stats
 
 from risk_control.app.plots import (cost_density_figure, cost_tail_figure, gradient_norm_figure, policy_figure,
                                     trajectories_figure)
-from risk_control.evaluation import (TABLE_ROWS, EvaluationResult, collision_interval, evaluate_policy,
+from risk_control.evaluation import (TABLE_ROWS, EvaluationResult, chunk_rollouts, collision_interval, evaluate_policy,
                                      format_collision, inflation_sweep, inflation_table, markdown_table,
                                      mean_interval, risk_interval, sample_trajectories, simulation_threads,
                                      student_t_quantile, tail_trajectories)
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanUpperSemideviation
-from risk_control.simulation import NoiseSource, simulate
+from risk_control.simulation import NoiseSource, fast_rollout, simulate
 from risk_control.systems import Unicycle
 
 F64 = torch.float64
@@ -212,6 +213,65 @@ def test_evaluate_policy_is_chunk_independent_and_matches_simulate():
     assert results[0].quantiles["q99"] == pytest.approx(np.quantile(direct.costs.numpy(), 0.99), rel=1e-12)
     shifted = evaluate_policy(system, policy, n_paths=1000, seed=seed, chunk_size=300, start=2000)
     torch.testing.assert_close(shifted.costs, direct.costs[2000:].float(), rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_chunk_rollouts_give_each_path_the_same_rollout_whatever_the_workers(workers):
+    """Workers that each draw and sweep their own chunks (into reused buffers, a shorter last
+    chunk included) yield the chunks in order, and every path's cost and collision flag are
+    bit for bit those of one sweep over all the paths at once; both agree with `simulate`."""
+    system, policy = _setup()
+    n, seed, start = 2500, 7, 300
+    noise = NoiseSource.for_system(system, seed).increments(start, start + n)
+    with torch.no_grad():
+        whole = fast_rollout(system, policy, noise, chunk_size=n)
+        direct = simulate(system, policy, noise)
+    torch.set_num_threads(2)  # shared among the workers inside, given back after
+    chunks = list(chunk_rollouts(system, policy, n_paths=n, seed=seed, chunk_size=700, start=start, workers=workers))
+    assert torch.get_num_threads() == 2
+    assert [(lo, hi) for lo, hi, _ in chunks] == [(0, 700), (700, 1400), (1400, 2100), (2100, 2500)]
+    assert torch.equal(torch.cat([r.costs for *_, r in chunks]), whole.costs)
+    assert torch.equal(torch.cat([r.collided for *_, r in chunks]), whole.collided)
+    assert 0.2 < whole.collided.double().mean() < 0.8 and torch.equal(whole.collided, direct.collided)
+    torch.testing.assert_close(whole.costs, direct.costs, rtol=1e-12, atol=0)
+    result = evaluate_policy(system, policy, n_paths=n, seed=seed, chunk_size=700, start=start, workers=workers)
+    assert result.collisions == int(whole.collided.sum()) and torch.equal(result.costs, whole.costs.float())
+
+
+def test_chunk_rollouts_stopped_early_leave_no_worker_behind(monkeypatch):
+    """A consumer that stops after one chunk (a break, an error, Ctrl-C) ends the workers, and
+    torch's thread count is given back; an error inside a worker reaches the caller as itself."""
+    system, policy = _setup()
+    torch.set_num_threads(2)
+    stream = chunk_rollouts(system, policy, n_paths=5000, seed=1, chunk_size=500, workers=2)
+    next(stream)
+    assert torch.get_num_threads() == 1  # one each for the two workers while they run
+    stream.close()
+    assert torch.get_num_threads() == 2
+    assert not [t for t in threading.enumerate() if t.name.startswith("evaluate")]
+    import risk_control.evaluation.paths as paths  # the module whose workers call fast_rollout
+    calls, real = [], paths.fast_rollout
+
+    def fails_third(*args, **kw):
+        calls.append(threading.current_thread().name)
+        if len(calls) == 3:
+            raise RuntimeError("inside a worker")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(paths, "fast_rollout", fails_third)
+    with pytest.raises(RuntimeError, match="inside a worker"):
+        evaluate_policy(system, policy, n_paths=5000, seed=1, chunk_size=500, workers=2)
+    assert all(name.startswith("evaluate") for name in calls) and len(calls) < 10  # the rest were cancelled
+    assert not [t for t in threading.enumerate() if t.name.startswith("evaluate")]
+    assert torch.get_num_threads() == 2
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, "2"])
+def test_chunk_rollouts_refuse_a_bad_worker_count(workers):
+    """workers must be a positive integer: one line naming it."""
+    system, policy = _setup()
+    with pytest.raises(ValueError, match=r"^workers=.* must be a positive integer$"):
+        evaluate_policy(system, policy, n_paths=100, seed=1, workers=workers)
 
 
 def test_evaluation_result_to_dict_is_json_ready():
@@ -462,9 +522,9 @@ def test_gradient_norm_figure(tmp_path):
             gradient_norm_figure({"γ = 0": bad})
 
 
-def test_simulation_threads_leaves_one_cpu_thread_to_the_noise_worker_and_restores_the_count():
-    """Inside, torch has one CPU thread fewer (never fewer than 1); after, even on an error, the
-    count it had; on a CUDA device nothing changes."""
+def test_simulation_threads_share_the_cpu_threads_among_the_workers_and_restore_the_count():
+    """Inside, each of the workers gets torch's threads // workers (never fewer than 1); after,
+    even on an error, the count it had; on a CUDA device nothing changes."""
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
@@ -475,6 +535,11 @@ def test_simulation_threads_leaves_one_cpu_thread_to_the_noise_worker_and_restor
             with simulation_threads("cpu"):
                 raise RuntimeError("inside")
         assert torch.get_num_threads() == 2
+        torch.set_num_threads(4)
+        with simulation_threads("cpu", workers=2):
+            assert torch.get_num_threads() == 2
+        with simulation_threads("cpu", workers=3):
+            assert torch.get_num_threads() == 1
         torch.set_num_threads(1)
         with simulation_threads("cpu"):
             assert torch.get_num_threads() == 1

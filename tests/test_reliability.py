@@ -421,8 +421,9 @@ def _results(out: Path) -> dict:
 
 
 def test_ten_to_the_six_paths_fit_in_2_gib(tmp_path, checkpoint):
-    """10^6 fresh paths (steps=20, 32768 per chunk) evaluate within 2 GiB of peak RSS: the work is
-    chunked, only the costs (8 bytes a path) are kept. Peak RSS is the child's ru_maxrss."""
+    """10^6 fresh paths (steps=20, the default 65536 per chunk, two workers) evaluate within 2 GiB
+    of peak RSS: the work is chunked, only the costs (8 bytes a path) are kept. Peak RSS is the
+    child's ru_maxrss."""
     measure = textwrap.dedent("""
         import resource, subprocess, sys
         code = subprocess.call(sys.argv[1:])

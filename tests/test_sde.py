@@ -198,6 +198,35 @@ def test_prefetched_chunks_equal_the_plain_ones_and_stop_cleanly(offset):
     assert not [t for t in threading.enumerate() if t.name.startswith("noise")]
 
 
+@pytest.mark.parametrize("prefetch", [False, True])
+def test_reused_chunk_buffers_hold_the_same_increments(prefetch):
+    """chunks(reuse=True) draws into two buffers in turn (chunk i + 2 lands where chunk i was) and
+    a shorter last chunk into a fresh tensor; each chunk, read before the next is asked for,
+    holds exactly the increments of increments(), paths offset + lo .. offset + hi."""
+    source, offset = NoiseSource(3, 4, 2, 0.1), BLOCK - 3
+    n, chunk = 4 * BLOCK + 50, BLOCK
+    seen = []
+    for lo, hi, dw in source.chunks(n, chunk, offset=offset, prefetch=prefetch, reuse=True):
+        assert torch.equal(dw, source.increments(offset + lo, offset + hi)), (lo, hi)
+        seen.append((hi - lo, dw.data_ptr()))
+    sizes, pointers = zip(*seen)
+    assert sizes == (chunk,) * 4 + (50,)
+    assert pointers[2] == pointers[0] and pointers[3] == pointers[1] and pointers[0] != pointers[1]
+
+
+def test_increments_write_into_a_given_buffer_and_refuse_a_wrong_one():
+    """increments(out=) fills and returns that tensor with the increments it would allocate;
+    a buffer of another shape, dtype or layout is refused in one line naming what it expected."""
+    source = NoiseSource(2, 5, 3, 0.2)
+    out = torch.full((5, 40, 3), math.nan, dtype=torch.float32)
+    assert source.increments(10, 50, dtype=torch.float32, out=out) is out
+    assert torch.equal(out, source.increments(10, 50, dtype=torch.float32))
+    for bad in (torch.empty(5, 41, 3), torch.empty(5, 40, 3, dtype=F64), torch.empty(5, 3, 40).transpose(1, 2)):
+        with pytest.raises(ValueError, match=r"^out: a contiguous torch.float32 tensor of shape \(5, 40, 3\) "
+                                             r"expected, got a .*$"):
+            source.increments(10, 50, dtype=torch.float32, out=bad)
+
+
 def test_increments_differ_across_seeds_and_blocks():
     """Different seeds, and different blocks of one seed, give (uncorrelated) different noise."""
     a = NoiseSource(0, 8, 3, 1.0).increments(0, BLOCK).flatten()

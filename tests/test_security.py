@@ -215,16 +215,16 @@ def test_a_size_that_cannot_fit_is_refused_before_anything_is_allocated(tmp_path
 
 def test_an_evaluation_chunk_beyond_the_2_gib_promise_is_refused():
     """10^6 Astrobee paths in one chunk would hold ~7 GB of noise: refused naming chunk_size; the
-    default chunk (32768) fits, and 10^12 paths cannot keep their costs."""
+    default chunk (65536) fits, and 10^12 paths cannot keep their costs."""
     from risk_control.app.config import check_evaluation_memory
     from risk_control.systems import Astrobee
 
     bee = Astrobee().to(torch.float32)
-    check_evaluation_memory(10**6, 32768, bee)
+    check_evaluation_memory(10**6, 65536, bee)
     with pytest.raises(ConfigError, match="chunk_size=1000000 needs about .* evaluation promises 10\\^6 paths"):
         check_evaluation_memory(10**6, 10**6, bee)
     with pytest.raises(ConfigError, match="n_paths=1000000000000 needs about"):
-        check_evaluation_memory(10**12, 32768, bee)
+        check_evaluation_memory(10**12, 65536, bee)
 
 
 @pytest.mark.parametrize("override", ["risk.alpha=1e-300", "risk=mean_cvar risk.alpha=1e-45"])

@@ -67,10 +67,10 @@ def training_bytes(*, n_paths: int, steps: int, n: int, m: int, d: int, itemsize
 
 
 def evaluation_bytes(*, n_paths: int, chunk_size: int, steps: int, n: int, d: int, itemsize: int) -> int:
-    """The kept costs (float64 and a float32 copy) and three chunks of noise in flight (the one
-    simulated, the one prefetched, the block being drawn) with the chunk's states."""
+    """The kept costs (float64 and a float32 copy) and three chunks of noise in flight (one per
+    worker of evaluation's two, and a shorter last one) with two chunks' states."""
     chunk = min(chunk_size, n_paths)
-    return n_paths * 12 + 3 * chunk * steps * d * itemsize + 4 * chunk * n * itemsize
+    return n_paths * 12 + 3 * chunk * steps * d * itemsize + 8 * chunk * n * itemsize
 
 
 def check_fits(what: str, key: str, value: int, estimate: int, limit: int | None = None) -> None:

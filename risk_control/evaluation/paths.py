@@ -11,7 +11,10 @@ scenarios. May import the engines, the simulation, the risk measures and the fou
 from __future__ import annotations
 
 import math
+import os
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Iterator, Sequence
@@ -20,14 +23,14 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from ..checks import is_int
 from ..policy import Policy
 from ..risk import Expectation, RiskMeasure
-from ..simulation import fast_rollout
-from ..simulation import NoiseSource, simulate
+from ..simulation import NoiseSource, Rollout, fast_rollout, simulate
 from ..systems.base import System
 from .statistics import Interval, as_count, summary_fields
 
-__all__ = ["EvaluationResult", "simulation_threads", "evaluate_policy", "inflation_sweep", "sample_trajectories",
+__all__ = ["EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts", "evaluate_policy", "inflation_sweep", "sample_trajectories",
            "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories"]
 
 
@@ -72,32 +75,105 @@ class EvaluationResult:
 
 
 @contextmanager
-def simulation_threads(device: torch.device | str) -> Iterator[None]:
-    """On the CPU, one torch thread fewer while inside (at least one): the core it frees draws
-    the next chunk's noise (``NoiseSource.chunks(prefetch=True)``), so drawing and simulating
-    overlap instead of competing for the same cores (more busy threads than cores is slower
-    than either alone). Elsewhere (CUDA) it changes nothing."""
+def simulation_threads(device: torch.device | str, workers: int = 2) -> Iterator[None]:
+    """On the CPU, torch's threads shared among ``workers`` simulating threads while inside (each
+    gets ``threads // workers``, at least one), so that together they do not oversubscribe the
+    cores (more busy threads than cores is slower than either alone); after, even on an error,
+    the count it had. Elsewhere (CUDA) it changes nothing."""
     threads = torch.get_num_threads()
     if torch.device(device).type != "cpu" or threads <= 1:
         yield
         return
-    torch.set_num_threads(threads - 1)
+    torch.set_num_threads(max(1, threads // workers))
     try:
         yield
     finally:
         torch.set_num_threads(threads)
 
 
+def default_workers(device: torch.device | str) -> int:
+    """The simulating threads of :func:`chunk_rollouts` by default: two on a CPU with two cores
+    or more for this process (measured on 2 cores: each core drawing a chunk's noise and sweeping
+    it beats one core drawing the next chunk while the other sweeps), whatever torch's thread
+    count (the workers share it, one thread each at least); one elsewhere."""
+    if torch.device(device).type != "cpu":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(2, cores)
+
+
+def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, chunk_size: int, start: int = 0,
+                   scheme: str = "euler", workers: int | None = None) -> Iterator[tuple[int, int, Rollout]]:
+    """Yield (lo, hi, the rollout of noise paths start+lo .. start+hi of stream ``seed``) over
+    [0, n_paths), chunk by chunk and in order, under ``torch.no_grad``.
+
+    On the CPU, ``workers`` threads (default :func:`default_workers`) each draw a chunk's noise
+    into a reused buffer (no fresh allocation's page faults) and sweep it as one block, the torch
+    threads shared among them; torch releases the GIL inside its kernels, so they run on the
+    cores at once. Memory: ``workers`` chunks of noise and states in flight, one more for a
+    shorter last chunk. Elsewhere (CUDA), one worker thread draws the next chunk while the
+    device simulates. A path's costs depend on (seed, its index) only, never on the workers or
+    the chunking. An early exit (break, an error, Ctrl-C) cancels the chunks not yet begun.
+    """
+    workers = default_workers(system.device) if workers is None else workers
+    if not is_int(workers) or workers < 1:
+        raise ValueError(f"workers={workers!r} must be a positive integer")
+    source = NoiseSource.for_system(system, seed)
+    draw = dict(dtype=system.dtype, device=system.device)
+    if torch.device(system.device).type != "cpu":
+        with torch.no_grad():
+            for lo, hi, dw in source.chunks(n_paths, chunk_size, offset=start, prefetch=True, reuse=True, **draw):
+                yield lo, hi, fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo)
+        return
+    free: list[Tensor] = []  # the buffers no worker holds; list.pop and append are atomic
+
+    def run(lo: int, hi: int) -> Rollout:
+        try:
+            dw = free.pop()
+        except IndexError:
+            dw = None
+        if dw is None or dw.shape[1] != hi - lo:
+            dw = source.increments(start + lo, start + hi, **draw)
+        else:
+            source.increments(start + lo, start + hi, **draw, out=dw)
+        with torch.no_grad():
+            rollout = fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo)
+        free.append(dw)
+        return rollout
+
+    bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
+    if workers == 1:
+        for lo, hi in bounds:
+            yield lo, hi, run(lo, hi)
+        return
+    pending: deque = deque()
+    with simulation_threads(system.device, workers), \
+            ThreadPoolExecutor(max_workers=workers, thread_name_prefix="evaluate") as pool:
+        try:
+            for lo, hi in bounds:
+                if len(pending) == workers:  # every worker busy: hand over the oldest chunk first
+                    done_lo, done_hi, future = pending.popleft()
+                    yield done_lo, done_hi, future.result()
+                pending.append((lo, hi, pool.submit(run, lo, hi)))
+            while pending:
+                done_lo, done_hi, future = pending.popleft()
+                yield done_lo, done_hi, future.result()
+        finally:
+            for *_, future in pending:
+                future.cancel()
+
+
 def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000, seed: int,
-                    chunk_size: int = 32768, risk: RiskMeasure | None = None, scheme: str = "euler",
+                    chunk_size: int = 65536, risk: RiskMeasure | None = None, scheme: str = "euler",
                     keep_costs: bool = True, progress: bool = False, start: int = 0,
-                    confidence: float = 0.95, batches: int = 20) -> EvaluationResult:
+                    confidence: float = 0.95, batches: int = 20, workers: int | None = None) -> EvaluationResult:
     """Simulate paths ``start .. start + n_paths`` of noise stream ``seed`` and summarise them.
 
     Runs under ``torch.no_grad`` in chunks of ``chunk_size`` paths, so the working
     memory is O(chunk_size · n) whatever n_paths; only the costs (n_paths,) are kept.
     The noise of a path depends on (seed, path index) only, so the result does not
-    depend on ``chunk_size``. ``risk`` defaults to the expectation; ``cvar_05`` is
+    depend on ``chunk_size`` or on ``workers`` (the simulating threads of
+    :func:`chunk_rollouts`). ``risk`` defaults to the expectation; ``cvar_05`` is
     reported whatever it is. ``progress`` shows a tqdm bar that disappears when done.
     """
     n_paths, chunk_size = as_count("n_paths", n_paths), as_count("chunk_size", chunk_size)
@@ -106,15 +182,13 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
         raise ValueError(f"evaluate_policy: need n_paths >= 2, chunk_size > 0, start >= 0; "
                          f"got n_paths={n_paths}, chunk_size={chunk_size}, start={start}")
     risk = Expectation() if risk is None else risk
-    noise = NoiseSource.for_system(system, seed)
     costs = torch.empty(n_paths, dtype=torch.float64)
     collisions = 0
     began = time.perf_counter()
     bar = tqdm(total=n_paths, unit="path", unit_scale=True, leave=False, disable=not progress, desc="evaluate")
-    with torch.no_grad(), simulation_threads(system.device), bar:
-        for lo, hi, dw in noise.chunks(n_paths, chunk_size, offset=start, prefetch=True,
-                                       dtype=system.dtype, device=system.device):
-            rollout = fast_rollout(system, policy, dw, scheme=scheme)  # = simulate, without autograd overhead
+    with bar:
+        for lo, hi, rollout in chunk_rollouts(system, policy, n_paths=n_paths, seed=seed, chunk_size=chunk_size,
+                                              start=start, scheme=scheme, workers=workers):
             costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
             collisions += int(rollout.collided.sum())
             bar.update(hi - lo)

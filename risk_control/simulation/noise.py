@@ -49,12 +49,21 @@ class NoiseSource:
         return cls(seed, system.steps, system.noise_dim, system.dt)
 
     def increments(self, start: int, stop: int, *, dtype: torch.dtype = torch.float64,
-                   device: torch.device | str = "cpu") -> Tensor:
+                   device: torch.device | str = "cpu", out: Tensor | None = None) -> Tensor:
+        """ΔW (S, stop − start, d) of paths [start, stop), written into ``out`` if given (a
+        contiguous tensor of that shape and dtype, on ``device``: reusing one spares a fresh
+        allocation's page faults)."""
         if not 0 <= start <= stop:
             raise ValueError(f"path range [{start}, {stop}) must satisfy 0 <= start <= stop")
+        shape = (self.steps, stop - start, self.noise_dim)
+        if out is None:
+            out = torch.empty(shape, dtype=dtype, device=device)
+        elif out.shape != shape or out.dtype != dtype or not out.is_contiguous():
+            raise ValueError(f"out: a contiguous {dtype} tensor of shape {shape} expected, got a "
+                             f"{'' if out.is_contiguous() else 'non-contiguous '}{out.dtype} tensor of shape "
+                             f"{tuple(out.shape)}")
         # one pass: each block is drawn into a reused buffer and scaled straight into its
         # slice of the output (no list of pieces, no concatenation, no second sweep)
-        out = torch.empty(self.steps, stop - start, self.noise_dim, dtype=dtype, device=device)
         block = torch.empty(self.steps, BLOCK, self.noise_dim, dtype=dtype, device=device)
         scale = math.sqrt(self.dt)
         for b in range(start // BLOCK, -(-stop // BLOCK)):
@@ -66,28 +75,43 @@ class NoiseSource:
         return out
 
     def chunks(self, n_paths: int, chunk_size: int, *, offset: int = 0, prefetch: bool = False,
-               **kw) -> Iterator[tuple[int, int, Tensor]]:
+               reuse: bool = False, **kw) -> Iterator[tuple[int, int, Tensor]]:
         """Yield (lo, hi, ΔW of paths offset+lo .. offset+hi) over [0, n_paths) in chunks.
 
         Memory is bounded by chunk_size (two chunks with ``prefetch``). ``prefetch`` draws
         the next chunk on a worker thread while the caller works on the current one: torch
         releases the GIL inside its kernels, so on a multi-core CPU the noise comes almost
-        free. The increments are the same either way (each block has its own generator).
+        free. ``reuse`` draws into two buffers in turn instead of a fresh tensor per chunk (whose
+        first touch costs page faults): a yielded chunk is then overwritten once the chunk after
+        the next is drawn, so it must not be kept past the next iteration. The increments are the
+        same either way (each block has its own generator).
         """
         if chunk_size <= 0:
             raise ValueError(f"chunk_size={chunk_size} must be > 0")
         bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
-        draw = lambda lo, hi: self.increments(offset + lo, offset + hi, **kw)  # noqa: E731
+        buffers: list[Tensor] = []
+
+        def draw(i: int) -> Tensor:
+            lo, hi = bounds[i]
+            if not reuse:
+                return self.increments(offset + lo, offset + hi, **kw)
+            if i >= 2 and hi - lo == chunk_size:
+                return self.increments(offset + lo, offset + hi, **kw, out=buffers[i % 2])
+            dw = self.increments(offset + lo, offset + hi, **kw)  # the first two become the buffers
+            if i < 2:
+                buffers.append(dw)
+            return dw
+
         if not prefetch:
-            for lo, hi in bounds:
-                yield lo, hi, draw(lo, hi)
+            for i, (lo, hi) in enumerate(bounds):
+                yield lo, hi, draw(i)
             return
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise") as pool:
-            pending = pool.submit(draw, *bounds[0]) if bounds else None
+            pending = pool.submit(draw, 0) if bounds else None
             try:
                 for i, (lo, hi) in enumerate(bounds):
                     dw = pending.result()
-                    pending = pool.submit(draw, *bounds[i + 1]) if i + 1 < len(bounds) else None
+                    pending = pool.submit(draw, i + 1) if i + 1 < len(bounds) else None
                     yield lo, hi, dw
             finally:  # an early exit (break, an error, Ctrl-C) leaves no draw behind
                 if pending is not None:

@@ -53,9 +53,11 @@ def additive_diffusions(system: System, x: Tensor) -> Tensor:
     return torch.stack([system.diffusion(k * system.dt, x) for k in range(system.steps)])
 
 
-def euler_step(x: Tensor, drift: Tensor, dt: float, increment: Tensor | None = None, *,
+def euler_step(x: Tensor, drift: Tensor, dt: float | Tensor, increment: Tensor | None = None, *,
                out: Tensor | None = None, scratch: Tensor | None = None) -> Tensor:
     """x + b Δt (+ ``increment``, the noise term), rounded as (x + b Δt) + increment.
+
+    ``dt`` may be a 0-dim tensor of x's dtype: the same product, without a scalar-to-tensor copy.
 
     Without ``out`` it returns a new tensor (autograd follows it). With ``out`` it writes x + b Δt
     there, ``scratch`` holding b Δt, so that a sweep over reused buffers allocates nothing; the

@@ -112,6 +112,16 @@ class Sweep:
     collided: Tensor
 
 
+class _Views:
+    """One state buffer (n, N) as ``rows``, as ``paths`` (its (N, n) transpose, what the system's
+    methods take) and as ``components`` (its n rows)."""
+
+    __slots__ = ("rows", "paths", "components")
+
+    def __init__(self, rows: Tensor):
+        self.rows, self.paths, self.components = rows, rows.T, rows.unbind(0)
+
+
 def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, methods: Methods,
                   keep: bool, gains: Tensor | None) -> Sweep:
     """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs.
@@ -121,7 +131,10 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
     """
     steps, n_paths, _ = noise.shape
     n, dt = system.state_dim, system.dt
-    feedforward, reference = policy.feedforward.detach(), policy.reference
+    # per-step operands as single selects: (S, m, 1), (S+1, n, 1), (S, d, N) views
+    feedforward, reference = policy.feedforward.detach()[..., None], policy.reference[..., None]
+    noise_columns = noise.transpose(1, 2)
+    step = torch.tensor(dt, dtype=noise.dtype)  # a 0-dim operand: Δt without a scalar-to-tensor copy per op
     # ping-pong buffers when nothing is kept: memory O(N)
     states = noise.new_empty(steps + 1 if keep else 2, n, n_paths)
     controls = noise.new_empty(steps if keep else 1, system.control_dim, n_paths)
@@ -134,35 +147,40 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
     running, scratch = noise.new_zeros(n_paths), noise.new_empty(n_paths)
     deviation = noise.new_empty(n, n_paths)  # reused: a fresh (n, N) tensor per step costs its page faults
     collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
+    # each buffer's views are taken once (the ping-pong pair up front), not op by op at every step
+    pair = None if keep else (_Views(states[0]), _Views(states[1]))
+    views = (lambda k: pair[k % 2]) if pair else (lambda k: _Views(states[k]))
+    x, deviation_t = views(0), deviation.T
     for k in range(steps):
         t = k * dt
-        x = states[k if keep else k % 2]
         u = controls[k if keep else 0]
-        torch.sub(x, reference[k, :, None], out=deviation)
+        u_t = u.T
+        torch.sub(x.rows, reference[k], out=deviation)
         if gains is None:
-            torch.add(feedforward[k, :, None], policy.feedback(t, deviation.T).T, out=u)
+            torch.add(feedforward[k], policy.feedback(t, deviation_t).T, out=u)
         else:
-            torch.addmm(feedforward[k, :, None], gains if gains.dim() == 2 else gains[k], deviation, out=u)
+            torch.addmm(feedforward[k], gains if gains.dim() == 2 else gains[k], deviation, out=u)
         if methods.cost_terms is not None:
-            cost, hit, grad_x, _ = methods.cost_terms(t, x.T, u.T, reference[k], cost_grads is not None,
-                                                      deviation=deviation.T)
+            cost, hit, grad_x, _ = methods.cost_terms(t, x.paths, u_t, policy.reference[k], cost_grads is not None,
+                                                      deviation=deviation_t)
             if cost_grads is not None:
                 cost_grads.append(grad_x.T)  # a list, not a buffer: no copy
         else:
-            cost, hit = system.running_cost(t, x.T, u.T, reference[k]), system.collides(x.T)
+            cost, hit = system.running_cost(t, x.paths, u_t, policy.reference[k]), system.collides(x.paths)
         running += cost
         collided |= hit
-        nxt = states[k + 1 if keep else (k + 1) % 2]
+        nxt = views(k + 1)
         # the scheme's step: b Δt, then + x (a fused alpha-add would round once, not twice), then the noise
         if methods.drift_columns is not None:  # per component: no (n, N) temporaries
-            for i, column in enumerate(methods.drift_columns(t, x.T, u.T)):
-                euler_step(x[i], column, dt, out=nxt[i], scratch=scratch)
+            for i, column in enumerate(methods.drift_columns(t, x.paths, u_t)):
+                euler_step(x.components[i], column, step, out=nxt.components[i], scratch=scratch)
         else:
-            euler_step(x, system.drift(t, x.T, u.T).T, dt, out=nxt)
+            euler_step(x.rows, system.drift(t, x.paths, u_t).T, dt, out=nxt.rows)
         if additive:
-            nxt.addmm_(sigmas[k], noise[k].T)  # + σ(t_k) ΔW_k, fused: the increment with no temporary
+            nxt.rows.addmm_(sigmas[k], noise_columns[k])  # + σ(t_k) ΔW_k, fused: the increment with no temporary
         else:
-            nxt += diffusion_term(system, t, x.T, noise[k], scheme, dt).T
+            nxt.rows += diffusion_term(system, t, x.paths, noise[k], scheme, dt).T
+        x = nxt
     return Sweep(states if keep else states[steps % 2][None], controls if keep else None,
                   cost_grads, running, collided)
 
