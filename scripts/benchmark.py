@@ -2,6 +2,7 @@
 
     python scripts/benchmark.py --out results.json          # the full run (minutes on 2 cores)
     python scripts/benchmark.py --quick                     # a smoke run (well under a minute)
+    python scripts/benchmark.py --sections evaluation       # the evaluation alone (minutes)
 
 One run measures, interleaved on the same machine and the same work (Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
@@ -12,7 +13,9 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
   fed our pre-drawn increments, costs from its returned states, backward through
   its output; (c) a per-step autograd loop written the obvious way;
 - evaluation: forward-only sample-steps/s over 10^6 fresh paths in chunks,
-  noise generation, costs and collision checks included;
+  noise generation, costs and collision checks included (the project's row runs
+  evaluate_policy's chunk_rollouts: two workers on a 2-core CPU), against its ceiling, the
+  noise alone drawn as one stream, and the noise alone drawn by the same workers;
 - memory: peak RSS per sample-step of one training step, each in a fresh process.
 
 The baselines (b) and (c) share one set of straightforward formulas (drift by
