@@ -90,7 +90,8 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
     if not comm.distributed:
         return evaluate_policy(system, policy, n_paths=n_paths, keep_costs=keep_costs, **common)
     start, stop = comm.shard(n_paths)
-    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, **common)
+    # the ranks share the machine's cores already: each simulates on one worker of its own
+    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, workers=1, **common)
     collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
     costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
     wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
