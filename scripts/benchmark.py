@@ -16,7 +16,7 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
   noise generation, costs and collision checks included (the project's row runs
   evaluate_policy's chunk_rollouts: two workers on a 2-core CPU), against its ceiling, the
   noise alone drawn as one stream, and the noise alone drawn by the same workers;
-- memory: peak RSS per sample-step of one training step, each in a fresh process.
+- memory: peak RSS per sample-step of one training step, each in a fresh process (3 of them).
 
 The baselines (b) and (c) share one set of straightforward formulas (drift by
 ``torch.stack``, obstacle potential by the (N, J, 2) broadcast), so their gap is
@@ -318,11 +318,16 @@ def memory_probe(method: str, n_paths: int, steps: int) -> dict:
     return {"bytes_per_sample_step": growth / (n_paths * steps), "peak_growth_mib": growth / 2**20}
 
 
-def measure_memory(method: str, n_paths: int, steps: int, threads: int) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--memory-probe", method, "--probe-paths", str(n_paths),
-                          "--steps", str(steps), "--threads", str(threads)],
-                         capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def measure_memory(method: str, n_paths: int, steps: int, threads: int, rounds: int) -> dict:
+    """The median of ``rounds`` probes, each in a fresh process, with their range."""
+    probes = []
+    for _ in range(rounds):
+        out = subprocess.run([sys.executable, __file__, "--memory-probe", method, "--probe-paths", str(n_paths),
+                              "--steps", str(steps), "--threads", str(threads)],
+                             capture_output=True, text=True, check=True)
+        probes.append(json.loads(out.stdout.strip().splitlines()[-1])["bytes_per_sample_step"])
+    return {"bytes_per_sample_step": statistics.median(probes), "bytes_min": min(probes), "bytes_max": max(probes),
+            "rounds": rounds}
 
 
 # ----- report ---------------------------------------------------------------------
@@ -383,7 +388,9 @@ def table(results: dict) -> str:
             b, c = mem["methods"].get("torchsde", {}).get("bytes_per_sample_step"), \
                 mem["methods"].get("plain", {}).get("bytes_per_sample_step")
             v = row["bytes_per_sample_step"]
-            lines.append(f"  {names[method]:<46}{v:>10.1f}{'—':>14}{_ratio(v, b, False):>9}{_ratio(v, c, False):>9}")
+            spread = f"{row['bytes_min']:.1f}–{row['bytes_max']:.1f}" if "bytes_min" in row else "—"
+            lines.append(f"  {names[method]:<46}{v:>10.1f}{spread:>14}{_ratio(v, b, False):>9}"
+                         f"{_ratio(v, c, False):>9}")
     return "\n".join(lines)
 
 
@@ -445,7 +452,8 @@ def main(argv=None) -> int:
                                          for m, r in results["evaluation"]["methods"].items()), flush=True)
     if "memory" in args.sections:
         mem_paths = sizes[-1]
-        results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads)
+        results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads,
+                                                                               1 if args.quick else 3)
                                                              for m in methods}}
     results["load_average_end"] = os.getloadavg()
     results["table"] = table(results)
