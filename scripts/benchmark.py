@@ -49,6 +49,7 @@ for _i, _arg in enumerate(sys.argv[1:], 1):
 import torch  # noqa: E402
 
 from risk_control import engines  # noqa: E402
+from risk_control.app.checkpoint import atomic_write_text  # noqa: E402
 from risk_control.engines import weighted_gradient  # noqa: E402
 from risk_control.engines.adjoint import adjoint_gradient  # noqa: E402
 from risk_control.evaluation import chunk_rollouts, default_workers, simulation_threads  # noqa: E402
@@ -237,33 +238,35 @@ def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk
         hits = sum(int(rollout.collided.sum()) for *_, rollout in
                    chunk_rollouts(system, policy, n_paths=n_paths, seed=EVAL_SEED, chunk_size=chunk))
         return hits / n_paths
-    source = NoiseSource.for_system(system, EVAL_SEED)
-    draw = dict(dtype=DTYPE, device=system.device)
-    if method == "noise_workers":  # the increments alone, drawn by evaluate_policy's workers at once
-        workers = default_workers(system.device)
-        free = [torch.empty(system.steps, chunk, system.noise_dim, **draw) for _ in range(workers)]
-
-        def fill(bounds: tuple[int, int]) -> None:
-            lo, hi = bounds
-            buffer = free.pop()  # never empty: at most `workers` fills run at once
-            source.increments(lo, hi, **draw, out=buffer if hi - lo == chunk else None)
-            free.append(buffer)
-
-        with simulation_threads(system.device, workers), ThreadPoolExecutor(workers) as pool:
-            list(pool.map(fill, [(lo, min(lo + chunk, n_paths)) for lo in range(0, n_paths, chunk)]))
+    if method in ("noise", "noise_workers"):  # the ceilings: one drawing stream, and evaluate_policy's workers
+        draw_noise(system, n_paths, chunk, 1 if method == "noise" else default_workers(system.device))
         return 0.0
     hits = 0
-    # the noise alone is drawn as one stream into reused buffers, the ceiling of one drawing thread
     with torch.no_grad():
-        for _, _, dw in source.chunks(n_paths, chunk, **draw, reuse=method == "noise"):
-            if method == "noise":  # the increments alone: a floor under every method's time
-                continue
+        for _, _, dw in NoiseSource.for_system(system, EVAL_SEED).chunks(n_paths, chunk, dtype=DTYPE,
+                                                                           device=system.device):
             if method == "autograd":
                 collided = simulate(system, policy, dw).collided
             else:
                 collided = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, dw)[1]
             hits += int(collided.sum())
     return hits / n_paths
+
+
+def draw_noise(system: Astrobee, n_paths: int, chunk: int, workers: int) -> None:
+    """The increments alone over n_paths in chunks, drawn by ``workers`` threads at once (torch's
+    threads shared among them), each chunk into a reused buffer as evaluate_policy draws them."""
+    source, draw = NoiseSource.for_system(system, EVAL_SEED), dict(dtype=DTYPE, device=system.device)
+    free = [torch.empty(system.steps, chunk, system.noise_dim, **draw) for _ in range(workers)]
+
+    def fill(bounds: tuple[int, int]) -> None:
+        lo, hi = bounds
+        buffer = free.pop()  # never empty: at most `workers` fills run at once
+        source.increments(lo, hi, **draw, out=buffer if hi - lo == chunk else None)
+        free.append(buffer)
+
+    with simulation_threads(system.device, workers), ThreadPoolExecutor(workers) as pool:
+        list(pool.map(fill, [(lo, min(lo + chunk, n_paths)) for lo in range(0, n_paths, chunk)]))
 
 
 def interleaved(calls: dict, repeats: int, warmups: dict | None = None) -> dict[str, dict[str, list[float]]]:
@@ -461,10 +464,7 @@ def main(argv=None) -> int:
     print("cost agreement with the adjoint engine (max relative):",
           ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()))
     if args.out:  # atomically: an interrupted write leaves no half file
-        partial = f"{args.out}.partial"
-        with open(partial, "w") as out:
-            json.dump(results, out, indent=2)
-        os.replace(partial, args.out)
+        atomic_write_text(args.out, json.dumps(results, indent=2))
     return 0
 
 

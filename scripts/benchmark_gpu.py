@@ -24,7 +24,6 @@ import argparse
 import datetime
 import importlib.util
 import json
-import os
 import statistics
 import sys
 import time
@@ -33,6 +32,7 @@ from typing import Callable
 import torch
 
 from benchmark import EVAL_SEED, TRAIN_SEED, eval_pass, make_problem, make_weights, train_step
+from risk_control.app.checkpoint import atomic_write_text
 from risk_control.evaluation import evaluate_policy
 from risk_control.simulation import NoiseSource
 
@@ -195,12 +195,8 @@ def main(argv=None) -> int:
     print(results["table"])
     print("cost agreement with the adjoint engine (max relative):",
           ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()) or "—")
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        partial = f"{args.out}.partial"
-        with open(partial, "w") as out:
-            json.dump(results, out, indent=2)
-        os.replace(partial, args.out)
+    if args.out:  # atomically, its folder made if missing
+        atomic_write_text(args.out, json.dumps(results, indent=2))
     return 0
 
 

@@ -238,6 +238,30 @@ def test_chunk_rollouts_give_each_path_the_same_rollout_whatever_the_workers(wor
     assert result.collisions == int(whole.collided.sum()) and torch.equal(result.costs, whole.costs.float())
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_chunk_rollouts_reuse_one_noise_buffer_per_worker(monkeypatch, workers):
+    """The full chunks are drawn into at most ``workers`` buffers in all (no fresh allocation per
+    chunk), a shorter last chunk into a tensor of its own; the costs are those of one sweep over
+    the same paths' increments."""
+    import risk_control.evaluation.paths as paths  # the module whose workers call fast_rollout
+    system, policy = _setup()
+    source, seen, held, real = NoiseSource.for_system(system, 2), [], [], paths.fast_rollout
+
+    def record(system, policy, dw, **kw):
+        seen.append((dw.shape[1], dw.data_ptr()))
+        held.append(dw)  # kept alive: a fresh tensor per chunk could not land where a freed one was
+        return real(system, policy, dw, **kw)
+
+    monkeypatch.setattr(paths, "fast_rollout", record)
+    torch.set_num_threads(2)
+    rollouts = list(chunk_rollouts(system, policy, n_paths=3250, seed=2, chunk_size=500, start=40, workers=workers))
+    full = {pointer for size, pointer in seen if size == 500}
+    assert sorted(size for size, *_ in seen) == [250] + [500] * 6 and 1 <= len(full) <= workers
+    with torch.no_grad():
+        whole = real(system, policy, source.increments(40, 3290), chunk_size=3250)
+    assert torch.equal(torch.cat([r.costs for *_, r in rollouts]), whole.costs)
+
+
 def test_chunk_rollouts_stopped_early_leave_no_worker_behind(monkeypatch):
     """A consumer that stops after one chunk (a break, an error, Ctrl-C) ends the workers, and
     torch's thread count is given back; an error inside a worker reaches the caller as itself."""
@@ -272,6 +296,14 @@ def test_chunk_rollouts_refuse_a_bad_worker_count(workers):
     system, policy = _setup()
     with pytest.raises(ValueError, match=r"^workers=.* must be a positive integer$"):
         evaluate_policy(system, policy, n_paths=100, seed=1, workers=workers)
+
+
+@pytest.mark.parametrize("chunk_size", [0, -5, 2.5])
+def test_chunk_rollouts_refuse_a_bad_chunk_size(chunk_size):
+    """Called directly (evaluate_policy checks its own), chunk_rollouts names a bad chunk_size in one line."""
+    system, policy = _setup()
+    with pytest.raises(ValueError, match=r"^chunk_size=.* must be a positive integer$"):
+        next(chunk_rollouts(system, policy, n_paths=100, seed=1, chunk_size=chunk_size))
 
 
 def test_evaluation_result_to_dict_is_json_ready():

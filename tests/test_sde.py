@@ -198,22 +198,6 @@ def test_prefetched_chunks_equal_the_plain_ones_and_stop_cleanly(offset):
     assert not [t for t in threading.enumerate() if t.name.startswith("noise")]
 
 
-@pytest.mark.parametrize("prefetch", [False, True])
-def test_reused_chunk_buffers_hold_the_same_increments(prefetch):
-    """chunks(reuse=True) draws into two buffers in turn (chunk i + 2 lands where chunk i was) and
-    a shorter last chunk into a fresh tensor; each chunk, read before the next is asked for,
-    holds exactly the increments of increments(), paths offset + lo .. offset + hi."""
-    source, offset = NoiseSource(3, 4, 2, 0.1), BLOCK - 3
-    n, chunk = 4 * BLOCK + 50, BLOCK
-    seen = []
-    for lo, hi, dw in source.chunks(n, chunk, offset=offset, prefetch=prefetch, reuse=True):
-        assert torch.equal(dw, source.increments(offset + lo, offset + hi)), (lo, hi)
-        seen.append((hi - lo, dw.data_ptr()))
-    sizes, pointers = zip(*seen)
-    assert sizes == (chunk,) * 4 + (50,)
-    assert pointers[2] == pointers[0] and pointers[3] == pointers[1] and pointers[0] != pointers[1]
-
-
 def test_increments_write_into_a_given_buffer_and_refuse_a_wrong_one():
     """increments(out=) fills and returns that tensor with the increments it would allocate;
     a buffer of another shape, dtype or layout is refused in one line naming what it expected."""

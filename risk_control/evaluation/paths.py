@@ -111,18 +111,20 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
     into a reused buffer (no fresh allocation's page faults) and sweep it as one block, the torch
     threads shared among them; torch releases the GIL inside its kernels, so they run on the
     cores at once. Memory: ``workers`` chunks of noise and states in flight, one more for a
-    shorter last chunk. Elsewhere (CUDA), one worker thread draws the next chunk while the
-    device simulates. A path's costs depend on (seed, its index) only, never on the workers or
+    shorter last chunk. Elsewhere (CUDA, whose caching allocator reuses the memory anyway), one
+    worker thread draws the next chunk while the device simulates. A path's costs depend on (seed, its index) only, never on the workers or
     the chunking. An early exit (break, an error, Ctrl-C) cancels the chunks not yet begun.
     """
     workers = default_workers(system.device) if workers is None else workers
     if not is_int(workers) or workers < 1:
         raise ValueError(f"workers={workers!r} must be a positive integer")
+    if not is_int(chunk_size) or chunk_size < 1:
+        raise ValueError(f"chunk_size={chunk_size!r} must be a positive integer")
     source = NoiseSource.for_system(system, seed)
     draw = dict(dtype=system.dtype, device=system.device)
     if torch.device(system.device).type != "cpu":
         with torch.no_grad():
-            for lo, hi, dw in source.chunks(n_paths, chunk_size, offset=start, prefetch=True, reuse=True, **draw):
+            for lo, hi, dw in source.chunks(n_paths, chunk_size, offset=start, prefetch=True, **draw):
                 yield lo, hi, fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo)
         return
     free: list[Tensor] = []  # the buffers no worker holds; list.pop and append are atomic

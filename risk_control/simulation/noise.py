@@ -75,43 +75,28 @@ class NoiseSource:
         return out
 
     def chunks(self, n_paths: int, chunk_size: int, *, offset: int = 0, prefetch: bool = False,
-               reuse: bool = False, **kw) -> Iterator[tuple[int, int, Tensor]]:
+               **kw) -> Iterator[tuple[int, int, Tensor]]:
         """Yield (lo, hi, ΔW of paths offset+lo .. offset+hi) over [0, n_paths) in chunks.
 
         Memory is bounded by chunk_size (two chunks with ``prefetch``). ``prefetch`` draws
         the next chunk on a worker thread while the caller works on the current one: torch
         releases the GIL inside its kernels, so on a multi-core CPU the noise comes almost
-        free. ``reuse`` draws into two buffers in turn instead of a fresh tensor per chunk (whose
-        first touch costs page faults): a yielded chunk is then overwritten once the chunk after
-        the next is drawn, so it must not be kept past the next iteration. The increments are the
-        same either way (each block has its own generator).
+        free. The increments are the same either way (each block has its own generator).
         """
         if chunk_size <= 0:
             raise ValueError(f"chunk_size={chunk_size} must be > 0")
         bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
-        buffers: list[Tensor] = []
-
-        def draw(i: int) -> Tensor:
-            lo, hi = bounds[i]
-            if not reuse:
-                return self.increments(offset + lo, offset + hi, **kw)
-            if i >= 2 and hi - lo == chunk_size:
-                return self.increments(offset + lo, offset + hi, **kw, out=buffers[i % 2])
-            dw = self.increments(offset + lo, offset + hi, **kw)  # the first two become the buffers
-            if i < 2:
-                buffers.append(dw)
-            return dw
-
+        draw = lambda lo, hi: self.increments(offset + lo, offset + hi, **kw)  # noqa: E731
         if not prefetch:
-            for i, (lo, hi) in enumerate(bounds):
-                yield lo, hi, draw(i)
+            for lo, hi in bounds:
+                yield lo, hi, draw(lo, hi)
             return
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise") as pool:
-            pending = pool.submit(draw, 0) if bounds else None
+            pending = pool.submit(draw, *bounds[0]) if bounds else None
             try:
                 for i, (lo, hi) in enumerate(bounds):
                     dw = pending.result()
-                    pending = pool.submit(draw, i + 1) if i + 1 < len(bounds) else None
+                    pending = pool.submit(draw, *bounds[i + 1]) if i + 1 < len(bounds) else None
                     yield lo, hi, dw
             finally:  # an early exit (break, an error, Ctrl-C) leaves no draw behind
                 if pending is not None:
