@@ -40,7 +40,7 @@ from ..app.checkpoint import atomic_write, atomic_write_text
 from ..app.cli import make_run_dir
 from ..app.config import ConfigError, check_evaluation_memory, validate
 from ..app.config_schema import MAX_SEED, MIN_EVALUATION_PATHS
-from ..app.resume import describe_changes, resume_changes
+from ..app.resume import describe_changes, load_file_config, resume_changes
 from ..app.schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 from ..evaluation import sample_trajectories, tail_trajectories
 from .report import (Check, SystemOutcome, alpha_label, baseline_table, carry_sections, csv_text, environment,
@@ -140,8 +140,8 @@ def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
     if cfg.resume in (False, None):
         return here, False
     if cfg.resume is True:
-        runs = sorted((p for p in here.parent.glob("*") if p != here and (p / "config.yaml").is_file()
-                       and OmegaConf.load(p / "config.yaml").get("size") == cfg.size), key=lambda p: p.stat().st_mtime)
+        runs = sorted((p for p in here.parent.glob("*") if p != here and _size_of(p) == cfg.size),
+                      key=lambda p: p.stat().st_mtime)
         if not runs:
             raise ConfigError(f"resume=true: no earlier run of size {cfg.size} under {here.parent}")
         target = runs[-1]
@@ -149,12 +149,27 @@ def _run_directory(cfg: DictConfig) -> tuple[Path, bool]:
         target = Path(str(cfg.resume))
         if not (target / "config.yaml").is_file():
             raise ConfigError(f"resume={cfg.resume}: not a study run directory (no config.yaml)")
-    changed = resume_changes(OmegaConf.load(target / "config.yaml"), cfg, free=FREE_ON_RESUME)
+    # the saved config is data: an interpolation or resolver in it is refused, never resolved
+    saved = load_file_config(target / "config.yaml", f"resume={cfg.resume}")
+    changed = resume_changes(saved, cfg, free=FREE_ON_RESUME)
     if changed:
         raise ConfigError(f"resume={cfg.resume}: the config differs from {target}'s ({describe_changes(changed)})")
     if here.is_dir() and here != target and not any(here.iterdir()):
         here.rmdir()  # Hydra's fresh, still empty run directory: the work goes on in the old one
     return target, True
+
+
+def _size_of(run: Path) -> object:
+    """The ``size`` an earlier study run's config.yaml names, read as plain text (nothing in it is
+    resolved); None when it has no readable one."""
+    file = run / "config.yaml"
+    try:
+        if not file.is_file() or file.stat().st_size > 2**20:
+            return None
+        raw = OmegaConf.to_container(OmegaConf.create(file.read_text(encoding="utf-8")), resolve=False)
+    except Exception:  # noqa: BLE001 - not a study run's config: not a run to resume
+        return None
+    return raw.get("size") if isinstance(raw, dict) else None
 
 
 def study_system(run: SystemRun) -> SystemOutcome:
@@ -227,6 +242,51 @@ def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool
         study_system(SystemRun(_settings(cfg, name), common, stages, seed))
 
 
+def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, settings: list[Settings],
+                    seeds: list[int]) -> None:
+    """Every system's reference, then every (system, seed), in ``cfg.jobs`` spawned workers; their
+    stages go to disk. On an error or a signal (KeyboardInterrupt) the workers are stopped at once
+    (:func:`_stop_workers`) and the exception goes on."""
+    config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    pool = ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with_parent, initargs=(os.getpid(),))
+    try:
+        for wave in ([(s.name, None) for s in settings],
+                     # the longest first, so that the last wave is short (Astrobee's are the longest)
+                     sorted([(s.name, seed) for s in settings for seed in seeds], key=lambda job: job[0] != "astrobee")):
+            futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began) for name, seed in wave]
+            for future in futures:
+                future.result()  # a worker's error is raised here
+    except BaseException:
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_workers(pool: ProcessPoolExecutor, wait_s: float = 10.0) -> None:
+    """End the pool's workers now (SIGKILL), abandoning the stages they are in.
+
+    Every finished stage is already on disk, written atomically; a stage cut short leaves at
+    most a temporary file (removed by the next write beside it) or a training folder that
+    resume starts anew. Without the kill, ``shutdown(wait=False)`` and then the interpreter's
+    exit (which joins the pool) let each worker finish its whole (system, seed) job first:
+    minutes of stage files written after a Ctrl-C.
+    """
+    pool.shutdown(wait=False, cancel_futures=True)
+    workers = multiprocessing.active_children()  # the pool's: the study starts no other process
+    for worker in workers:
+        worker.kill()
+    deadline = time.monotonic() + wait_s
+    for worker in workers:
+        worker.join(timeout=max(0.0, deadline - time.monotonic()))
+
+
+def _finished_stages(root: Path) -> int:
+    """How many stage files (references, training records, evaluations, sweeps) ``root`` holds."""
+    return sum(1 for pattern in ("*/reference.pt", "*/evaluations/*.json", "*/seed*/*/*.json")
+               for _ in root.glob(pattern))
+
+
 def run_study(cfg: DictConfig) -> dict:
     """Run (or resume) the study the config describes and write its outputs; returns a summary.
 
@@ -239,6 +299,7 @@ def run_study(cfg: DictConfig) -> dict:
     threads = torch.get_num_threads()
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
+    root = stages = None
     try:
         root, resumed = _run_directory(cfg)
         make_run_dir(root, "run_dir")
@@ -250,28 +311,16 @@ def run_study(cfg: DictConfig) -> dict:
                    f"{', '.join(cfg.systems)} at training seeds {', '.join(map(str, common.training_seeds))}")
         settings = [_settings(cfg, name) for name in cfg.systems]
         if int(cfg.jobs) > 1:
-            config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-            pool = ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_exit_with_parent, initargs=(os.getpid(),))
-            finished = False
-            try:
-                for wave in ([(s.name, None) for s in settings],
-                             # the longest first, so that the last wave is short (Astrobee's are the longest)
-                             sorted([(s.name, seed) for s in settings for seed in common.training_seeds],
-                                    key=lambda job: job[0] != "astrobee")):
-                    futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began)
-                               for name, seed in wave]
-                    for future in futures:
-                        future.result()  # a worker's error is raised here
-                finished = True
-            finally:
-                # on an error or a signal the stages in progress are abandoned: this process exits at
-                # once and its workers follow within a second (_exit_with_parent); finished stages stay
-                pool.shutdown(wait=finished, cancel_futures=True)
+            _run_in_workers(cfg, root, resumed, began, settings, common.training_seeds)
             stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
         outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
                     for s in settings}
         return _write(cfg, root, stages, outcomes, time.time() - began)
+    except KeyboardInterrupt:
+        if stages is not None:
+            stages.log(f"stopped: {_finished_stages(root)} finished stages kept in {root}, the ones in progress "
+                       f"abandoned; resume={root} goes on from them")
+        raise
     finally:
         torch.set_num_threads(threads)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from tqdm.auto import tqdm
 from ..app.builders import build_system, resolve_dtype
 from ..app.checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
 from ..app.config import ConfigError, compose_train
+from ..app.resume import override
 from ..app.training import TrainingDiverged, reference_record, solve_config_reference, train
 from ..evaluation import EvaluationResult, evaluate_policy, inflation_sweep
 from ..policy import Policy
@@ -190,12 +192,14 @@ class SystemRun:
         extra = [f"risk.alpha={alpha}", f"algorithm.gamma={gamma!r}", f"algorithm.method={method}"]
         if inflation is not None:
             warm_file = self.run_dir(warm) / "checkpoints" / "final.pt"
-            extra += [*self.s.retrain, f"system.inflation={inflation}", f"warm_start={warm_file}"]
-        cfg = self.s.config(self.seed, *extra, *QUIET, f"output_dir={self.run_dir(key)}")
+            extra += [*self.s.retrain, f"system.inflation={inflation}", override("warm_start", warm_file)]
+        cfg = self.s.config(self.seed, *extra, *QUIET, override("output_dir", self.run_dir(key)))  # any path
         try:
             result = train(cfg, reference=self.reference)
         except (TrainingDiverged, ConfigError, CheckpointError) as error:  # one line naming the run
             raise StudyDiverged(f"{self.s.name} seed {self.seed} {key}: {error}") from None
+        if result.interrupted:  # a signal stopped it mid-run: no finished stage (resume trains it anew)
+            raise KeyboardInterrupt(result.stop_signal or signal.SIGINT)
         iterations = result.iterations
         record = {"key": key, "method": method, "alpha": alpha, "gamma": gamma, "seed": self.seed,
                   "iterations": iterations, "gradient_evaluations": result.gradient_evaluations,
