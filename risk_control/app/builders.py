@@ -15,7 +15,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..feedback import LINEAR_NODE, check_feedback
-from ..policy import Policy
+from ..policy import Policy, upgrade_state
 from ..risk import RiskMeasure
 from ..systems.base import System
 from . import registry
@@ -23,7 +23,8 @@ from .schema import ConfigError
 
 __all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk",
            "build_optimizer", "build_feedback",
-           "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts", "checkpoint_parts"]
+           "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts", "checkpoint_parts",
+           "checkpoint_policy"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda", "auto")
@@ -129,11 +130,10 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
     ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable.
     """
     where = f"checkpoint {record.get('path', '?')}"
+    # the file's config names registered classes (or the command's own, registry.check_file_config):
+    # nothing else in it is imported or run, and no interpolation in it is resolved (a resolver is code too)
+    config = registry.check_file_config(record.get("config"), f"{where}:")
     try:
-        # the file's config names classes by registered name only: nothing in it is imported or run,
-        # and no interpolation in it is resolved (a resolver is code too)
-        config = OmegaConf.create(record["config"])
-        registry.check_plain_tree(OmegaConf.to_container(config, resolve=False), "config")
         dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
         system = build_system(config.system, dtype=dtype, device=device, trusted=False)
         plot_system = build_system(config.system, trusted=False)
@@ -149,3 +149,30 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
     if system.name != record["system"]:
         raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {record['system']!r}")
     return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme)
+
+
+def checkpoint_policy(record: dict) -> Policy:
+    """The trained policy of a loaded checkpoint from its tensors alone (float64 stays float64):
+    no System is built, so a checkpoint of a user's own system exports without its class. The
+    feedback module is built by registered name, as :func:`checkpoint_parts` builds it; the horizon
+    is the checkpoint's ``horizon`` (older files: the config's ``system.horizon``, else the
+    rebuilt system's)."""
+    where = f"checkpoint {record.get('path', '?')}"
+    try:
+        config = OmegaConf.create(record["config"])
+        registry.check_plain_tree(OmegaConf.to_container(config, resolve=False), "config")
+        horizon = record.get("horizon", OmegaConf.select(config, "system.horizon", default=None))
+        if horizon is None:
+            return checkpoint_parts(record).policy
+        state = upgrade_state(record["policy"])
+        feedforward, reference = state["feedforward"], state["reference"]
+        context = {"state_dim": int(reference.shape[1]), "control_dim": int(feedforward.shape[1]),
+                   "horizon": float(horizon), "dtype": feedforward.dtype}
+        node = config.get("policy")
+        feedback = registry.build("feedback", LINEAR_NODE if node is None else node, trusted=False, where="policy",
+                                  context=context)
+        return Policy.from_state(state, float(horizon), feedback=feedback)
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+    except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
+        raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None

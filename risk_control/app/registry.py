@@ -11,10 +11,18 @@ with one :class:`~risk_control.app.schema.ConfigError` line before anything is b
 One exception, for the user's own command line: a *trusted* system or policy node (composed
 from conf/ by Hydra, i.e. written by whoever runs the command) may name a class that is not
 registered yet; its module is imported and the class registered if it is a
-:class:`~risk_control.systems.base.System` (a system) or an ``nn.Module`` (a feedback). A
-checkpoint's config is never trusted: to evaluate a checkpoint of your own system or feedback,
-register the class first (``register_system`` / ``register_feedback``, as a decorator in your
-module), or name it in the command's own ``system=`` config.
+:class:`~risk_control.systems.base.System` (a system) or an ``nn.Module`` (a feedback). A module
+that cannot be imported is named in the one-line error, with the PYTHONPATH hint.
+
+A config read from a file (a checkpoint's, a study's config.yaml) is never trusted, even once
+it becomes the config of a resumed run: :func:`check_file_config` checks it *before anything is
+imported*. Its values must be plain (no interpolation: a resolver is code), ``_target_`` may
+appear only in its system, risk, optimizer and policy nodes, and each must be a registered class
+or one of the classes the command's own configs name (:func:`command_classes`: the composed
+config's system and policy nodes, and every option of the system/ and policy/ groups on Hydra's
+search path, i.e. conf/ and ``--config-dir``). So a checkpoint of your own system resumes or
+evaluates when the command names its config (``--config-dir my_conf``) or the class is
+registered (``register_system`` / ``register_feedback``, as a decorator in your module).
 """
 from __future__ import annotations
 
@@ -23,16 +31,17 @@ import math
 from typing import Any, Callable
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch import nn
 
 from .. import risk as _risk
 from ..feedback import LinearFeedback, MLPFeedback, TimeVaryingFeedback
 from ..systems import Astrobee, Unicycle
 from ..systems.base import System
-from .schema import ConfigError, locate
+from .schema import ConfigError, find
 
-__all__ = ["register_system", "register_risk", "register_feedback", "admit", "build", "registered", "check_plain", "check_plain_tree"]
+__all__ = ["register_system", "register_risk", "register_feedback", "admit", "build", "registered", "check_plain",
+           "check_plain_tree", "registered_class", "command_classes", "check_file_config", "FILE_GROUPS"]
 
 _SYSTEMS: dict[str, type] = {"risk_control.systems.Unicycle": Unicycle, "risk_control.systems.Astrobee": Astrobee}
 _RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
@@ -92,6 +101,14 @@ def admit(kind: str, node: DictConfig | dict) -> type:
     return _lookup(kind, node.get("_target_"), "policy" if kind == "feedback" else kind, trusted=True)
 
 
+def registered_class(target: str) -> type | None:
+    """The class registered under ``target`` in any table, else None (nothing is imported)."""
+    for table in _TABLES.values():
+        if isinstance(target, str) and target in table:
+            return table[target]
+    return None
+
+
 def registered(kind: str) -> list[str]:
     """The names a ``kind`` ("system", "risk", "optimizer", "feedback") node may build."""
     return sorted(_TABLES[kind])
@@ -133,7 +150,9 @@ def _lookup(kind: str, target: Any, where: str, trusted: bool) -> type:
     if target in table:
         return table[target]
     if trusted and kind in ("system", "feedback"):  # the user's own command line names their own class
-        obj = locate(target)
+        obj, why = find(target)
+        if why is not None:
+            raise ConfigError(f"{where}._target_={target!r} cannot be imported: {why}")
         if kind == "system" and isinstance(obj, type) and issubclass(obj, System):
             register_system(obj, name=target)
             return obj
@@ -179,3 +198,114 @@ def build(kind: str, node: DictConfig | dict, *, trusted: bool, where: str | Non
             raise ConfigError(f"{where}._partial_ must be true: the optimizer is built once its parameters are known")
         return functools.partial(cls, **arguments)
     return cls(**arguments, **(context or {}))
+
+
+# ----------------------------------------------------------------- configs read from files
+# The nodes of a training config that name a class, and the table each is looked up in.
+FILE_GROUPS = {"system": "system", "risk": "risk", "optimizer": "optimizer", "policy": "feedback"}
+_OWN_GROUPS = {"system": "system", "policy": "feedback"}  # the kinds a trusted config may add
+
+
+def _raw_target(node: Any) -> str | None:
+    if isinstance(node, DictConfig):
+        node = OmegaConf.to_container(node, resolve=False)
+    target = node.get("_target_") if isinstance(node, dict) else None
+    return target if isinstance(target, str) and target and "${" not in target else None
+
+
+def command_classes(command: DictConfig | None = None) -> dict[str, dict[str, Any]]:
+    """``kind -> {target: its trusted node}`` for the system and feedback classes the command's own
+    configs name: ``command``'s (the composed config) system and policy nodes, and every option of
+    the system/ and policy/ groups on the running Hydra app's search path (conf/ and
+    ``--config-dir``). Nothing is imported; outside a Hydra app only ``command`` counts."""
+    out: dict[str, dict[str, Any]] = {kind: {} for kind in _OWN_GROUPS.values()}
+    if isinstance(command, DictConfig):
+        for group, kind in _OWN_GROUPS.items():
+            node = command.get(group) if group in command else None
+            if (target := _raw_target(node)) is not None:
+                out[kind][target] = node
+    try:
+        from hydra.core.global_hydra import GlobalHydra
+        from hydra.core.object_type import ObjectType
+
+        if not GlobalHydra.instance().is_initialized():
+            return out
+        sources = GlobalHydra.instance().config_loader().get_sources()
+    except Exception:  # noqa: BLE001 - no search path to read: the composed config alone counts
+        return out
+    for source in sources:
+        for group, kind in _OWN_GROUPS.items():
+            try:
+                options = source.list(group, ObjectType.CONFIG) if source.is_group(group) else []
+            except Exception:  # noqa: BLE001 - an unreadable source names nothing
+                continue
+            for option in options:
+                try:
+                    node = source.load_config(f"{group}/{option}").config
+                except Exception:  # noqa: BLE001 - a broken option names nothing (composing it would say why)
+                    continue
+                if (target := _raw_target(node)) is not None:
+                    out[kind].setdefault(target, node)
+    return out
+
+
+def _targets(value: Any, key: str = "") -> list[tuple[str, Any]]:
+    """``(dotted key of the node, its _target_)`` for every mapping under ``value`` holding one."""
+    found = []
+    if isinstance(value, dict):
+        if "_target_" in value:
+            found.append((key, value["_target_"]))
+        for name, item in value.items():
+            found += _targets(item, f"{key}.{name}" if key else str(name))
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            found += _targets(item, f"{key}[{i}]")
+    return found
+
+
+def check_file_config(config: Any, where: str, command: DictConfig | None = None) -> DictConfig:
+    """A config read from a file (YAML text or a mapping), checked as data before anything in it is
+    imported or resolved; returns it as a DictConfig, or raises one ConfigError line prefixed with
+    ``where`` (e.g. ``resume=run: the checkpoint's``).
+
+    Its values are plain (an interpolation or resolver is refused), ``_target_`` appears only in the
+    :data:`FILE_GROUPS` nodes, and each names a registered class or (a system or a feedback) one of
+    :func:`command_classes` ``(command)``, which is then imported as the command's own config would be."""
+    if isinstance(config, str):
+        try:
+            node = OmegaConf.create(config)
+        except Exception as error:  # noqa: BLE001 - YAML that does not parse
+            raise ConfigError(f"{where} config is not readable YAML ({' '.join(str(error).split())[:200]})") from None
+    elif isinstance(config, (dict, DictConfig)):
+        node = OmegaConf.create(config) if isinstance(config, dict) else config
+    else:
+        node = config
+    if not isinstance(node, DictConfig):
+        kind = "a list" if isinstance(node, (list, ListConfig)) else type(node).__name__
+        raise ConfigError(f"{where} config is {kind}; expected a mapping of config groups")
+    tree = OmegaConf.to_container(node, resolve=False)
+    try:
+        check_plain_tree(tree, "config")
+    except ConfigError as error:
+        raise ConfigError(f"{where} {error}") from None
+    own = None
+    for key, target in _targets(tree):
+        full = f"config.{key}._target_={target!r}"
+        if key not in FILE_GROUPS:
+            raise ConfigError(f"{where} {full} is not allowed; a config read from a file names classes only in "
+                              f"{', '.join(FILE_GROUPS)}")
+        kind = FILE_GROUPS[key]
+        if not isinstance(target, str) or not target:
+            raise ConfigError(f"{where} {full} must name a registered {kind}")
+        if target in _TABLES[kind]:
+            continue
+        own = command_classes(command) if own is None else own
+        if target in own.get(kind, {}):
+            _lookup(kind, target, key, trusted=True)  # the command's own config names it: import it as such
+            continue
+        hint = (f"; to use your own, name its config in the command (--config-dir <folder> {key}=<its config>) "
+                f"or register it with risk_control.app.registry.register_{kind}" if kind in ("system", "feedback")
+                else f"; register your own with risk_control.app.registry.register_{kind}" if kind == "risk" else "")
+        raise ConfigError(f"{where} {full} is not a registered {kind} nor a class the command's own configs name "
+                          f"(nothing in it was imported); expected one of {', '.join(registered(kind))}{hint}")
+    return node

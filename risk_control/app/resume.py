@@ -10,6 +10,9 @@ interpolation (:func:`check_saved_config`).
 """
 from __future__ import annotations
 
+import os
+import re
+from pathlib import Path
 from typing import Any, Iterable
 
 from omegaconf import DictConfig, OmegaConf
@@ -18,7 +21,8 @@ from . import registry
 from .schema import ConfigError, show
 
 __all__ = ["FREE_ON_RESUME", "FIXED_ON_RESUME", "ABSENT", "RUN_KEYS", "resume_changes", "describe_changes",
-           "check_saved_config", "config_on_resume", "command_line_keys", "check_resume_config"]
+           "check_saved_config", "config_on_resume", "command_line_keys", "check_resume_config", "load_file_config",
+           "quote", "override"]
 
 # Keys a resumed run may change freely: how long it runs, how it logs, where and in what
 # pieces it computes. A prefix covers its whole group.
@@ -65,13 +69,43 @@ def describe_changes(changes: list[tuple[str, Any, Any]]) -> str:
     return "; ".join(f"{key}: {text(before)} → {text(after)}" for key, before, after in changes)
 
 
-def check_saved_config(saved: str, where: str) -> None:
-    """A checkpoint's config (YAML text) is data: plain values only, no interpolation (a resolver
-    is code); else one ConfigError line prefixed with ``where``."""
+def check_saved_config(saved: Any, where: str, command: DictConfig | None = None) -> DictConfig:
+    """A checkpoint's config (YAML text) is data, checked before anything in it is imported or
+    resolved (:func:`~risk_control.app.registry.check_file_config`): plain values only, no
+    interpolation (a resolver is code), and every class it names registered or named by the
+    command's own configs (``command``, the composed command line, and the search path); else one
+    ConfigError line prefixed with ``where``. Returns it as a DictConfig."""
+    return registry.check_file_config(saved, f"{where}: the checkpoint's", command)
+
+
+def load_file_config(path: str | os.PathLike, where: str, limit: int = 2**20) -> DictConfig:
+    """A YAML config another run wrote (a study's config.yaml), read as data: at most ``limit``
+    bytes of a regular file, plain values only (no interpolation or resolver is resolved); else one
+    ConfigError line that starts with ``where``."""
+    file = Path(path)
     try:
-        registry.check_plain_tree(OmegaConf.to_container(OmegaConf.create(saved), resolve=False), "config")
-    except ConfigError as error:
-        raise ConfigError(f"{where}: the checkpoint's {error}") from None
+        if not file.is_file():
+            raise ConfigError(f"{where}: {file} is not a file")
+        if file.stat().st_size > limit:
+            raise ConfigError(f"{where}: {file} is {file.stat().st_size:,} bytes; a config is at most {limit:,}")
+        text = file.read_text(encoding="utf-8")
+    except OSError as error:
+        raise ConfigError(f"{where}: {file} is unreadable ({error.strerror or error})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{where}: {file} is not UTF-8 text") from None
+    return registry.check_file_config(text, f"{where}: {file}:")
+
+
+def quote(value: Any) -> str:
+    """``value`` as a quoted Hydra override value that composes back to exactly ``str(value)``:
+    any path a filesystem allows (unicode, brackets, commas, ``=``, spaces, quotes, ``${``)."""
+    text = re.sub(r"(\\+)(?='|$|\$\{)", lambda m: m.group(1) * 2, str(value))  # backslashes before an escape
+    return "'" + text.replace("'", "\\'").replace("${", "\\${") + "'"
+
+
+def override(key: str, value: Any) -> str:
+    """``key='value'``: an override that sets ``key`` to the string ``value`` whatever it holds."""
+    return f"{key}={quote(value)}"
 
 
 # Keys of the run being started, never of the checkpoint's run: where it writes, what it resumes.

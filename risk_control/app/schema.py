@@ -28,7 +28,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from ..checks import is_int, is_real
 
 __all__ = ["ConfigError", "Field", "Int", "Real", "Bool", "Text", "Choice", "Reals", "RealOrReals", "Discs",
-           "Texts", "TextOrTexts", "Node", "Variants", "check", "show", "META_KEYS"]
+           "Texts", "TextOrTexts", "Node", "Variants", "check", "show", "META_KEYS", "find", "locate",
+           "PYTHONPATH_HINT"]
 
 # Keys Hydra's instantiate reads; any instantiable node may carry them.
 META_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
@@ -286,28 +287,61 @@ class Variants:
         return Node({"_target_": Text(), **node.fields}, extra=(*node.extra, *META_KEYS))
 
 
-def locate(target: str) -> Any:
-    """The object a dotted ``_target_`` names (module attributes and nested classes), or None."""
+PYTHONPATH_HINT = "is it on PYTHONPATH? (run from its folder with PYTHONPATH=.)"
+
+
+def _why(error: BaseException) -> str:
+    return f"{type(error).__name__}: {' '.join(str(error).split())}"
+
+
+def find(target: str) -> tuple[Any, str | None]:
+    """The object a dotted ``_target_`` names (module attributes, submodules, nested classes), and
+    None or why it is not there. It imports: call it only on a *trusted* name (the command's own
+    config), never on one read from a file (see :func:`risk_control.app.registry.check_file_config`).
+
+    The reason names the module: ``there is no module 'my_mod'; is it on PYTHONPATH? ...`` or
+    ``importing module 'my_mod' failed (NameError: ...)``; it is None when the modules import but
+    lack the attribute."""
     parts = target.split(".")
-    for cut in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:cut]))
-        except Exception:  # noqa: BLE001 - not a module at this depth; try a shorter prefix
+    if not all(part.isidentifier() for part in parts):
+        return None, None
+    obj: Any = None
+    for depth, part in enumerate(parts, 1):
+        if depth > 1 and hasattr(obj, part):
+            obj = getattr(obj, part)
             continue
+        if depth > 1 and not inspect.ismodule(obj):
+            return None, None
+        module = ".".join(parts[:depth])
         try:
-            for name in parts[cut:]:
-                obj = getattr(obj, name)
-        except AttributeError:
-            return None
-        return obj
-    return None
+            obj = importlib.import_module(module)
+        except ModuleNotFoundError as error:
+            if error.name == module:  # this module itself, not one it imports
+                if depth == 1:
+                    return None, f"there is no module {module!r}; {PYTHONPATH_HINT}"
+                return None, None  # the parent imported and has no such attribute
+            return None, f"importing module {module!r} failed ({_why(error)}); {PYTHONPATH_HINT}"
+        except (Exception, SystemExit) as error:  # noqa: BLE001 - the module's own code raised
+            return None, f"importing module {module!r} failed ({_why(error)})"
+    return obj, None
+
+
+def locate(target: str) -> Any:
+    """The object a dotted ``_target_`` names, or None (see :func:`find`, which says why)."""
+    return find(target)[0]
 
 
 def _signature_node(target: str, where: str) -> Node:
-    """A class the schema does not list: its constructor's keyword names, any value (the constructor checks)."""
-    obj = locate(target)
+    """A class the schema does not list: its constructor's keyword names, any value (the constructor checks).
+
+    A registered class (:mod:`risk_control.app.registry`) is taken from the registry, never imported by name."""
+    from . import registry  # registry imports this module
+
+    obj, why = registry.registered_class(target), None
+    if obj is None:
+        obj, why = find(target)
     if not callable(obj):
-        raise ConfigError(f"{where}._target_={target!r} must name an importable class")
+        raise ConfigError(f"{where}._target_={target!r} must name an importable class{': ' + why if why else ''}")
     try:
         params = list(inspect.signature(obj).parameters.values())
     except (TypeError, ValueError):  # a builtin without a signature: let the constructor judge

@@ -72,7 +72,7 @@ from .cli import GracefulStop, file_log, make_run_dir
 from .config import ConfigError, compose_train, validate
 from .guards import Rejected
 from .reference_cache import reference_for
-from .resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume
+from .resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume, override
 from .training_run import SCALARS, TrainingDiverged, TrainingRun
 
 __all__ = ["train", "TrainResult", "TrainingDiverged", "SCALARS", "reference_record", "solve_config_reference"]
@@ -99,6 +99,7 @@ class TrainResult:
     gradient_evaluations: int = 0    # iterations plus the rejected ones
     times: list = field(default_factory=list)   # wall seconds at the end of each iteration
     rejected_at: list = field(default_factory=list)  # the history length at each rejected step
+    evaluate_command: str = ""       # the command that evaluates this run (default: risk-control evaluate checkpoint=<run>)
 
     def warnings(self) -> list[str]:
         """One line each: a run that did not converge, or whose policy collides more than it started."""
@@ -138,7 +139,7 @@ class TrainResult:
                 f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "
                 f"{self.checkpoint if self.checkpoint else 'none'}. Evaluate on fresh paths with: "
-                f"risk-control evaluate checkpoint={self.run_dir}")
+                f"{self.evaluate_command or f'risk-control evaluate checkpoint={self.run_dir}'}")
 
 
 def _say(console: bool):
@@ -196,7 +197,10 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     """
     resume = load_checkpoint(cfg.resume) if cfg.get("resume") else None
     if resume is not None:  # the run's own saved config, with the command line's changes on top
-        cfg = config_on_resume(cfg, compose_train([f"resume={cfg.resume}"]), resume["config"],
+        # checked as data first: a class it names is imported only if registered or named by this
+        # command's own configs, and no interpolation in it is resolved
+        check_saved_config(resume["config"], f"resume={cfg.resume}", command=cfg)
+        cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume["config"],
                                explicit=command_line_keys())
     validate(cfg)
     threads = torch.get_num_threads()
@@ -371,7 +375,7 @@ def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
     """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
     risk measure) may differ: that is what a retraining changes."""
     where = f"warm_start={cfg.warm_start}"
-    check_saved_config(warm["config"], where)
+    check_saved_config(warm["config"], where, command=cfg)
     if warm["system"] != parts.system.name:
         raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
                           f"{parts.system.name!r}")

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
 
 from ..app.builders import build_system, resolve_dtype
 from ..app.checkpoint import atomic_write, atomic_write_text
@@ -220,6 +221,10 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     the whole process group): the worker ignores them and ends with its parent."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing one, a named semaphore that a killed worker never
+    # unlinks (the resource tracker warns of it at exit); a spawned worker shares it with no one
+    tqdm.set_lock(threading.RLock())
+
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(poll_s)
