@@ -106,63 +106,98 @@ def test_the_quick_preset_runs_every_stage_of_the_study(tmp_path):
     assert "python scripts/reproduce.py reproduce=quick" in (run_dir / "results.md").read_text()
 
 
+def _launch_with_two_workers(run_dir: Path, **popen) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", "jobs=2",
+                             f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, **popen)
+
+
+def _wait_for(proc: subprocess.Popen, pattern: str, run_dir: Path, began: float) -> float:
+    """Seconds from ``began`` until a file matching ``pattern`` is in ``run_dir`` (the study's
+    startup on this machine, under its present load); fails if the study ends or hangs first."""
+    while not list(run_dir.glob(pattern)):
+        assert proc.poll() is None, f"the study ended (exit {proc.returncode}) before writing {pattern}"
+        assert time.monotonic() - began < TIMEOUT, f"no {pattern} after {TIMEOUT} s"
+        time.sleep(0.2)
+    return time.monotonic() - began
+
+
+def _stop_bound(startup_s: float, floor_s: float) -> float:
+    """How long a stop may take, from the startup just measured: ``floor_s`` (the promise, on an
+    idle machine), or the startup when the machine is so loaded that starting took longer than
+    that. Stopping computes nothing new and imports nothing, so under the same load it takes
+    less than the start did: seconds on an idle 2-core machine, where the startup is ~15-30 s."""
+    return max(floor_s, startup_s)
+
+
+def _stage_files(run_dir: Path) -> set[Path]:
+    return {p for pattern in ("*/reference.pt", "*/evaluations/*.json", "*/seed*/*/*.json")
+            for p in run_dir.glob(pattern)}
+
+
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
 def test_killing_the_study_leaves_no_worker_behind(tmp_path):
-    """SIGKILL the command while its two system workers compute: they end within seconds (they
-    watch their parent) instead of computing on as orphans into the run directory."""
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", "jobs=2",
-                             f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    workers: list[int] = []
-    deadline = time.monotonic() + 120
-    while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+    """SIGKILL the command while its two system workers compute: they end soon after (they watch
+    their parent) instead of computing on as orphans into the run directory. A worker still
+    starting (importing torch under load) notices only once started, so the bound is derived
+    from the startup measured here rather than fixed."""
+    run_dir = tmp_path / "run"
+    began = time.monotonic()
+    proc = _launch_with_two_workers(run_dir, stderr=subprocess.DEVNULL)
+    try:
+        startup = _wait_for(proc, "*/reference.pt", run_dir, began)  # a worker computes
         workers = _spawned_children(proc.pid)
-    assert len(workers) == 2, "the study did not start its two workers"
-    proc.kill()
-    proc.wait()
-    deadline = time.monotonic() + 30
-    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        assert len(workers) == 2, f"the study runs {len(workers)} workers, not 2"
+    finally:
+        proc.kill()
+        proc.wait()
+    killed = time.monotonic()
+    bound = _stop_bound(2 * startup, 30)
+    while any(_alive(pid) for pid in workers) and time.monotonic() - killed < bound:
         time.sleep(0.2)
-    assert not [pid for pid in workers if _alive(pid)]
+    assert not [pid for pid in workers if _alive(pid)], f"workers alive {bound:.0f} s after the kill"
+    ended = _stage_files(run_dir)
+    time.sleep(1)
+    assert _stage_files(run_dir) == ended  # nothing writes into the run directory any more
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
-@pytest.mark.parametrize("signum, code", [pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow),  # 90 s
+@pytest.mark.parametrize("signum, code", [pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow),
                                           (signal.SIGINT, 130)])
 def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signum, code):
     """SIGTERM, or SIGINT to a study launched with SIGINT ignored (as a background shell does):
-    exit 128 + signal once the workers end what they are in, one line saying so, no worker left; the stages finished
-    before it stay on disk and resume=true completes the study."""
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    exit 128 + signal within a minute (the stages in progress abandoned, the workers ended), one
+    line saying how many finished stages are kept and one saying to resume; nothing is written
+    after the exit, and resume=true completes the study with the finished stages kept. The bound
+    of the stop is derived from the study's startup measured in the same run (_stop_bound)."""
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "reproduce=test", "jobs=2",
-                             f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    deadline = time.monotonic() + 180
-    while not list(run_dir.glob("*/seed*/trainings/*.json")) and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    workers = _spawned_children(proc.pid)
-    assert workers, "the study did not start its workers"
     began = time.monotonic()
-    proc.send_signal(signum)
-    _, err = proc.communicate(timeout=150)
-    # a bound for a stop that hangs, not a timing assertion: each worker first ends the solve or
-    # iteration it is in (30-35 s seen on a slow 2-core machine, a few seconds on a fast one)
-    assert proc.returncode == code and time.monotonic() - began < 120, (proc.returncode, err[-2000:])
-    # (the workers' progress lines share stderr and may follow it until they notice the exit)
+    proc = _launch_with_two_workers(run_dir, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        startup = _wait_for(proc, "*/seed*/trainings/*.json", run_dir, began)
+        workers = _spawned_children(proc.pid)
+        assert workers, "the study did not start its workers"
+        signalled = time.monotonic()
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=TIMEOUT)  # a guard against a hang; the bound is below
+    finally:
+        proc.kill()
+    stop_s, bound = time.monotonic() - signalled, _stop_bound(startup, 60)
+    assert proc.returncode == code, (proc.returncode, err[-2000:])
+    assert stop_s < bound, f"stopped {stop_s:.1f} s after the signal (bound {bound:.0f} s): {err[-2000:]}"
     assert "interrupted: the finished stages are on disk; go on with resume=true" in err.strip().splitlines()
-    deadline = time.monotonic() + 30
-    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+    assert re.search(rf"stopped: \d+ finished stages kept in {re.escape(str(run_dir))}", err), err[-2000:]
+    while any(_alive(pid) for pid in workers) and time.monotonic() - signalled < bound:
         time.sleep(0.2)
     assert not [pid for pid in workers if _alive(pid)]
-    kept = sorted(p.name for p in run_dir.glob("*/seed*/trainings/*.json"))
-    assert kept
+    kept = _stage_files(run_dir)
+    assert any("trainings" in p.parts for p in kept)
+    time.sleep(1)
+    assert _stage_files(run_dir) == kept  # nothing writes into the run directory any more
     done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=1")
     assert done.returncode == 0, done.stderr[-3000:]
-    assert set(kept) <= {p.name for p in run_dir.glob("*/seed*/trainings/*.json")}
+    assert kept <= _stage_files(run_dir)
     assert (run_dir / "results.md").is_file()
 
 
