@@ -1,5 +1,7 @@
-"""The README's Python snippets, run verbatim (each in a fresh interpreter, in an empty folder):
-what a newcomer copies must run as shown and print what it says it prints."""
+"""The README: short (what it is, install, quickstart, one example per command, one Python
+example, a results summary, links onward), every relative link resolves, and its Python
+snippet runs verbatim (in a fresh interpreter, in an empty folder) and prints what it says it
+prints. The rest lives in the docs site (tests/test_docs.py)."""
 from __future__ import annotations
 
 import re
@@ -9,12 +11,30 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-SNIPPETS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+TEXT = README.read_text()
+SNIPPETS = re.findall(r"^```python\n(.*?)^```", TEXT, flags=re.S | re.M)
 
 
-def test_the_readme_has_the_snippets_this_file_runs():
-    assert len(SNIPPETS) >= 3, "the README's Python snippets moved: update tests/test_readme.py"
+def test_the_readme_is_short_and_has_its_one_python_example():
+    assert len(TEXT.splitlines()) <= 250
+    assert len(SNIPPETS) == 1, "the README has one Python example; the others live in docs/"
+
+
+def test_the_readme_gives_the_quickstart_and_one_example_per_command():
+    assert "pip install -e . -c constraints.txt && risk-control train" in TEXT
+    assert 'pip install -e ".[test]" -c constraints.txt && python -m pytest' in TEXT
+    for command in ("train", "evaluate", "export", "reproduce"):
+        assert re.search(rf"^risk-control {command} ", TEXT, flags=re.M), command
+
+
+def test_every_relative_link_and_image_of_the_readme_exists():
+    targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", TEXT)
+    local = [t for t in targets if "://" not in t]
+    assert local, "the README links onward to the docs"
+    missing = [t for t in local if not (ROOT / t).exists()]
+    assert not missing, missing
 
 
 @pytest.mark.parametrize("index", range(len(SNIPPETS)), ids=lambda i: f"snippet{i}")
@@ -25,10 +45,6 @@ def test_snippet_runs_verbatim(tmp_path, index):
     if "result.summary()" in code:  # the trainer: its summary line, and the run's files where it says
         (line,) = [l for l in out.stdout.splitlines() if "Final policy on the training paths" in l]
         end, start = map(float, re.findall(r"ρ\(J\) = ([\d.]+)", line)[:2])
-        assert end < 0.1 * start, line  # the first iterate is the reference control: CVaR ≈ 40 → ≈ 1.2
-        assert "converged" in line.lower(), line  # the verdict is stated, whichever it is
+        assert end < 0.1 * start, line  # the first iterate is the reference control: CVaR ≈ 40 → ≈ 1.6
+        assert "not converged" in line.lower(), line  # as the README says: the budget ends first
         assert (tmp_path / "outputs" / "python_quickstart" / "checkpoints" / "final.pt").is_file()
-    if "GDA.step" in code or "gda.step" in code:  # the hand loop: its one line, with a lower risk than at the start
-        (line,) = [l for l in out.stdout.splitlines() if l.startswith("CVaR_0.05 of the cost")]
-        start, end = map(float, re.findall(r"([\d.]+) at the reference, ([\d.]+) after", line)[0])
-        assert end < start, line
