@@ -158,9 +158,9 @@ def checkpoint_policy(record: dict) -> Policy:
     is the checkpoint's ``horizon`` (older files: the config's ``system.horizon``, else the
     rebuilt system's)."""
     where = f"checkpoint {record.get('path', '?')}"
+    # data only: the system's, risk's and optimizer's names are never looked up nor imported here
+    config = registry.check_file_config(record.get("config"), f"{where}:", unbuilt=("system", "risk", "optimizer"))
     try:
-        config = OmegaConf.create(record["config"])
-        registry.check_plain_tree(OmegaConf.to_container(config, resolve=False), "config")
         horizon = record.get("horizon", OmegaConf.select(config, "system.horizon", default=None))
         if horizon is None:
             return checkpoint_parts(record).policy

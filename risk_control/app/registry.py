@@ -263,14 +263,17 @@ def _targets(value: Any, key: str = "") -> list[tuple[str, Any]]:
     return found
 
 
-def check_file_config(config: Any, where: str, command: DictConfig | None = None) -> DictConfig:
+def check_file_config(config: Any, where: str, command: DictConfig | None = None,
+                      unbuilt: tuple[str, ...] = ()) -> DictConfig:
     """A config read from a file (YAML text or a mapping), checked as data before anything in it is
     imported or resolved; returns it as a DictConfig, or raises one ConfigError line prefixed with
     ``where`` (e.g. ``resume=run: the checkpoint's``).
 
     Its values are plain (an interpolation or resolver is refused), ``_target_`` appears only in the
     :data:`FILE_GROUPS` nodes, and each names a registered class or (a system or a feedback) one of
-    :func:`command_classes` ``(command)``, which is then imported as the command's own config would be."""
+    :func:`command_classes` ``(command)``, which is then imported as the command's own config would be.
+    The groups in ``unbuilt`` are those the command never builds (export builds only the feedback):
+    their ``_target_`` must be a dotted name, and is neither looked up nor imported."""
     if isinstance(config, str):
         try:
             node = OmegaConf.create(config)
@@ -297,7 +300,7 @@ def check_file_config(config: Any, where: str, command: DictConfig | None = None
         kind = FILE_GROUPS[key]
         if not isinstance(target, str) or not target:
             raise ConfigError(f"{where} {full} must name a registered {kind}")
-        if target in _TABLES[kind]:
+        if target in _TABLES[kind] or (key in unbuilt and all(p.isidentifier() for p in target.split("."))):
             continue
         own = command_classes(command) if own is None else own
         if target in own.get(kind, {}):
