@@ -19,6 +19,7 @@ a signal (130 SIGINT, 143 SIGTERM) after writing what the stop promises.
 from __future__ import annotations
 
 import logging
+import os
 import shlex
 import signal
 import sys
@@ -26,11 +27,10 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import hydra
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-from .app.builders import checkpoint_parts
 from .app.checkpoint import CheckpointError, load_checkpoint, run_directory
-from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, discard_refused_run, file_log,
+from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, flags_first, discard_refused_run, file_log,
                       hydra_run_dir, make_run_dir, signal_exit_code)
 from .app.config import CONF_DIR, ConfigError, register_resolvers
 from .app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
@@ -73,6 +73,66 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt(signum)
 
 
+def _shown_path(path: str | Path) -> str:
+    """A path as a command line shows it: relative to the current folder when inside it."""
+    path = Path(path).resolve()
+    try:
+        relative = path.relative_to(Path.cwd().resolve())
+    except ValueError:
+        return str(path)
+    return str(relative) if str(relative) != "." else "."
+
+
+def _import_root(target: str) -> str | None:
+    """The folder ``PYTHONPATH`` needs for ``target``'s module, or None when an installed package holds it."""
+    import importlib.util
+    import site
+    import sysconfig
+
+    try:
+        spec = importlib.util.find_spec(target.split(".")[0])
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or spec.origin in ("built-in", "frozen"):
+        return None
+    origin = Path(spec.origin).resolve()
+    root = origin.parent.parent if origin.name == "__init__.py" else origin.parent
+    installed = {Path(p).resolve() for p in (*site.getsitepackages(), site.getusersitepackages(),
+                                             sysconfig.get_paths()["stdlib"], sysconfig.get_paths()["purelib"])}
+    return None if root in installed else _shown_path(root)
+
+
+def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
+    """The exact command that evaluates run ``run_dir`` of the running training app: a system or a
+    feedback of the user's own (a class outside risk_control) comes with its group choice, the
+    ``--config-dir`` that holds it and the ``PYTHONPATH`` that imports it, since a checkpoint's
+    config imports nothing."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        runtime = HydraConfig.get().runtime
+    except ValueError:  # outside a Hydra app
+        return f"risk-control evaluate checkpoint={shlex.quote(_shown_path(run_dir))}"
+    own, roots = [], []
+    for group in ("system", "policy"):
+        target = OmegaConf.select(cfg, f"{group}._target_", default=None)
+        if target is None or str(target).startswith("risk_control."):
+            continue
+        own.append(f"{group}={runtime.choices.get(group)}")
+        root = _import_root(str(target))
+        if root is not None and root not in roots:
+            roots.append(root)
+    words = [f"PYTHONPATH={os.pathsep.join(roots)}"] if roots else []
+    words += ["risk-control", "evaluate"]
+    if own:
+        for source in runtime.config_sources:
+            if source.provider == "command-line" and source.schema == "file":
+                words += ["--config-dir", _shown_path(source.path)]
+        words += own
+    words.append(f"checkpoint={_shown_path(run_dir)}")
+    return " ".join(w if w.startswith("PYTHONPATH=") else shlex.quote(w) for w in words)
+
+
 @_hydra_app("train")
 def _train(cfg: DictConfig) -> float:
     from .app.training import TrainingDiverged, train
@@ -82,6 +142,7 @@ def _train(cfg: DictConfig) -> float:
         result = train(cfg)
     except (ConfigError, CheckpointError, TrainingDiverged) as error:
         _refuse(error)
+    result.evaluate_command = evaluate_command(cfg, result.run_dir)
     print(result.summary())
     file_log(result.summary())
     for line in result.warnings():  # not converged, or colliding more than the start: one line each
@@ -130,18 +191,34 @@ def _reproduce(cfg: DictConfig) -> None:
 
 
 def export(cfg: DictConfig) -> list[Path]:
-    """Write the checkpoint's policy in each of ``cfg.formats`` (conf/export.yaml); the paths written."""
+    """Write the checkpoint's policy in each of ``cfg.formats`` (conf/export.yaml); the paths written.
+
+    Only the checkpoint is read: the policy's tensors and its feedback's registered name. No
+    System is built, so a checkpoint of your own system exports without its class (a ``system=``
+    on the command line is accepted and not needed); your own feedback module's class comes
+    from ``policy=`` (``--config-dir``), as for evaluation."""
+    from .app import registry
+    from .app.builders import checkpoint_policy
     from .app.export import export_policy
 
     check(cfg, EXPORT_SCHEMA)
     if cfg.checkpoint is None:
         raise ConfigError("checkpoint is missing: pass checkpoint=<file or run dir>")
+    if cfg.get("policy"):
+        registry.admit("feedback", cfg.policy)
     record = load_checkpoint(cfg.checkpoint)
-    parts = checkpoint_parts(record)
+    policy = checkpoint_policy(record)
     run_dir = run_directory(record["path"])
     target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(record["path"]).parent) / "export"
     make_run_dir(target, "output_dir")
-    return export_policy(parts.policy, target, list(cfg.formats), system=str(record["system"]))
+    dtype = str(policy.feedforward.dtype).removeprefix("torch.")
+    _state["export_note"] = (f"note: policy.pt2 takes t (N,) and x (N, {policy.reference.shape[1]}) in {dtype}, the "
+                             f"run's dtype (cast others: t.to(torch.{dtype})); u = program(t, x) is (N, "
+                             f"{policy.feedforward.shape[1]})" if "pt2" in cfg.formats else "")
+    try:
+        return export_policy(policy, target, list(cfg.formats), system=str(record["system"]))
+    except ValueError as error:  # a feedback that npz or torch.export cannot hold
+        raise ConfigError(str(error)) from None
 
 
 @_hydra_app("export")
@@ -154,6 +231,8 @@ def _export(cfg: DictConfig) -> None:
         sys.exit(EXIT_ERROR)
     for path in written:
         print(path)
+    if _state.get("export_note"):
+        print(_state["export_note"], file=sys.stderr)
 
 
 def _reproduce_schema() -> Node:
@@ -161,6 +240,10 @@ def _reproduce_schema() -> Node:
 
     return SCHEMA
 
+
+# the config groups each command's --help lists (conf/ is shared by the commands)
+GROUPS = {"train": ("system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"),
+          "evaluate": ("system", "policy"), "reproduce": ("reproduce",), "export": ("system", "policy")}
 
 # name: (the Hydra app, its schema for one-line startup errors, what it does)
 COMMANDS: dict[str, tuple[Callable[[], object], Callable[[], Node], str]] = {
@@ -171,12 +254,58 @@ COMMANDS: dict[str, tuple[Callable[[], object], Callable[[], Node], str]] = {
 }
 
 
+def version() -> str:
+    """``risk-control <version> (Hydra ..., torch ...)``: what ``--version`` prints."""
+    from importlib.metadata import PackageNotFoundError, version as installed
+
+    def of(package: str) -> str:
+        try:
+            return installed(package)
+        except PackageNotFoundError:
+            return "not installed"
+    return f"risk-control {of('risk_control')} (Hydra {of('hydra-core')}, torch {of('torch')})"
+
+
+def _help(name: str, app: Callable[[], object], schema: Node, invoked_as: str) -> str:
+    """The command's help: its groups, then each key with its value, range and meaning."""
+    from .app.help import capture_stdout, render_help
+
+    args = [a for a in sys.argv[1:] if a not in ("--help", "-h", "-m", "--multirun")]
+    program = sys.argv[0]
+
+    def compose() -> str:
+        sys.argv = [program, *args, "--cfg", "all"]
+        try:
+            return capture_stdout(app)
+        finally:
+            sys.argv = [program, *args]
+    usage = (f"usage: {invoked_as} [group=option ...] [key=value ...]\n"
+             f"  -m: a sweep, one run per comma-separated value (risk.alpha=0.2,1); --config-dir DIR: your own "
+             f"configs beside the package's")
+    return render_help(name, compose, schema, name, GROUPS[name], usage)
+
+
 def run(name: str, *, invoked_as: str | None = None) -> None:
     """Run command ``name`` on the overrides in ``sys.argv[1:]`` (Hydra reads them there)."""
-    app, schema, _ = COMMANDS[name]
+    app, schema_of, _ = COMMANDS[name]
     _state["invoked_as"] = invoked_as or f"risk-control {name}"
-    startup = StartupErrors(schema())
+    schema = schema_of()
+    argv = sys.argv[1:]
+    if "--version" in argv:
+        print(version())
+        return
+    complaint = check_arguments(name, argv, schema)
+    if complaint is not None:
+        print(f"error: {complaint}", file=sys.stderr)
+        sys.exit(EXIT_ERROR)
+    sys.argv = [sys.argv[0], *flags_first(argv)]
+    startup = StartupErrors(schema)
     _state["startup"] = startup
+    if "--help" in argv or "-h" in argv:
+        with startup:
+            text = _help(name, app, schema, str(_state["invoked_as"]))
+        print(text)
+        return
     with startup:
         app()
 
@@ -193,6 +322,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
+        return 0
+    if args[0] in ("--version", "-V", "version"):
+        print(version())
         return 0
     name, rest = args[0], args[1:]
     if name not in COMMANDS:

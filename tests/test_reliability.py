@@ -106,7 +106,7 @@ def test_hydra_reports_become_one_line():
               "Key 'speeed' is not in struct\n    full_key: system.speeed\n    object_type=dict" + hint)
     assert StartupErrors(TRAIN_SCHEMA, ["system.speeed=2"]).summary(struct) == (
         "system.speeed=2 is not a config key; system's keys are its _target_ class's arguments "
-        "(see conf/system/) (a new key needs +system.speeed=2)")
+        "(see conf/system/); did you mean system.speed=2?")  # a near miss: the key it meant, never a +
 
 
 def test_graceful_stop_defers_the_first_signal_and_restores_the_handlers():

@@ -6,7 +6,13 @@ unknown group option, an override it cannot parse) in several lines, before the
 task function runs. :class:`StartupErrors` turns that report into the one line
 every other refusal gets::
 
-    error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ... (a new key needs +algorithm.etaa=1)
+    error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ...; did you mean algorithm.eta=1?
+
+A near miss gets the closest key (difflib), a group option its closest option; ``+`` (a key
+the composed config lacks) is advised only where no key is near and the node takes its
+class's own arguments. :func:`check_arguments` refuses, before Hydra parses anything, what
+argparse would answer with its usage (an unknown ``--option``) or the override grammar with
+a parser exception (a bare path: ``use checkpoint=<path>``).
 
 Exit codes of both scripts: 0 done; 1 a bad configuration or checkpoint, or a
 diverged run (one line on stderr); 128 + signal number when stopped by a signal
@@ -14,6 +20,7 @@ diverged run (one line on stderr); 128 + signal number when stopped by a signal
 """
 from __future__ import annotations
 
+import difflib
 import io
 import logging
 import os
@@ -34,6 +41,48 @@ _HINT = "Set the environment variable HYDRA_FULL_ERROR=1"
 def signal_exit_code(signum: int) -> int:
     """The shell's convention for a process stopped by signal ``signum``: 128 + signum."""
     return 128 + int(signum)
+
+
+def _fields(spec: object) -> dict:
+    """The keys a schema node allows: a Node's fields, every variant's for a Variants."""
+    if isinstance(spec, Variants):
+        return {k: v for node in spec.schemas.values() for k, v in node.fields.items()}
+    return dict(spec.fields) if isinstance(spec, Node) else {}
+
+
+def dotted_keys(schema: Node, prefix: str = "", *, variants: bool = True) -> list[str]:
+    """Every key (groups too) the schema knows, as full dotted names (``variants=False``: not
+    the keys of a class's arguments)."""
+    out = []
+    for key, spec in _fields(schema).items():
+        out.append(prefix + key)
+        if variants or not isinstance(spec, Variants):
+            out.extend(dotted_keys(spec, f"{prefix}{key}.", variants=variants))
+    return out
+
+
+def closest_key(key: str, schema: Node) -> str | None:
+    """The key a misspelled ``key`` most likely meant: a close sibling (``risk.alpah`` gives
+    ``risk.alpha``), else the same name elsewhere (``seed`` gives ``scenarios.seed``), else the
+    closest full key; None when nothing is near."""
+    keys = dotted_keys(schema)
+    parent, _, leaf = key.rpartition(".")
+    siblings = [k.rpartition(".")[2] for k in keys if k.rpartition(".")[0] == parent]
+    close = difflib.get_close_matches(leaf, siblings, n=1, cutoff=0.6)
+    if close:
+        return f"{parent}.{close[0]}" if parent else close[0]
+    for pool in (dotted_keys(schema, variants=False), keys):  # plain keys first: seed is scenarios.seed
+        elsewhere = [k for k in pool if k.rpartition(".")[2] == leaf and k != key]
+        if len(elsewhere) == 1:
+            return elsewhere[0]
+    close = difflib.get_close_matches(key, keys, n=1, cutoff=0.75)
+    return close[0] if close else None
+
+
+def closest(word: str, options) -> str | None:
+    """The option closest to ``word`` (difflib), or None."""
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return close[0] if close else None
 
 
 def _keys_of(schema: Node, dotted: str) -> str | None:
@@ -106,6 +155,12 @@ class StartupErrors:
                 return arg
         return None
 
+    def _node(self, dotted: str) -> object:
+        node: object = self.schema
+        for part in [p for p in dotted.split(".") if p]:
+            node = _fields(node).get(part)
+        return node
+
     def summary(self, text: str) -> str:
         """One line for Hydra's report ``text``."""
         missing = re.search(r"Could not override '([^']+)'", text)
@@ -115,8 +170,21 @@ class StartupErrors:
             parent = key.rpartition(".")[0]
             known = _keys_of(self.schema, parent)
             shown = f"{key}={value}" if value is not None else key
-            return (f"{shown} is not a config key{'; ' + known if known else ''} "
-                    f"(a new key needs +{shown})")
+            near = closest_key(key, self.schema)
+            if near is not None:
+                hint = f"; did you mean {near}{'=' + value if value is not None else ''}?"
+            elif isinstance(self._node(parent), Variants):  # a class's own argument the config lacks
+                hint = f" (a new key needs +{shown})"
+            else:
+                hint = ""
+            return f"{shown} is not a config key{'; ' + known if known else ''}{hint}"
+        option = re.search(r"Could not find '([^']+)/([^'/]+)'", text)
+        if option:
+            group, name = option.group(1), option.group(2)
+            listed = re.search(r"Available options in '[^']+':(.*?)(?:Config search path|$)", text, flags=re.S)
+            near = closest(name, listed.group(1).split()) if listed else None
+            if near is not None:
+                text = f"{text.split('Config search path')[0].strip()}; did you mean {group}={near}?"
         if "override_grammar" in text:
             bad = self._unparsable()
             if bad is not None:
@@ -217,3 +285,86 @@ def hydra_run_dir() -> str | None:
         return HydraConfig.get().runtime.output_dir
     except Exception:  # noqa: BLE001 - not inside a Hydra app
         return None
+
+
+# Hydra's own command-line flags (hydra._internal.utils.get_args_parser): those that take a value,
+# and the rest. ``--info`` takes an optional one of _INFO.
+_VALUE_FLAGS = ("--cfg", "-c", "--package", "-p", "--config-path", "-cp", "--config-name", "-cn",
+                "--config-dir", "-cd", "--experimental-rerun")
+_FLAGS = ("--help", "-h", "--hydra-help", "--version", "--resolve", "--run", "-r", "--multirun", "-m",
+          "--shell-completion", "-sc", "--info", "-i")
+_INFO = ("all", "config", "defaults", "defaults-tree", "plugins", "searchpath")
+# what a bare path on each command's line was meant to be
+_PATH_KEYS = {"evaluate": "checkpoint", "export": "checkpoint", "train": "resume"}
+
+
+def _known_flag(flag: str) -> str | None:
+    """The Hydra flag ``flag`` names (argparse also takes a unique prefix of a long one), or None."""
+    if flag in _VALUE_FLAGS + _FLAGS:
+        return flag
+    if flag.startswith("--"):
+        matches = [f for f in _VALUE_FLAGS + _FLAGS if f.startswith("--") and f.startswith(flag)]
+        if len(matches) == 1:
+            return matches[0]
+    return None
+
+
+def flags_first(argv: Sequence[str]) -> list[str]:
+    """``argv`` with Hydra's flags (and their values) moved before the overrides, in order:
+    argparse takes the overrides as one run of positionals, so ``a=1 -m b=1,2`` would leave
+    ``b=1,2`` unrecognised."""
+    flags, overrides, args, i = [], [], list(argv), 0
+    while i < len(args):
+        arg = args[i]
+        i += 1
+        known = _known_flag(arg.partition("=")[0]) if arg.startswith("-") and len(arg) > 1 else None
+        if known is None:
+            overrides.append(arg)
+            continue
+        flags.append(arg)
+        if "=" not in arg and (known in _VALUE_FLAGS or (known in ("--info", "-i") and i < len(args)
+                                                          and args[i] in _INFO)) and i < len(args):
+            flags.append(args[i])
+            i += 1
+    return flags + overrides
+
+
+def check_arguments(command: str, argv: Sequence[str], schema: Node) -> str | None:
+    """The one-line complaint about a command line that Hydra would answer with argparse's usage
+    (an unknown ``--option``) or a grammar exception (an argument that is no ``key=value``: a bare
+    path gets ``use checkpoint=<path>``); None when Hydra may parse it."""
+    import shlex
+
+    args, i = list(argv), 0
+    groups = [k for k in dotted_keys(schema)]
+    while i < len(args):
+        arg = args[i]
+        i += 1
+        if arg.startswith("-") and len(arg) > 1:
+            flag, has_value, value = arg.partition("=")
+            known = _known_flag(flag)
+            if known is not None:
+                if known in _VALUE_FLAGS and not has_value:
+                    i += 1  # its value
+                elif known in ("--info", "-i") and not has_value and i < len(args) and args[i] in _INFO:
+                    i += 1
+                continue
+            name = flag.lstrip("-")
+            near = name if name in groups else closest_key(name.replace("-", "_"), schema)
+            if near is not None:
+                return (f"unknown option {flag}: keys and groups are set as key=value, without dashes; "
+                        f"did you mean {near}={value if has_value else '<value>'}?")
+            flag_near = closest(flag, [f for f in _VALUE_FLAGS + _FLAGS if f.startswith("--")])
+            hint = f"; did you mean {flag_near}?" if flag_near else ""
+            return f"unknown option {flag}{hint} (risk-control {command} --help lists the options and keys)"
+        if "=" in arg or arg.startswith("~"):
+            continue
+        key = _PATH_KEYS.get(command)
+        if key is not None and ("/" in arg or arg.endswith(".pt") or os.path.exists(arg)):
+            what = {"checkpoint": "a checkpoint", "resume": "a run to go on with"}[key]
+            extra = " (or warm_start=<path> to start a new run from its policy)" if key == "resume" else ""
+            return f"{arg!r} is not an override; for {what} use {key}={shlex.quote(arg)}{extra}"
+        near = arg if arg in groups else closest_key(arg, schema)
+        hint = f"; did you mean {near}=<value>?" if near else ""
+        return f"{arg!r} is not an override: arguments are key=value or group=option{hint}"
+    return None
