@@ -27,6 +27,8 @@ The record — keys:
 ``config``          str, the resolved training config as YAML (every group; its
                     ``policy`` node names the feedback module)
 ``system``          str, the system's name (``"unicycle"``, ``"astrobee"``)
+``horizon``         float, the system's T (s): with ``policy``, all an export
+                    needs (absent from files written before it: the config's)
 ``iteration``       int, GDA iterations done: the policy is u_n, n = iteration
 ``policy``          ``Policy.state_dict()``: ``feedforward`` v (S, m),
                     ``reference`` x_ref (S+1, n) and the feedback's state

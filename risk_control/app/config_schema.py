@@ -139,6 +139,8 @@ EVALUATE_SCHEMA = Node({
 })
 
 EXPORT_SCHEMA = Node({
+    "system": Variants(SYSTEM_SCHEMA.schemas, required=False, nullable=True),   # accepted, not needed
+    "policy": Variants(POLICY_SCHEMA.schemas, required=False, nullable=True),
     "checkpoint": Text(nullable=True),
     "formats": Choices(EXPORT_FORMATS),
     "output_dir": Text(nullable=True),

@@ -3,12 +3,28 @@ without risk_control.
 
 * ``policy.pt2`` -- a :mod:`torch.export` program of :class:`FeedbackLaw`: ``u = program(t, x)``
   for times t (N,) and states x (N, n), any N. It needs torch only:
-  ``torch.export.load("policy.pt2").module()(t, x)``.
-* ``policy.npz`` -- the plain arrays (numpy, or any language that reads .npz): ``feedforward``
-  v (S, m), ``gain`` Λ (m, n), ``reference`` x_ref (S+1, n), the grid ``times`` (S+1,) and the
-  ``horizon``; u(t, x) = v[k] + Λ (x − x_ref[k]) with k = ⌊t / Δt⌋ clamped to 0..S−1. A
-  time-varying gain is written as ``gains`` Λ(t_k) (S, m, n) instead: u = v[k] + Λ_k (x − x_ref[k]).
-  A feedback that is not linear in the state (the MLP) has no such arrays: export it as pt2.
+  ``torch.export.load("policy.pt2").module()(t, x)``. **Its inputs are in the run's dtype**,
+  float32 unless the run set ``scenarios.dtype=float64``: an exported program checks the dtype
+  of what it is given, so float64 arrays (numpy's default) must be cast first,
+  ``program(t.float(), x.float())``; otherwise torch refuses them with
+  ``Tensor dtype mismatch! Expected: Float, Got: double``. The export command says the dtype
+  on stderr when it writes the file.
+* ``policy.npz`` -- the plain arrays (numpy, or any language that reads .npz), in the run's dtype:
+
+  ==================  ==========================================================================
+  ``feedforward``     v (S, m)
+  ``gain``            Λ (m, n) -- or ``gains`` Λ(t_k) (S, m, n) for a time-varying gain
+  ``reference``       x_ref (S+1, n)
+  ``times``           the grid t_0..t_S (S+1,), float64
+  ``horizon``         T, a float64 scalar
+  ``system``          the system's name (a string: ``str(d["system"])``), e.g. ``"unicycle"``
+  ``formula``         how the arrays make u, as a string: ``u(t, x) = feedforward[k] + gain @
+                      (x - reference[k]), k = clip(floor(t / (horizon / S)), 0, S - 1)``
+  ==================  ==========================================================================
+
+  u(t, x) = v[k] + Λ (x − x_ref[k]) with k = ⌊t / Δt⌋ clamped to 0..S−1; with ``gains``,
+  u = v[k] + Λ_k (x − x_ref[k]). A feedback that is not linear in the state (the MLP) has no
+  such arrays: export it as pt2.
 
 Time is mapped to the grid step the way the simulator applies the policy: step k holds on
 [t_k, t_{k+1}); a t within 10⁻⁶ Δt below a grid point takes the later step, so that

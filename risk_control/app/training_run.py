@@ -325,7 +325,8 @@ def checkpoint_payload(run: TrainingRun, method_state: dict, zeta: Tensor, track
     (and the last iterate when the returned one is an earlier one), the method's optimizer state,
     the global ζ, the reference, RNG states, the history, the safeguard's state and the verdict."""
     return {
-        "config": run.config_yaml, "system": run.parts.system.name, "iteration": method_state["iteration"],
+        "config": run.config_yaml, "system": run.parts.system.name, "horizon": float(run.parts.system.horizon),
+        "iteration": method_state["iteration"],
         "policy": {k: v.detach().cpu() for k, v in run.policy.state_dict().items()},
         "optimizer": method_state["optimizer"], "zeta": zeta.cpu(), "world_size": run.comm.world_size,
         "reference": run.reference, "rng": capture_rng_state(), "history": run.history,
