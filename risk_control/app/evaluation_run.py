@@ -182,9 +182,13 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
             control_names=group[0][2].system.control_names, state_names=group[0][2].system.state_names,
             title=f"{system_name}: the feedback gain along the path"))
     table = markdown_table(results)
-    markdown = f"# Evaluation on fresh paths\n\n{table}"
+    markdown = f"# Evaluation on {int(cfg.n_paths):,} fresh paths per policy\n\n{table}"
     if any(sweeps.values()):
-        markdown += f"\n## Collision rate as the obstacles grow\n\n{inflation_table(sweeps)}"
+        n_inflation = int(cfg.inflation_n_paths)
+        fewer = (f"; fewer than the {int(cfg.n_paths):,} above, so its +0% row differs from that table within the "
+                 "intervals" if n_inflation < int(cfg.n_paths) else "")
+        markdown += (f"\n## Collision rate as the obstacles grow\n\nOn {n_inflation:,} fresh paths per policy and "
+                     f"inflation (the same paths at every inflation{fewer}).\n\n{inflation_table(sweeps)}")
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)

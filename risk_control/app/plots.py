@@ -131,8 +131,9 @@ def trajectories_figure(system: System, states: Tensor, reference: Tensor | None
         ax.text(0.005, 0.985, note, transform=ax.transAxes, va="top", ha="left", fontsize="small",
                 bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.85}, zorder=7)
     tail_n = drawn["tail"][1].size if "tail" in drawn else None
+    tail_hits = int(drawn["tail"][1].sum()) if "tail" in drawn else 0
     handles = _trajectory_legend(drawn["sample"][1].size, tail_n, tail_label, hits, reference is not None,
-                                 obstacles.inflation)
+                                 obstacles.inflation, tail_hits=tail_hits)
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4), fontsize="small",
                frameon=False)
     ax.set_title(title)
@@ -154,12 +155,19 @@ def _draw_corridor(ax, obstacles, x_lo: float, x_hi: float, y_lim: float) -> Non
 
 
 def _trajectory_legend(n_sample: int, n_tail: int | None, tail_label: str, hits: int, reference: bool,
-                       inflation: float) -> list:
-    """The legend entries of :func:`trajectories_figure`, in drawing order."""
+                       inflation: float, tail_hits: int = 0) -> list:
+    """The legend entries of :func:`trajectories_figure`, in drawing order. The tail's orange
+    entry shows only when an orange line is drawn: a tail path that collides is drawn red, so a
+    tail that collides throughout is named in the red entry instead."""
     handles = [Line2D([], [], color=SAFE, alpha=0.6, label=f"a sample of {n_sample} paths")]
-    if n_tail is not None:
-        handles.append(Line2D([], [], color=TAIL, label=tail_label or f"tail ({n_tail} paths)"))
-    handles.append(Line2D([], [], color=HIT, marker="x", label=f"colliding, × first contact ({hits} drawn)"))
+    name = tail_label or f"tail ({n_tail} paths)"
+    colliding = f"colliding, × first contact ({hits} drawn)"
+    if n_tail is not None and tail_hits < n_tail:
+        shown = name if tail_hits == 0 else f"{name}; {tail_hits} of them collide (red)"
+        handles.append(Line2D([], [], color=TAIL, label=shown))
+    elif n_tail is not None:
+        colliding += f": all of {name}"
+    handles.append(Line2D([], [], color=HIT, marker="x", label=colliding))
     if reference:
         handles.append(Line2D([], [], color=REFERENCE, lw=2.0, label="reference"))
     handles.append(Patch(facecolor="0.75", edgecolor="0.3", label="obstacle"))
@@ -169,13 +177,18 @@ def _trajectory_legend(n_sample: int, n_tail: int | None, tail_label: str, hits:
                       Line2D([], [], marker="*", color="tab:orange", mec="black", ms=12, ls="none", label="goal")]
 
 
-def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Gaussian KDE of samples x on an evenly spaced ``grid``, binned so that it costs
-    O(N + G²) rather than O(N·G); bandwidth by Silverman's rule of thumb."""
+def _bandwidth(x: np.ndarray) -> float:
+    """Silverman's rule of thumb."""
     spread = min(x.std(), np.subtract(*np.percentile(x, [75, 25])) / 1.349)
     if not spread > 0:
         spread = x.std() if x.std() > 0 else 1e-3 * max(abs(x.mean()), 1.0)
-    h = 0.9 * spread * x.size ** -0.2
+    return 0.9 * spread * x.size ** -0.2
+
+
+def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Gaussian KDE of samples x on an evenly spaced ``grid``, binned so that it costs
+    O(N + G²) rather than O(N·G); bandwidth by Silverman's rule of thumb."""
+    h = _bandwidth(x)
     step = grid[1] - grid[0]
     counts, _ = np.histogram(x, bins=np.append(grid - step / 2, grid[-1] + step / 2))
     offsets = np.arange(-(grid.size - 1), grid.size) * step
@@ -185,13 +198,16 @@ def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
 
 
 def cost_density_figure(costs: dict[str, Tensor | np.ndarray], title: str = "", log_x: bool = True,
-                        log_y: bool = False, tail_alpha: float = 0.05) -> Figure:
+                        log_y: bool = True, tail_alpha: float = 0.05) -> Figure:
     """One Gaussian-KDE density of J per label, overlaid (the paper's Fig. 3).
 
     With ``log_x`` the density is that of log10 J, drawn on a log axis, so that
-    the area under each curve is 1 as seen; it needs J > 0. A dashed vertical
-    line of the label's colour marks its CVaR at ``tail_alpha`` (0.05 by default).
-    ``costs`` maps label -> (N,) costs.
+    the area under each curve is 1 as seen; it needs J > 0. With ``log_y`` (the
+    default) the density axis is logarithmic down to the bump a single path makes,
+    so that the tail (a few costly paths in 10⁶) shows beside the bulk, as in
+    :func:`cost_tail_figure`; ``log_y=False`` is the paper's linear axis, where the
+    tail is invisible. A dashed vertical line of the label's colour marks its CVaR
+    at ``tail_alpha`` (0.05 by default). ``costs`` maps label -> (N,) costs.
     """
     if not costs:
         raise ValueError("cost_density_figure: costs is empty; expected at least one label")
@@ -217,11 +233,13 @@ def cost_density_figure(costs: dict[str, Tensor | np.ndarray], title: str = "", 
         ax.set_xscale("log")
     if log_y:
         ax.set_yscale("log")
-        ax.set_ylim(bottom=1e-4)
+        # one path's kernel peaks at 1 / (N h √(2π)): the floor shows every path, not the KDE's underflow
+        single = min(1.0 / (c.size * _bandwidth(scale(c)) * math.sqrt(2 * math.pi)) for c in samples.values())
+        ax.set_ylim(bottom=0.3 * single)
     else:
         ax.set_ylim(bottom=0)
     ax.set_xlabel("cost J")
-    ax.set_ylabel("density of $\\log_{10} J$" if log_x else "density of J")
+    ax.set_ylabel(("density of $\\log_{10} J$" if log_x else "density of J") + (" (log scale)" if log_y else ""))
     ax.legend(fontsize="small", title=f"dashed: CVaR$_{{{tail_alpha:g}}}$", title_fontsize="small")
     ax.set_title(title)
     return fig
@@ -303,7 +321,7 @@ def policy_figure(policies: dict[str, "object"], horizon: float, v_ref: Tensor |
         if reference is not None:
             ax.step(t, np.append(reference[:, j], reference[-1, j]), where="post", color="black", ls=":", lw=1.0,
                     label="v_ref")
-        ax.set_ylabel(f"v: {controls[j]}")
+        ax.set_ylabel(f"feedforward of {controls[j]}")
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize="x-small", ncol=2)
     axes[-1].set_xlabel("t [s]")
@@ -324,14 +342,19 @@ def policy_figure(policies: dict[str, "object"], horizon: float, v_ref: Tensor |
 def gain_figure(policies: dict[str, "object"], horizon: float, control_names: Sequence[str] | None = None,
                 state_names: Sequence[str] | None = None, title: str = "") -> Figure:
     """The feedback gain over time, ∂u/∂x along x_ref (:meth:`~risk_control.policy.Policy.gain_profile`):
-    one panel per control, one line per state entry Λ_ij(t), one line style per label. A constant
-    gain is flat; a time-varying one shows where along the path the feedback works hardest."""
+    one panel per control, one line per state entry Λ_ij(t), one line style per label; a
+    time-varying gain shows where along the path the feedback works hardest. When every
+    policy's gain is constant in t (the linear feedback) there is nothing along t to show:
+    the panels are then bars, one group per state entry and one bar per label, Λ_ij itself."""
     if not policies:
         raise ValueError("gain_figure: policies is empty; expected at least one label")
     profiles = {label: p.gain_profile().cpu().double().numpy() for label, p in policies.items()}
     steps, m, n = next(iter(profiles.values())).shape
     controls = list(control_names or [f"u{j}" for j in range(m)])
     states = list(state_names or [f"x{j}" for j in range(n)])
+    if all(float(np.ptp(profile, axis=0).max()) == 0.0 for profile in profiles.values()):
+        return _constant_gain_figure({label: profile[0] for label, profile in profiles.items()}, controls, states,
+                                     title)
     t = np.arange(steps + 1) * horizon / steps
     fig = Figure(figsize=(8 + 1.5 * len(profiles), 2.2 * m + 0.8), layout="constrained")
     axes = fig.subplots(m, 1, sharex=True, squeeze=False)[:, 0]
@@ -346,6 +369,29 @@ def gain_figure(policies: dict[str, "object"], horizon: float, control_names: Se
         ax.grid(True, alpha=0.3)
     fig.legend(fontsize="x-small", loc="outside right upper")  # beside the panels: the lines stay visible
     axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    return fig
+
+
+def _constant_gain_figure(gains: dict[str, np.ndarray], controls: list[str], states: list[str],
+                          title: str) -> Figure:
+    """Constant gains Λ (m × n) per label as grouped bars: one panel per control (row of Λ)."""
+    m, n = next(iter(gains.values())).shape
+    fig = Figure(figsize=(max(6.0, 1.0 + 0.9 * n * max(1, len(gains)) ** 0.5), 2.0 * m + 1.0), layout="constrained")
+    axes = fig.subplots(m, 1, sharex=True, squeeze=False)[:, 0]
+    width = 0.8 / len(gains)
+    x = np.arange(n)
+    for i, (label, gain) in enumerate(gains.items()):
+        for row, ax in enumerate(axes):
+            ax.bar(x + (i - (len(gains) - 1) / 2) * width, gain[row], width=width, color=f"C{i}",
+                   label=label if row == 0 else None)
+    for row, ax in enumerate(axes):
+        ax.axhline(0.0, color="black", lw=0.8)
+        ax.set_ylabel(f"∂{controls[row]}/∂x")
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[-1].set_xticks(x, states)
+    axes[-1].set_xlabel("state entry x_j (the gain is constant along the path: Λ_ij for every t)")
+    axes[0].legend(fontsize="x-small", ncol=min(len(gains), 3))
     fig.suptitle(title)
     return fig
 

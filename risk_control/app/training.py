@@ -50,6 +50,7 @@ gathered and the last periodic ``last.pt`` stands.
 """
 from __future__ import annotations
 
+import math
 import re
 import sys
 import threading
@@ -335,8 +336,11 @@ def _iterate(run: TrainingRun, cfg: DictConfig, comm: Communicator, stop: Gracef
     total, log = int(cfg.algorithm.iterations), cfg.logging
     checkpoint = None
     loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
-    with tqdm(total=total, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
-              desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True) as bar:
+    # The budget is a bound, not a goal (the stopping rule ends a settled run sooner): the bar counts
+    # iterations against it, with no ETA, and says where the stopping rule stands.
+    with tqdm(total=None, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
+              desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True,
+              bar_format=f"{{desc}}: {{n_fmt}} it (≤ {total:,}) [{{elapsed}}, {{rate_fmt}}{{postfix}}]") as bar:
         while run.iteration < total and not run.stopped_early and run.stalled is None:
             if _stop_requested(stop, comm):
                 return True, checkpoint
@@ -357,9 +361,26 @@ def _iterate(run: TrainingRun, cfg: DictConfig, comm: Communicator, stop: Gracef
             if log.checkpoint_every and done % int(log.checkpoint_every) == 0:
                 checkpoint = run.save("last.pt")
             bar.set_postfix_str(f"ρ(J)={step.risk:.4g} |g|={step.grad_norm:.3g} "
-                                f"coll={100 * step.collision_rate:.2f}%", refresh=False)
+                                f"coll={100 * step.collision_rate:.2f}% | {stopping_status(run.tracker)}",
+                                refresh=False)
             bar.update(1)
     return False, checkpoint
+
+
+def stopping_status(tracker) -> str:
+    """Where the stopping rule stands, for the progress bar: filling its window, or how much the
+    training ρ moved over the window against the bound that stops the run."""
+    window, seen = int(tracker.window), len(tracker.trace)
+    if window <= 0:
+        return "stop: budget only (window 0)"
+    if seen <= window:
+        return f"stop: window {seen}/{window} it"
+    recent = tracker.trace[-window - 1:]
+    low, high = min(recent), max(recent)
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return "stop: ρ not finite in the window"
+    change = (high - low) / max(abs(low), 1e-300)
+    return f"stop: Δρ {100 * change:.2g}% over {window} it (stops < {100 * tracker.rtol:g}%)"
 
 
 def _quiet_writer_thread(previous):
