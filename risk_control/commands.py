@@ -102,6 +102,23 @@ def _import_root(target: str) -> str | None:
     return None if root in installed else _shown_path(root)
 
 
+def _option_naming(dirs: list[Path], group: str, target: str, chosen: str | None) -> str:
+    """The ``group`` option whose config builds ``target``: the one chosen when it does, else the
+    first of the search path's ``<group>/*.yaml`` that names it (a resume that named none)."""
+    options = ([chosen] if chosen else []) + sorted({p.stem for d in dirs for p in (d / group).glob("*.yaml")})
+    for option in options:
+        for directory in dirs:
+            file = directory / group / f"{option}.yaml"
+            if file.is_file():
+                try:
+                    if str(OmegaConf.load(file).get("_target_")) == target:
+                        return option
+                except Exception:  # noqa: BLE001 - an unreadable option is no answer
+                    pass
+                break
+    return f"<your {group} config of {target}>"
+
+
 def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
     """The exact command that evaluates run ``run_dir`` of the running training app: a system or a
     feedback of the user's own (a class outside risk_control) comes with its group choice, the
@@ -114,11 +131,12 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
     except ValueError:  # outside a Hydra app
         return f"risk-control evaluate checkpoint={shlex.quote(_shown_path(run_dir))}"
     own, roots = [], []
+    dirs = [Path(s.path) for s in runtime.config_sources if s.schema == "file" and s.path]
     for group in ("system", "policy"):
         target = OmegaConf.select(cfg, f"{group}._target_", default=None)
         if target is None or str(target).startswith("risk_control."):
             continue
-        own.append(f"{group}={runtime.choices.get(group)}")
+        own.append(f"{group}={_option_naming(dirs, group, str(target), runtime.choices.get(group))}")
         root = _import_root(str(target))
         if root is not None and root not in roots:
             roots.append(root)
@@ -142,6 +160,11 @@ def _train(cfg: DictConfig) -> float:
         result = train(cfg)
     except (ConfigError, CheckpointError, TrainingDiverged) as error:
         _refuse(error)
+    if cfg.get("resume") and result.checkpoint is not None:  # the run's own classes, not the defaults'
+        try:
+            cfg = OmegaConf.create(load_checkpoint(result.checkpoint)["config"])
+        except (CheckpointError, ValueError):
+            pass
     result.evaluate_command = evaluate_command(cfg, result.run_dir)
     print(result.summary())
     file_log(result.summary())
