@@ -346,7 +346,7 @@ def test_a_class_the_schema_does_not_list_gets_its_keys_from_its_signature():
     with pytest.raises(ConfigError) as info:
         check(node, type(TRAIN_SCHEMA)({"system": TRAIN_SCHEMA.fields["system"]}))
     assert str(info.value) == ("system.out_featurs=3 is not a config key; system (Linear) has bias, device, "
-                               "dtype, in_features, out_features")
+                               "dtype, in_features, out_features; did you mean system.out_features?")
 
 
 def test_a_resumed_run_writes_into_its_checkpoints_run_directory(tmp_path):

@@ -16,6 +16,7 @@ class's constructor signature and its ranges from the constructor itself.
 """
 from __future__ import annotations
 
+import difflib
 import importlib
 import inspect
 import math
@@ -383,7 +384,9 @@ def check(cfg: DictConfig, schema: Node, prefix: str = "", where: str | None = N
         full, value = _first_leaf(OmegaConf.to_container(cfg, resolve=False)[key], prefix + key)
         where = where or prefix.rstrip(".") or "the config"
         known = ", ".join(k for k in sorted(allowed) if k not in META_KEYS) or "no keys"
-        raise ConfigError(f"{full}={show(value)} is not a config key; {where} has {known}")
+        near = difflib.get_close_matches(key, [k for k in allowed if k not in META_KEYS], n=1, cutoff=0.6)
+        hint = f"; did you mean {prefix}{near[0]}?" if near else ""  # a near miss: the key it meant
+        raise ConfigError(f"{full}={show(value)} is not a config key; {where} has {known}{hint}")
     for key, spec in schema.fields.items():
         full = prefix + key
         if key not in cfg or OmegaConf.is_missing(cfg, key):
