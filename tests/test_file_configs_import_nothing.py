@@ -14,8 +14,8 @@ folder, export, reproduce resume) must exit 1 with exactly one line on stderr, n
 nothing imported (the module stays out of ``sys.modules``, no marker, no Zen) and nothing
 resolved. The cases run through ``risk_control.commands.main`` in ONE subprocess started like
 ``python -c`` (the current folder first on sys.path, as under ``python -m``), so the suite pays
-for one interpreter start; two headline cases also run as real ``python -m risk_control``
-processes. A control imports each planted module at the end: it would have run.
+for one interpreter start; the reported case also runs as a real ``python -m risk_control``
+process. A control imports each planted module at the end: it would have run.
 """
 from __future__ import annotations
 
@@ -41,8 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
         "logging.figure_every=0", "reference.iterations=10", "scenarios.device=cpu"]
-EVAL = ["n_paths=100", "inflation_n_paths=100", "inflations=[0.1]", "n_trajectories=0", "progress=false",
-        "device=cpu"]
+EVAL = ["n_paths=100", "inflation_n_paths=100", "inflations=[]", "n_trajectories=0", "progress=false", "device=cpu"]
 SECRET_ENV, SECRET = "RC_FILE_CONFIG_SECRET", "rc-secret-4c1f"
 ZEN = "Beautiful is better than ugly"
 # one folder name with every character the issue lists: unicode, brackets, a comma, =, spaces, a quote
@@ -53,7 +52,7 @@ PATH_CASES = ("resume", "warm_start", "evaluate", "sweep", "export")
 
 # what the driver runs: every case through commands.main in this one process
 DRIVER = textwrap.dedent("""
-    import contextlib, importlib, io, json, os, sys
+    import contextlib, importlib, io, json, os, sys, time
     cases_file, results_file, root = sys.argv[1:4]
     from risk_control.commands import main
     def markers():
@@ -64,7 +63,7 @@ DRIVER = textwrap.dedent("""
         importlib.invalidate_caches()
         for name in ["this", *case["modules"]]:
             sys.modules.pop(name, None)
-        out, err = io.StringIO(), io.StringIO()
+        out, err, began = io.StringIO(), io.StringIO(), time.perf_counter()
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
                 code = main(case["args"])
@@ -74,7 +73,7 @@ DRIVER = textwrap.dedent("""
                 code = f"raised {type(error).__name__}: {error}"
         results[case["id"]] = {"code": code, "stdout": out.getvalue(), "stderr": err.getvalue(),
                                "imported": [n for n in ["this", *case["modules"]] if n in sys.modules],
-                               "markers": markers()}
+                               "markers": markers(), "wall_s": time.perf_counter() - began}
     controls = {}
     for name, folder in json.load(open(cases_file + ".controls")).items():
         os.chdir(folder)
@@ -149,8 +148,8 @@ def driven(base, tmp_path_factory):
                     saved = {"size": "test", "system": {"_target_": _attack(kind, "system", module)["system._target_"]}}
                 (folder / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(saved)))
                 path = "." if kind == "run_module" else folder
-                args = ["reproduce", "reproduce=test", override("resume", path), override("run_dir", root / "hydra" / case_id),
-                        hydra]
+                args = ["reproduce", "reproduce=test", "systems=[unicycle]", override("resume", path),
+                        override("run_dir", root / "hydra" / case_id), hydra]
             else:
                 where = "policy" if command == "export" else "system"  # export builds the feedback only
                 change = _attack(kind, where, module)
@@ -314,16 +313,11 @@ def _python_m(args, cwd, env_extra=None):
 
 
 def test_python_m_train_resume_from_the_run_folder_imports_nothing(base, tmp_path):
-    """The reported attacks as real processes: ``python -m risk_control train resume=.`` from a run
-    folder holding the module its checkpoint names, and ``resume=<run>`` naming this.Zen."""
+    """The reported attack as a real process: ``python -m risk_control train resume=.`` from a run
+    folder holding the module its checkpoint names (the driver above runs the rest in-process)."""
     evil = _plant(base, tmp_path / "evil", {"policy._target_": "rc_planted_here.Fb"})
     (evil / "rc_planted_here.py").write_text(_module_text(tmp_path / "planted.ran"))
     proc = _python_m(["train", "resume=.", "logging.progress=false"], cwd=evil)
     line = _refused_in_one_line({"code": proc.returncode, "stderr": proc.stderr})
     assert "config.policy._target_='rc_planted_here.Fb' is not a registered feedback" in line, line
     assert not list(tmp_path.rglob("*.ran")) and "PLANTED MODULE RAN" not in proc.stdout + proc.stderr
-    zen = _plant(base, tmp_path / "zen", {"system._target_": "this.Zen"})
-    proc = _python_m(["train", override("resume", zen), "logging.progress=false"], cwd=tmp_path)
-    line = _refused_in_one_line({"code": proc.returncode, "stderr": proc.stderr})
-    assert "config.system._target_='this.Zen' is not a registered system" in line, line
-    assert ZEN not in proc.stdout + proc.stderr
