@@ -7,8 +7,8 @@
 #                                 # that a GPU image without internet lacks, into .whl/
 #   scripts/gpu_check.sh          # on the GPU machine, from the repository root
 #
-# The GPU machine's own torch is used (the project pins the CPU wheel for CI), so the project
-# runs from the checkout (PYTHONPATH) rather than being pip-installed there.
+# The GPU machine's own CUDA torch is used (constraints.txt names the CPU wheel, for CI only), so
+# the project runs from the checkout (PYTHONPATH) rather than being pip-installed there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import site
 import subprocess
 import sys
 from pathlib import Path
@@ -88,17 +89,36 @@ def test_own_system_from_a_temporary_folder_through_config_dir(tmp_path):
     assert not list(CONF_DIR.glob("system/point_mass*")) and not (ROOT / "conf" / "system" / "point_mass.yaml").exists()
 
 
+def _venv_seeing_this_interpreter(venv: Path) -> Path:
+    """A fresh venv whose python sees the running interpreter's packages (torch and the rest);
+    returns its python. ``venv --system-site-packages`` is not enough: made from a venv, it sees
+    the *base* Python's site-packages (no torch there), so the running interpreter's own site
+    directories are listed in a .pth file instead (pip among them: ``python -m pip`` there installs
+    into the venv). The venv's site-packages come first on its path, so what is installed into it
+    shadows the running interpreter's copy."""
+    made = _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], cwd=venv.parent)
+    assert made.returncode == 0, f"python -m venv {venv} failed: {made.stderr[-2000:]}"
+    python = venv / "bin" / "python"
+    found = _run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], cwd=venv.parent)
+    assert found.returncode == 0 and found.stdout.strip(), f"the new venv's python does not run: {found.stderr}"
+    site_dirs = {*site.getsitepackages(), site.getusersitepackages()}
+    seen = [entry for entry in sys.path if entry in site_dirs and Path(entry).is_dir()]
+    assert seen, f"the running interpreter ({sys.executable}) has no site-packages on sys.path: {sys.path}"
+    (Path(found.stdout.strip()) / "_running_interpreter.pth").write_text("\n".join(seen) + "\n")
+    return python
+
+
 def test_a_non_editable_install_carries_the_configs_and_the_entry_point(tmp_path):
-    """``pip install .`` (a wheel, not editable) into a fresh venv that sees this machine's
-    dependencies: from an empty folder, ``risk-control train`` finds the packaged configs and
-    trains, and the package imported is the installed copy, not the repository."""
+    """``pip install .`` (a wheel, not editable) into a fresh venv that sees the running
+    interpreter's dependencies (also when that interpreter is a venv's): from an empty folder,
+    ``risk-control train`` finds the packaged configs and trains, and the package imported is
+    the installed copy, not the repository."""
     wheels = tmp_path / "wheels"
     build = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheels),
                   str(ROOT)], cwd=tmp_path, timeout=600)
     assert build.returncode == 0, build.stderr
     venv = tmp_path / "venv"
-    assert _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], cwd=tmp_path).returncode == 0
-    python = venv / "bin" / "python"
+    python = _venv_seeing_this_interpreter(venv)
     (wheel,) = wheels.glob("risk_control-*.whl")
     install = _run([str(python), "-m", "pip", "install", "-q", "--no-deps", str(wheel)], cwd=tmp_path, timeout=600)
     assert install.returncode == 0, install.stderr
@@ -106,7 +126,8 @@ def test_a_non_editable_install_carries_the_configs_and_the_entry_point(tmp_path
     work.mkdir()
     where = _run([str(python), "-c", "import risk_control, risk_control.app.config as c; "
                   "print(risk_control.__file__); print(c.CONF_DIR)"], cwd=work)
-    module_file, conf_dir = where.stdout.split()
+    assert where.returncode == 0, f"the venv's python cannot import the installed package:\n{where.stderr[-3000:]}"
+    module_file, conf_dir = where.stdout.strip().splitlines()
     assert Path(module_file).is_relative_to(venv) and Path(conf_dir).is_relative_to(venv), where.stdout
     assert sorted(p.name for p in Path(conf_dir).glob("*.yaml")) == ["evaluate.yaml", "export.yaml",
                                                                        "reproduce.yaml", "train.yaml"]
@@ -114,6 +135,20 @@ def test_a_non_editable_install_carries_the_configs_and_the_entry_point(tmp_path
     out = _run([str(venv / "bin" / "risk-control"), "train", *TINY, "hydra.run.dir=run"], cwd=work)
     assert out.returncode == 0, out.stderr
     assert (work / "run" / "checkpoints" / "final.pt").is_file()
+
+
+def test_the_dependencies_are_ranges_and_ci_installs_the_constrained_build():
+    """pyproject.toml states ranges (an exact pin clashes with an existing CUDA or robotics
+    environment); the exact torch the suite runs on is in constraints.txt, which CI installs with."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        project = tomllib.load(f)["project"]
+    declared = [*project["dependencies"], *(d for extra in project["optional-dependencies"].values() for d in extra)]
+    assert not [d for d in declared if "==" in d], declared
+    assert [d for d in project["dependencies"] if re.fullmatch(r"torch>=\d+\.\d+", d.replace(" ", ""))], declared
+    pins = [line.split("#")[0].strip() for line in (ROOT / "constraints.txt").read_text().splitlines()]
+    assert [p for p in pins if re.fullmatch(r"torch==\d+\.\d+\.\d+", p)], pins
+    assert '-e ".[test]" -c constraints.txt' in (ROOT / ".ci" / "run").read_text()
 
 
 def test_a_sweep_job_resumes_from_its_own_config_with_nothing_restated(tmp_path):
