@@ -376,11 +376,11 @@ def stopping_status(tracker) -> str:
     if seen <= window:
         return f"stop: window {seen}/{window} it"
     recent = tracker.trace[-window - 1:]
-    low, high = min(recent), max(recent)
-    if not (math.isfinite(low) and math.isfinite(high)):
+    if not all(math.isfinite(r) for r in recent):
         return "stop: ρ not finite in the window"
+    low, high = min(recent), max(recent)
     change = (high - low) / max(abs(low), 1e-300)
-    return f"stop: Δρ {100 * change:.2g}% over {window} it (stops < {100 * tracker.rtol:g}%)"
+    return f"stop: Δρ {100 * change:.3g}% over {window} it (stops < {100 * tracker.rtol:g}%)"
 
 
 def _quiet_writer_thread(previous):
