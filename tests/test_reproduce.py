@@ -116,7 +116,9 @@ def _wait_for(proc: subprocess.Popen, pattern: str, run_dir: Path, began: float)
     """Seconds from ``began`` until a file matching ``pattern`` is in ``run_dir`` (the study's
     startup on this machine, under its present load); fails if the study ends or hangs first."""
     while not list(run_dir.glob(pattern)):
-        assert proc.poll() is None, f"the study ended (exit {proc.returncode}) before writing {pattern}"
+        if proc.poll() is not None:
+            err = proc.stderr.read()[-3000:] if proc.stderr else ""
+            pytest.fail(f"the study ended (exit {proc.returncode}) before writing {pattern}: {err}")
         assert time.monotonic() - began < TIMEOUT, f"no {pattern} after {TIMEOUT} s"
         time.sleep(0.2)
     return time.monotonic() - began
