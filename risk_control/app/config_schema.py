@@ -10,6 +10,7 @@ from ..algorithms.schedule import SCHEDULES, SELECTIONS, STEP_SCALES
 from ..engines import ENGINES
 from ..feedback import INTERPOLATIONS
 from ..simulation import SCHEMES
+from ..simulation.reference import SOLVERS
 from .builders import DEVICES, DTYPES
 from .export import FORMATS as EXPORT_FORMATS
 from .schema import (Bool, Choice, Choices, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts, Texts,
@@ -103,7 +104,8 @@ TRAIN_SCHEMA = Node({
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
     "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
                      "n_trajectories": Int(0), "progress": Bool(), "num_threads": Int(1, nullable=True)}),
-    "reference": Node({"iterations": Int(1), "continuation": Reals(lo=0.0, last=1.0),
+    "reference": Node({"solver": Choice(SOLVERS, required=False), "iterations": Int(1),
+                       "continuation": Reals(lo=0.0, last=1.0),
                            "cache": Bool(required=False)}),
     "system": SYSTEM_SCHEMA,
     "policy": POLICY_SCHEMA,

@@ -55,6 +55,7 @@ import re
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,7 +67,7 @@ from tqdm.auto import tqdm
 
 from ..algorithms.schedule import Verdict
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
-from ..simulation.reference import solve_reference
+from ..simulation.reference import ReferenceWarning, solve_reference
 from .builders import Parts, build_parts, build_system
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop, file_log, make_run_dir
@@ -157,8 +158,22 @@ def solve_config_reference(cfg: DictConfig, system=None):
     """The reference solve that the config's ``reference`` group asks for, of ``system`` (default:
     ``cfg.system`` in float64 on the CPU): a :class:`~risk_control.simulation.reference.Reference`."""
     system = build_system(cfg.system) if system is None else system
-    return solve_reference(system, continuation=tuple(float(s) for s in cfg.reference.continuation),
-                           iterations=int(cfg.reference.iterations))
+    with warnings.catch_warnings():  # the record says whether it converged; the run logs it in one line
+        warnings.simplefilter("ignore", ReferenceWarning)
+        return solve_reference(system, continuation=tuple(float(s) for s in cfg.reference.continuation),
+                               iterations=int(cfg.reference.iterations),
+                               solver=str(OmegaConf.select(cfg, "reference.solver", default="lbfgs")))
+
+
+def reference_verdict(record: dict) -> str | None:
+    """One line when the reference solve did not pass its first-order test (None when it did, or
+    for a record written before the test existed)."""
+    if record.get("converged", True):
+        return None
+    return (f"reference: {record.get('solver', 'the solver')} did not converge (‖∇F‖ = "
+            f"{record.get('gradient_norm', float('nan')):.3g} after {record.get('iterations', '?')} iterations, "
+            f"{record.get('gradient_norm', float('nan')) / record.get('initial_gradient_norm', float('nan')):.2g} "
+            "of its value at the last stage's start): v_ref is an iterate, not a solution")
 
 
 def reference_record(ref) -> dict:
@@ -252,8 +267,11 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         if origin is not None:
             reference = origin["reference"]
         elif reference is None:  # solved once per system and settings, then read from the cache
+            say = _say(bool(cfg.logging.progress) and comm.is_main)
             reference = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
-                                      say=_say(bool(cfg.logging.progress) and comm.is_main))
+                                      say=say)
+            if (verdict := reference_verdict(reference)) is not None:
+                say(verdict)
         run = TrainingRun(cfg, parts, run_dir, writer, reference, resume, comm, warm)
         run.log.start(None if resume is None else int(resume["iteration"]))
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run

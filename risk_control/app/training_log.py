@@ -56,6 +56,9 @@ class TensorBoardLog:
         if resumed_at is None:
             for key in ("miss_distance", "min_clearance", "min_wall_gap", "cost"):
                 self.writer.add_scalar(f"reference/{key}", self.reference[key], 0)
+            for key in ("gradient_norm", "initial_gradient_norm", "iterations", "converged"):  # the solve's test
+                if key in self.reference:
+                    self.writer.add_scalar(f"reference/{key}", float(self.reference[key]), 0)
 
     def step(self, step: GDAStep, scalars: dict[str, float], best_risk: float, lr: float) -> None:
         """Iteration ``step.iteration``'s scalars, and its histograms when they are due."""

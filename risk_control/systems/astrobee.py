@@ -20,6 +20,7 @@ class Astrobee(ControlAffineSystem):
     """
 
     name = "astrobee"
+    autonomous = True    # b ignores t
     state_names = ("p_x", "p_y", "θ", "v_x", "v_y", "ω")
     control_names = ("F_x", "F_y", "τ")
     state_dim = 6

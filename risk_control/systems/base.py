@@ -57,6 +57,9 @@ class System(nn.Module, ABC):
     position_indices: ClassVar[tuple[int, int]] = (0, 1)
     state_names: ClassVar[tuple[str, ...] | None] = None    # for figures; None: x0, x1, ...
     control_names: ClassVar[tuple[str, ...] | None] = None  # for figures; None: u0, u1, ...
+    # True when drift(t, x, u) does not depend on t: the reference solve then differentiates
+    # b at every grid time in one batched call instead of one call per step (same numbers).
+    autonomous: ClassVar[bool] = False
 
     def __init__(
         self,

@@ -16,6 +16,7 @@ class Unicycle(System):
     """x = (p_x, p_y, θ), u = angular-rate command; b = (V cos θ, V sin θ, ω_max tanh(u/ω_max))."""
 
     name = "unicycle"
+    autonomous = True    # b ignores t
     state_names = ("p_x", "p_y", "θ")
     control_names = ("ω",)
     state_dim = 3
