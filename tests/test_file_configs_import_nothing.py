@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -83,6 +84,16 @@ DRIVER = textwrap.dedent("""
         controls[name] = markers()
     json.dump({"results": results, "controls": controls}, open(results_file, "w"))
 """)
+
+
+class _Touch:
+    """Unpickling it creates the marker file: what a hostile pickle would do."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
 
 
 def _module_text(marker: Path) -> str:
@@ -172,6 +183,13 @@ def driven(base, tmp_path_factory):
                 (folder / f"{module}.py").write_text(_module_text(folder / f"{module}.ran"))
                 controls[module] = str(folder)
             cases.append({"id": case_id, "cwd": str(cwd), "args": args, "modules": ["rc_planted_cwd", module]})
+    # a run's .hydra/config.pickle, which Hydra's --experimental-rerun would unpickle
+    pickled = root / "rerun" / ".hydra" / "config.pickle"
+    pickled.parent.mkdir(parents=True)
+    pickled.write_bytes(pickle.dumps(_Touch(root / "rerun.ran")))
+    for command in ("train", "evaluate"):
+        cases.append({"id": f"rerun-{command}", "cwd": str(work), "args": [command, "--experimental-rerun", str(pickled)],
+                      "modules": []})
     # the paths point: the same tiny run under a folder named with every odd character
     odd = root / ODD
     shutil.copytree(base, odd / "run")
@@ -222,6 +240,15 @@ def test_a_file_config_imports_and_resolves_nothing(driven, command, kind):
         assert "config.system._target_=" in line, line
     else:
         assert "_target_=" in line and ("is not a registered" in line), line
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_hydras_rerun_of_a_pickled_config_is_refused(driven, command):
+    """``--experimental-rerun <run>/.hydra/config.pickle`` would unpickle the file: one line, nothing run."""
+    _, out = driven
+    result = out["results"][f"rerun-{command}"]
+    assert "--experimental-rerun is refused" in _refused_in_one_line(result)
+    assert result["markers"] == [], result
 
 
 def test_the_planted_modules_would_have_run(driven):

@@ -343,6 +343,9 @@ def check_arguments(command: str, argv: Sequence[str], schema: Node) -> str | No
         if arg.startswith("-") and len(arg) > 1:
             flag, has_value, value = arg.partition("=")
             known = _known_flag(flag)
+            if known == "--experimental-rerun":  # Hydra unpickles the file it names: a pickle can run code
+                return ("--experimental-rerun is refused: it unpickles a file (a run's .hydra/config.pickle), and "
+                        "a pickle can run code; go on with a run by resume=<run>, which reads its checkpoint as data")
             if known is not None:
                 if known in _VALUE_FLAGS and not has_value:
                     i += 1  # its value
