@@ -471,7 +471,11 @@ def test_tail_trajectories_are_the_costliest_paths_drawn_on_top(tmp_path):
     assert len(_path_lines(ax, "tab:red")) == int(hit.sum()) + int(sample_hit.sum())
     on_top = _path_lines(ax, "tab:orange") + _path_lines(ax, "tab:red")
     assert min(line.get_zorder() for line in on_top) > max(line.get_zorder() for line in _path_lines(ax, "tab:blue"))
-    assert any(t.get_text().startswith(label) for t in fig.legends[0].get_texts())
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    if (~hit).any():  # an orange line is drawn: the tail's entry names it
+        assert any(t.startswith(label) for t in texts)
+    else:  # every tail path collides, so is red: no orange entry, the red one names the tail
+        assert any(t.endswith(f"all of {label}") for t in texts) and not any(t.startswith(label) for t in texts)
     _png(fig, tmp_path / "tail.png")
 
 

@@ -223,19 +223,25 @@ def cost_density_figure(costs: dict[str, Tensor | np.ndarray], title: str = "", 
     fig = Figure(figsize=(7, 4), layout="constrained")
     ax = fig.add_subplot()
     tail = CVaR(tail_alpha)
+    peak = 0.0
     for i, (label, c) in enumerate(samples.items()):
         colour = f"C{i}"
         cvar = float(tail.value(torch.from_numpy(c)))
-        ax.plot(10 ** grid if log_x else grid, _kde(scale(c), grid), color=colour, lw=1.5,
+        density = _kde(scale(c), grid)
+        peak = max(peak, float(density.max()))
+        ax.plot(10 ** grid if log_x else grid, density, color=colour, lw=1.5,
                 label=f"{label} (mean {c.mean():.4g}, CVaR$_{{{tail_alpha:g}}}$ {cvar:.4g})")
         ax.axvline(cvar, color=colour, ls="--", lw=1.0)
     if log_x:
         ax.set_xscale("log")
+        plain = FuncFormatter(lambda value, _: f"{value:g}")  # 2, not 2 × 10⁰
+        ax.xaxis.set_major_formatter(plain)
+        ax.xaxis.set_minor_formatter(plain)
     if log_y:
         ax.set_yscale("log")
         # one path's kernel peaks at 1 / (N h √(2π)): the floor shows every path, not the KDE's underflow
         single = min(1.0 / (c.size * _bandwidth(scale(c)) * math.sqrt(2 * math.pi)) for c in samples.values())
-        ax.set_ylim(bottom=0.3 * single)
+        ax.set_ylim(0.3 * single, 3.0 * peak)
     else:
         ax.set_ylim(bottom=0)
     ax.set_xlabel("cost J")
