@@ -263,6 +263,20 @@ def _targets(value: Any, key: str = "") -> list[tuple[str, Any]]:
     return found
 
 
+def _refuse_aliases(text: str, where: str) -> None:
+    """YAML anchors and aliases are refused before parsing: a few lines of them expand to a config
+    of exponential size (no training config written by this project holds one)."""
+    import yaml
+
+    try:
+        for token in yaml.scan(text, Loader=yaml.SafeLoader):
+            if isinstance(token, (yaml.AnchorToken, yaml.AliasToken)):
+                raise ConfigError(f"{where} config holds a YAML {'anchor' if isinstance(token, yaml.AnchorToken) else 'alias'} "
+                                  f"(&name or *name); a config read from a file holds plain values")
+    except yaml.YAMLError:
+        return  # the parser that follows names what is wrong
+
+
 def check_file_config(config: Any, where: str, command: DictConfig | None = None,
                       unbuilt: tuple[str, ...] = ()) -> DictConfig:
     """A config read from a file (YAML text or a mapping), checked as data before anything in it is
@@ -274,26 +288,32 @@ def check_file_config(config: Any, where: str, command: DictConfig | None = None
     :func:`command_classes` ``(command)``, which is then imported as the command's own config would be.
     The groups in ``unbuilt`` are those the command never builds (export builds only the feedback):
     their ``_target_`` must be a dotted name, and is neither looked up nor imported."""
-    if isinstance(config, str):
-        try:
+    node = config
+    try:
+        if isinstance(config, str):
+            _refuse_aliases(config, where)
             node = OmegaConf.create(config)
-        except Exception as error:  # noqa: BLE001 - YAML that does not parse
-            raise ConfigError(f"{where} config is not readable YAML ({' '.join(str(error).split())[:200]})") from None
-    elif isinstance(config, (dict, DictConfig)):
-        node = OmegaConf.create(config) if isinstance(config, dict) else config
-    else:
-        node = config
+        elif isinstance(config, dict):
+            node = OmegaConf.create(config)
+    except ConfigError:
+        raise
+    except Exception as error:  # noqa: BLE001 - YAML that does not parse, values that are no config
+        cause = " ".join(str(error).split())[:200] or f"{type(error).__name__}: not a mapping"
+        raise ConfigError(f"{where} config is not readable YAML ({cause})") from None
     if not isinstance(node, DictConfig):
         kind = "a list" if isinstance(node, (list, ListConfig)) else type(node).__name__
         raise ConfigError(f"{where} config is {kind}; expected a mapping of config groups")
-    tree = OmegaConf.to_container(node, resolve=False)
     try:
+        tree = OmegaConf.to_container(node, resolve=False)
         check_plain_tree(tree, "config")
+        targets = _targets(tree)
     except ConfigError as error:
         raise ConfigError(f"{where} {error}") from None
+    except RecursionError:
+        raise ConfigError(f"{where} config is nested too deeply to be a training config") from None
     own = None
-    for key, target in _targets(tree):
-        full = f"config.{key}._target_={target!r}"
+    for key, target in targets:
+        full = f"config{'.' + key if key else ''}._target_={target!r}"
         if key not in FILE_GROUPS:
             raise ConfigError(f"{where} {full} is not allowed; a config read from a file names classes only in "
                               f"{', '.join(FILE_GROUPS)}")
@@ -304,7 +324,10 @@ def check_file_config(config: Any, where: str, command: DictConfig | None = None
             continue
         own = command_classes(command) if own is None else own
         if target in own.get(kind, {}):
-            _lookup(kind, target, key, trusted=True)  # the command's own config names it: import it as such
+            try:  # the command's own config names it: import it as that config would
+                _lookup(kind, target, key, trusted=True)
+            except ConfigError as error:
+                raise ConfigError(f"{where} config.{error}") from None
             continue
         hint = (f"; to use your own, name its config in the command (--config-dir <folder> {key}=<its config>) "
                 f"or register it with risk_control.app.registry.register_{kind}" if kind in ("system", "feedback")
