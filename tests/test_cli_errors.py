@@ -53,6 +53,15 @@ def test_hydras_struct_error_becomes_did_you_mean_without_a_plus():
     assert "+" not in StartupErrors(TRAIN_SCHEMA, ["zzzzqqq=3"]).summary(far)  # the schema would refuse it anyway
 
 
+def test_a_misspelled_choice_gets_the_closest_option():
+    from risk_control.app.schema import Choice, ConfigError
+
+    with pytest.raises(ConfigError, match=r"must be one of gda, ru, exact; did you mean algorithm.method=gda\?$"):
+        Choice(("gda", "ru", "exact")).check("algorithm.method", "gdaa")
+    with pytest.raises(ConfigError, match=r"must be one of gda, ru, exact$"):
+        Choice(("gda", "ru", "exact")).check("algorithm.method", "zzzz")
+
+
 def test_a_misspelled_group_option_gets_the_closest_option():
     missing = ("In 'train': Could not find 'system/unicycel'\n\nAvailable options in 'system':\n\tastrobee\n"
                "\tunicycle\nConfig search path:\n\tprovider=hydra, path=pkg://hydra.conf\n" + HINT)

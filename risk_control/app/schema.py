@@ -161,6 +161,13 @@ class Choice(Field):
         extra = "".join(f" (or {p}<index>)" for p in self.prefixes)
         return f"one of {', '.join(self.options)}{extra}"
 
+    def check(self, key: str, value: Any) -> None:
+        try:
+            super().check(key, value)
+        except ConfigError as error:  # a near miss of one option: name it
+            near = difflib.get_close_matches(value, self.options, n=1) if isinstance(value, str) else []
+            raise ConfigError(f"{error}; did you mean {key}={near[0]}?" if near else str(error)) from None
+
 
 class Choices(Choice):
     """A non-empty list of distinct strings, each one of ``options``."""
