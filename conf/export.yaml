@@ -17,7 +17,7 @@ hydra:
   output_subdir: null   # no .hydra/ folder: export writes only its files
   job:
     name: export
-  help:   # Hydra's template (this script composes no config group)
+  help:   # Hydra's template (risk-control export --help prints its own: risk_control/app/help.py)
     template: |
       ${hydra.help.header}
       == Config ==

@@ -12,9 +12,24 @@ through each door::
     risk-control reproduce reproduce=quick
     risk-control export checkpoint=<run>
 
+A user's own system, its class in ``my_systems.py`` and its config in ``my_conf/system/``, from
+that folder (tests/test_own_system.py runs each line)::
+
+    PYTHONPATH=. risk-control train --config-dir my_conf system=point_mass
+    PYTHONPATH=. risk-control evaluate --config-dir my_conf system=point_mass checkpoint=<run>
+    risk-control export checkpoint=<run>                          # reads only the checkpoint
+    PYTHONPATH=. risk-control train --config-dir my_conf resume=<run> algorithm.iterations=<more>
+    PYTHONPATH=. risk-control train -m --config-dir my_conf system=point_mass risk.alpha=0.2,1
+
+The training summary ends with the evaluate command of its run, these flags included.
+``--help`` lists the command's groups and every key with its value, range and meaning
+(:mod:`risk_control.app.help`); ``--version`` prints the versions. Hydra's flags may stand
+anywhere on the line.
+
 Exit codes: 0 done; 1 a bad configuration or checkpoint, or a diverged run (one line on
-stderr, also for a misspelled key or an unknown command); 128 + signal number when stopped by
-a signal (130 SIGINT, 143 SIGTERM) after writing what the stop promises.
+stderr, also for a misspelled key, option or group choice, with "did you mean", an unknown
+``--option``, a bare path, ``use checkpoint=<path>``, or an unknown command); 128 + signal
+number when stopped by a signal (130 SIGINT, 143 SIGTERM) after writing what the stop promises.
 """
 from __future__ import annotations
 
