@@ -29,7 +29,7 @@ import shutil
 import signal
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import torch
@@ -260,8 +260,10 @@ def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, se
                      # the longest first, so that the last wave is short (Astrobee's are the longest)
                      sorted([(s.name, seed) for s in settings for seed in seeds], key=lambda job: job[0] != "astrobee")):
             futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began) for name, seed in wave]
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)  # a worker's error ends the wave at once
             for future in futures:
-                future.result()  # a worker's error is raised here
+                if future in done:
+                    future.result()  # raises the worker's error
     except BaseException:
         _stop_workers(pool)
         raise
