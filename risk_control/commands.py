@@ -308,7 +308,18 @@ def _help(name: str, app: Callable[[], object], schema: Node, invoked_as: str) -
     """The command's help: its groups, then each key with its value, range and meaning."""
     from .app.help import capture_stdout, render_help
 
-    args = [a for a in sys.argv[1:] if a not in ("--help", "-h", "-m", "--multirun")]
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+
+    def swept(arg: str) -> bool:  # a sweep's values (a=1,2): the help shows the config of one run
+        if arg.startswith("-") or "=" not in arg:
+            return False
+        try:
+            return parser.parse_override(arg).is_sweep_override()
+        except Exception:  # noqa: BLE001 - Hydra reports it, in one line
+            return False
+    args = [a for a in sys.argv[1:] if a not in ("--help", "-h", "-m", "--multirun") and not swept(a)]
     program = sys.argv[0]
 
     def compose() -> str:

@@ -115,6 +115,8 @@ def test_help_lists_each_key_with_its_value_range_and_meaning(tmp_path):
     assert "fewer grid steps" in lines["system.steps=30"]
     assert "[one of gda, ru, exact]" in lines["algorithm.method=gda"]
     assert "$CONFIG" not in text and not any(key.startswith("hydra.") for key in lines) and len(lines) > 40
+    sweep = _cli("train", "-m", "risk.alpha=0.2,1", "--help", cwd=tmp_path)  # one run's config, the default α
+    assert sweep.returncode == 0 and "  risk.alpha=0.05 " in sweep.stdout, sweep.stderr
 
 
 def test_yaml_comments_are_the_keys_meanings():
