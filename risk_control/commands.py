@@ -44,7 +44,7 @@ from typing import Callable, Sequence
 import hydra
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from .app.checkpoint import CheckpointError, load_checkpoint, run_directory
+from .app.checkpoint import CheckpointError, load_checkpoint, non_finite_entries, run_directory
 from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, flags_first, discard_refused_run, file_log,
                       hydra_run_dir, make_run_dir, signal_exit_code)
 from .app.config import CONF_DIR, ConfigError, register_resolvers
@@ -245,16 +245,19 @@ def export(cfg: DictConfig) -> list[Path]:
     if cfg.get("policy"):
         registry.admit("feedback", cfg.policy)
     record = load_checkpoint(cfg.checkpoint)
+    if bad := non_finite_entries(record["policy"], "policy."):  # a NaN controller is no controller
+        raise CheckpointError(record["path"], f"{bad[0]} holds NaN or inf; export writes only a finite policy")
     policy = checkpoint_policy(record)
     run_dir = run_directory(record["path"])
     target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(record["path"]).parent) / "export"
-    make_run_dir(target, "output_dir")
+    make_run_dir(target.parent, "output_dir")  # the folder itself is made only whole, by export_policy
     dtype = str(policy.feedforward.dtype).removeprefix("torch.")
-    _state["export_note"] = (f"note: policy.pt2 takes t (N,) and x (N, {policy.reference.shape[1]}) in {dtype}, the "
-                             f"run's dtype (cast others: t.to(torch.{dtype})); u = program(t, x) is (N, "
-                             f"{policy.feedforward.shape[1]})" if "pt2" in cfg.formats else "")
+    _state["export_note"] = (f"note: policy.pt2 takes t (N,) and x (N, {policy.reference.shape[1]}) in float32 or "
+                             f"float64 and returns u = program(t, x) (N, {policy.feedforward.shape[1]}) in their "
+                             f"dtype; its numbers are the run's {dtype}" if "pt2" in cfg.formats else "")
     try:
-        return export_policy(policy, target, list(cfg.formats), system=str(record["system"]))
+        return export_policy(policy, target, list(cfg.formats), system=str(record["system"]),
+                             say=lambda line: print(line, file=sys.stderr))
     except ValueError as error:  # a feedback that npz or torch.export cannot hold
         raise ConfigError(str(error)) from None
 

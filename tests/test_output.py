@@ -104,4 +104,30 @@ def test_the_export_documents_its_input_dtype_and_the_npz_keys():
     doc = export_module.__doc__
     for key in ("``system``", "``formula``", "``feedforward``", "``times``", "``horizon``"):
         assert key in doc, key
-    assert "float32" in doc and "Expected: Float, Got: double" in doc
+    assert "float32 or float64" in doc and "returns u in their dtype" in doc
+
+
+def test_policy_pt2_takes_float64_as_well_as_the_runs_float32(tmp_path):
+    """numpy's float64, uncast: the exported program returns u in the inputs' dtype, the float32
+    policy's numbers evaluated in it, for each kind of feedback (a gain, gains along t, a module)."""
+    from risk_control.app.export import export_policy
+    from risk_control.feedback import MLPFeedback, TimeVaryingFeedback
+
+    g = torch.Generator().manual_seed(0)
+    n, m, steps, horizon = 3, 2, 12, 6.0
+    feedforward, reference = torch.randn(steps, m, generator=g), torch.randn(steps + 1, n, generator=g)
+    tv = TimeVaryingFeedback(n, m, horizon, segments=3, dtype=torch.float32)
+    with torch.no_grad():
+        for p in tv.parameters():
+            p.copy_(torch.randn(p.shape, generator=g))
+    kinds = {"gain": Policy(feedforward, reference, horizon, torch.randn(m, n, generator=g)),
+             "gains": Policy(feedforward, reference, horizon, feedback=tv),
+             "module": Policy(feedforward, reference, horizon, feedback=MLPFeedback(n, m, horizon, dtype=torch.float32))}
+    t = torch.linspace(-1.0, 7.0, 33)
+    x = reference[torch.clamp((t / 0.5 + 1e-6).floor().long(), 0, steps - 1)] + torch.randn(33, n, generator=g)
+    for kind, policy in kinds.items():
+        export_policy(policy, tmp_path / kind, ["pt2"])
+        program = torch.export.load(str(tmp_path / kind / "policy.pt2")).module()
+        narrow, wide = program(t, x), program(t.double(), x.double())
+        assert narrow.dtype == torch.float32 and wide.dtype == torch.float64, kind
+        torch.testing.assert_close(wide.float(), narrow, rtol=1e-5, atol=1e-5)

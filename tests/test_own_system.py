@@ -113,6 +113,9 @@ def test_export_reads_only_the_checkpoint(folder, tmp_path):
     k = np.clip(np.floor(t.numpy() / 0.1 + 1e-6), 0, 49).astype(int)
     expected = arrays["feedforward"][k] + (0 - arrays["reference"][k]) @ arrays["gain"].T
     np.testing.assert_allclose(u.numpy(), expected, rtol=1e-5, atol=1e-6)
+    wide = program(t.double(), torch.zeros(7, 4, dtype=torch.float64))  # numpy's float64, uncast
+    assert wide.dtype == torch.float64
+    np.testing.assert_allclose(wide.numpy(), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_resume_goes_on_with_the_users_own_config_dir(folder, tmp_path):

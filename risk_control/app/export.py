@@ -3,12 +3,12 @@ without risk_control.
 
 * ``policy.pt2`` -- a :mod:`torch.export` program of :class:`FeedbackLaw`: ``u = program(t, x)``
   for times t (N,) and states x (N, n), any N. It needs torch only:
-  ``torch.export.load("policy.pt2").module()(t, x)``. **Its inputs are in the run's dtype**,
-  float32 unless the run set ``scenarios.dtype=float64``: an exported program checks the dtype
-  of what it is given, so float64 arrays (numpy's default) must be cast first,
-  ``program(t.float(), x.float())``; otherwise torch refuses them with
-  ``Tensor dtype mismatch! Expected: Float, Got: double``. The export command says the dtype
-  on stderr when it writes the file.
+  ``torch.export.load("policy.pt2").module()(t, x)``. It takes t and x in float32 or float64
+  (numpy's default, ``torch.from_numpy``) and returns u in their dtype; its numbers are the
+  run's, float32 unless the run set ``scenarios.dtype=float64``, so float64 inputs give the
+  float32 policy evaluated in float64 arithmetic. (A program traced through a dtype cast would
+  refuse float64 with ``Tensor dtype mismatch! Expected: Float, Got: double``; this one casts
+  nothing.) The export command says the policy's dtype on stderr when it writes the file.
 * ``policy.npz`` -- the plain arrays (numpy, or any language that reads .npz), in the run's dtype:
 
   ==================  ==========================================================================
@@ -33,14 +33,20 @@ t = k·Δt computed in floating point lands on step k; t < 0 takes step 0 and t 
 from __future__ import annotations
 
 import copy
+import io
+import os
+import re
+import secrets
+import shutil
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ..policy import Policy
-from .checkpoint import atomic_write
+from .checkpoint import WriteError, _fsync_directory, _process_runs, non_finite_entries
 
 FORMATS = ("pt2", "npz")
 _ROUNDING = 1e-6  # of a step: t = k·Δt in floating point lands on step k, not k − 1
@@ -64,30 +70,47 @@ class FeedbackLaw(nn.Module):
             self.register_buffer(self.kind, schedule.detach().clone())
         self.dt = float(policy.dt)
         self.last = int(policy.steps) - 1
+        # the steps 1..S-1 (integers, exact in any float dtype): k = #{j <= ⌊t / Δt + margin⌋}
+        self.register_buffer("step_numbers", torch.arange(1, self.last + 1, dtype=torch.float64))
 
     def forward(self, t: Tensor, x: Tensor) -> Tensor:
-        k = torch.clamp(torch.floor(t / self.dt + _ROUNDING), 0, self.last).long()
+        # No dtype conversion is traced (an exported .to() asserts its input's dtype, so float64
+        # inputs would be refused): the step index is ⌊t / Δt + margin⌋ clamped to 0..S-1, counted
+        # by bucketize, and the gains meet the deviation in its dtype by adding zeros of that
+        # dtype (exact: the same numbers as before for inputs of the run's dtype; also for N = 0).
+        k = torch.bucketize(t / self.dt + _ROUNDING, self.step_numbers, right=True)
         deviation = x - self.reference[k]
+        zero = torch.zeros_like(deviation).sum(0, keepdim=True)[:, :1]  # (1, 1): it promotes (a 0-d one would not)
         if self.kind == "gain":
-            return self.feedforward[k] + deviation @ self.gain.T
+            return self.feedforward[k] + deviation @ (self.gain + zero).T
         if self.kind == "gains":
-            return self.feedforward[k] + (self.gains[k] @ deviation.unsqueeze(-1)).squeeze(-1)
-        return self.feedforward[k] + self.feedback(k * self.dt, deviation)
+            return self.feedforward[k] + ((self.gains + zero)[k] @ deviation.unsqueeze(-1)).squeeze(-1)
+        inner = torch.empty_like(self.reference[k]).copy_(deviation)  # in the module's own dtype
+        return self.feedforward[k] + self.feedback(k * self.dt, inner) + zero
 
 
-def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, system: str = "") -> list[Path]:
-    """Write ``policy`` as ``policy.<format>`` files in ``directory`` (created); returns their paths.
-    Each file is written atomically."""
+def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, system: str = "",
+                  say: Callable[[str], None] = lambda line: None) -> list[Path]:
+    """Write ``policy`` as ``policy.<format>`` files in ``directory``; returns their paths.
+
+    Nothing is written unless every file can be: the policy must be finite (a NaN or an
+    infinity in any of its tensors is refused, naming the key), each file is made in memory,
+    then all of them go into a temporary sibling folder that takes ``directory``'s place (see
+    :func:`_replace_folder`): a full disk or a file-size limit leaves the previous export
+    intact, and an existing export is replaced only whole (``say`` gets a line saying so)."""
     unknown = [f for f in formats if f not in FORMATS]
     if unknown or not formats:
         raise ValueError(f"formats={list(formats)}; expected a non-empty list of {', '.join(FORMATS)}")
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    bad = non_finite_entries(policy.state_dict(), "policy.")
+    if bad:
+        raise ValueError(f"export: {bad[0]} holds NaN or inf{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}: "
+                         "an exported controller must be finite; nothing written")
+    directory = Path(os.path.abspath(directory))
     law = FeedbackLaw(policy).cpu().eval()  # its own copies: the caller's policy stays where it is
     if "npz" in formats and law.kind == "module":
         raise ValueError(f"export: formats={list(formats)}; npz holds gain matrices and the feedback "
-                         f"{type(policy.feedback).__name__} is not linear in the state: export it as pt2")
-    written = []
+                         f"{type(policy.feedback).__name__} is not linear in the state: export it with formats=[pt2]")
+    blobs: dict[str, bytes] = {}  # every file's bytes, made before anything touches the disk
     if "pt2" in formats:
         n = law.reference.shape[1]
         dtype = law.feedforward.dtype
@@ -99,9 +122,9 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
             raise ValueError(f"export: the feedback {type(policy.feedback).__name__} does not export as a torch "
                              f"program with per-path times ({type(error).__name__}: "
                              f"{' '.join(str(error).split())[:200]})") from None
-        path = directory / "policy.pt2"
-        atomic_write(path, lambda handle: torch.export.save(program, handle))
-        written.append(path)
+        buffer = io.BytesIO()  # in memory: torch's own file writer aborts the process on a failed write
+        torch.export.save(program, buffer)
+        blobs["policy.pt2"] = buffer.getvalue()
     if "npz" in formats:
         steps = law.feedforward.shape[0]
         gain = "gain" if law.kind == "gain" else "gains[k]"
@@ -110,7 +133,89 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
                   "horizon": np.float64(law.dt * steps), "system": np.str_(system),
                   "formula": np.str_(f"u(t, x) = feedforward[k] + {gain} @ (x - reference[k]), "
                                      "k = clip(floor(t / (horizon / S)), 0, S - 1)")}
-        path = directory / "policy.npz"
-        atomic_write(path, lambda handle: np.savez(handle, **arrays))
-        written.append(path)
-    return written
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        blobs["policy.npz"] = buffer.getvalue()
+    _replace_folder(directory, blobs, say)
+    return [directory / name for name in blobs]
+
+
+def _is_export_file(path: Path) -> bool:
+    return path.is_file() and path.name in {f"policy.{f}" for f in FORMATS}
+
+
+def _siblings(directory: Path) -> re.Pattern:
+    """The names of ``directory``'s temporary siblings: ``.<name>.<pid>.<random>.staging`` (the
+    new export being written) and ``.<name>.<pid>.<random>.old`` (the previous one, being swapped out)."""
+    return re.compile(rf"^\.{re.escape(directory.name)}\.(?P<pid>\d+)\.[0-9a-f]+\.(?P<kind>staging|old)$")
+
+
+def _clean_siblings(directory: Path) -> None:
+    """Remove the temporary siblings of killed exports; a previous export that a killed swap left
+    as ``.old`` with no folder in its place is put back first."""
+    pattern = _siblings(directory)
+    for entry in sorted(directory.parent.iterdir(), key=lambda e: e.name.endswith(".staging")):
+        match = pattern.match(entry.name)
+        if match is None or _process_runs(int(match.group("pid"))):
+            continue
+        if match.group("kind") == "old" and not directory.exists():
+            os.rename(entry, directory)
+        else:
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _replace_folder(directory: Path, blobs: dict[str, bytes], say: Callable[[str], None]) -> None:
+    """Make ``directory`` hold exactly ``blobs`` (name → bytes), all or nothing.
+
+    The files are written and fsync'ed in a temporary sibling folder, which then takes the
+    folder's place: an absent or empty folder is replaced in one atomic rename; a previous
+    export is renamed aside first, then removed. A folder that holds anything but export
+    files is refused (replacing it would delete them); so is the current folder or one above it.
+    Any OSError (disk full, a file-size limit, no permission) is one :class:`WriteError` and
+    leaves the folder as it was."""
+    if directory.exists() and not directory.is_dir():
+        raise WriteError(directory, "exists and is not a folder; nothing written")
+    if Path.cwd() == directory or directory in Path.cwd().parents:
+        raise WriteError(directory, "is the current folder or holds it; export into a folder of its own "
+                                    "(output_dir=<new folder>); nothing written")
+    previous = sorted(directory.iterdir()) if directory.is_dir() else []
+    others = [p.name for p in previous if not _is_export_file(p)]
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise WriteError(directory, f"holds {shown} besides an export; an export folder is replaced only whole, "
+                                    "so pass a new or empty output_dir; nothing written")
+    token = f".{directory.name}.{os.getpid()}.{secrets.token_hex(4)}"
+    staging, old = directory.parent / f"{token}.staging", directory.parent / f"{token}.old"
+    current = directory
+    try:
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        _clean_siblings(directory)
+        staging.mkdir()
+        for name, data in blobs.items():
+            current = directory / name
+            with open(staging / name, "xb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+        current = directory
+        _fsync_directory(staging)
+        if previous:  # a non-empty folder cannot be renamed over: move it aside, then put the new one in
+            os.rename(directory, old)
+            try:
+                os.rename(staging, directory)
+            except BaseException:
+                os.rename(old, directory)
+                raise
+        else:  # absent, or empty: one atomic rename
+            os.rename(staging, directory)
+        _fsync_directory(directory.parent)
+    except BaseException as error:
+        shutil.rmtree(staging, ignore_errors=True)
+        if isinstance(error, OSError):
+            raise WriteError(current, f"could not be written ({type(error).__name__}: {error.strerror or error}); "
+                                      "nothing was replaced: the previous export there, if any, is unchanged") from None
+        raise
+    if previous:
+        shutil.rmtree(old, ignore_errors=True)
+        say(f"export: replaced the previous export in {directory} whole "
+            f"({', '.join(p.name for p in previous)} before; {', '.join(blobs)} now)")
