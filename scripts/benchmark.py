@@ -3,6 +3,7 @@
     python scripts/benchmark.py --out results.json          # the full run (minutes on 2 cores)
     python scripts/benchmark.py --quick                     # a smoke run (well under a minute)
     python scripts/benchmark.py --sections evaluation       # the evaluation alone (minutes)
+    python scripts/benchmark.py --sections reference        # the reference solvers alone
 
 One run measures, interleaved on the same machine and the same work (Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
@@ -60,7 +61,7 @@ from risk_control.systems import Astrobee  # noqa: E402
 
 DTYPE = torch.float32
 TRAIN_SEED, EVAL_SEED = 0, 1
-SECTIONS = ("training", "evaluation", "memory")
+SECTIONS = ("training", "evaluation", "memory", "reference")
 
 
 # ----- the problem ------------------------------------------------------------
@@ -397,6 +398,34 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def reference_solves(quick: bool) -> dict:
+    """Each reference solver on each preset (no cache): wall time, cost, the first-order test
+    (‖∇F‖ relative to its value at the last stage's start), converged, min clearance."""
+    import warnings
+
+    from risk_control.simulation.reference import ReferenceWarning, solve_reference
+    from risk_control.systems import Astrobee, Unicycle
+
+    out = {}
+    for system in (Unicycle(steps=50), Astrobee(steps=50)) if quick else (Unicycle(), Astrobee()):
+        for solver in ("lbfgs", "newton"):
+            began = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ReferenceWarning)
+                ref = solve_reference(system, solver=solver)
+            row = {"seconds": time.perf_counter() - began, "cost": ref.cost, "gradient_norm": ref.gradient_norm,
+                   "relative_gradient": ref.gradient_norm / ref.initial_gradient_norm, "iterations": ref.iterations,
+                   "converged": ref.converged, "min_clearance": ref.min_clearance, "start": ref.start}
+            out[f"{system.name}/{solver}"] = row
+            print(f"reference {system.name} {solver}: {row['seconds']:.1f} s, cost {ref.cost:.4g}, "
+                  f"|grad F| {ref.gradient_norm:.2e} ({row['relative_gradient']:.1e} of the last stage's start), "
+                  f"{'converged' if ref.converged else 'NOT converged'}, {ref.iterations} iterations, "
+                  f"clearance {ref.min_clearance:.3f} r", flush=True)
+        lbfgs, newton = out[f"{system.name}/lbfgs"], out[f"{system.name}/newton"]
+        print(f"reference {system.name}: newton / lbfgs wall time {newton['seconds'] / lbfgs['seconds']:.2f}", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes and few repeats: a smoke run")
@@ -413,7 +442,7 @@ def main(argv=None) -> int:
     parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--probe-paths", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if importlib.util.find_spec("torchsde") is None:
+    if importlib.util.find_spec("torchsde") is None and "training" in args.sections:
         parser.error("torchsde is not installed, and baseline (b) needs it: pip install -e '.[bench]'")
     torch.set_num_threads(args.threads)
     if args.memory_probe:
@@ -458,6 +487,8 @@ def main(argv=None) -> int:
         results["memory"] = {"paths": mem_paths, "methods": {m: measure_memory(m, mem_paths, args.steps, args.threads,
                                                                                1 if args.quick else 3)
                                                              for m in methods}}
+    if "reference" in args.sections:
+        results["reference"] = reference_solves(args.quick)
     results["load_average_end"] = os.getloadavg()
     results["table"] = table(results)
     print(results["table"])

@@ -53,7 +53,7 @@ def test_the_table_prints_the_sections_that_were_measured():
 
 
 def test_the_sections_are_checked_by_the_parser(capsys):
-    """--sections takes training, evaluation and memory only: another name exits with usage
+    """--sections takes training, evaluation, memory and reference only: another name exits with usage
     code 2 and one line naming it and the choices."""
     with pytest.raises(SystemExit) as stop:
         benchmark.main(["--sections", "speed"])
