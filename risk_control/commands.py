@@ -49,6 +49,7 @@ from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, 
                       hydra_run_dir, make_run_dir, signal_exit_code)
 from .app.config import CONF_DIR, ConfigError, register_resolvers
 from .app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
+from .app.resume import shown_value
 from .app.schema import Node, check
 
 __all__ = ["main", "run", "COMMANDS"]
@@ -144,7 +145,7 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
     try:
         runtime = HydraConfig.get().runtime
     except ValueError:  # outside a Hydra app
-        return f"risk-control evaluate checkpoint={shlex.quote(_shown_path(run_dir))}"
+        return f"risk-control evaluate {shlex.quote('checkpoint=' + shown_value(_shown_path(run_dir)))}"
     own, roots = [], []
     dirs = [Path(s.path) for s in runtime.config_sources if s.schema == "file" and s.path]
     for group in ("system", "policy"):
@@ -162,7 +163,7 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
             if source.provider == "command-line" and source.schema == "file":
                 words += ["--config-dir", _shown_path(source.path)]
         words += own
-    words.append(f"checkpoint={_shown_path(run_dir)}")
+    words.append(f"checkpoint={shown_value(_shown_path(run_dir))}")  # any path: quoted for Hydra when it must be
     return " ".join(w if w.startswith("PYTHONPATH=") else shlex.quote(w) for w in words)
 
 

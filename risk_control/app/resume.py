@@ -22,7 +22,7 @@ from .schema import ConfigError, show
 
 __all__ = ["FREE_ON_RESUME", "FIXED_ON_RESUME", "ABSENT", "RUN_KEYS", "resume_changes", "describe_changes",
            "check_saved_config", "config_on_resume", "command_line_keys", "check_resume_config", "load_file_config",
-           "quote", "override"]
+           "quote", "override", "shown_value"]
 
 # Keys a resumed run may change freely: how long it runs, how it logs, where and in what
 # pieces it computes. A prefix covers its whole group.
@@ -106,6 +106,21 @@ def quote(value: Any) -> str:
 def override(key: str, value: Any) -> str:
     """``key='value'``: an override that sets ``key`` to the string ``value`` whatever it holds."""
     return f"{key}={quote(value)}"
+
+
+def shown_value(value: Any) -> str:
+    """``str(value)`` as a command line shows it to a user: bare when Hydra reads it back as that
+    same string (``outputs/train/run``), else quoted as :func:`quote` does (``'ü [x],=b'``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    text = str(value)
+    try:
+        parsed = OverridesParser.create().parse_override(f"key={text}")
+        if parsed.is_sweep_override() or parsed.value() != text:
+            return quote(text)
+    except Exception:  # noqa: BLE001 - Hydra's grammar does not take it bare
+        return quote(text)
+    return text
 
 
 # Keys of the run being started, never of the checkpoint's run: where it writes, what it resumes.
