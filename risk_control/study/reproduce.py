@@ -218,7 +218,9 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     """A worker's initializer: a daemon thread ends the worker once ``parent`` is gone (killed,
     crashed, stopped by a signal), so no orphan keeps computing and writing; the stage files it
     finished remain. SIGINT and SIGTERM are the parent's to handle (a terminal's Ctrl-C reaches
-    the whole process group): the worker ignores them and ends with its parent."""
+    the whole process group): the worker ignores them outside a training run (whose own handler
+    ends it after the iteration in progress), and the parent, stopping, kills it
+    (:func:`_stop_workers`)."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
     # tqdm's default lock is a multiprocessing one, a named semaphore that a killed worker never
