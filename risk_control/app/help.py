@@ -90,6 +90,16 @@ def _spec(schema: Node, dotted: str, cfg: DictConfig):
     return node if isinstance(node, Field) else None
 
 
+def _own_class(schema: Node, key: str, cfg: DictConfig) -> str:
+    """For a key of a class the schema does not list (a user's own): who checks it."""
+    group = key.split(".")[0]
+    spec = schema.fields.get(group)
+    target = OmegaConf.select(cfg, f"{group}._target_", default=None)
+    if isinstance(spec, Variants) and target and target not in spec.schemas and not key.endswith("._target_"):
+        return f"checked by {str(target).rsplit('.', 1)[-1]}'s constructor"
+    return ""
+
+
 def _show(value) -> str:
     """A value as it is written on the command line."""
     if isinstance(value, bool) or value is None:
@@ -148,7 +158,7 @@ def render_help(command: str, compose: Callable[[], str], schema: Node, primary:
         if key.rpartition(".")[2] in META_KEYS[1:] or key == "":
             continue
         spec = _spec(schema, key, cfg)
-        bound = spec.bound() + (" or null" if spec.nullable else "") if spec is not None else ""
+        bound = spec.bound() + (" or null" if spec.nullable else "") if spec is not None else _own_class(schema, key, cfg)
         parent = key.rpartition(".")[0]
         meaning = comments.get(key, "")
         if not meaning and parent in comments and parent not in told:  # a group's comment, at its first key
