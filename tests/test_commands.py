@@ -27,8 +27,9 @@ def _run(args, cwd, env=None, timeout=300):
 
 
 def _readme_block(after_heading: str, index: int = 0, language: str = "python") -> str:
-    """The ``index``-th ```<language> block of the README after the line ``after_heading``."""
-    text = (ROOT / "README.md").read_text()
+    """The ``index``-th ```<language> block of the docs' "own system" page after the line
+    ``after_heading``."""
+    text = (ROOT / "docs" / "extending.md").read_text()
     section = text[text.index(after_heading):]
     return re.findall(rf"```{language}\n(.*?)```", section, flags=re.S)[index]
 
