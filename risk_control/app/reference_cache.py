@@ -19,14 +19,19 @@ Safe when processes race: each writes its solve to a temporary file and moves it
 atomically (:func:`risk_control.app.checkpoint.atomic_write`), so a reader sees a whole file or
 none; two solves of one digest are the same numbers, so the last move wins harmlessly. A file
 is read with ``torch.load(weights_only=True)`` (tensors and numbers only, nothing to run) and
-checked against the system's shapes; an unreadable or mismatched file is solved again and
-replaced. A cache folder that cannot be written costs only the reuse.
+checked as data by :func:`check_record`: every key's presence and type, v_ref and x_ref float64
+of the system's shapes and finite, and x_ref, the cost, the terminal miss, the clearance and
+the collision flag recomputed from v_ref, so that a NaN, zeroed, retyped or edited file is never
+used; an unreadable or failing file is solved again and replaced, with one log line. A cache
+folder that cannot be written costs only the reuse.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import inspect
 import json
+import math
 import os
 import sys
 import time
@@ -37,11 +42,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..simulation import reference as _reference_module
-from ..simulation.reference import RECORD_KEYS
+from ..simulation.reference import RECORD_KEYS, reference_cost
 from ..systems.base import System
 from .checkpoint import WriteError, atomic_write
 
-__all__ = ["reference_for", "reference_digest", "cache_dir", "CACHE_ENV"]
+__all__ = ["reference_for", "reference_digest", "cache_dir", "check_record", "CacheEntryError", "CACHE_ENV"]
 
 CACHE_ENV = "RISK_CONTROL_CACHE"
 
@@ -83,15 +88,120 @@ def reference_digest(cfg: DictConfig, system: System) -> str:
     return hasher.hexdigest()[:32]
 
 
-def _read(path: Path, system: System) -> dict:
-    record = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(record, dict) or set(record) != set(RECORD_KEYS):
-        raise ValueError(f"keys {sorted(record) if isinstance(record, dict) else type(record).__name__}")
-    shapes = (tuple(record["feedforward"].shape), tuple(record["states"].shape))
-    expected = ((system.steps, system.control_dim), (system.steps + 1, system.state_dim))
-    if shapes != expected:
-        raise ValueError(f"shapes {shapes}, expected {expected}")
+_FIGURES = ("cost", "miss_distance", "min_clearance", "min_wall_gap")  # recomputed from v_ref on reading
+_NORMS = ("gradient_norm", "initial_gradient_norm")
+_FLAGS = ("collision_free", "converged")
+_TEXTS = ("solver", "start")
+
+
+class CacheEntryError(ValueError):
+    """A cached reference record that is not what a solve writes: the reason in one line."""
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _close(stored: float, recomputed: float, tol: float) -> bool:
+    if math.isinf(recomputed) or math.isinf(stored):
+        return stored == recomputed
+    return abs(stored - recomputed) <= tol * (1.0 + abs(recomputed))
+
+
+def check_record(record, system: System) -> dict:
+    """``record`` if it is a reference record of ``system`` as :meth:`Reference.record` writes it,
+    else :class:`CacheEntryError` naming the key.
+
+    Checked as data: every key of :data:`RECORD_KEYS` and no other, each of its type; v_ref
+    (S, m) and x_ref (S+1, n) float64 tensors of the system's shapes, finite; the figures
+    finite numbers (the clearance and wall gap infinite only for a system without obstacles),
+    the norms finite and >= 0, the flags bool, the starts' lists of one length. Then recomputed:
+    x_ref must be the noiseless rollout of v_ref from the system's x_0, and the cost, the
+    terminal miss, the clearance, the wall gap and the collision flag those of that rollout, to
+    a tolerance of the rounding (float32 when v_ref is float32-exact or the system float32, else
+    float64), so a zeroed or edited file is caught even with consistent types."""
+    if not isinstance(record, dict):
+        raise CacheEntryError(f"holds a {type(record).__name__}, not a reference record")
+    missing = [k for k in RECORD_KEYS if k not in record]
+    extra = sorted(str(k) for k in record if k not in RECORD_KEYS)
+    if missing or extra:
+        raise CacheEntryError(f"keys: {'missing ' + ', '.join(missing) if missing else ''}"
+                              f"{'; ' if missing and extra else ''}{'unexpected ' + ', '.join(extra) if extra else ''}")
+    expected = {"feedforward": (system.steps, system.control_dim), "states": (system.steps + 1, system.state_dim)}
+    for key, shape in expected.items():
+        value = record[key]
+        if not isinstance(value, torch.Tensor):
+            raise CacheEntryError(f"{key} is a {type(value).__name__}, not a tensor")
+        if value.dtype != torch.float64:
+            raise CacheEntryError(f"{key} is {str(value.dtype).removeprefix('torch.')}, not float64")
+        if tuple(value.shape) != shape:
+            raise CacheEntryError(f"{key} has shape {tuple(value.shape)}, expected {shape}")
+        if not bool(torch.isfinite(value).all()):
+            raise CacheEntryError(f"{key} holds NaN or inf")
+    for key in (*_FIGURES, *_NORMS):
+        value = record[key]
+        if not _number(value):
+            raise CacheEntryError(f"{key} is a {type(value).__name__}, not a number")
+        if math.isnan(value) or (math.isinf(value) and key not in ("min_clearance", "min_wall_gap")):
+            raise CacheEntryError(f"{key} is {value}, not a finite number")
+        if key in _NORMS and value < 0:
+            raise CacheEntryError(f"{key} is {value}, below 0")
+    if not (isinstance(record["iterations"], int) and not isinstance(record["iterations"], bool)
+            and record["iterations"] >= 0):
+        raise CacheEntryError(f"iterations is {record['iterations']!r}, not an integer >= 0")
+    for key in _FLAGS:
+        if not isinstance(record[key], bool):
+            raise CacheEntryError(f"{key} is a {type(record[key]).__name__}, not a bool")
+    for key in _TEXTS:
+        if not isinstance(record[key], str):
+            raise CacheEntryError(f"{key} is a {type(record[key]).__name__}, not a str")
+    for key, kind, test in (("start_names", "str", lambda v: isinstance(v, str)), ("start_costs", "number", _number),
+                            ("start_valid", "bool", lambda v: isinstance(v, bool))):
+        value = record[key]
+        if not isinstance(value, list) or not all(test(item) for item in value):
+            raise CacheEntryError(f"{key} is not a list of {kind}")
+    lengths = {len(record[k]) for k in ("start_names", "start_costs", "start_valid")}
+    if len(lengths) != 1:
+        raise CacheEntryError("start_names, start_costs and start_valid differ in length")
+    if record["start_names"] and record["start"] not in record["start_names"]:
+        raise CacheEntryError(f"start {record['start']!r} is none of start_names")
+    _check_recomputed(record, system)
     return record
+
+
+def _check_recomputed(record: dict, system: System) -> None:
+    v, states = record["feedforward"], record["states"]
+    # the coarser of the solve's precision and the system's (a float32 system's parameters are float32-rounded)
+    float32 = (torch.equal(v.float().double(), v) and torch.equal(states.float().double(), states)
+               or getattr(system, "dtype", torch.float64) != torch.float64)
+    eps = torch.finfo(torch.float32 if float32 else torch.float64).eps
+    tol = 10.0 * eps * math.sqrt(system.steps) * (1.0 + float(states.abs().max()))
+    exact = copy.deepcopy(system).to(device="cpu", dtype=torch.float64)
+    with torch.no_grad():
+        cost, rollout = reference_cost(exact, v)
+        gap = float((rollout - states).abs().max())
+        if not gap <= tol:
+            raise CacheEntryError(f"states is not the rollout of feedforward from the system's x0 (off by {gap:.3g}, "
+                                  f"tolerance {tol:.2g})")
+        if exact.obstacles is None:
+            miss, clearance, wall = float((rollout[-1] - exact.goal).norm()), math.inf, math.inf
+        else:
+            position = exact.position(rollout)
+            miss = float((position[-1] - exact.goal[list(exact.position_indices)]).norm())
+            clearance = float(exact.obstacles.clearance(position).min())
+            wall = float(exact.obstacles.wall_gap(position).min())
+        free = not bool(exact.collides(rollout).any())
+    for key, value in zip(_FIGURES, (float(cost), miss, clearance, wall)):
+        if not _close(float(record[key]), value, tol):
+            raise CacheEntryError(f"{key} is {record[key]!r}; the rollout of feedforward gives {value:.6g}")
+    grazing = min(abs(clearance - 1.0), abs(wall)) <= tol  # on the boundary the flag is the solve's rounding
+    if record["collision_free"] != free and not grazing:
+        raise CacheEntryError(f"collision_free is {record['collision_free']}; the rollout of feedforward "
+                              f"{'is collision-free' if free else 'collides'}")
+
+
+def _read(path: Path, system: System) -> dict:
+    return check_record(torch.load(path, map_location="cpu", weights_only=True), system)
 
 
 def reference_for(cfg: DictConfig, system: System, solve: Callable[[], dict],
@@ -105,13 +215,21 @@ def reference_for(cfg: DictConfig, system: System, solve: Callable[[], dict],
     if path.is_file():
         try:
             record = _read(path, system)
+        except CacheEntryError as error:  # readable, but not a solve of this system: solve again, replace it
+            say(f"reference: the cached solve {path} is unusable ({error}); solving again and replacing it")
         except Exception as error:  # noqa: BLE001 - a damaged or foreign file: solve again, replace it
-            say(f"reference: the cached solve {path} is unusable ({type(error).__name__}: {error}); solving again")
+            say(f"reference: the cached solve {path} is unusable ({type(error).__name__}: {error}); "
+                "solving again and replacing it")
         else:
             say(f"reference: reused the cached solve {path}")
             return record
     began = time.perf_counter()
     record = solve()
+    try:  # what is cached must pass the reading's checks, or every run would solve it again
+        check_record(record, system)
+    except CacheEntryError as error:
+        say(f"reference: solved in {time.perf_counter() - began:.1f} s; not cached (the solve's record: {error})")
+        return record
     try:
         atomic_write(path, lambda handle: torch.save(record, handle))
     except WriteError as error:
