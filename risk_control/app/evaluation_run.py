@@ -7,6 +7,11 @@ paper's Tables 1-2), cost_density.png and trajectories_<label>.png. Every file i
 atomically at the end, so a stopped evaluation leaves none half-written; run again (the fresh
 paths are keyed by seed and path index) it gives the same result.
 
+Every checkpoint keeps its own result: labels that collide (two runs of one risk measure, or
+two sweeps' jobs of one name) are told apart by where the checkpoint is
+(:func:`unique_labels`), and a checkpoint named twice (a run and its file, a sweep and one of
+its jobs) is refused in one line before anything is loaded.
+
 Under ``torchrun --nproc_per_node=K`` each process simulates a contiguous shard of the fresh
 paths; collision counts are all-reduced (exactly the single-process counts) and the costs
 gathered for the statistics; rank 0 writes. The command line is ``risk-control evaluate``
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -28,7 +34,7 @@ from ..evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflati
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
 from . import plots, registry
 from .builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
-from .checkpoint import atomic_write, atomic_write_text, load_checkpoint
+from .checkpoint import atomic_write, atomic_write_text, load_checkpoint, resolve_checkpoint_path, run_directory
 from .cli import file_log, make_run_dir
 from .config import ConfigError, check_evaluation_memory, checkpoint_paths, validate_evaluation
 from .config_schema import MIN_EVALUATION_PATHS
@@ -61,7 +67,9 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
     dtype = resolve_dtype(cfg.dtype) if cfg.dtype else None
     device = resolve_device(cfg.device)
     loaded = []
-    for i, path in enumerate(checkpoint_paths(cfg)):
+    paths = checkpoint_paths(cfg)
+    _refuse_duplicates(paths)
+    for i, path in enumerate(paths):
         record = load_checkpoint(path)
         if requested is not None and record["system"] != requested:
             raise ConfigError(f"system={requested} does not match checkpoint {record['path']}, "
@@ -74,10 +82,57 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
                               f"paths: pass another seed (or null for {parts.training_seed + SEED_OFFSET})")
         label = str(cfg.labels[i]) if cfg.labels else repr(parts.risk)
         loaded.append((label, record, parts))
-    labels = [label for label, _, _ in loaded]
-    # Two checkpoints with the same risk measure: tell them apart by their run directory.
-    return [(label if labels.count(label) == 1 else f"{label} [{Path(record['path']).parent.parent.name}]",
-             record, parts) for label, record, parts in loaded]
+    labels = unique_labels([label for label, _, _ in loaded], [record["path"] for _, record, _ in loaded])
+    return [(label, record, parts) for label, (_, record, parts) in zip(labels, loaded)]
+
+
+def _refuse_duplicates(paths: list[str]) -> None:
+    """One line when two entries (a file, a run, a sweep's job) are the same checkpoint file:
+    it would be evaluated twice under two labels, or one result would hide the other."""
+    seen: dict[str, int] = {}
+    for i, path in enumerate(paths):
+        file = os.path.realpath(resolve_checkpoint_path(path))
+        if file in seen:
+            j = seen[file]
+            same = f"{paths[j]} and {path} are" if paths[j] != path else f"{path} is"
+            raise ConfigError(f"checkpoints: {same} the same checkpoint {file} (entries {j + 1} and {i + 1}); "
+                              "name each checkpoint once")
+        seen[file] = i
+
+
+def _where(file: str, depth: int, with_file: bool) -> str:
+    """The last ``depth`` folders of a checkpoint's run (``<sweep>/<job>``), with its file name when asked."""
+    path = Path(os.path.abspath(file))
+    run = run_directory(path) or path.parent
+    name = "/".join(run.parts[-depth:]) if depth < len(run.parts) else str(run)
+    return f"{name}/{path.name}" if with_file else name
+
+
+def unique_labels(labels: list[str], files: list[str]) -> list[str]:
+    """The labels, each colliding one told apart by where its checkpoint is: its run folder's name
+    (``CVaR(alpha=0.05) [0_unicycle_cvar0.05]``), then as many folders above it as it takes, so that
+    a job of sweep A and the same-named job of sweep B get their sweep's name
+    (``[sweepA/0_unicycle_cvar0.05]``), then the file's name (last.pt and final.pt of one run).
+    Every result keeps its own entry in results.json and its own column."""
+    out = list(labels)
+    for label in dict.fromkeys(labels):
+        group = [i for i, other in enumerate(labels) if other == label]
+        if len(group) == 1:
+            continue
+        deepest = max(len(Path(os.path.abspath(files[i])).parts) for i in group)
+        for with_file, depth in [(w, d) for w in (False, True) for d in range(1, deepest + 1)]:
+            names = [_where(files[i], depth, with_file) for i in group]
+            if len(set(names)) == len(names):
+                break
+        for i, name in zip(group, names):
+            out[i] = f"{label} [{name}]"
+    if len(set(out)) != len(out):  # a given label equal to another's disambiguated one
+        counts: dict[str, int] = {}
+        for i, label in enumerate(out):
+            counts[label] = counts.get(label, 0) + 1
+            if counts[label] > 1:
+                out[i] = f"{label} ({counts[label]})"
+    return out
 
 
 def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_costs: bool = True, **common):
