@@ -469,7 +469,7 @@ def main(argv=None) -> int:
         results["training"][n_paths] = {m: _summary(t, n_paths * args.steps) for m, t in times.items()}
         print(f"training N={n_paths}: " + ", ".join(f"{m} {r['seconds']:.3f}s (cpu {r['cpu_seconds']:.3f}s)"
                                                     for m, r in results["training"][n_paths].items()), flush=True)
-        del noise
+        noise = None  # the increments go before the next size is drawn
     if "evaluation" in args.sections:
         eval_methods = ("adjoint", "autograd", "plain", "noise", "noise_workers")
         rates = {}

@@ -101,7 +101,7 @@ def test_default_training_settings_work_on_an_untuned_system(name, tmp_path):
     assert not result.interrupted and result.convergence is not None
     assert _finite(start.values()) and _finite(final.values())
     assert all(_finite(values) for values in result.history.values())
-    assert _finite(v for v in result.reference.values() if not isinstance(v, bool))
+    assert _finite(v for v in result.reference.values() if isinstance(v, (int, float)) and not isinstance(v, bool))
     assert result.reference["collision_free"]
     assert final["risk"] <= start["risk"]
     assert final["risk"] <= 0.8 * start["risk"]

@@ -277,7 +277,10 @@ class TrainingRun:
         self.final_costs = torch.cat(costs)
         hits = torch.cat(hits)
         n = self.method.n_total
-        sums = self.comm.all_reduce_sum_(torch.stack([self.final_costs.double().sum(), hits.double().sum()]))
+        bad = (~torch.isfinite(self.final_costs)).double().sum()
+        sums = self.comm.all_reduce_sum_(torch.stack([self.final_costs.double().sum(), hits.double().sum(), bad]))
+        if float(sums[2]) > 0:  # an iterate the safeguard would undo (a run ending mid-recovery): no finite ρ
+            return {"risk": math.inf, "mean_cost": math.inf, "collision_rate": float(sums[1]) / n, "cvar_05": math.inf}
         cvar = CVAR_05 if not self.comm.distributed else DistributedRisk(CVAR_05, self.comm)
         return {"risk": float(self.method.risk.value(self.final_costs)), "mean_cost": float(sums[0]) / n,
                 "collision_rate": float(sums[1]) / n, "cvar_05": float(cvar.value(self.final_costs))}
