@@ -13,6 +13,7 @@ import torch
 
 from risk_control.app.checkpoint import load_checkpoint
 from risk_control.app.config import build_system, compose_train
+from risk_control.app import reference_cache
 from risk_control.app.reference_cache import CACHE_ENV, reference_digest, reference_for
 from risk_control.app.training import reference_record, solve_config_reference, train
 
@@ -130,3 +131,71 @@ def test_an_unusable_file_is_solved_again_and_replaced(tmp_path, cache, capsys, 
     assert not marker.exists()
     assert torch.equal(again["feedforward"], good["feedforward"])
     assert torch.equal(torch.load(path, weights_only=True)["feedforward"], good["feedforward"])
+
+
+def _damaged(good: dict, damage: str) -> dict:
+    """A cache entry that loads (tensors and plain values) but is not the solve."""
+    v, x = good["feedforward"], good["states"]
+    bad = dict(good)
+    if damage == "NaN feedforward":
+        bad["feedforward"] = torch.full_like(v, float("nan"))
+    elif damage == "inf states":
+        bad["states"] = x.clone().index_fill_(0, torch.tensor([3]), float("inf"))
+    elif damage == "zeroed tensors":
+        bad["feedforward"], bad["states"] = torch.zeros_like(v), torch.zeros_like(x)
+    elif damage == "zeroed feedforward, its own rollout":  # consistent tensors: the figures give it away
+        from risk_control.simulation.reference import deterministic_states
+        bad["feedforward"] = torch.zeros_like(v)
+        bad["states"] = deterministic_states(build_system(_cfg(Path(".")).system, dtype=torch.float64), bad["feedforward"])
+    elif damage == "int tensor":
+        bad["feedforward"] = v.round().long()
+    elif damage == "complex tensor":
+        bad["states"] = x.to(torch.complex128)
+    elif damage == "float32 tensor":
+        bad["feedforward"] = v.float()
+    elif damage == "string miss_distance":
+        bad["miss_distance"] = "0.17"
+    elif damage == "edited miss_distance":
+        bad["miss_distance"] = good["miss_distance"] + 0.5
+    elif damage == "NaN cost":
+        bad["cost"] = float("nan")
+    elif damage == "states off the rollout":
+        bad["states"] = x.clone().index_add_(0, torch.tensor([10]), torch.full_like(x[:1], 1e-3))
+    elif damage == "collision flag flipped":
+        bad["collision_free"] = not good["collision_free"]
+    elif damage == "int flag":
+        bad["converged"] = int(good["converged"])
+    elif damage == "missing key":
+        del bad["iterations"]
+    elif damage == "start lists of two lengths":
+        bad["start_costs"] = [*good["start_costs"], 1.0]
+    return bad
+
+
+DAMAGES = ["NaN feedforward", "inf states", "zeroed tensors", "zeroed feedforward, its own rollout", "int tensor",
+           "complex tensor", "float32 tensor", "string miss_distance", "edited miss_distance", "NaN cost",
+           "states off the rollout", "collision flag flipped", "int flag", "missing key", "start lists of two lengths"]
+
+
+def test_a_cache_entry_is_checked_as_data_and_a_bad_one_solved_again_and_replaced(tmp_path, cache):
+    """Each damage (before: reused, cast silently or a traceback on every run) gives one line
+    naming what is wrong, a fresh solve equal to the first one, and a replaced file."""
+    cfg = _cfg(tmp_path)
+    system = build_system(cfg.system)
+    solve = lambda: reference_record(solve_config_reference(cfg, system))  # noqa: E731
+    good = reference_for(cfg, system, solve)
+    (path,) = _records(cache)
+    checked = reference_cache.check_record(torch.load(path, weights_only=True), system)  # a fresh solve passes
+    assert checked.keys() == good.keys()
+    for damage in DAMAGES:
+        torch.save(_damaged(good, damage), path)
+        with pytest.raises(reference_cache.CacheEntryError):
+            reference_cache.check_record(torch.load(path, weights_only=True), system)
+        lines = []
+        again = reference_for(cfg, system, solve, say=lines.append)
+        assert len(lines) == 2 and "is unusable" in lines[0] and "solving again" in lines[0], (damage, lines)
+        assert "cached as" in lines[1], (damage, lines)
+        for key, value in good.items():
+            same = torch.equal(again[key], value) if isinstance(value, torch.Tensor) else again[key] == value
+            assert same, (damage, key)
+        assert torch.equal(torch.load(path, weights_only=True)["feedforward"], good["feedforward"]), damage
