@@ -26,6 +26,11 @@ without risk_control.
   u = v[k] + Λ_k (x − x_ref[k]). A feedback that is not linear in the state (the MLP) has no
   such arrays: export it as pt2.
 
+Nothing half-written is left: a policy with a NaN or an infinity is refused (naming the key),
+every file is made in memory, and the files reach the folder together, through a temporary
+sibling folder that takes its place; a full disk or a file-size limit leaves the previous export
+as it was, and an existing export folder is replaced only whole (see :func:`export_policy`).
+
 Time is mapped to the grid step the way the simulator applies the policy: step k holds on
 [t_k, t_{k+1}); a t within 10⁻⁶ Δt below a grid point takes the later step, so that
 t = k·Δt computed in floating point lands on step k; t < 0 takes step 0 and t ≥ T the last.
@@ -173,12 +178,16 @@ def _replace_folder(directory: Path, blobs: dict[str, bytes], say: Callable[[str
     files is refused (replacing it would delete them); so is the current folder or one above it.
     Any OSError (disk full, a file-size limit, no permission) is one :class:`WriteError` and
     leaves the folder as it was."""
-    if directory.exists() and not directory.is_dir():
-        raise WriteError(directory, "exists and is not a folder; nothing written")
-    if Path.cwd() == directory or directory in Path.cwd().parents:
-        raise WriteError(directory, "is the current folder or holds it; export into a folder of its own "
-                                    "(output_dir=<new folder>); nothing written")
-    previous = sorted(directory.iterdir()) if directory.is_dir() else []
+    try:
+        if directory.exists() and not directory.is_dir():
+            raise WriteError(directory, "exists and is not a folder; nothing written")
+        if Path.cwd() == directory or directory in Path.cwd().parents:
+            raise WriteError(directory, "is the current folder or holds it; export into a folder of its own "
+                                        "(output_dir=<new folder>); nothing written")
+        previous = sorted(directory.iterdir()) if directory.is_dir() else []
+    except OSError as error:  # an unreadable folder, a removed current folder
+        raise WriteError(directory, f"cannot be read ({type(error).__name__}: {error.strerror or error}); "
+                                    "nothing written") from None
     others = [p.name for p in previous if not _is_export_file(p)]
     if others:
         shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
