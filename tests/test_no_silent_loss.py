@@ -14,7 +14,6 @@ The checkpoints come from tiny in-process runs (20 steps, 32 paths, 2 iterations
 from __future__ import annotations
 
 import json
-import os
 import resource
 import shutil
 import subprocess

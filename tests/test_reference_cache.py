@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from risk_control.app import reference_cache
 from risk_control.app.checkpoint import load_checkpoint
 from risk_control.app.config import build_system, compose_train
-from risk_control.app import reference_cache
 from risk_control.app.reference_cache import CACHE_ENV, reference_digest, reference_for
 from risk_control.app.training import reference_record, solve_config_reference, train
 

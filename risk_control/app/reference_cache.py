@@ -46,7 +46,7 @@ from ..simulation.reference import RECORD_KEYS, reference_cost
 from ..systems.base import System
 from .checkpoint import WriteError, atomic_write
 
-__all__ = ["reference_for", "reference_digest", "cache_dir", "check_record", "CacheEntryError", "CACHE_ENV"]
+__all__ = ["CACHE_ENV", "CacheEntryError", "cache_dir", "check_record", "reference_digest", "reference_for"]
 
 CACHE_ENV = "RISK_CONTROL_CACHE"
 
