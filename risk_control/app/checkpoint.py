@@ -137,6 +137,10 @@ def _process_runs(pid: int) -> bool:
     return True
 
 
+# public: export's folder swap (risk_control/app/export.py) fsyncs and finds killed writers the same way
+fsync_directory, process_runs = _fsync_directory, _process_runs
+
+
 def remove_stale_temporaries(directory: str | os.PathLike) -> list[Path]:
     """Delete the temporary files in ``directory`` whose writer no longer runs; return them.
 

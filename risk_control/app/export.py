@@ -51,7 +51,7 @@ import torch
 from torch import Tensor, nn
 
 from ..policy import Policy
-from .checkpoint import WriteError, _fsync_directory, _process_runs, non_finite_entries
+from .checkpoint import WriteError, fsync_directory, non_finite_entries, process_runs
 
 FORMATS = ("pt2", "npz")
 _ROUNDING = 1e-6  # of a step: t = k·Δt in floating point lands on step k, not k − 1
@@ -161,7 +161,7 @@ def _clean_siblings(directory: Path) -> None:
     pattern = _siblings(directory)
     for entry in sorted(directory.parent.iterdir(), key=lambda e: e.name.endswith(".staging")):
         match = pattern.match(entry.name)
-        if match is None or _process_runs(int(match.group("pid"))):
+        if match is None or process_runs(int(match.group("pid"))):
             continue
         if match.group("kind") == "old" and not directory.exists():
             os.rename(entry, directory)
@@ -207,7 +207,7 @@ def _replace_folder(directory: Path, blobs: dict[str, bytes], say: Callable[[str
                 handle.flush()
                 os.fsync(handle.fileno())
         current = directory
-        _fsync_directory(staging)
+        fsync_directory(staging)
         if previous:  # a non-empty folder cannot be renamed over: move it aside, then put the new one in
             os.rename(directory, old)
             try:
@@ -217,7 +217,7 @@ def _replace_folder(directory: Path, blobs: dict[str, bytes], say: Callable[[str
                 raise
         else:  # absent, or empty: one atomic rename
             os.rename(staging, directory)
-        _fsync_directory(directory.parent)
+        fsync_directory(directory.parent)
     except BaseException as error:
         shutil.rmtree(staging, ignore_errors=True)
         if isinstance(error, OSError):
