@@ -72,11 +72,11 @@ def test_python_block_runs_verbatim(tmp_path, page, index, code):
     assert out.returncode == 0, out.stderr[-3000:]
     if "evaluate_policy(" in code:  # train, then evaluate: the verdict and the interval it prints
         assert "converged=" in out.stdout, out.stdout
-        (line,) = [l for l in out.stdout.splitlines() if "fresh paths: collision rate" in l]
+        (line,) = [ln for ln in out.stdout.splitlines() if "fresh paths: collision rate" in ln]
         estimate, low, high = map(float, re.findall(r"rate ([\d.]+) % \[([\d.]+), ([\d.]+)\]", line)[0])
         assert low <= estimate <= high < 100, line
     if "gda.step" in code:  # the hand loop: a lower risk than at the reference
-        (line,) = [l for l in out.stdout.splitlines() if l.startswith("CVaR_0.05 of the cost")]
+        (line,) = [ln for ln in out.stdout.splitlines() if ln.startswith("CVaR_0.05 of the cost")]
         start, end = map(float, re.findall(r"([\d.]+) at the reference, ([\d.]+) after", line)[0])
         assert end < start, line
     if "make_risk(" in code:  # the dual form equals the formula: both print 98.0

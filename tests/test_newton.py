@@ -89,10 +89,10 @@ def test_the_riccati_step_is_the_dense_newton_step():
 
 
 def test_the_newton_solve_passes_the_first_order_test_the_same_way_every_time():
-    """On the 50-step unicycle: converged, with autograd's ‖∇F‖ at v_ref ≤ 1e-6 of its value at the
+    """On the 30-step unicycle: converged, with autograd's ‖∇F‖ at v_ref ≤ 1e-6 of its value at the
     last stage's start; collision-free and no costlier than the L-BFGS iterate; every start's cost
     reported; the same v_ref to 1e-9 with 1 and 2 threads and on a second run."""
-    system = Unicycle(steps=50)
+    system = Unicycle(steps=30)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

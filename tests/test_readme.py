@@ -43,7 +43,7 @@ def test_snippet_runs_verbatim(tmp_path, index):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     if "result.summary()" in code:  # the trainer: its summary line, and the run's files where it says
-        (line,) = [l for l in out.stdout.splitlines() if "Final policy on the training paths" in l]
+        (line,) = [ln for ln in out.stdout.splitlines() if "Final policy on the training paths" in ln]
         end, start = map(float, re.findall(r"ρ\(J\) = ([\d.]+)", line)[:2])
         assert end < 0.1 * start, line  # the first iterate is the reference control: CVaR ≈ 40 → ≈ 1.6
         assert "not converged" in line.lower(), line  # as the README says: the budget ends first

@@ -197,7 +197,7 @@ def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signu
     assert any("trainings" in p.parts for p in kept)
     time.sleep(1)
     assert _stage_files(run_dir) == kept  # nothing writes into the run directory any more
-    done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=1")
+    done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=2")  # as launched
     assert done.returncode == 0, done.stderr[-3000:]
     assert kept <= _stage_files(run_dir)
     assert (run_dir / "results.md").is_file()

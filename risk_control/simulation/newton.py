@@ -302,7 +302,6 @@ def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: Termina
     batch, n, dt = v0.shape[0], system.state_dim, system.dt
     v = v0.detach().clone().to(system.x0)
     mu = np.zeros(batch)
-    zero = np.zeros(batch)
     iterations = np.zeros(batch, dtype=int)
     active = np.ones(batch, dtype=bool)
     converged = np.zeros(batch, dtype=bool)
