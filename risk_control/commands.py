@@ -45,8 +45,8 @@ import hydra
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from .app.checkpoint import CheckpointError, load_checkpoint, non_finite_entries, run_directory
-from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, flags_first, discard_refused_run, file_log,
-                      hydra_run_dir, make_run_dir, signal_exit_code)
+from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, flags_first, discard_refused_run,
+                      file_log, hydra_run_dir, make_run_dir, signal_exit_code)
 from .app.config import CONF_DIR, ConfigError, register_resolvers
 from .app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
 from .app.resume import shown_value

@@ -10,8 +10,8 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
 
 - training: forward + backward sample-steps/s of (a) the project's adjoint
   engine (with the constant gain, and with a time-varying gain of 10 segments, each equal to
-  the constant one, as ``policy=time_varying`` trains) and its autograd ``simulate``; (b) ``torchsde.sdeint(method="euler")``
-  fed our pre-drawn increments, costs from its returned states, backward through
+  the constant one, as ``policy=time_varying`` trains) and its autograd ``simulate``;
+  (b) ``torchsde.sdeint(method="euler")`` fed our pre-drawn increments, costs from its returned states, backward through
   its output; (c) a per-step autograd loop written the obvious way;
 - evaluation: forward-only sample-steps/s over 10^6 fresh paths in chunks,
   noise generation, costs and collision checks included (the project's row runs
@@ -422,7 +422,8 @@ def reference_solves(quick: bool) -> dict:
                   f"{'converged' if ref.converged else 'NOT converged'}, {ref.iterations} iterations, "
                   f"clearance {ref.min_clearance:.3f} r", flush=True)
         lbfgs, newton = out[f"{system.name}/lbfgs"], out[f"{system.name}/newton"]
-        print(f"reference {system.name}: newton / lbfgs wall time {newton['seconds'] / lbfgs['seconds']:.2f}", flush=True)
+        print(f"reference {system.name}: newton / lbfgs wall time "
+              f"{newton['seconds'] / lbfgs['seconds']:.2f}", flush=True)
     return out
 
 

@@ -116,7 +116,8 @@ def table(records: list[dict]) -> str:
                          f"{spread(pick('mean_cost'), 4)} | {spread(pick('cvar_05'), 4)} | "
                          f"{spread([r['train_wall_s'] for r in rows])} | "
                          f"{' / '.join(str(r['iterations']) for r in rows)} | "
-                         f"{spread([r['gain_norm_mean'] for r in rows])} / {spread([r['gain_norm_max'] for r in rows])} | "
+                         f"{spread([r['gain_norm_mean'] for r in rows])} / "
+                         f"{spread([r['gain_norm_max'] for r in rows])} | "
                          f"{spread([r['gain_penalty'] for r in rows])} |")
         lines += ["", "Per seed, collision % with its 95 % interval:", "",
                   "| feedback | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
@@ -198,9 +199,11 @@ def verdict(records: list[dict]) -> list[str]:
         others = [f for f in by if f != best]
         if others:
             lower = lambda other: _lower_at(by[best], by[other], cvar)  # noqa: E731
-            text += " (" + "; ".join(f"{other} {mean(other, cvar):.4g}, lower at {lower(other)}" for other in others) + ")"
+            text += (" (" + "; ".join(f"{other} {mean(other, cvar):.4g}, lower at {lower(other)}" for other in others)
+                     + ")")
         hits, paths = (sum(r["evaluation"][key] for r in by[fewest]) for key in ("collisions", "n_paths"))
-        text += f"; the fewest collisions, **{fewest}**'s: {mean(fewest, collisions):.3g} % ({hits:,} of {paths:,} paths"
+        text += (f"; the fewest collisions, **{fewest}**'s: {mean(fewest, collisions):.3g} % "
+                 f"({hits:,} of {paths:,} paths")
         text += f"; linear {mean('linear', collisions):.3g} %)." if "linear" in by and fewest != "linear" else ")."
         lines.append(text)
         if "linear" not in by:

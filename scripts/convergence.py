@@ -84,7 +84,8 @@ def run_one(system: str, recipe: str, seed: int, extra: list[str], reference: di
         evaluations.append(n + 1 + k)
     wall = time.perf_counter() - began
     parts = checkpoint_parts(load_checkpoint(result.checkpoint))  # the returned policy, in the run's dtype
-    fresh = evaluate_policy(parts.system, parts.policy, n_paths=eval_paths, seed=EVAL_SEED, risk=CVaR(0.05), keep_costs=False)
+    fresh = evaluate_policy(parts.system, parts.policy, n_paths=eval_paths, seed=EVAL_SEED, risk=CVaR(0.05),
+                            keep_costs=False)
     return {"system": system, "recipe": recipe, "seed": seed, "diverged": None, "risk": result.history["risk"],
             "evaluations": evaluations, "final": result.final["risk"], "budget": int(cfg.algorithm.iterations),
             "n_paths": int(cfg.scenarios.n_paths), "gradient_evaluations": result.gradient_evaluations,

@@ -81,7 +81,8 @@ def _private_attributes(path: Path, root: Path) -> list[str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] == "risk_control"):
             base = ".".join(here[:len(here) - node.level + 1]) if node.level else ""
-            target = ".".join(filter(None, (base, node.module if node.level else (node.module or "").partition(".")[2])))
+            target = ".".join(filter(None, (base,
+                                             node.module if node.level else (node.module or "").partition(".")[2])))
             for a in node.names:
                 if ".".join(filter(None, (target, a.name))) in RANK:
                     aliases[a.asname or a.name] = ".".join(filter(None, (target, a.name)))

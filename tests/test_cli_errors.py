@@ -89,7 +89,8 @@ def test_the_command_line_refuses_in_one_line(tmp_path):
     line = _one_line(_cli("train", "risk.alpah=0.1", cwd=tmp_path))
     assert "did you mean risk.alpha=0.1?" in line and "+risk" not in line
     line = _one_line(_cli("evaluate", "outputs/train/x/run", cwd=tmp_path))
-    assert line == "error: 'outputs/train/x/run' is not an override; for a checkpoint use checkpoint=outputs/train/x/run"
+    assert line == ("error: 'outputs/train/x/run' is not an override; "
+                    "for a checkpoint use checkpoint=outputs/train/x/run")
     line = _one_line(_cli("train", "--system", cwd=tmp_path))
     assert line.startswith("error: unknown option --system") and "did you mean system=" in line
     assert not (tmp_path / "outputs").exists()

@@ -167,7 +167,8 @@ def test_a_sweep_job_resumes_from_its_own_config_with_nothing_restated(tmp_path)
                    cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     saved = OmegaConf.create(load_checkpoint(job / "checkpoints" / "final.pt")["config"])
-    assert (saved.risk.alpha, saved.algorithm.iterations, saved.scenarios.n_paths, saved.system.steps) == (0.2, 4, 64, 20)
+    assert ((saved.risk.alpha, saved.algorithm.iterations, saved.scenarios.n_paths, saved.system.steps)
+            == (0.2, 4, 64, 20))
     assert load_checkpoint(job / "checkpoints" / "final.pt")["iteration"] == 4
     for change, shown in (("risk.alpha=0.5", "risk.alpha: 0.2 → 0.5"), ("risk.alpha=0.05", "risk.alpha: 0.2 → 0.05")):
         refused = _run([sys.executable, "-m", "risk_control", "train", f"resume={job}", "algorithm.iterations=6",

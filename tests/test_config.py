@@ -269,7 +269,8 @@ def test_every_evaluation_key_is_type_checked_naming_the_full_key():
 
 # Keys the schema does not know (added with +, which Hydra lets through), and what the message names.
 UNKNOWN = [
-    (["+algorithm.etaa=1"], "algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta,"),
+    (["+algorithm.etaa=1"],
+     "algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta,"),
     (["+system.foo.bar=2"], "system.foo.bar=2 is not a config key; system (Unicycle) has discs,"),
     (["+logging.intervall=3"], "logging.intervall=3 is not a config key; logging has checkpoint_every,"),
     (["risk=expectation", "+risk.alpha=0.1"], "risk.alpha=0.1 is not a config key; risk (Expectation) has no keys"),

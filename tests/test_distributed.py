@@ -93,7 +93,8 @@ def _run_gda(comm: Communicator, fault: str | None = None, feedback: str = "line
                 os.kill(os.getpid(), signal.SIGSTOP)
             time.sleep(300)  # "hang": a stuck rank; the peer's collective must time out
         step = gda.step(lambda w: weighted_gradient(system, policy, noise, w))
-        trace.append({"scalars": step.scalars(), "zeta": comm.all_gather(gda.zeta), "costs": comm.all_gather(step.costs),
+        trace.append({"scalars": step.scalars(), "zeta": comm.all_gather(gda.zeta),
+                      "costs": comm.all_gather(step.costs),
                       **{name: p.detach().clone() for name, p in policy.named_parameters()}})
         print(f"rank {comm.rank} finished iteration {it}", flush=True)
     return trace

@@ -50,7 +50,8 @@ def test_the_site_builds_strictly(tmp_path):
 def test_every_hand_written_page_is_in_the_nav():
     config = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
     listed = set(_nav_pages(config["nav"]))
-    assert {p.name for p in PAGES} <= listed, f"pages missing from mkdocs.yml's nav: {sorted({p.name for p in PAGES} - listed)}"
+    assert {p.name for p in PAGES} <= listed, (f"pages missing from mkdocs.yml's nav: "
+                                               f"{sorted({p.name for p in PAGES} - listed)}")
     assert all((DOCS / page).is_file() for page in listed), "mkdocs.yml's nav names a page that does not exist"
 
 

@@ -1,8 +1,8 @@
 """Tests of risk_control.evaluation and risk_control.app.plots.
 
 Known answers come from closed forms (the Wilson and the zero-hit Clopper–Pearson
-intervals), a printed Student-t table, scipy's quantiles, closed forms for Exp(1) costs, from direct simulation on the same
-keyed noise, and from a hand-written collision test on the stored states.
+intervals), a printed Student-t table, scipy's quantiles, closed forms for Exp(1) costs, from direct simulation on
+the same keyed noise, and from a hand-written collision test on the stored states.
 """
 import json
 import math

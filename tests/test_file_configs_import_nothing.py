@@ -169,8 +169,8 @@ def driven(base, tmp_path_factory):
                 else:
                     _plant(base, folder, change)
                 path = "." if kind == "run_module" else folder
-                args = {"resume": ["train", override("resume", path), "algorithm.iterations=3", "logging.progress=false",
-                                   hydra],
+                args = {"resume": ["train", override("resume", path), "algorithm.iterations=3",
+                                   "logging.progress=false", hydra],
                         "warm_start": ["train", *TINY, override("warm_start", path),
                                        override("output_dir", root / "out" / case_id), hydra],
                         "evaluate": ["evaluate", override("checkpoint", path), *EVAL,
@@ -187,8 +187,8 @@ def driven(base, tmp_path_factory):
     pickled.parent.mkdir(parents=True)
     pickled.write_bytes(pickle.dumps(_Touch(root / "rerun.ran")))
     for command in ("train", "evaluate"):
-        cases.append({"id": f"rerun-{command}", "cwd": str(work), "args": [command, "--experimental-rerun", str(pickled)],
-                      "modules": []})
+        cases.append({"id": f"rerun-{command}", "cwd": str(work),
+                      "args": [command, "--experimental-rerun", str(pickled)], "modules": []})
     # the paths point: the same tiny run under a folder named with every odd character
     odd = root / ODD
     shutil.copytree(base, odd / "run")
@@ -202,8 +202,9 @@ def driven(base, tmp_path_factory):
         "sweep": ["evaluate", override("checkpoint", odd / "sweep"), *EVAL, override("output_dir", odd / "eval_sweep")],
         "export": ["export", override("checkpoint", odd / "run"), "formats=[npz]"],
     }.items():
-        cases.append({"id": f"path-{case}", "cwd": str(work), "args": [*args, override("hydra.run.dir", odd / "hydra" / case)]
-                      if case != "export" else args, "modules": []})
+        cases.append({"id": f"path-{case}", "cwd": str(work),
+                      "args": [*args, override("hydra.run.dir", odd / "hydra" / case)] if case != "export" else args,
+                      "modules": []})
     cases_file, results_file = root / "cases.json", root / "results.json"
     cases_file.write_text(json.dumps(cases))
     Path(str(cases_file) + ".controls").write_text(json.dumps(controls))

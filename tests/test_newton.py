@@ -104,7 +104,8 @@ def test_the_newton_solve_passes_the_first_order_test_the_same_way_every_time():
         torch.set_num_threads(threads)
     assert first.converged and first.collision_free and first.solver == "stagewise Newton"
     assert float(_autograd_gradient(system, first.feedforward).norm()) <= 1e-6 * first.initial_gradient_norm
-    assert first.gradient_norm == pytest.approx(float(_autograd_gradient(system, first.feedforward).norm()), rel=1e-6, abs=1e-12)
+    assert first.gradient_norm == pytest.approx(float(_autograd_gradient(system, first.feedforward).norm()),
+                                                rel=1e-6, abs=1e-12)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ReferenceWarning)
         lbfgs = solve_reference(system)

@@ -122,7 +122,8 @@ def test_policy_pt2_takes_float64_as_well_as_the_runs_float32(tmp_path):
             p.copy_(torch.randn(p.shape, generator=g))
     kinds = {"gain": Policy(feedforward, reference, horizon, torch.randn(m, n, generator=g)),
              "gains": Policy(feedforward, reference, horizon, feedback=tv),
-             "module": Policy(feedforward, reference, horizon, feedback=MLPFeedback(n, m, horizon, dtype=torch.float32))}
+             "module": Policy(feedforward, reference, horizon,
+                              feedback=MLPFeedback(n, m, horizon, dtype=torch.float32))}
     t = torch.linspace(-1.0, 7.0, 33)
     x = reference[torch.clamp((t / 0.5 + 1e-6).floor().long(), 0, steps - 1)] + torch.randn(33, n, generator=g)
     for kind, policy in kinds.items():

@@ -146,7 +146,8 @@ def _damaged(good: dict, damage: str) -> dict:
     elif damage == "zeroed feedforward, its own rollout":  # consistent tensors: the figures give it away
         from risk_control.simulation.reference import deterministic_states
         bad["feedforward"] = torch.zeros_like(v)
-        bad["states"] = deterministic_states(build_system(_cfg(Path(".")).system, dtype=torch.float64), bad["feedforward"])
+        bad["states"] = deterministic_states(build_system(_cfg(Path(".")).system, dtype=torch.float64),
+                                             bad["feedforward"])
     elif damage == "int tensor":
         bad["feedforward"] = v.round().long()
     elif damage == "complex tensor":

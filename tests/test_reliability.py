@@ -73,7 +73,8 @@ def _assert_same_state(a: dict, b: dict) -> None:
 # ----------------------------------------------------------------------- 1. config on the command line
 @pytest.mark.parametrize("script,args,expected", [
     (TRAIN, ["algorithm.etaa=1"],
-     "error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta, eta_feedforward, eta_gain, gamma, iterations, method"),
+     "error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta, "
+     "eta_feedforward, eta_gain, gamma, iterations, method"),
     (EVALUATE, ["checkpoint=x", "n_path=5"], "error: n_path=5 is not a config key; the config has checkpoint,"),
 ], ids=["train", "evaluate"])
 def test_misspelled_keys_exit_1_with_one_line(tmp_path, script, args, expected):

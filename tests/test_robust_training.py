@@ -234,7 +234,8 @@ def test_the_returned_policy_is_the_best_iterate_the_start_included(tmp_path):
     result = train(_cfg(tmp_path, "algorithm.iterations=6", "algorithm.eta=0.05"))
     lowest = min(result.history["risk"])
     assert result.final["risk"] <= lowest * (1 + 1e-12)
-    assert result.final["risk"] <= result.start["risk"] * (1 + 1e-12) and result.start["risk"] == result.history["risk"][0]
+    assert (result.final["risk"] <= result.start["risk"] * (1 + 1e-12)
+            and result.start["risk"] == result.history["risk"][0])
 
 
 def test_the_stopping_rule_ends_a_converged_run_early_and_says_so(tmp_path):

@@ -235,7 +235,8 @@ def test_a_vanishing_alpha_is_refused_at_validation(tmp_path, override):
                            f"output_dir={tmp_path}", f"hydra.run.dir={tmp_path}"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     err = proc.stderr.strip()
-    assert proc.returncode == 1 and err.splitlines() == [f"error: {override.split()[-1]} must be a number in [1e-09, 1]"], err
+    assert (proc.returncode == 1
+            and err.splitlines() == [f"error: {override.split()[-1]} must be a number in [1e-09, 1]"]), err
 
 
 # ----------------------------------------------------------------- failures end in one line, nothing left behind
@@ -257,7 +258,8 @@ def test_a_full_disk_while_writing_leaves_the_previous_file_and_says_so_in_one_l
         atomic_write(target, fill)
     assert "No space left on device" in str(info.value) and str(target) in str(info.value)
     assert "\n" not in str(info.value)
-    assert target.read_bytes() == b"the previous checkpoint" and sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+    assert (target.read_bytes() == b"the previous checkpoint"
+            and sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"])
 
 
 @pytest.mark.parametrize("limit_kb, every", [(20, 0), (60, 10)])

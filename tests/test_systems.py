@@ -135,7 +135,8 @@ def test_unicycle_turn_rate_saturates():
     u = torch.tensor([[-1e3], [-1.0], [0.0], [1.0], [1e3]], dtype=F64, requires_grad=True)
     turn = system.drift(0.0, x, u)[:, 2]
     assert (turn.abs() <= 1.5).all()
-    assert float(turn[0].detach()) == pytest.approx(-1.5, abs=1e-12) and float(turn[4].detach()) == pytest.approx(1.5, abs=1e-12)
+    assert (float(turn[0].detach()) == pytest.approx(-1.5, abs=1e-12)
+            and float(turn[4].detach()) == pytest.approx(1.5, abs=1e-12))
     slope, = torch.autograd.grad(turn.sum(), u)
     assert float(slope[2, 0]) == pytest.approx(1.0, rel=1e-12)
     assert float(slope[3, 0]) == pytest.approx(1.0 / math.cosh(1.0 / 1.5) ** 2, rel=1e-12)

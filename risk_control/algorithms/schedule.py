@@ -74,7 +74,8 @@ class Tracker:
     tolerance: float = 0.5
     shrink: float = 0.5
     max_recoveries: int = 10
-    regrow: int = 50                             # accepted steps after which a shrunk step grows back × 1/shrink; 0: never
+    # accepted steps after which a shrunk step grows back × 1/shrink; 0: never
+    regrow: int = 50
     best_risk: float = math.inf
     best_iteration: int = -1
     best_state: Any = None

@@ -6,7 +6,7 @@ unknown group option, an override it cannot parse) in several lines, before the
 task function runs. :class:`StartupErrors` turns that report into the one line
 every other refusal gets::
 
-    error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, ...; did you mean algorithm.eta=1?
+    error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, ...; did you mean algorithm.eta=1?
 
 A near miss gets the closest key (difflib), a group option its closest option; ``+`` (a key
 the composed config lacks) is advised only where no key is near and the node takes its

@@ -158,7 +158,8 @@ def render_help(command: str, compose: Callable[[], str], schema: Node, primary:
         if key.rpartition(".")[2] in META_KEYS[1:] or key == "":
             continue
         spec = _spec(schema, key, cfg)
-        bound = spec.bound() + (" or null" if spec.nullable else "") if spec is not None else _own_class(schema, key, cfg)
+        bound = (spec.bound() + (" or null" if spec.nullable else "") if spec is not None
+                 else _own_class(schema, key, cfg))
         parent = key.rpartition(".")[0]
         meaning = comments.get(key, "")
         if not meaning and parent in comments and parent not in told:  # a group's comment, at its first key

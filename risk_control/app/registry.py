@@ -271,7 +271,8 @@ def _refuse_aliases(text: str, where: str) -> None:
     try:
         for token in yaml.scan(text, Loader=yaml.SafeLoader):
             if isinstance(token, (yaml.AnchorToken, yaml.AliasToken)):
-                raise ConfigError(f"{where} config holds a YAML {'anchor' if isinstance(token, yaml.AnchorToken) else 'alias'} "
+                raise ConfigError(f"{where} config holds a YAML "
+                                  f"{'anchor' if isinstance(token, yaml.AnchorToken) else 'alias'} "
                                   f"(&name or *name); a config read from a file holds plain values")
     except yaml.YAMLError:
         return  # the parser that follows names what is wrong

@@ -26,8 +26,8 @@ __all__ = ["FREE_ON_RESUME", "FIXED_ON_RESUME", "ABSENT", "RUN_KEYS", "resume_ch
 
 # Keys a resumed run may change freely: how long it runs, how it logs, where and in what
 # pieces it computes. A prefix covers its whole group.
-FREE_ON_RESUME = ("algorithm.iterations", "algorithm.chunk_size", "logging", "scenarios.device", "reference.cache", "resume",
-                  "allow_config_change", "output_dir", "distributed", "hydra")
+FREE_ON_RESUME = ("algorithm.iterations", "algorithm.chunk_size", "logging", "scenarios.device", "reference.cache",
+                  "resume", "allow_config_change", "output_dir", "distributed", "hydra")
 # Keys that fix the shapes of what a checkpoint holds (ζ (N,), v (S, m)): never changeable.
 FIXED_ON_RESUME = ("system._target_", "system.steps", "scenarios.n_paths")
 ABSENT = "(absent)"

@@ -12,7 +12,8 @@ that writes files during training, all under ``cfg.output_dir``::
 Reliability (tests/test_reliability.py): ``resume=`` restores policy, optimizer state, ζ,
 iteration, history and the safeguard's state, and nothing else is random, so a stopped-and-resumed
 run equals a straight one bitwise (the step schedule is a function of algorithm.iterations: a run
-stopped by a signal keeps it; one that ended at k and is resumed to n does so with a constant one); TensorBoard steps >= the checkpoint's are purged on resume. Events are
+stopped by a signal keeps it; one that ended at k and is resumed to n does so with a constant one);
+TensorBoard steps >= the checkpoint's are purged on resume. Events are
 flushed before each crash-safe checkpoint, so after a SIGKILL the newest one loads and the
 run resumes from it. SIGINT / SIGTERM during the iterations finish the current one, write
 ``last.pt`` and return with ``stop_signal`` (before them, or a second signal: at once).
@@ -101,7 +102,8 @@ class TrainResult:
     gradient_evaluations: int = 0    # iterations plus the rejected ones
     times: list = field(default_factory=list)   # wall seconds at the end of each iteration
     rejected_at: list = field(default_factory=list)  # the history length at each rejected step
-    evaluate_command: str = ""       # the command that evaluates this run (default: risk-control evaluate checkpoint=<run>)
+    # the command that evaluates this run (default: risk-control evaluate checkpoint=<run>)
+    evaluate_command: str = ""
 
     def warnings(self) -> list[str]:
         """One line each: a run that did not converge, or whose policy collides more than it started."""
@@ -268,8 +270,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             reference = origin["reference"]
         elif reference is None:  # solved once per system and settings, then read from the cache
             say = _say(bool(cfg.logging.progress) and comm.is_main)
-            reference = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
-                                      say=say)
+            reference = reference_for(cfg, parts.system,
+                                      lambda: reference_record(solve_config_reference(cfg, parts.system)), say=say)
             if (verdict := reference_verdict(reference)) is not None:
                 say(verdict)
         run = TrainingRun(cfg, parts, run_dir, writer, reference, resume, comm, warm)

@@ -30,8 +30,8 @@ from ..simulation import NoiseSource, Rollout, fast_rollout, simulate
 from ..systems.base import System
 from .statistics import Interval, as_count, summary_fields
 
-__all__ = ["EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts", "evaluate_policy", "inflation_sweep", "sample_trajectories",
-           "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories"]
+__all__ = ["EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts", "evaluate_policy",
+           "inflation_sweep", "sample_trajectories", "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories"]
 
 
 @dataclass
@@ -112,8 +112,8 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
     threads shared among them; torch releases the GIL inside its kernels, so they run on the
     cores at once. Memory: ``workers`` chunks of noise and states in flight, one more for a
     shorter last chunk. Elsewhere (CUDA, whose caching allocator reuses the memory anyway), one
-    worker thread draws the next chunk while the device simulates. A path's costs depend on (seed, its index) only, never on the workers or
-    the chunking. An early exit (break, an error, Ctrl-C) cancels the chunks not yet begun.
+    worker thread draws the next chunk while the device simulates. A path's costs depend on (seed, its index) only,
+    never on the workers or the chunking. An early exit (break, an error, Ctrl-C) cancels the chunks not yet begun.
     """
     workers = default_workers(system.device) if workers is None else workers
     if not is_int(workers) or workers < 1:

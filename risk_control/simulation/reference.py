@@ -132,7 +132,8 @@ def _guides(system: System) -> list[tuple[str, Tensor]]:
     centers = obstacles.centers.double().cpu()
     reach = obstacles.effective_radii.double().cpu() * math.sqrt(obstacles.margin)
     along, across = (centers - start) @ along_dir, (centers - start) @ normal
-    crossing = [j for j in range(len(reach)) if 0.0 < float(along[j]) < length and abs(float(across[j])) < float(reach[j])]
+    crossing = [j for j in range(len(reach))
+                if 0.0 < float(along[j]) < length and abs(float(across[j])) < float(reach[j])]
     crossing = sorted(crossing, key=lambda j: abs(float(across[j])) / float(reach[j]))[:MAX_GUIDED_DISCS]
     crossing.sort(key=lambda j: float(along[j]))
     bound = obstacles.y_max - obstacles.wall_offset

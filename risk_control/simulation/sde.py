@@ -62,7 +62,8 @@ def check_inputs(system: System, policy: Policy, noise: Tensor, scheme: str) -> 
     if abs(policy.horizon - system.horizon) > 1e-12 * system.horizon:
         raise ValueError(f"policy horizon {policy.horizon} != system horizon {system.horizon}")
     if noise.dtype != system.dtype or policy.feedforward.dtype != system.dtype:
-        raise ValueError(f"dtype mismatch: system {system.dtype}, policy {policy.feedforward.dtype}, noise {noise.dtype}")
+        raise ValueError(f"dtype mismatch: system {system.dtype}, policy {policy.feedforward.dtype}, "
+                         f"noise {noise.dtype}")
 
 
 def simulate(system: System, policy: Policy, noise: Tensor, *, scheme: str = "euler",

@@ -221,10 +221,12 @@ def baseline_table(per_seed: list[SystemOutcome]) -> tuple[str, list[dict]]:
             cells += ["0", "0", "–", "–", "–", "–", "–"]
         else:
             settle = [settling(t) for t in records]
-            cells += [spread([t["gradient_evaluations"] for t in records]), spread([t["forward_passes"] for t in records]),
+            cells += [spread([t["gradient_evaluations"] for t in records]),
+                      spread([t["forward_passes"] for t in records]),
                       spread([n for n, _ in settle]), spread([w for _, w in settle], 2),
                       spread([t["wall_time_s"] for t in records], 2), spread([t["final"]["risk"] for t in records], 4),
-                      f"{sum(bool(t['convergence'] and t['convergence']['converged']) for t in records)} of {len(records)}"]
+                      f"{sum(bool(t['convergence'] and t['convergence']['converged']) for t in records)} "
+                      f"of {len(records)}"]
         lines.append(cells)
         for o, r, t in zip(per_seed, results, records):
             n, secs = settling(t) if t else (None, None)

@@ -179,7 +179,8 @@ def study_system(run: SystemRun) -> SystemOutcome:
     o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
                       reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
                       reference_states=run.reference["states"], seed=run.seed,
-                      settings={"n_paths": int(run.cfg.scenarios.n_paths), "iterations": int(run.cfg.algorithm.iterations),
+                      settings={"n_paths": int(run.cfg.scenarios.n_paths),
+                                "iterations": int(run.cfg.algorithm.iterations),
                                 "gamma_alpha": c.gamma_alpha, "retrain": list(s.retrain),
                                 "beta": float(run.cfg.algorithm.beta)})
     o.labels["open_loop"] = "open loop"
@@ -260,7 +261,8 @@ def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, se
     try:
         for wave in ([(s.name, None) for s in settings],
                      # the longest first, so that the last wave is short (Astrobee's are the longest)
-                     sorted([(s.name, seed) for s in settings for seed in seeds], key=lambda job: job[0] != "astrobee")):
+                     sorted([(s.name, seed) for s in settings for seed in seeds],
+                            key=lambda job: job[0] != "astrobee")):
             futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began) for name, seed in wave]
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)  # a worker's error ends the wave at once
             for future in futures:

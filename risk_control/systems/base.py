@@ -214,7 +214,8 @@ class System(nn.Module, ABC):
         hit = None
         if self.obstacles is not None:
             position = self._position_view(x)
-            potential, hit, slope_x, slope_y = self.obstacles.coordinate_terms(position[..., 0], position[..., 1], with_grad)
+            potential, hit, slope_x, slope_y = self.obstacles.coordinate_terms(position[..., 0], position[..., 1],
+                                                                               with_grad)
             if potential is not None:
                 cost = cost.add_(potential, alpha=self.obstacle_weight)
             i, j = self.position_indices
