@@ -42,7 +42,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..simulation import reference as _reference_module
-from ..simulation.reference import RECORD_KEYS, reference_cost
+from ..simulation.reference import RECORD_KEYS, reference_figures
 from ..systems.base import System
 from .checkpoint import WriteError, atomic_write
 
@@ -177,20 +177,11 @@ def _check_recomputed(record: dict, system: System) -> None:
     eps = torch.finfo(torch.float32 if float32 else torch.float64).eps
     tol = 10.0 * eps * math.sqrt(system.steps) * (1.0 + float(states.abs().max()))
     exact = copy.deepcopy(system).to(device="cpu", dtype=torch.float64)
-    with torch.no_grad():
-        cost, rollout = reference_cost(exact, v)
-        gap = float((rollout - states).abs().max())
-        if not gap <= tol:
-            raise CacheEntryError(f"states is not the rollout of feedforward from the system's x0 (off by {gap:.3g}, "
-                                  f"tolerance {tol:.2g})")
-        if exact.obstacles is None:
-            miss, clearance, wall = float((rollout[-1] - exact.goal).norm()), math.inf, math.inf
-        else:
-            position = exact.position(rollout)
-            miss = float((position[-1] - exact.goal[list(exact.position_indices)]).norm())
-            clearance = float(exact.obstacles.clearance(position).min())
-            wall = float(exact.obstacles.wall_gap(position).min())
-        free = not bool(exact.collides(rollout).any())
+    cost, rollout, miss, clearance, wall, free = reference_figures(exact, v)
+    gap = float((rollout - states).abs().max())
+    if not gap <= tol:
+        raise CacheEntryError(f"states is not the rollout of feedforward from the system's x0 (off by {gap:.3g}, "
+                              f"tolerance {tol:.2g})")
     for key, value in zip(_FIGURES, (float(cost), miss, clearance, wall)):
         if not _close(float(record[key]), value, tol):
             raise CacheEntryError(f"{key} is {record[key]!r}; the rollout of feedforward gives {value:.6g}")

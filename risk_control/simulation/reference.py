@@ -156,7 +156,7 @@ def _guides(system: System) -> list[tuple[str, Tensor]]:
     return out
 
 
-def _figures(system: System, v: Tensor) -> tuple[float, Tensor, float, float, float, bool]:
+def reference_figures(system: System, v: Tensor) -> tuple[float, Tensor, float, float, float, bool]:
     """(cost, states, terminal miss, min clearance, min wall gap, collision-free) of controls v (S, m)."""
     with torch.no_grad():
         cost, states = reference_cost(system, v)
@@ -269,7 +269,7 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         first = (torch.zeros(shape, dtype=system.dtype, device=system.device) if initial_feedforward is None
                  else initial_feedforward.detach().clone().to(system.x0))
         v, gnorm, g0, total = _lbfgs(system, first, continuation, iterations, tolerance)
-        cost, states, miss, clearance, wall, free = _figures(system, v)
+        cost, states, miss, clearance, wall, free = reference_figures(system, v)
         converged = gnorm <= rtol * g0
         ref = Reference(v, states, cost, miss, clearance, wall, free, gradient_norm=gnorm,
                         initial_gradient_norm=g0, iterations=total, solver="L-BFGS", converged=converged,
@@ -280,7 +280,7 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         first = torch.zeros(shape, dtype=torch.float64) if initial_feedforward is None \
             else initial_feedforward.detach().to(device="cpu", dtype=torch.float64)
         v, result, total, names = _newton(solver_system, first, continuation, iterations, rtol, guided, start_name)
-        figures = [_figures(solver_system, v[b]) for b in range(len(names))]
+        figures = [reference_figures(solver_system, v[b]) for b in range(len(names))]
         valid = [bool(result.converged[b]) and figures[b][5] for b in range(len(names))]
         costs = [f[0] for f in figures]
         best = min(range(len(names)), key=lambda b: (not valid[b], not figures[b][5], costs[b]))
