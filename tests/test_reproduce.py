@@ -170,7 +170,9 @@ def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signu
     """SIGTERM, or SIGINT to a study launched with SIGINT ignored (as a background shell does):
     exit 128 + signal within a minute (the stages in progress abandoned, the workers ended), one
     line saying how many finished stages are kept and one saying to resume; nothing is written
-    after the exit, and resume=true completes the study with the finished stages kept. The bound
+    after the exit, and every kept stage file is whole; the SIGTERM variant (slow) also
+    completes the study by resume=true with the finished stages kept (resuming a study is
+    the default suite's test_resume_skips_finished_stages_and_refuses_a_changed_config). The bound
     of the stop is derived from the study's startup measured in the same run (_stop_bound)."""
     run_dir = tmp_path / "run"
     began = time.monotonic()
@@ -197,10 +199,14 @@ def test_a_signal_stops_the_study_cleanly_and_resume_finishes_it(tmp_path, signu
     assert any("trainings" in p.parts for p in kept)
     time.sleep(1)
     assert _stage_files(run_dir) == kept  # nothing writes into the run directory any more
-    done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=2")  # as launched
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert kept <= _stage_files(run_dir)
-    assert (run_dir / "results.md").is_file()
+    for path in kept:  # every kept stage is whole (a stage file is written atomically)
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+    if signum == signal.SIGTERM:  # the slow variant also finishes the study from what was kept
+        done = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'unused'}", "jobs=2")  # as launched
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert kept <= _stage_files(run_dir)
+        assert (run_dir / "results.md").is_file()
 
 
 def _spawned_children(parent: int) -> list[int]:
