@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from risk_control.simulation import newton
-from risk_control.simulation.reference import ReferenceWarning, reference_cost, solve_reference
+from risk_control.simulation.reference import ReferenceWarning, reference_cost, solve_reference, starts_line
 from risk_control.systems import Astrobee, Unicycle
 from risk_control.systems.base import System
 
@@ -112,6 +112,8 @@ def test_the_newton_solve_passes_the_first_order_test_the_same_way_every_time():
     assert first.cost <= lbfgs.cost + 1e-9
     assert len(first.start_costs) == len(first.start_names) == len(first.start_valid) > 1
     assert first.cost == min(c for c, ok in zip(first.start_costs, first.start_valid) if ok)
+    line = starts_line(first.record())  # the run's log line: every start's cost, the chosen one marked
+    assert line.count("(chosen)") == 1 and all(name in line for name in first.start_names) and "\n" not in line
     scale = float(first.feedforward.norm())
     for other in (again, two):
         assert float((other.feedforward - first.feedforward).norm()) <= 1e-9 * scale

@@ -68,7 +68,7 @@ from tqdm.auto import tqdm
 
 from ..algorithms.schedule import Verdict
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
-from ..simulation.reference import ReferenceWarning, solve_reference
+from ..simulation.reference import ReferenceWarning, solve_reference, starts_line
 from .builders import Parts, build_parts, build_system
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
 from .cli import GracefulStop, file_log, make_run_dir
@@ -272,8 +272,9 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             say = _say(bool(cfg.logging.progress) and comm.is_main)
             reference = reference_for(cfg, parts.system,
                                       lambda: reference_record(solve_config_reference(cfg, parts.system)), say=say)
-            if (verdict := reference_verdict(reference)) is not None:
-                say(verdict)
+            for line in (starts_line(reference), reference_verdict(reference)):
+                if line is not None:
+                    say(line)
         run = TrainingRun(cfg, parts, run_dir, writer, reference, resume, comm, warm)
         run.log.start(None if resume is None else int(resume["iteration"]))
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run

@@ -84,9 +84,18 @@ class Reference:
 
     def starts_summary(self) -> str:
         """One line: every start's final cost, marked where it did not converge or collides."""
-        parts = [f"{name} {cost:.4g}{'' if ok else ' (rejected)'}"
-                 for name, cost, ok in zip(self.start_names, self.start_costs, self.start_valid)]
-        return "reference starts (final cost): " + ", ".join(parts)
+        return starts_line(self.record())
+
+
+def starts_line(record: dict) -> str | None:
+    """One line of a record's starts and their final costs (None for a single start): the
+    chosen one marked, and those that did not converge or collide marked rejected."""
+    names = list(record.get("start_names", []))
+    if len(names) < 2:
+        return None
+    parts = [f"{name} {cost:.4g}{' (chosen)' if name == record.get('start') else ''}{'' if ok else ' (rejected)'}"
+             for name, cost, ok in zip(names, record.get("start_costs", []), record.get("start_valid", []))]
+    return "reference starts (final cost): " + "; ".join(parts)
 
 
 RECORD_KEYS = tuple(f.name for f in dataclasses.fields(Reference))  # the keys of Reference.record()
