@@ -288,10 +288,14 @@ def _step(system, v, states, cost, d, K, dv1, dv2, stage, terminal, todo):
 
 
 def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: TerminalCost, *,
-                 rtol: float = 1e-8, max_iterations: int = 100) -> NewtonResult:
+                 rtol: float = 1e-8, max_iterations: int = 100, beaten_stop: bool = False) -> NewtonResult:
     """Minimise F for each of the B initial controls v0 (B, S, m) in the system's dtype (float64
     recommended); see the module docstring. ``stage`` and ``terminal`` must accept extra leading
     dimensions (they are evaluated on replicated inputs to get their derivatives).
+
+    ``beaten_stop``: once a problem has converged, stop every problem whose F is already above
+    the lowest converged F (it is left not converged): for starts of one problem, where only the
+    lowest stationary point is wanted.
 
     Each iteration tries the exact Newton step first. Where its model has no minimiser (an
     indefinite Hessian, far from a minimum) or its line search fails, it takes the step of the
@@ -321,6 +325,8 @@ def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: Termina
         newly = active & (gnorm <= rtol * g0)
         converged |= newly
         active &= ~newly & (iterations < max_iterations) & np.isfinite(gnorm)
+        if beaten_stop and converged.any():  # a descent only lowers F: these can still win, the rest stop
+            active &= cost < cost[converged].min()
         if not active.any():
             break
         iterations[active] += 1

@@ -34,6 +34,7 @@ from .newton import newton_solve
 
 SOLVERS = ("lbfgs", "newton")
 GUIDE_WEIGHT = 100.0     # the guide's pull in the first stage, per m² and second
+LEAD_SHARE = 4           # a stage before the last stops at 1e-3 or a quarter of the budget: it only leads there
 MAX_GUIDED_DISCS = 4     # at most 2^4 guided starts: beyond, only the discs nearest the line
 
 
@@ -235,8 +236,9 @@ def _newton(system: System, first: Tensor, continuation: Sequence[float], iterat
                 cost = cost + weight[:, None, None] * miss.square().sum(-1)
             return dt * cost
 
-        result = newton_solve(system, v, stage, system.reference_terminal_cost,
-                              rtol=rtol if last else 1e-3, max_iterations=iterations)
+        result = newton_solve(system, v, stage, system.reference_terminal_cost, rtol=rtol if last else 1e-3,
+                              max_iterations=iterations if last else max(1, iterations // LEAD_SHARE),
+                              beaten_stop=last)
         v = result.controls
         total = total + result.iterations
     return v, result, total, names
