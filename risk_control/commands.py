@@ -169,11 +169,14 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
 
 @_hydra_app("train")
 def _train(cfg: DictConfig) -> float:
+    from .app.run_lock import run_lock
     from .app.training import TrainingDiverged, train
 
     _begin(_exit_now)
-    try:
-        result = train(cfg)
+    try:  # one process trains in a run folder at a time: a second resume of it is refused in one line
+        run_dir = OmegaConf.select(cfg, "output_dir", default=None, throw_on_resolution_failure=False)
+        with run_lock(run_dir, f"resume={cfg.resume}" if cfg.get("resume") else "output_dir"):
+            result = train(cfg)
     except (ConfigError, CheckpointError, TrainingDiverged) as error:
         _refuse(error)
     if cfg.get("resume") and result.checkpoint is not None:  # the run's own classes, not the defaults'

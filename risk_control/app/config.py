@@ -156,37 +156,62 @@ def validate(cfg: DictConfig) -> None:
 
 
 def _check_training_memory(cfg: DictConfig) -> None:
-    """The scenarios and the gradient tape must fit in the memory this machine has available."""
+    """The feedback, the scenarios, the gradient tape (with the feedback's per-step work) and the
+    figure sample must fit in the memory this machine has available: one line naming the key
+    that drives the largest part, the estimate and the limit."""
     system = build_system(cfg.system, dtype=torch.float32)  # cheap: only the shapes are read
     world = max(int(os.environ.get("WORLD_SIZE", "1")), 1)
     n_paths = -(-int(cfg.scenarios.n_paths) // world)  # this process's shard
+    steps, n, m, d = int(system.steps), system.state_dim, system.control_dim, system.noise_dim
     itemsize = torch.finfo(DTYPES[cfg.scenarios.dtype]).bits // 8
-    estimate = memory.training_bytes(n_paths=n_paths, steps=int(system.steps), n=system.state_dim,
-                                     m=system.control_dim, d=system.noise_dim, itemsize=itemsize,
+    limit = int(memory.USABLE * memory.available_bytes())
+    params, activations, policy_key = memory.feedback_size(cfg.get("policy"), n, m)
+    policy_value = int(OmegaConf.select(cfg, policy_key, default=0) or 0) if policy_key else 0
+    feedback = params * itemsize * memory.PARAMETER_COPIES
+    if policy_key and feedback > limit:
+        memory.check_fits(f"the feedback's {params:,} parameters and their {memory.PARAMETER_COPIES - 1} copies "
+                          f"(gradient, optimizer moments, snapshots)", policy_key, policy_value, feedback, limit)
+    chunk = min(cfg.algorithm.chunk_size or n_paths, n_paths)
+    work = 2 * steps * chunk * activations * itemsize  # each step's activations, and their adjoints
+    estimate = memory.training_bytes(n_paths=n_paths, steps=steps, n=n, m=m, d=d, itemsize=itemsize,
                                      engine=str(cfg.algorithm.engine), chunk_size=cfg.algorithm.chunk_size)
+    figure = memory.trajectory_bytes(n_trajectories=min(int(cfg.logging.n_trajectories), n_paths), steps=steps,
+                                     n=n, d=0, itemsize=itemsize)
+    total = estimate + feedback + work + figure
     chunked = cfg.algorithm.chunk_size is not None
+    setting = (f"system.steps={steps}, {cfg.scenarios.dtype}"
+               f"{', algorithm.chunk_size=' + str(cfg.algorithm.chunk_size) if chunked else ''}")
+    if policy_key and work > max(estimate, figure):
+        memory.check_fits(f"the feedback's per-step work ({activations:,} activations per path and step kept "
+                          f"for the gradient, {setting}) with the training scenarios", policy_key, policy_value,
+                          total, limit)
     key, value = ("scenarios.n_paths", int(cfg.scenarios.n_paths))
-    if estimate > memory.USABLE * memory.available_bytes() and int(system.steps) > 10 * n_paths:
-        key, value = "system.steps", int(system.steps)  # a grid far longer than the path count: name the grid
-    memory.check_fits(f"the training scenarios and the {cfg.algorithm.engine} engine's tape (system.steps="
-                      f"{int(system.steps)}, {cfg.scenarios.dtype}"
-                      f"{', algorithm.chunk_size=' + str(cfg.algorithm.chunk_size) if chunked else ''})",
-                      key, value, estimate)
+    if total > limit and steps > 10 * n_paths:
+        key, value = "system.steps", steps  # a grid far longer than the path count: name the grid
+    memory.check_fits(f"the training scenarios and the {cfg.algorithm.engine} engine's tape ({setting})",
+                      key, value, total, limit)
 
 
 def check_evaluation_memory(n_paths: int, chunk_size: int, system: System, *, key: str = "n_paths",
-                            chunk_key: str = "chunk_size", budget: bool = True) -> None:
-    """An evaluation's costs and chunks must fit in the available memory, and (``budget``) its
-    chunk within the documented 2 GiB of 10^6 paths."""
+                            chunk_key: str = "chunk_size", budget: bool = True, feedback=None,
+                            n_trajectories: int = 0, trajectories_key: str = "n_trajectories") -> None:
+    """An evaluation's costs and chunks (with the ``feedback`` module's per-step work on each
+    chunk) must fit in the available memory, and (``budget``) its chunk within the documented
+    2 GiB of 10^6 paths; so must the figure's sample of ``n_trajectories`` paths."""
     itemsize = torch.finfo(system.dtype).bits // 8
     shape = dict(steps=int(system.steps), n=system.state_dim, d=system.noise_dim, itemsize=itemsize)
+    params, activations = memory.module_size(feedback) if feedback is not None else (0, 0)
+    work = params * itemsize + 3 * min(chunk_size, n_paths) * activations * itemsize
     memory.check_fits("the kept costs and the chunks in flight", key, n_paths,
-                      memory.evaluation_bytes(n_paths=n_paths, chunk_size=chunk_size, **shape))
+                      memory.evaluation_bytes(n_paths=n_paths, chunk_size=chunk_size, **shape) + work)
     if budget:
-        chunk_cost = memory.evaluation_bytes(n_paths=min(n_paths, 10**6), chunk_size=chunk_size, **shape)
+        chunk_cost = memory.evaluation_bytes(n_paths=min(n_paths, 10**6), chunk_size=chunk_size, **shape) + work
         memory.check_fits(f"{min(n_paths, 10**6):,} paths in chunks of {chunk_size} (system.steps="
                           f"{int(system.steps)}): evaluation promises 10^6 paths within 2 GiB", chunk_key,
                           chunk_size, chunk_cost + memory.EVALUATION_BASE, memory.EVALUATION_BUDGET)
+    if n_trajectories > 0:
+        memory.check_fits(f"the figure's sample of paths (system.steps={int(system.steps)})", trajectories_key,
+                          n_trajectories, memory.trajectory_bytes(n_trajectories=n_trajectories, **shape) + work)
 
 
 def validate_evaluation(cfg: DictConfig) -> None:
@@ -197,6 +222,9 @@ def validate_evaluation(cfg: DictConfig) -> None:
     n_checkpoints = len(checkpoint_paths(cfg))
     if len(cfg.labels) not in (0, n_checkpoints):
         raise ConfigError(f"labels has {len(cfg.labels)} entries; expected one per checkpoint ({n_checkpoints})")
+    # every checkpoint's costs are kept (float32) for the table and the cost figures
+    memory.check_fits(f"the kept costs of {n_checkpoints:,} checkpoints", "n_paths", int(cfg.n_paths),
+                      n_checkpoints * int(cfg.n_paths) * 4 + int(cfg.n_paths) * 12)
     _cuda_present("device", cfg.device)
 
 

@@ -18,7 +18,7 @@ from .schema import (Bool, Choice, Choices, Discs, Int, Node, Real, RealOrReals,
 
 __all__ = ["TRAIN_SCHEMA", "EVALUATE_SCHEMA", "EXPORT_SCHEMA", "SYSTEM_SCHEMA", "POLICY_SCHEMA", "RISK_SCHEMA",
            "OPTIMIZER_SCHEMA",
-           "MIN_EVALUATION_PATHS", "MAX_SEED", "POSITIVE", "NON_NEGATIVE"]
+           "MIN_EVALUATION_PATHS", "MAX_SEED", "POSITIVE", "NON_NEGATIVE", "MAX_HORIZON", "MAX_STEP", "MAX_TIMEOUT_S"]
 
 # evaluate_policy's ρ interval cuts the paths into 20 sections (its default ``batches``).
 MIN_EVALUATION_PATHS = 20
@@ -29,6 +29,20 @@ MAX_SEED = 2**63 - 1
 POSITIVE = dict(lo=0.0, lo_open=True)   # (0, inf)
 NON_NEGATIVE = dict(lo=0.0)             # [0, inf)
 
+# Finite upper bounds where the physics has them, so that an absurd value is one line here
+# rather than an overflow later (Δt = T / S, exp of a step's cost, a step of 1e308):
+# - a horizon of at most 10^6 s (11.6 days; the presets fly 10 s and 60 s);
+MAX_HORIZON = 1e6
+HORIZON = dict(lo=0.0, hi=MAX_HORIZON, lo_open=True)
+# - step sizes (η, its per-group forms, β, the optimizer's lr, the RU threshold's relative step) of at
+#   most 10^3: the defaults are 0.1 in step_scale's / beta_scale's units (about the problem's own
+#   scale), so 10^4 times that already jumps every iterate off the problem's scale;
+MAX_STEP = 1e3
+STEP = dict(lo=0.0, hi=MAX_STEP)
+# - a collective's timeout of at most 10^6 s (what a timedelta and the process group accept, with room).
+MAX_TIMEOUT_S = 1e6
+_TIMEOUT = Node({"timeout_s": Real(0.0, MAX_TIMEOUT_S, lo_open=True, required=False)}, required=False)
+
 
 def _obstacle_fields() -> dict:
     return {"discs": Discs(), "y_max": Real(**POSITIVE), "margin": Real(1.0, lo_open=True),
@@ -38,7 +52,7 @@ def _obstacle_fields() -> dict:
 
 def _system_fields(state_dim: int) -> dict:
     """The keyword arguments every preset System passes on to the base class (state dimension n)."""
-    return {"horizon": Real(**POSITIVE), "steps": Int(1), "x0": RealOrReals(state_dim),
+    return {"horizon": Real(**HORIZON), "steps": Int(1), "x0": RealOrReals(state_dim),
             "goal": Reals(min_length=1, max_length=state_dim), **_obstacle_fields(),
             "obstacle_weight": Real(**NON_NEGATIVE), "goal_weight": Real(**NON_NEGATIVE),
             "goal_metric": RealOrReals(state_dim, **NON_NEGATIVE),
@@ -75,11 +89,11 @@ RISK_SCHEMA = Variants({
 _OPTIONAL_DECAY = Real(**NON_NEGATIVE, required=False)
 OPTIMIZER_SCHEMA = Variants({
     "torch.optim.SGD": Node({
-        "_partial_": Bool(only=True), "lr": Real(**NON_NEGATIVE), "momentum": Real(0.0, 1.0, hi_open=True),
+        "_partial_": Bool(only=True), "lr": Real(**STEP), "momentum": Real(0.0, 1.0, hi_open=True),
         "dampening": Real(0.0, 1.0, required=False), "weight_decay": _OPTIONAL_DECAY,
         "nesterov": Bool(required=False)}),
     "torch.optim.Adam": Node({
-        "_partial_": Bool(only=True), "lr": Real(**NON_NEGATIVE), "betas": Reals(2, 0.0, 1.0, hi_open=True),
+        "_partial_": Bool(only=True), "lr": Real(**STEP), "betas": Reals(2, 0.0, 1.0, hi_open=True),
         "eps": Real(**POSITIVE), "weight_decay": _OPTIONAL_DECAY, "amsgrad": Bool(required=False)}),
 })
 _DEVICE = Choice(DEVICES, prefixes=("cuda:",))
@@ -87,9 +101,9 @@ _DEVICE = Choice(DEVICES, prefixes=("cuda:",))
 # Checked in this order: the plain groups first, so that a bad algorithm.eta is named as
 # such rather than as the optimizer.lr that interpolates it.
 TRAIN_SCHEMA = Node({
-    "algorithm": Node({"method": Choice(METHODS), "eta": Real(**NON_NEGATIVE),
-                       "eta_feedforward": Real(**NON_NEGATIVE, nullable=True),
-                       "eta_gain": Real(**NON_NEGATIVE, nullable=True), "beta": Real(**NON_NEGATIVE),
+    "algorithm": Node({"method": Choice(METHODS), "eta": Real(**STEP),
+                       "eta_feedforward": Real(**STEP, nullable=True),
+                       "eta_gain": Real(**STEP, nullable=True), "beta": Real(**STEP),
                        "beta_scale": Choice(BETA_SCALES), "step_scale": Choice(STEP_SCALES),
                        "gamma": Real(**NON_NEGATIVE),
                        "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True),
@@ -99,7 +113,7 @@ TRAIN_SCHEMA = Node({
                        "safeguard": Node({"tolerance": Real(**POSITIVE), "shrink": Real(0.0, 1.0, lo_open=True,
                                                                                          hi_open=True),
                                           "max_recoveries": Int(0), "regrow": Int(0)}),
-                       "ru_threshold_lr": Real(**POSITIVE)}),
+                       "ru_threshold_lr": Real(0.0, MAX_STEP, lo_open=True)}),
     "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
     "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
@@ -116,7 +130,7 @@ TRAIN_SCHEMA = Node({
     "allow_config_change": Bool(),
     "output_dir": Text(),
     # torchrun only; absent from conf/ (added with +distributed.timeout_s=...)
-    "distributed": Node({"timeout_s": Real(**POSITIVE, required=False)}, required=False),
+    "distributed": _TIMEOUT,
 })
 
 EVALUATE_SCHEMA = Node({
@@ -137,7 +151,7 @@ EVALUATE_SCHEMA = Node({
     "inflation_n_paths": Int(MIN_EVALUATION_PATHS),
     "n_trajectories": Int(0),
     "output_dir": Text(),
-    "distributed": Node({"timeout_s": Real(**POSITIVE, required=False)}, required=False),  # as for training
+    "distributed": _TIMEOUT,  # as for training
 })
 
 EXPORT_SCHEMA = Node({

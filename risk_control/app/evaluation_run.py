@@ -76,7 +76,9 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
                               f"which was trained on {record['system']!r}")
         parts = checkpoint_parts(record, dtype=dtype, device=device)
         for key, chunk_key in (("n_paths", "chunk_size"), ("inflation_n_paths", "chunk_size")):
-            check_evaluation_memory(int(cfg[key]), int(cfg.chunk_size), parts.system, key=key, chunk_key=chunk_key)
+            check_evaluation_memory(int(cfg[key]), int(cfg.chunk_size), parts.system, key=key, chunk_key=chunk_key,
+                                    feedback=parts.policy.feedback,
+                                    n_trajectories=int(cfg.n_trajectories) if key == "n_paths" else 0)
         if cfg.seed is not None and int(cfg.seed) == parts.training_seed:
             raise ConfigError(f"seed={cfg.seed} is the training seed of {record['path']}; evaluation needs fresh "
                               f"paths: pass another seed (or null for {parts.training_seed + SEED_OFFSET})")

@@ -1,8 +1,11 @@
 """Upper bounds on the size keys, from the memory a run would need and the memory there is.
 
 Before anything is allocated, the bytes of the training scenarios and the gradient engine's
-tape (``scenarios.n_paths``, ``system.steps``, ``algorithm.chunk_size``) and of an evaluation
-(its chunk and the kept costs) are estimated from the shapes, and checked against the
+tape (``scenarios.n_paths``, ``system.steps``, ``algorithm.chunk_size``), of the feedback (its
+parameters with their gradient, optimizer moments and copies, ``policy.hidden``, ``policy.depth``,
+``policy.segments``, and its per-step work: the activations each path's step keeps), of an
+evaluation (its chunk, the kept costs of every checkpoint) and of the figure sample
+(``n_trajectories``) are estimated from the shapes, and checked against the
 machine's available memory (/proc/meminfo's MemAvailable, else the physical memory). A size
 that cannot fit is refused with one :class:`~risk_control.app.schema.ConfigError` line naming the
 key, the estimate and the limit, instead of dying in the allocator (or swapping) later.
@@ -71,6 +74,47 @@ def evaluation_bytes(*, n_paths: int, chunk_size: int, steps: int, n: int, d: in
     worker of evaluation's two, and a shorter last one) with two chunks' states."""
     chunk = min(chunk_size, n_paths)
     return n_paths * 12 + 3 * chunk * steps * d * itemsize + 8 * chunk * n * itemsize
+
+
+# The copies of the feedback's parameters a training run holds: the weights, their gradient, two
+# optimizer moments, the safeguard's snapshot, the best iterate, a checkpoint's copy and a spare.
+PARAMETER_COPIES = 8
+# A drawn trajectory's own cost in the figure (matplotlib's line and its path), beyond its states.
+FIGURE_BYTES_PER_TRAJECTORY = 4096
+MLP = "risk_control.feedback.MLPFeedback"
+TIME_VARYING = "risk_control.feedback.TimeVaryingFeedback"
+
+
+def feedback_size(node, n: int, m: int) -> tuple[int, int, str | None]:
+    """(parameters, activations per path and step, the size key that drives them) of the feedback a
+    ``policy`` config node names (None: the linear gain); a user's own class counts as a gain."""
+    target = str(node.get("_target_", "")) if node is not None else ""
+    if target == TIME_VARYING:
+        segments = int(node.get("segments", 10))
+        count = segments + (str(node.get("interpolation", "constant")) == "linear")
+        return count * m * n, m * n, "policy.segments"
+    if target == MLP:
+        hidden, depth = int(node.get("hidden", 16)), int(node.get("depth", 1))
+        params = (n + 2) * hidden + (depth - 1) * (hidden + 1) * hidden + (hidden + 1) * m * n
+        key = "policy.depth" if depth > hidden else "policy.hidden"
+        return params, 2 * depth * hidden + 2 * m * n, key
+    return m * n, 0, None
+
+
+def module_size(module) -> tuple[int, int]:
+    """(parameters, activations per path and step) of a built feedback module: its tensors, and
+    two numbers (before and after the activation) per output of each of its linear layers."""
+    import torch.nn as nn
+
+    params = sum(p.numel() for p in module.parameters()) + sum(b.numel() for b in module.buffers())
+    activations = sum(2 * layer.out_features for layer in module.modules() if isinstance(layer, nn.Linear))
+    return params, activations
+
+
+def trajectory_bytes(*, n_trajectories: int, steps: int, n: int, d: int, itemsize: int) -> int:
+    """A figure's sample: its noise and states, their float64 copy for the plot and the lines drawn."""
+    per = steps * d * itemsize + (steps + 1) * n * (itemsize + 2 * 8)
+    return n_trajectories * (per + FIGURE_BYTES_PER_TRAJECTORY)
 
 
 def check_fits(what: str, key: str, value: int, estimate: int, limit: int | None = None) -> None:
