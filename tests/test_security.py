@@ -72,7 +72,9 @@ def _checkpoint(path: Path, overrides: dict) -> Path:
               "reference": torch.zeros(6, 3, dtype=torch.float64)}
     save_checkpoint(path, {"config": OmegaConf.to_yaml(OmegaConf.create(config)), "system": "unicycle",
                            "iteration": 1, "policy": policy, "optimizer": {"state": {}, "param_groups": []},
-                           "zeta": torch.ones(4), "reference": {}, "history": {}, "metrics": {},
+                           "zeta": torch.ones(4), "history": {}, "metrics": {},
+                           "reference": {"feedforward": torch.zeros(5, 1, dtype=torch.float64),
+                                         "states": torch.zeros(6, 3, dtype=torch.float64)},
                            "interrupted": False})
     return path
 

@@ -19,6 +19,8 @@ from ..policy import Policy, upgrade_state
 from ..risk import RiskMeasure
 from ..systems.base import System
 from . import registry
+from .checkpoint import CheckpointError
+from .checkpoint_schema import check_record
 from .schema import ConfigError
 
 __all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk",
@@ -124,10 +126,12 @@ class CheckpointParts:
 
 
 def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
-                     device: torch.device | str = "cpu") -> CheckpointParts:
+                     device: torch.device | str = "cpu", command: str = "evaluate") -> CheckpointParts:
     """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.app.checkpoint`).
 
-    ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable.
+    ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable,
+    CheckpointError naming the file and the key if its payload does not match the schema
+    (:func:`~risk_control.app.checkpoint_schema.check_record`, for ``command``).
     """
     where = f"checkpoint {record.get('path', '?')}"
     # the file's config names registered classes (or the command's own, registry.check_file_config):
@@ -140,8 +144,12 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
         risk = build_risk(config.risk, trusted=False)
         state = record["policy"]
         feedback = build_feedback(config.get("policy"), system, trusted=False)
+        check_record(record, config, command, state_dim=system.state_dim, control_dim=system.control_dim,
+                     feedback=feedback)
         policy = Policy.from_state(state, system.horizon, dtype, device, feedback=feedback)
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
+    except CheckpointError:
+        raise
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None
     except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
@@ -161,9 +169,10 @@ def checkpoint_policy(record: dict) -> Policy:
     # data only: the system's, risk's and optimizer's names are never looked up nor imported here
     config = registry.check_file_config(record.get("config"), f"{where}:", unbuilt=("system", "risk", "optimizer"))
     try:
+        check_record(record, config, "export")
         horizon = record.get("horizon", OmegaConf.select(config, "system.horizon", default=None))
         if horizon is None:
-            return checkpoint_parts(record).policy
+            return checkpoint_parts(record, command="export").policy
         state = upgrade_state(record["policy"])
         feedforward, reference = state["feedforward"], state["reference"]
         context = {"state_dim": int(reference.shape[1]), "control_dim": int(feedforward.shape[1]),
@@ -171,7 +180,10 @@ def checkpoint_policy(record: dict) -> Policy:
         node = config.get("policy")
         feedback = registry.build("feedback", LINEAR_NODE if node is None else node, trusted=False, where="policy",
                                   context=context)
+        check_record(record, config, "export", feedback=feedback)
         return Policy.from_state(state, float(horizon), feedback=feedback)
+    except CheckpointError:
+        raise
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None
     except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild

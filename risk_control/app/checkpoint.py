@@ -19,6 +19,12 @@ and never loads with wrong values. The payload is then read with
 runs, even in a file whose digest is right. Format 1 files (a bare ``torch.save``
 archive, no digest) cannot be verified and are refused.
 
+The payload is then data to check, not to trust: before any of it is used, every command that
+reads a checkpoint (train ``resume=`` and ``warm_start=``, evaluate, export) passes it through
+:func:`risk_control.app.checkpoint_schema.check_record`, the one schema of the record below: every
+key's presence, type, dtype, shape against the config's sizes, finiteness and range, refused in
+one line naming the file and the key.
+
 The record — keys:
 
 ==================  ===========================================================

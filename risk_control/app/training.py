@@ -69,8 +69,9 @@ from tqdm.auto import tqdm
 from ..algorithms.schedule import Verdict
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
 from ..simulation.reference import ReferenceWarning, solve_reference, starts_line
-from .builders import Parts, build_parts, build_system
+from .builders import Parts, build_feedback, build_parts, build_system
 from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
+from .checkpoint_schema import check_record
 from .cli import GracefulStop, file_log, make_run_dir
 from .config import ConfigError, compose_train, validate
 from .guards import Rejected
@@ -188,6 +189,13 @@ def _check_resume(cfg: DictConfig, parts: Parts, resume: dict) -> None:
         raise ConfigError(f"resume={cfg.resume}: the checkpoint's system is {resume['system']!r}, "
                           f"the config's is {parts.system.name!r}")
     check_resume_config(resume["config"], cfg, f"resume={cfg.resume}")
+    _check_payload(cfg, parts, resume, "resume")
+
+
+def _check_payload(cfg: DictConfig, parts: Parts, record: dict, command: str) -> None:
+    """The checkpoint's payload against the schema, with this run's dimensions and feedback module."""
+    check_record(record, OmegaConf.create(record["config"]), command, state_dim=parts.system.state_dim,
+                 control_dim=parts.system.control_dim, feedback=build_feedback(cfg.get("policy"), parts.train_system))
 
 
 _EVENT_SECOND = re.compile(r"events\.out\.tfevents\.(\d+)\.")
@@ -217,7 +225,8 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     if resume is not None:  # the run's own saved config, with the command line's changes on top
         # checked as data first: a class it names is imported only if registered or named by this
         # command's own configs, and no interpolation in it is resolved
-        check_saved_config(resume["config"], f"resume={cfg.resume}", command=cfg)
+        saved = check_saved_config(resume["config"], f"resume={cfg.resume}", command=cfg)
+        check_record(resume, saved, "resume")  # the payload as data: every key's type, shape, range
         cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume["config"],
                                explicit=command_line_keys())
     validate(cfg)
@@ -417,7 +426,7 @@ def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
     """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
     risk measure) may differ: that is what a retraining changes."""
     where = f"warm_start={cfg.warm_start}"
-    check_saved_config(warm["config"], where, command=cfg)
+    check_record(warm, check_saved_config(warm["config"], where, command=cfg), "warm_start")
     if warm["system"] != parts.system.name:
         raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
                           f"{parts.system.name!r}")
@@ -426,6 +435,7 @@ def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
         if saved is not None and int(saved) != value:
             raise ConfigError(f"{where}: {key}={value} differs from the checkpoint's {saved}; the saved "
                               "policy and ζ have its shape")
+    _check_payload(cfg, parts, warm, "warm_start")
 
 
 def _stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
