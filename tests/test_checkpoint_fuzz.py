@@ -80,6 +80,9 @@ ALIKE = {("history",), ("metrics",), ("trainer", "start")}
 # ``optimizer``: below these nodes they are fuzzed there only
 _BEST = {("trainer", "best_state", "policy"), ("trainer", "best_state", "method", "optimizer", "state"),
          ("trainer", "best_state", "method", "optimizer", "param_groups")}
+# a param group's fields: one of each kind the schema checks (a step size, a pair, a flag, an
+# optional flag, the parameter indices) stands for the others
+_GROUP, GROUP_FIELDS = ("optimizer", "param_groups", 0), ("lr", "betas", "amsgrad", "foreach", "params")
 # the issue's own cases (Found, 8) run through every command; every other variant through one,
 # the commands in turn, to keep the suite's time
 EVERY_COMMAND = {"nan:policy.feedback.gain", "reshape:policy.reference", "reshape:zeta", "drop:reference",
@@ -98,7 +101,7 @@ def _walk(value, path=()):
         return
     if isinstance(value, dict):
         for i, (key, item) in enumerate(value.items()):
-            if i == 0 or path not in ALIKE:
+            if (i == 0 or path not in ALIKE) and (path != _GROUP or key in GROUP_FIELDS):
                 yield from _walk(item, (*path, key))
     elif isinstance(value, (list, tuple)) and not all(isinstance(v, int) for v in value):
         for i, item in enumerate(value):
@@ -185,8 +188,6 @@ def mutations(record: dict):
             for key in path[:-1]:
                 parent = parent[key]
             needed_by = COMMANDS if isinstance(parent, dict) and any(_matches(dotted, p) for p in REQUIRED) else ()
-            if path[:-1] == ("optimizer", "param_groups", 0) and path[-1] not in ("lr", "params", "betas"):
-                needed_by = ()  # a group's missing field is one check (the groups' fields differ): three stand for it
         if needed_by:
             yield f"drop:{dotted}", _set(record, path, _DROP), needed_by
     config = OmegaConf.create(record["config"])

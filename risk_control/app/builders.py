@@ -137,6 +137,7 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
     # the file's config names registered classes (or the command's own, registry.check_file_config):
     # nothing else in it is imported or run, and no interpolation in it is resolved (a resolver is code too)
     config = registry.check_file_config(record.get("config"), f"{where}:")
+    check_record(record, config, command)  # the payload as data, before anything is built from its config
     try:
         dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
         system = build_system(config.system, dtype=dtype, device=device, trusted=False)
