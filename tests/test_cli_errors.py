@@ -111,7 +111,7 @@ def test_help_lists_each_key_with_its_value_range_and_meaning(tmp_path):
     text = out.stdout
     assert "system: astrobee, mine, unicycle" in text  # the user's own options are listed too
     lines = {line.split()[0]: line for line in text.splitlines() if line.startswith("  ") and "=" in line}
-    assert "[a number in [0, 1000]]" in lines["algorithm.eta=0.1"] and "descent step" in lines["algorithm.eta=0.1"]
+    assert "[a number in [0, 1e+30]]" in lines["algorithm.eta=0.1"] and "descent step" in lines["algorithm.eta=0.1"]
     assert "[a number in [1e-09, 1]]" in lines["risk.alpha=0.2"]  # the command line's value, the schema's range
     assert "fewer grid steps" in lines["system.steps=30"]
     assert "[one of gda, ru, exact]" in lines["algorithm.method=gda"]

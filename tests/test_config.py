@@ -155,8 +155,8 @@ BAD_TRAIN = [
     ("scenarios.n_paths=0", "scenarios.n_paths=0", "positive integer"),
     ("scenarios.n_paths=abc", "scenarios.n_paths='abc'", "positive integer"),
     ("system.steps=0", "system.steps=0", "positive integer"),
-    ("algorithm.eta=-0.1", "algorithm.eta=-0.1", "[0, 1000]"),
-    ("algorithm.beta=-1", "algorithm.beta=-1", "[0, 1000]"),
+    ("algorithm.eta=-0.1", "algorithm.eta=-0.1", "[0, 1e+30]"),
+    ("algorithm.beta=-1", "algorithm.beta=-1", "[0, 1e+30]"),
     ("algorithm.gamma=-1e-3", "algorithm.gamma=-0.001", "[0, inf)"),
     ("algorithm.iterations=-1", "algorithm.iterations=-1", ">= 0"),
     ("algorithm.engine=magic", "algorithm.engine='magic'", "reverse, pathwise"),
@@ -297,7 +297,7 @@ BAD_RANGES = [
     ("optimizer.betas=[0.9,1.0]", "optimizer.betas=[0.9, 1.0] must be a list of 2 numbers in [0, 1)"),
     ("optimizer._partial_=false", "optimizer._partial_=false must be true"),
     ("logging.progress=maybe", "logging.progress='maybe' must be true or false"),
-    ("algorithm.eta=nan", "algorithm.eta=nan must be a number in [0, 1000]"),
+    ("algorithm.eta=nan", "algorithm.eta=nan must be a number in [0, 1e+30]"),
     ("scenarios.n_paths=1e3", "scenarios.n_paths=1000.0 must be a positive integer"),
     ("+distributed.timeout_s=0", "distributed.timeout_s=0 must be a number in (0, 1e+06]"),
     ("allow_config_change=1", "allow_config_change=1 must be true or false"),
@@ -321,7 +321,7 @@ def test_an_interpolated_value_names_its_source():
     cfg.optimizer.lr = "${system.x0[0]}"
     with pytest.raises(ConfigError) as info:
         validate(cfg)
-    assert str(info.value) == "optimizer.lr=-1 must be a number in [0, 1000] (it is ${system.x0[0]})"
+    assert str(info.value) == "optimizer.lr=-1 must be a number in [0, 1e+30] (it is ${system.x0[0]})"
 
 
 def test_resume_changes_lists_problem_keys_but_not_free_ones():

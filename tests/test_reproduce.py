@@ -322,7 +322,7 @@ def _compose(*overrides: str):
     ("training_seeds=[1,1]", "must be distinct"),
     ("training_seeds=[]", "training_seeds=[] must be a list of at least 1"),
     ("astrobee.n_eval=5", "astrobee.n_eval=5"),
-    ('astrobee.train=["algorithm.eta=-1"]', "algorithm.eta=-1 must be a number in [0, 1000]"),
+    ('astrobee.train=["algorithm.eta=-1"]', "algorithm.eta=-1 must be a number in [0, 1e+30]"),
     ('astrobee.train=["algorithm.etaa=1"]', "astrobee.train="),
     # 8fb4b20 accepted evaluation.engine and passed it to evaluate_policy, which has no such
     # parameter (a TypeError mid-study): the key is gone, and a config that sets it is refused

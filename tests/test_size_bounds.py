@@ -72,12 +72,12 @@ def test_bad_sizes_are_one_line_before_any_work(tmp_path, run):
         ("train", "policy=time_varying", "policy.segments=1000000000"): ("policy.segments=1000000000", "parameters"),
         ("train", "policy=mlp", "policy.depth=1000000"): ("policy.depth=1000000", "per-step work"),
         ("train", "system.horizon=1e308"): ("system.horizon=1e+308", "(0, 1e+06]"),
-        ("train", "algorithm.eta=1e308"): ("algorithm.eta=1e+308", "[0, 1000]"),
-        ("train", "optimizer=sgd", "optimizer.lr=1e308"): ("optimizer.lr=1e+308", "[0, 1000]"),
+        ("train", "algorithm.eta=1e308"): ("algorithm.eta=1e+308", "[0, 1e+30]"),
+        ("train", "optimizer=sgd", "optimizer.lr=1e308"): ("optimizer.lr=1e+308", "[0, 1e+30]"),
         ("evaluate", f"checkpoint={run}", "n_trajectories=1000000000", *TINY_EVAL, f"output_dir={tmp_path / 'ev'}"):
             ("n_trajectories=1000000000", "figure"),
         ("train", f"resume={horizon}"): ("system.horizon=1e+308", "(0, 1e+06]"),
-        ("train", f"resume={eta}"): ("algorithm.eta=1e+308", "[0, 1000]"),
+        ("train", f"resume={eta}"): ("algorithm.eta=1e+308", "[0, 1e+30]"),
     }
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         done = dict(zip(cases, pool.map(lambda args: _cli(tmp_path, *args), cases)))

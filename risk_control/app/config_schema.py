@@ -35,9 +35,11 @@ NON_NEGATIVE = dict(lo=0.0)             # [0, inf)
 MAX_HORIZON = 1e6
 HORIZON = dict(lo=0.0, hi=MAX_HORIZON, lo_open=True)
 # - step sizes (η, its per-group forms, β, the optimizer's lr, the RU threshold's relative step) of at
-#   most 10^3: the defaults are 0.1 in step_scale's / beta_scale's units (about the problem's own
-#   scale), so 10^4 times that already jumps every iterate off the problem's scale;
-MAX_STEP = 1e3
+#   most 10^30: past that the step's own arithmetic (η times the problem's scale, squared in the
+#   cost) overflows float64 before a step is taken; a step that is merely too large (the defaults
+#   are 0.1 in step_scale's / beta_scale's units) is the safeguard's to undo or to name
+#   (TrainingDiverged names algorithm.eta);
+MAX_STEP = 1e30
 STEP = dict(lo=0.0, hi=MAX_STEP)
 # - a collective's timeout of at most 10^6 s (what a timedelta and the process group accept, with room).
 MAX_TIMEOUT_S = 1e6
