@@ -8,6 +8,7 @@ needs (no retraining, no reference solve).
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -125,6 +126,20 @@ class CheckpointParts:
     scheme: str
 
 
+@contextlib.contextmanager
+def _rebuilding(where: str):
+    """Rebuilding from a checkpoint's contents: a payload error (CheckpointError) passes as it is, a
+    config error gets the file's name, and anything else is one line saying the policy does not rebuild."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+    except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
+        raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None
+
+
 def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
                      device: torch.device | str = "cpu", command: str = "evaluate") -> CheckpointParts:
     """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.app.checkpoint`).
@@ -138,7 +153,7 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
     # nothing else in it is imported or run, and no interpolation in it is resolved (a resolver is code too)
     config = registry.check_file_config(record.get("config"), f"{where}:")
     check_record(record, config, command)  # the payload as data, before anything is built from its config
-    try:
+    with _rebuilding(where):
         dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
         system = build_system(config.system, dtype=dtype, device=device, trusted=False)
         plot_system = build_system(config.system, trusted=False)
@@ -149,12 +164,6 @@ def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
                      feedback=feedback)
         policy = Policy.from_state(state, system.horizon, dtype, device, feedback=feedback)
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
-    except CheckpointError:
-        raise
-    except ConfigError as error:
-        raise ConfigError(f"{where}: {error}") from None
-    except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
-        raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None
     if system.name != record["system"]:
         raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {record['system']!r}")
     return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme)
@@ -169,7 +178,7 @@ def checkpoint_policy(record: dict) -> Policy:
     where = f"checkpoint {record.get('path', '?')}"
     # data only: the system's, risk's and optimizer's names are never looked up nor imported here
     config = registry.check_file_config(record.get("config"), f"{where}:", unbuilt=("system", "risk", "optimizer"))
-    try:
+    with _rebuilding(where):
         check_record(record, config, "export")
         horizon = record.get("horizon", OmegaConf.select(config, "system.horizon", default=None))
         if horizon is None:
@@ -183,9 +192,3 @@ def checkpoint_policy(record: dict) -> Policy:
                                   context=context)
         check_record(record, config, "export", feedback=feedback)
         return Policy.from_state(state, float(horizon), feedback=feedback)
-    except CheckpointError:
-        raise
-    except ConfigError as error:
-        raise ConfigError(f"{where}: {error}") from None
-    except Exception as error:  # noqa: BLE001 - a checkpoint whose contents do not rebuild
-        raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None

@@ -56,8 +56,7 @@ MU_MAX = 1e12         # a problem whose μ exceeds this has no descent left: it 
 @dataclass
 class NewtonResult:
     """The solve of B problems: controls v (B, S, m), states x (B, S+1, n), cost F (B,),
-    ‖∇F‖ at the end and at the start (B,), Newton iterations taken (B,), converged (B,) bool,
-    and ``second_order`` (B,): the last Riccati recursion needed no shift (∇²F ≻ 0 there)."""
+    ‖∇F‖ at the end and at the start (B,), Newton iterations taken (B,), converged (B,) bool."""
 
     controls: Tensor
     states: Tensor
@@ -66,7 +65,6 @@ class NewtonResult:
     initial_gradient_norm: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
-    second_order: np.ndarray
 
 
 def _total_cost(states: Tensor, v: Tensor, stage: StageCost, terminal: TerminalCost) -> Tensor:
@@ -309,7 +307,6 @@ def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: Termina
     iterations = np.zeros(batch, dtype=int)
     active = np.ones(batch, dtype=bool)
     converged = np.zeros(batch, dtype=bool)
-    second_order = np.zeros(batch, dtype=bool)
     mu_gn = np.zeros(batch)
     q = n + system.control_dim
     g0 = None
@@ -342,7 +339,6 @@ def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: Termina
             d, K, dv1, dv2, ok = _riccati(dt, n, jac, lag_hess, l_grad, t_grad, t_hess, mu, rest, control_scale)
             hit, v_try = _step(system, v, states, cost, d, K, dv1, dv2, stage, terminal, ok)
             v_new[hit] = v_try[hit]
-            second_order = np.where(hit, mu == 0, second_order)
             mu[hit] = np.where(mu[hit] / MU_FACTOR < MU_MIN, 0.0, mu[hit] / MU_FACTOR)
             found |= hit
             rest &= ~hit
@@ -365,4 +361,4 @@ def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: Termina
                 active &= ~stuck
                 rest &= ~stuck
         v = v_new
-    return NewtonResult(v, states, cost, gnorm, g0, iterations, converged, second_order & converged)
+    return NewtonResult(v, states, cost, gnorm, g0, iterations, converged)
