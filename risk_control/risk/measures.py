@@ -10,9 +10,15 @@ a closed convex set of densities (mean-1 vectors of shape (N,)). Each class prov
 * ``argmax(costs)``  -> (N,), a maximiser zeta* in A with E[zeta* Z] = rho(Z);
 * ``lower_bound`` / ``upper_bound`` -> floats bounding every entry of every zeta in A.
 
-Gradients: ``value`` keeps the autograd graph, and its gradient w.r.t. ``costs`` is
-``argmax(costs) / N`` (a supergradient at ties). ``project`` and ``argmax`` detach
-their input and return tensors without a graph. All outputs keep the input's dtype
+Each measure is written once, against a :class:`~risk_control.risk.communicator.Communicator`
+(its means, maxima, order statistics, root finding and top weights): every method takes an
+optional ``comm``, by default the single-process one whose primitives are the exact local
+algorithms; under torchrun each rank passes its shard and the run's communicator, and gets the
+measure of the global sample. :class:`DistributedRisk` binds a measure to a communicator.
+
+Gradients: ``value`` keeps the autograd graph (in one process), and its gradient w.r.t.
+``costs`` is ``argmax(costs) / N`` (a supergradient at ties). ``project`` and ``argmax``
+detach their input and return tensors without a graph. All outputs keep the input's dtype
 and device.
 """
 from __future__ import annotations
@@ -26,9 +32,11 @@ import torch
 from torch import Tensor
 
 from ..checks import non_finite
+from .communicator import LOCAL, Communicator
+from .projections import box_projection, semideviation_projection
 
 __all__ = ["RiskMeasure", "Expectation", "CVaR", "WorstCase", "MeanCVaR",
-           "MeanUpperSemideviation", "REGISTRY", "make_risk", "project_box_mean", "var_rank"]
+           "MeanUpperSemideviation", "DistributedRisk", "REGISTRY", "make_risk", "project_box_mean", "var_rank"]
 
 
 # --------------------------------------------------------------------------- checks
@@ -63,104 +71,20 @@ def _check_param(owner: str, pname: str, value: object, lo: float, hi: float,
 
 
 # ---------------------------------------------------------------------- projections
-def _piece_point(knots: Tensor, vals: Tensor, target: float) -> Tensor:
-    """A point inside the linear piece on which a nondecreasing piecewise-linear f
-    crosses ``target``. ``knots`` (K,) are sorted unique breakpoints, ``vals`` = f(knots).
-    The piece may be one of the two unbounded end pieces."""
-    k = int((vals < target).sum())
-    if k == 0:
-        return knots[0] - knots[0].abs().clamp(min=1.0)
-    if k == knots.numel():
-        return knots[-1] + knots[-1].abs().clamp(min=1.0)
-    return 0.5 * (knots[k - 1] + knots[k])
-
-
-def _box_tau(y: Tensor, tau: Tensor, lo: float, hi: float) -> Tensor:
-    """Root of sum(clip(y - t, lo, hi)) = N on the linear piece that contains ``tau``."""
-    d = y - tau
-    low, high = d <= lo, d >= hi
-    mid = ~(low | high)
-    m = mid.sum()
-    if int(m) == 0:  # f is flat here, so tau itself is a root
-        return tau
-    # counts are cast first: int tensor * python float would drop to float32
-    hi_part = high.sum().to(y.dtype) * hi if math.isfinite(hi) else 0.0  # avoids 0*inf
-    rhs = torch.where(mid, y, 0.0).sum() + low.sum().to(y.dtype) * lo + hi_part
-    return (rhs - y.numel()) / m
-
-
-def _project_box_mean(y: Tensor, lo: float, hi: float) -> Tensor:
-    n = y.numel()
-    if lo == hi:  # the set is the single point zeta = 1
-        return torch.ones_like(y)
-    # sum(zeta) is fixed, so shifting y only shifts tau; centring keeps prefix sums small
-    y = y - y.median()
-    ys = torch.sort(y).values
-    csum = torch.cat([ys.new_zeros(1), torch.cumsum(ys, 0)])
-    # f(t) = sum clip(y - t, lo, hi) is continuous, nonincreasing and linear between
-    # the knots y_i - hi, y_i - lo; evaluate it at all knots at once with prefix sums.
-    parts = [y - lo] + ([y - hi] if math.isfinite(hi) else [])
-    knots = torch.unique(torch.cat(parts))  # sorted ascending
-    a = torch.searchsorted(ys, knots + lo, right=True)  # ys[:a] clip to lo
-    b = torch.searchsorted(ys, knots + hi) if math.isfinite(hi) else torch.full_like(a, n)
-    a = torch.minimum(a, b)  # ys[b:] clip to hi; guards rounding when hi - lo is tiny
-    csum_a, csum_b = csum[a], csum[b]
-    a, b = a.to(y.dtype), b.to(y.dtype)  # int tensor * python float would give float32
-    f = a * lo + (csum_b - csum_a) - (b - a) * knots
-    if math.isfinite(hi):
-        f = f + (n - b) * hi
-    # prefix sums only locate the piece; the root comes from exact masked sums, and a
-    # second (Newton) solve repairs a piece misjudged by prefix-sum rounding near a knot
-    tau = _box_tau(y, _box_tau(y, _piece_point(knots, -f, -float(n)), lo, hi), lo, hi)
-    return torch.clamp(y - tau, lo, hi)
-
-
-def project_box_mean(y: Tensor, lo: float, hi: float) -> Tensor:
+def project_box_mean(y: Tensor, lo: float, hi: float, comm: Communicator = LOCAL) -> Tensor:
     """Exact Euclidean projection of ``y`` (N,) onto {lo <= zeta <= hi, mean(zeta) = 1}.
 
-    The solution is ``clip(y - tau, lo, hi)`` with the scalar tau making the mean 1.
-    tau is found exactly (to rounding) in O(N log N) by locating the linear piece of
-    ``t -> sum clip(y - t, lo, hi)`` that crosses N and solving it in closed form.
-    Requires finite ``lo <= 1 <= hi``; ``hi = math.inf`` is allowed. Returns (N,),
-    same dtype/device as ``y``, without autograd graph.
+    The solution is ``clip(y - tau, lo, hi)`` with the scalar tau making the mean 1
+    (:func:`risk_control.risk.projections.box_projection`); in one process tau is found
+    exactly (to rounding) in O(N log N). Requires finite ``lo <= 1 <= hi``; ``hi = math.inf``
+    is allowed. Returns (N,), same dtype/device as ``y``, without autograd graph.
     """
     y = _check_vector(y, "y", "project_box_mean").detach()
     lo, hi = float(lo), float(hi)
     if not (math.isfinite(lo) and lo <= 1.0 <= hi):
         raise ValueError(f"project_box_mean: need finite lo <= 1 <= hi for the set to be "
                          f"non-empty, got lo={lo}, hi={hi}")
-    return _project_box_mean(y, lo, hi)
-
-
-def _semidev_s(w: Tensor, s: Tensor, c: float) -> Tensor:
-    """Root of phi(s) = sum(x - clip(x, 0, c)), x = w + s, on the piece containing s."""
-    x = w + s
-    neg, pos = x < 0, x > c
-    m = neg.sum() + pos.sum()
-    if int(m) == 0:  # phi is flat (= 0) here
-        return s
-    return -(torch.where(neg | pos, w, 0.0).sum() - pos.sum().to(w.dtype) * c) / m
-
-
-def _project_semideviation(y: Tensor, c: float) -> Tensor:
-    """Projection onto {1 + h - mean(h) : h in [0, c]^N}. With w = y - 1 the problem is
-    min_{h, s} |h - w - s|^2 (it differs from the original by a constant), so
-    h = clip(w + s, 0, c) where s solves phi(s) = 0, phi nondecreasing piecewise linear."""
-    if c == 0.0:
-        return torch.ones_like(y)
-    n = y.numel()
-    w = y - y.median()  # a shift of w moves s but leaves h, hence zeta, unchanged
-    ws = torch.sort(w).values
-    csum = torch.cat([ws.new_zeros(1), torch.cumsum(ws, 0)])
-    knots = torch.unique(torch.cat([-w, c - w]))
-    a = torch.searchsorted(ws, -knots)  # ws[:a] have w + s < 0
-    b = torch.maximum(torch.searchsorted(ws, c - knots, right=True), a)  # ws[b:]: > c
-    phi = csum[a] + (csum[n] - csum[b])
-    a, b = a.to(w.dtype), b.to(w.dtype)
-    phi = phi + a * knots + (n - b) * (knots - c)
-    s = _semidev_s(w, _semidev_s(w, _piece_point(knots, phi, 0.0), c), c)  # as for box
-    h = torch.clamp(w + s, 0.0, c)
-    return 1.0 + h - h.mean()
+    return _collective(box_projection, y, comm, lo, hi)
 
 
 # ----------------------------------------------------------------------- CVaR kernels
@@ -170,27 +94,28 @@ def var_rank(n: int, alpha: float) -> int:
     return min(max(math.ceil(n * alpha), 1), n)
 
 
-def _cvar_value(z: Tensor, alpha: float) -> Tensor:
+def _cvar_value(z: Tensor, alpha: float, comm: Communicator) -> Tensor:
     """inf_t t + E[(Z - t)+]/alpha; the inf is attained at the ceil(alpha N)-th largest
     sample. t stays in the graph: it carries the fractional weight of the gradient."""
-    j = var_rank(z.numel(), alpha)
-    t = torch.topk(z, j).values[-1]
-    return t + torch.relu(z - t).mean() / alpha
+    t = comm.kth_largest(z, var_rank(comm.numel(z), alpha))
+    return t + comm.mean(torch.relu(z - t)) / alpha
 
 
-def _cvar_argmax(z: Tensor, alpha: float) -> Tensor:
+def _cvar_argmax(z: Tensor, alpha: float, comm: Communicator) -> Tensor:
     """Weights 1/alpha on the floor(alpha N) largest samples, the remainder on the next."""
-    n = z.numel()
+    n = comm.numel(z)
     k = min(n, math.floor(n * alpha))
     # alpha*N may round across an integer; clamping keeps zeta feasible either way
     rem = min(max(n - k / alpha, 0.0), 1.0 / alpha)
-    wts = torch.zeros_like(z)
-    wts[:k] = 1.0 / alpha
-    if k < n:
-        wts[k] = rem
-    zeta = torch.empty_like(z)
-    zeta[torch.argsort(z, descending=True)] = wts
-    return zeta
+    return comm.top_weights(z, k, 1.0 / alpha, rem)
+
+
+def _collective(hook, x: Tensor, comm: Communicator, *args):
+    """``hook(x, *args, comm)`` in one process; sharded, on x in float64, the result cast back to
+    x's dtype (detached: the collectives carry no graph)."""
+    if not comm.distributed:
+        return hook(x, *args, comm)
+    return hook(x.detach().double(), *args, comm).to(x.dtype)
 
 
 # ---------------------------------------------------------------------------- classes
@@ -198,25 +123,39 @@ class RiskMeasure(abc.ABC):
     """A coherent risk measure rho on N equally likely samples.
 
     Subclasses implement ``_value``, ``_project``, ``_argmax`` and the two bounds; the
-    public methods validate inputs (1-D, non-empty, floating, finite) first.
+    public methods validate inputs (1-D, non-empty, floating, finite) first. Each hook takes
+    the samples and a :class:`~risk_control.risk.communicator.Communicator`; a measure whose
+    hooks reduce only through the communicator's primitives sets ``collective = True`` and then
+    holds, unchanged, for a sample sharded across processes (``comm``: the run's communicator,
+    each rank passing its shard; default: the single-process one).
     """
 
     name: ClassVar[str]
     _fields: ClassVar[tuple[str, ...]] = ()  # constructor parameters, for __repr__
+    collective: ClassVar[bool] = False
 
-    def value(self, costs: Tensor) -> Tensor:
-        """rho(costs) as a 0-dim tensor; costs (N,). Keeps the autograd graph."""
-        return self._value(_check_vector(costs, "costs", f"{type(self).__name__}.value"))
+    def value(self, costs: Tensor, comm: Communicator | None = None) -> Tensor:
+        """rho(costs) as a 0-dim tensor; costs (N,). Keeps the autograd graph in one process."""
+        costs = _check_vector(costs, "costs", f"{type(self).__name__}.value")
+        return _collective(self._value, costs, self._communicator(comm))
 
-    def project(self, y: Tensor) -> Tensor:
+    def project(self, y: Tensor, comm: Communicator | None = None) -> Tensor:
         """Euclidean projection of y (N,) onto d rho(0); returns (N,), no graph."""
         y = _check_vector(y, "y", f"{type(self).__name__}.project")
-        return self._project(y.detach())
+        return _collective(self._project, y.detach(), self._communicator(comm))
 
-    def argmax(self, costs: Tensor) -> Tensor:
+    def argmax(self, costs: Tensor, comm: Communicator | None = None) -> Tensor:
         """zeta* (N,) in d rho(0) maximising E[zeta costs]; (zeta*costs).mean() = value."""
         costs = _check_vector(costs, "costs", f"{type(self).__name__}.argmax")
-        return self._argmax(costs.detach())
+        return _collective(self._argmax, costs.detach(), self._communicator(comm))
+
+    def _communicator(self, comm: Communicator | None) -> Communicator:
+        if comm is None:
+            return LOCAL
+        if comm.distributed and not self.collective:
+            raise ValueError(f"no collective version of {type(self).__name__}: its maths is not written "
+                             "against the communicator; use it in one process")
+        return comm
 
     @property
     @abc.abstractmethod
@@ -235,13 +174,13 @@ class RiskMeasure(abc.ABC):
         return (zeta >= upper * (1 - 1e-9)).sum() if math.isfinite(upper) else zeta.new_zeros((), dtype=torch.int64)
 
     @abc.abstractmethod
-    def _value(self, z: Tensor) -> Tensor: ...
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor: ...
 
     @abc.abstractmethod
-    def _project(self, y: Tensor) -> Tensor: ...
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor: ...
 
     @abc.abstractmethod
-    def _argmax(self, z: Tensor) -> Tensor: ...
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor: ...
 
     def __repr__(self) -> str:
         args = ", ".join(f"{f}={getattr(self, f)!r}" for f in self._fields)
@@ -252,15 +191,16 @@ class Expectation(RiskMeasure):
     """rho(Z) = E[Z]; d rho(0) = {zeta = 1}."""
 
     name = "expectation"
+    collective = True
     upper_bound = lower_bound = 1.0
 
-    def _value(self, z: Tensor) -> Tensor:
-        return z.mean()
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        return comm.mean(z)
 
-    def _project(self, y: Tensor) -> Tensor:
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
         return torch.ones_like(y)
 
-    def _argmax(self, z: Tensor) -> Tensor:
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
         return torch.ones_like(z)
 
 
@@ -269,6 +209,7 @@ class CVaR(RiskMeasure):
     tail); d rho(0) = {0 <= zeta <= 1/alpha, E[zeta] = 1}."""
 
     name = "cvar"
+    collective = True
     _fields = ("alpha",)
     lower_bound = 0.0
 
@@ -279,33 +220,32 @@ class CVaR(RiskMeasure):
     def upper_bound(self) -> float:
         return 1.0 / self.alpha
 
-    def _value(self, z: Tensor) -> Tensor:
-        return _cvar_value(z, self.alpha)
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        return _cvar_value(z, self.alpha, comm)
 
-    def _project(self, y: Tensor) -> Tensor:
-        return _project_box_mean(y, 0.0, self.upper_bound)
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
+        return box_projection(y, 0.0, self.upper_bound, comm)
 
-    def _argmax(self, z: Tensor) -> Tensor:
-        return _cvar_argmax(z, self.alpha)
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
+        return _cvar_argmax(z, self.alpha, comm)
 
 
 class WorstCase(RiskMeasure):
     """rho(Z) = max Z; d rho(0) = {zeta >= 0, E[zeta] = 1} (the scaled simplex)."""
 
     name = "worst_case"
+    collective = True
     upper_bound = math.inf
     lower_bound = 0.0
 
-    def _value(self, z: Tensor) -> Tensor:
-        return z.max()
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        return comm.max(z)
 
-    def _project(self, y: Tensor) -> Tensor:
-        return _project_box_mean(y, 0.0, math.inf)
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
+        return box_projection(y, 0.0, math.inf, comm)
 
-    def _argmax(self, z: Tensor) -> Tensor:
-        zeta = torch.zeros_like(z)
-        zeta[torch.argmax(z)] = float(z.numel())  # all the mass on one maximal sample
-        return zeta
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
+        return comm.mass_on_max(z, float(comm.numel(z)))  # all the mass N on the maximal sample
 
 
 class MeanCVaR(RiskMeasure):
@@ -313,6 +253,7 @@ class MeanCVaR(RiskMeasure):
     d rho(0) = {1 - w <= zeta <= 1 - w + w/alpha, E[zeta] = 1}."""
 
     name = "mean_cvar"
+    collective = True
     _fields = ("weight", "alpha")
 
     def __init__(self, weight: float, alpha: float) -> None:
@@ -328,14 +269,14 @@ class MeanCVaR(RiskMeasure):
     def lower_bound(self) -> float:
         return 1.0 - self.weight
 
-    def _value(self, z: Tensor) -> Tensor:
-        return (1.0 - self.weight) * z.mean() + self.weight * _cvar_value(z, self.alpha)
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        return (1.0 - self.weight) * comm.mean(z) + self.weight * _cvar_value(z, self.alpha, comm)
 
-    def _project(self, y: Tensor) -> Tensor:
-        return _project_box_mean(y, self.lower_bound, self.upper_bound)
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
+        return box_projection(y, self.lower_bound, self.upper_bound, comm)
 
-    def _argmax(self, z: Tensor) -> Tensor:
-        return (1.0 - self.weight) + self.weight * _cvar_argmax(z, self.alpha)
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
+        return (1.0 - self.weight) + self.weight * _cvar_argmax(z, self.alpha, comm)
 
 
 class MeanUpperSemideviation(RiskMeasure):
@@ -347,6 +288,7 @@ class MeanUpperSemideviation(RiskMeasure):
     """
 
     name = "semideviation"
+    collective = True
     _fields = ("c",)
 
     def __init__(self, c: float) -> None:
@@ -360,16 +302,73 @@ class MeanUpperSemideviation(RiskMeasure):
     def lower_bound(self) -> float:
         return 1.0 - self.c
 
-    def _value(self, z: Tensor) -> Tensor:
-        m = z.mean()
-        return m + self.c * torch.relu(z - m).mean()
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        m = comm.mean(z)
+        return m + self.c * comm.mean(torch.relu(z - m))
 
-    def _project(self, y: Tensor) -> Tensor:
-        return _project_semideviation(y, self.c)
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
+        return semideviation_projection(y, self.c, comm)
 
-    def _argmax(self, z: Tensor) -> Tensor:
-        h = self.c * (z > z.mean()).to(z.dtype)
-        return 1.0 + h - h.mean()
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
+        h = self.c * (z > comm.mean(z)).to(z.dtype)
+        return 1.0 + h - comm.mean(h)
+
+
+class DistributedRisk(RiskMeasure):
+    """``risk`` bound to the communicator ``comm``: ``value(x)``, ``project(x)``, ``argmax(x)`` are
+    ``risk``'s with ``comm``, so that code that holds only a measure (a trainer's reports) measures the
+    global sample, each rank passing its shard (n_r,). ``value`` is equal on every rank; ``project``
+    and ``argmax`` return this rank's shard of the global ζ. With world_size 1 every call is the
+    plain measure's."""
+
+    def __init__(self, risk: RiskMeasure, comm: Communicator):
+        if isinstance(risk, DistributedRisk):
+            raise ValueError("DistributedRisk: risk is already distributed; wrap the plain risk measure")
+        if not isinstance(risk, RiskMeasure):
+            raise ValueError(f"DistributedRisk: risk must be a RiskMeasure, got {type(risk).__name__}")
+        self.risk, self.comm = risk, risk._communicator(comm)
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return self.risk.name
+
+    @property
+    def collective(self) -> bool:  # type: ignore[override]
+        return self.risk.collective
+
+    @property
+    def upper_bound(self) -> float:
+        return self.risk.upper_bound
+
+    @property
+    def lower_bound(self) -> float:
+        return self.risk.lower_bound
+
+    def value(self, costs: Tensor, comm: Communicator | None = None) -> Tensor:
+        return self.risk.value(costs, self._bound(comm))
+
+    def project(self, y: Tensor, comm: Communicator | None = None) -> Tensor:
+        return self.risk.project(y, self._bound(comm))
+
+    def argmax(self, costs: Tensor, comm: Communicator | None = None) -> Tensor:
+        return self.risk.argmax(costs, self._bound(comm))
+
+    def _bound(self, comm: Communicator | None) -> Communicator:
+        if comm is not None and comm is not self.comm:
+            raise ValueError(f"{self!r} is bound to {self.comm!r}; got another communicator {comm!r}")
+        return self.comm
+
+    def _value(self, z: Tensor, comm: Communicator) -> Tensor:
+        return self.risk._value(z, comm)
+
+    def _project(self, y: Tensor, comm: Communicator) -> Tensor:
+        return self.risk._project(y, comm)
+
+    def _argmax(self, z: Tensor, comm: Communicator) -> Tensor:
+        return self.risk._argmax(z, comm)
+
+    def __repr__(self) -> str:
+        return repr(self.risk)  # logs and labels name the measure, not the plumbing
 
 
 # --------------------------------------------------------------------------- registry
