@@ -28,14 +28,12 @@ from torch import Tensor
 
 from ..checks import is_int, is_real, non_finite
 from ..policy import Policy
-from ..risk import CVaR, RiskMeasure, var_rank
+from ..risk import Communicator, CVaR, RiskMeasure, var_rank
 from ..simulation import Rollout
-from .gda import GDAStep, GradientOracle, descend
+from .gda import GDAStep, descend
+from .protocol import CostOracle, GradientOracle, TrainingMethod, single_process
 
 __all__ = ["BaselineStep", "CostOracle", "RockafellarUryasev", "ExactMax", "value_at_risk"]
-
-# () -> Rollout of the current policy on the training paths, without gradient (costs (N,), collided (N,)).
-CostOracle = Callable[[], Rollout]
 
 
 @dataclass
@@ -71,6 +69,13 @@ def _check_oracle_costs(rollout: Rollout, n_paths: int, where: str) -> Tensor:
     return costs
 
 
+def _costs_of(cost_oracle: CostOracle | None, where: str) -> Rollout:
+    """The cost oracle's rollout; a baseline needs J(u_n) before its gradient at u_n."""
+    if cost_oracle is None:
+        raise ValueError(f"{where}.step needs a cost oracle: the costs J(u_n) set its weights")
+    return cost_oracle()
+
+
 def _descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor,
              gradient_oracle: GradientOracle, before_step: Callable[[], None] | None = None) -> tuple[float, float]:
     """GDA's descent step (:func:`risk_control.algorithms.gda.descend`); returns (gradient norm, step norm) in U."""
@@ -78,16 +83,21 @@ def _descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor,
     return float(grad_norm), float(step_norm)
 
 
-class RockafellarUryasev:
+class RockafellarUryasev(TrainingMethod):
     """Joint gradient descent on (u, t) for F(u, t) = t + E[(J − t)+]/α (module docstring).
 
     ``threshold`` is a 0-dim floating leaf tensor t that ``optimizer`` holds beside the
     policy's (v, λ), usually in its own parameter group (its own step size): t's scale is
     the cost's, not the policy's. Start it near VaR_α(J(u_0)) (:func:`value_at_risk`).
+    ``threshold_lr``: set the step of t's group to threshold_lr · |t| before each step (the
+    costs fall by orders of magnitude while training, Astrobee: ~5000 → ~40, so no absolute
+    step both tracks and settles); None keeps the optimizer's.
     """
 
+    name = "ru"
+
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, alpha: float, threshold: Tensor,
-                 n_paths: int):
+                 n_paths: int, threshold_lr: float | None = None):
         if not is_real(alpha) or not 0 < alpha < 1:
             raise ValueError(f"RockafellarUryasev: alpha={alpha!r} must be in (0, 1)")
         if not isinstance(threshold, Tensor) or threshold.ndim != 0 or not threshold.is_floating_point() \
@@ -98,18 +108,55 @@ class RockafellarUryasev:
             raise ValueError("RockafellarUryasev: the optimizer does not hold threshold; add it as a parameter")
         if not is_int(n_paths) or n_paths <= 0:
             raise ValueError(f"RockafellarUryasev: n_paths={n_paths!r} must be a positive integer")
+        if threshold_lr is not None and not (is_real(threshold_lr) and threshold_lr >= 0):
+            raise ValueError(f"RockafellarUryasev: threshold_lr={threshold_lr!r} must be a finite number >= 0 or None")
         self.policy, self.optimizer, self.alpha, self.threshold = policy, optimizer, float(alpha), threshold
-        self.n_paths, self.iteration = n_paths, 0
+        self.threshold_lr = None if threshold_lr is None else float(threshold_lr)
+        self.n_paths, self.n_total, self.iteration = n_paths, n_paths, 0
         self.risk = CVaR(self.alpha)  # the measure it minimises, for reports: ρ(J) of each iterate
+        self._threshold_group = next(g for g in optimizer.param_groups if any(p is threshold for p in g["params"]))
+        self.step_groups = sum(g is not self._threshold_group for g in optimizer.param_groups)
+        ref = policy.feedforward
+        self.zeta = torch.ones(n_paths, dtype=ref.dtype, device=ref.device)
+
+    @classmethod
+    def build(cls, policy: Policy, optimizer_factory: Callable, groups: list[dict], risk: RiskMeasure,
+              n_paths: int, *, beta: float, gamma: float = 0.0, beta_scale: str = "absolute",
+              communicator: Communicator | None = None, cost_oracle: CostOracle | None = None,
+              threshold_lr: float = 0.02) -> "RockafellarUryasev":
+        """Minimise ``risk`` = CVaR_α (α < 1) with t in a last group of its own, started at VaR_α(J(u_0))."""
+        single_process(cls.name, communicator)
+        if not isinstance(risk, CVaR) or risk.alpha >= 1:
+            raise ValueError(f"method=ru minimises CVaR_α with α < 1; the risk measure is {risk!r}")
+        if cost_oracle is None:
+            raise ValueError("method=ru needs a cost oracle to place its threshold")
+        t0 = value_at_risk(cost_oracle().costs, risk.alpha)  # t starts at VaR_α(J(u_0))
+        ref = policy.feedforward
+        threshold = torch.tensor(t0, dtype=ref.dtype, device=ref.device, requires_grad=True)
+        method = cls(policy, optimizer_factory(groups + [{"params": [threshold]}]), risk.alpha, threshold, n_paths,
+                     threshold_lr=threshold_lr)
+        method.step_groups = len(groups)
+        return method
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "threshold": self.threshold.detach().clone()}
+
+    def load_state_dict(self, state: dict, *, iteration: int | None = None) -> None:
+        super().load_state_dict(state, iteration=iteration)
+        if "threshold" in state:
+            with torch.no_grad():
+                self.threshold.copy_(state["threshold"])
 
     def objective(self, costs: Tensor) -> float:
         """F(u, t) = t + E[(J − t)+]/α at the current t, for costs J (N,)."""
         t = float(self.threshold.detach())
         return t + float(torch.relu(costs.detach().double() - t).mean()) / self.alpha
 
-    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle) -> BaselineStep:
+    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle | None = None) -> BaselineStep:
         """One joint descent step from (u_n, t_n); returns the quantities at (u_n, t_n)."""
-        roll = cost_oracle()
+        if self.threshold_lr is not None:
+            self._threshold_group["lr"] = self.threshold_lr * max(abs(float(self.threshold.detach())), 1e-12)
+        roll = _costs_of(cost_oracle, "RockafellarUryasev")
         costs = _check_oracle_costs(roll, self.n_paths, "RockafellarUryasev.step")
         t = self.threshold.detach().clone()
         above = costs > t
@@ -126,12 +173,14 @@ class RockafellarUryasev:
             risk=float(self.risk.value(costs)), objective=objective, mean_cost=float(costs.mean()),
             collision_rate=float(roll.collided.double().mean()), zeta_max=float(weights.max()),
             zeta_at_upper=int(above.sum()), costs=costs, zeta=weights, threshold=float(t))
-        self.iteration += 1
+        self.iteration, self.zeta = self.iteration + 1, weights
         return record
 
 
-class ExactMax:
+class ExactMax(TrainingMethod):
     """Subgradient descent on ρ(J(u)) with the exact inner maximiser ζ_n = ``risk.argmax(J(u_n))``."""
+
+    name = "exact"
 
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int):
         if not isinstance(risk, RiskMeasure):
@@ -139,10 +188,24 @@ class ExactMax:
         if not is_int(n_paths) or n_paths <= 0:
             raise ValueError(f"ExactMax: n_paths={n_paths!r} must be a positive integer")
         self.policy, self.optimizer, self.risk, self.n_paths, self.iteration = policy, optimizer, risk, n_paths, 0
+        self.n_total, self.step_groups = n_paths, len(optimizer.param_groups)
+        ref = policy.feedforward
+        self.zeta = torch.ones(n_paths, dtype=ref.dtype, device=ref.device)
 
-    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle) -> BaselineStep:
+    @classmethod
+    def build(cls, policy: Policy, optimizer_factory: Callable, groups: list[dict], risk: RiskMeasure,
+              n_paths: int, *, beta: float, gamma: float = 0.0, beta_scale: str = "absolute",
+              communicator: Communicator | None = None, cost_oracle: CostOracle | None = None,
+              threshold_lr: float = 0.02) -> "ExactMax":
+        """Exact max on ``optimizer_factory(groups)``; β, γ and the threshold step are not used."""
+        single_process(cls.name, communicator)
+        method = cls(policy, optimizer_factory(groups), risk, n_paths)
+        method.step_groups = len(groups)
+        return method
+
+    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle | None = None) -> BaselineStep:
         """One step from u_n; returns the quantities at u_n (``objective`` = E[ζ_n J_n] = ρ(J_n))."""
-        roll = cost_oracle()
+        roll = _costs_of(cost_oracle, "ExactMax")
         costs = _check_oracle_costs(roll, self.n_paths, "ExactMax.step")
         zeta = self.risk.argmax(costs)
         grad_norm, step_norm = _descend(self.policy, self.optimizer, zeta, gradient_oracle)
@@ -153,5 +216,5 @@ class ExactMax:
             zeta_max=float(zeta.max()),
             zeta_at_upper=int(self.risk.count_at_upper(zeta)),
             costs=costs, zeta=zeta)
-        self.iteration += 1
+        self.iteration, self.zeta = self.iteration + 1, zeta
         return record

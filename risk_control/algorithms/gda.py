@@ -8,7 +8,7 @@ The gradient is taken in the U inner product, so SGD(lr=η) is the paper's
 constant step whatever the number of grid steps.
 
 Sharded over K processes (``communicator`` with world_size K > 1, see
-:mod:`risk_control.risk.distributed`), each rank holds its n_r of the N paths and their ζ;
+:mod:`risk_control.risk.communicator`), each rank holds its n_r of the N paths and their ζ;
 the gradient is all-reduced, the projection and every reported statistic are global,
 so every rank takes the same step as one process over all N paths would.
 """
@@ -23,12 +23,10 @@ from torch import Tensor
 
 from ..checks import is_int, is_real
 from ..policy import Policy
-from ..risk import RiskMeasure
-from ..risk.distributed import Communicator, DistributedRisk
+from ..risk import Communicator, DistributedRisk, RiskMeasure
 from ..simulation import Rollout
+from .protocol import CostOracle, GradientOracle, TrainingMethod
 
-# weights (N,) -> Rollout; fills policy .grad with ∂/∂(v, λ) of mean(weights * J) (Euclidean).
-GradientOracle = Callable[[Tensor], Rollout]
 # How β is read: an absolute step (the paper's), or a step in units of the costs' standard deviation.
 BETA_SCALES = ("absolute", "spread")
 
@@ -87,13 +85,15 @@ def _check_rate(name: str, value: float) -> float:
     return float(value)
 
 
-class GDA:
+class GDA(TrainingMethod):
     """Holds the descent player (policy + optimizer) and the ascent player (ζ).
 
     With a ``communicator`` of world_size > 1, ``n_paths`` and ``zeta`` are this rank's
     shard (n_r,), the oracle's gradient is a mean over the rank's paths, and ``risk``
-    is wrapped in :class:`~risk_control.risk.distributed.DistributedRisk` (unless it already is).
+    is bound to the communicator (:class:`~risk_control.risk.measures.DistributedRisk`, unless it already is).
     """
+
+    name = "gda"
 
     def __init__(self, policy: Policy, optimizer: torch.optim.Optimizer, risk: RiskMeasure, n_paths: int,
                  beta: float, gamma: float = 0.0, zeta: Tensor | None = None,
@@ -114,12 +114,24 @@ class GDA:
         self.zeta = torch.ones(n_paths, dtype=ref.dtype, device=ref.device) if zeta is None else zeta.detach().clone()
         if self.zeta.shape != (n_paths,):
             raise ValueError(f"zeta must have shape ({n_paths},), got {tuple(self.zeta.shape)}")
-        self.iteration = 0
+        self.iteration, self.step_groups = 0, len(optimizer.param_groups)
         self.n_total = n_paths if self.communicator is None else \
             int(self.communicator.all_reduce_sum_(torch.tensor([n_paths], device=ref.device)))
 
-    def step(self, gradient_oracle: GradientOracle) -> GDAStep:
-        """One simultaneous descent–ascent step; returns the quantities at (u_n, ζ_n)."""
+    @classmethod
+    def build(cls, policy: Policy, optimizer_factory: Callable, groups: list[dict], risk: RiskMeasure,
+              n_paths: int, *, beta: float, gamma: float = 0.0, beta_scale: str = "absolute",
+              communicator: Communicator | None = None, cost_oracle: CostOracle | None = None,
+              threshold_lr: float = 0.02) -> "GDA":
+        """GDA on ``optimizer_factory(groups)``; the cost oracle and threshold step are not used."""
+        method = cls(policy, optimizer_factory(groups), risk, n_paths, beta=beta, gamma=gamma,
+                     communicator=communicator, beta_scale=beta_scale)
+        method.step_groups = len(groups)
+        return method
+
+    def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle | None = None) -> GDAStep:
+        """One simultaneous descent–ascent step; returns the quantities at (u_n, ζ_n). GDA needs no
+        ``cost_oracle``: its ζ_n comes from J_{n−1}."""
         policy, zeta, gamma = self.policy, self.zeta, self.gamma
         weights = zeta * (1.0 - gamma * zeta)
         reduce = self._reduce_gradients if self.communicator is not None else None
@@ -188,11 +200,3 @@ class GDA:
         )
         self.iteration += 1
         return record
-
-    def state_dict(self) -> dict:
-        return {"zeta": self.zeta, "iteration": self.iteration, "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.zeta = state["zeta"].to(self.zeta).clone()
-        self.iteration = int(state["iteration"])
-        self.optimizer.load_state_dict(state["optimizer"])
