@@ -1,2 +1,2 @@
 """The configs (Hydra's search path), shipped as package data: installed, this folder is
-``risk_control.conf``; ``risk_control.app.config.CONF_DIR`` finds it either way."""
+``risk_control.conf``; ``risk_control.config.compose.CONF_DIR`` finds it either way."""

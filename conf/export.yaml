@@ -1,6 +1,6 @@
 # Take a trained policy out of the project: python scripts/export.py checkpoint=<file or run dir>
 #   writes policy.pt2 (a torch.export program: u = program(t, x)) and policy.npz (v, Λ, x_ref, the grid);
-#   neither needs risk_control to run (risk_control/app/export.py says how to use them).
+#   neither needs risk_control to run (risk_control/io/export.py says how to use them).
 defaults:
   - _self_
   - system: null        # not needed (export reads only the checkpoint); accepted so that training's --config-dir my_conf system=... works here too
@@ -17,7 +17,7 @@ hydra:
   output_subdir: null   # no .hydra/ folder: export writes only its files
   job:
     name: export
-  help:   # Hydra's template (risk-control export --help prints its own: risk_control/app/help.py)
+  help:   # Hydra's template (risk-control export --help prints its own: risk_control/cli/help.py)
     template: |
       ${hydra.help.header}
       == Config ==

@@ -19,7 +19,7 @@ reference:
   solver: lbfgs  # lbfgs | newton (stagewise Newton from several starts; docs/method.md §5)
   iterations: 100
   continuation: [0.0, 0.1, 1.0]
-  cache: true    # reuse the solve of the same system and settings (risk_control/app/reference_cache.py:
+  cache: true    # reuse the solve of the same system and settings (risk_control/io/reference_cache.py:
                  # $RISK_CONTROL_CACHE, default ~/.cache/risk_control); false: solve every run
 
 # Continue from a checkpoint (a file or a run directory) up to algorithm.iterations, in the

@@ -1,6 +1,6 @@
-"""``python -m risk_control <command> [overrides]``: the same as ``risk-control`` (risk_control/commands.py)."""
+"""``python -m risk_control <command> [overrides]``: the same as ``risk-control`` (risk_control/cli/commands.py)."""
 import sys
 
-from risk_control.commands import main
+from .cli.commands import main
 
 sys.exit(main())

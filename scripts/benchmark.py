@@ -50,7 +50,7 @@ for _i, _arg in enumerate(sys.argv[1:], 1):
 import torch  # noqa: E402
 
 from risk_control import engines  # noqa: E402
-from risk_control.app.checkpoint import atomic_write_text  # noqa: E402
+from risk_control.io.atomic import atomic_write_text  # noqa: E402
 from risk_control.engines import weighted_gradient  # noqa: E402
 from risk_control.engines.adjoint import adjoint_gradient  # noqa: E402
 from risk_control.evaluation import chunk_rollouts, default_workers, simulation_threads  # noqa: E402

@@ -32,7 +32,7 @@ from typing import Callable
 import torch
 
 from benchmark import EVAL_SEED, TRAIN_SEED, eval_pass, make_problem, make_weights, train_step
-from risk_control.app.checkpoint import atomic_write_text
+from risk_control.io.atomic import atomic_write_text
 from risk_control.evaluation import evaluate_policy
 from risk_control.simulation import NoiseSource
 

@@ -30,10 +30,11 @@ from pathlib import Path
 
 import torch
 
-from risk_control.app.builders import checkpoint_parts
-from risk_control.app.checkpoint import atomic_write_text, load_checkpoint
-from risk_control.app.config import compose_train
-from risk_control.app.training import train
+from risk_control.config.builders import checkpoint_parts
+from risk_control.io.atomic import atomic_write_text
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.config.compose import compose_train
+from risk_control.training.loop import train
 from risk_control.evaluation import EvaluationResult, evaluate_policy
 from risk_control.feedback import penalty_scale
 from risk_control.risk import CVaR
@@ -286,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _gain_figures(records: list[dict], root: Path, folder: Path) -> dict[str, Path]:
     """Per system, the gain along x_ref of each feedback at the first seed (plots.gain_figure)."""
-    from risk_control.app import plots
-    from risk_control.app.checkpoint import atomic_write
+    from risk_control import figures as plots
+    from risk_control.io.atomic import atomic_write
 
     written = {}
     for system in SYSTEMS:

@@ -4,7 +4,7 @@ against the new default, per system, over several training seeds.
     python scripts/convergence.py --out outputs/convergence.json     # 5 seeds x 2 systems x 2 recipes (minutes)
     python scripts/convergence.py --quick                             # a smoke run
 
-Both recipes train through risk_control.app.training.train on the same scenario set per
+Both recipes train through risk_control.training.loop.train on the same scenario set per
 (system, seed): the default N paths of that seed (conf/scenarios/default.yaml).
 
 - ``old``: the recipe before the robust defaults: constant Adam for 800 iterations, the
@@ -35,9 +35,12 @@ from pathlib import Path
 
 import torch
 
-from risk_control.app.checkpoint import atomic_write_text, load_checkpoint
-from risk_control.app.config import checkpoint_parts, compose_train
-from risk_control.app.training import TrainingDiverged, reference_record, solve_config_reference, train
+from risk_control.io.atomic import atomic_write_text
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.config.builders import checkpoint_parts
+from risk_control.config.compose import compose_train
+from risk_control.training.run import TrainingDiverged
+from risk_control.training.loop import reference_record, solve_config_reference, train
 from risk_control.evaluation import evaluate_policy
 from risk_control.risk import CVaR
 

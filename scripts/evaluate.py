@@ -17,10 +17,10 @@ Under ``torchrun --nproc_per_node=K scripts/evaluate.py ...`` each process simul
 contiguous shard of the fresh paths; collision counts are all-reduced (exactly the
 single-process counts) and the costs gathered for the statistics; rank 0 writes.
 
-A thin wrapper of ``risk-control evaluate`` (risk_control/commands.py).
+A thin wrapper of ``risk-control evaluate`` (risk_control/cli/commands.py).
 """
 
-from risk_control.commands import run
+from risk_control.cli.commands import run
 
 if __name__ == "__main__":
     run("evaluate", invoked_as="python scripts/evaluate.py")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from risk_control.app.reference_cache import CACHE_ENV
+from risk_control.io.reference_cache import CACHE_ENV
 
 # The reference-solve cache of the whole session (subprocesses inherit it): never the user's.
 # Under pytest-xdist the controller makes it and removes it at exit; its workers, which it

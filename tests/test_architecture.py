@@ -1,6 +1,6 @@
 """The package's imports run one way, down the layers of the data flow, and cross no private names.
 
-The layers, lowest first (README, section "Architecture"): a module may import from its own layer
+The layers, lowest first (docs/architecture.md): a module may import from its own layer
 or from a lower one, never from a higher one. The test parses every import statement of the
 package, at module level and inside functions (lazy imports count), so a new module must be given
 a layer here before it can land.
@@ -17,15 +17,19 @@ PACKAGE = Path(__file__).resolve().parents[1] / "risk_control"
 # A layer is a subpackage (or, for the foundations and the entry points, top-level modules):
 # every module inside ``simulation/`` is in the simulation layer, and so on.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "foundations": ("checks", "feedback", "policy", "systems"),
+    "foundations": ("checks", "errors", "feedback", "policy", "systems"),
     "simulation": ("simulation",),
     "engines": ("engines",),
     "risk": ("risk",),
     "algorithms": ("algorithms",),
     "evaluation": ("evaluation",),
-    "app": ("app",),
+    "figures": ("figures",),
+    "io": ("io",),
+    "config": ("config",),
+    "training": ("training",),
     "study": ("study",),
-    "entry points": ("commands", "__main__", ""),  # "": the package's __init__ (lazy re-exports)
+    "cli": ("cli",),
+    "entry points": ("__main__", ""),  # "": the package's __init__ (lazy re-exports)
 }
 _HOME = {home: rank for rank, homes in enumerate(LAYERS.values()) for home in homes}
 
@@ -127,12 +131,13 @@ def test_imports_run_down_the_layers_and_take_no_private_name(path):
 
 
 @pytest.mark.parametrize("planted, expected", [
-    ("from .app.training import train", "imports app.training (app) from layer foundations"),
+    ("from .training.loop import train", "imports training.loop (training) from layer foundations"),
     ("from .engines import ENGINES", "imports engines (engines) from layer foundations"),
     ("from .checks import _private", "takes the private checks._private"),
     ("from risk_control.study import reproduce", "imports study.reproduce (study) from layer foundations"),
     ("import risk_control.sde", "imports risk_control.sde, which has no layer"),  # an old, moved name
-    ("import risk_control.commands", "imports commands (entry points) from layer foundations"),
+    ("import risk_control.cli.commands", "imports cli.commands (cli) from layer foundations"),
+    ("import risk_control.app.training", "imports risk_control.app.training, which has no layer"),
     ("from .nowhere import x", "imports risk_control.nowhere, which has no layer"),
     ("from . import checks as c; c._private", "takes the private checks._private"),
 ])

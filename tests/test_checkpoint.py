@@ -1,4 +1,4 @@
-"""Tests of risk_control.app.checkpoint: round trips under weights_only, the documented file
+"""Tests of risk_control.io.checkpoint: round trips under weights_only, the documented file
 layout, refusal of every flipped byte and every truncation, no code run from a malicious
 file, run-directory resolution, one-line errors naming the file, atomic replacement,
 stale temporary files and RNG states."""
@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from risk_control.app.checkpoint import (FORMAT_VERSION, CheckpointError, atomic_write, atomic_write_text,
-                                         capture_rng_state, load_checkpoint, non_finite_entries,
-                                         remove_stale_temporaries, restore_rng_state, save_checkpoint, seal, unseal)
+from risk_control.io.checkpoint import (FORMAT_VERSION, capture_rng_state, load_checkpoint, non_finite_entries,
+    restore_rng_state, save_checkpoint, seal, unseal)
+from risk_control.errors import CheckpointError
+from risk_control.io.atomic import atomic_write, atomic_write_text, remove_stale_temporaries
 
 
 def _payload(iteration=3):

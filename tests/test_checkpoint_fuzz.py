@@ -6,7 +6,7 @@ reshaped, made NaN or dropped (where the command needs it), and a few cases of t
 added (``iteration=10**18`` and ``-5``, a config that is a list, ``system.steps`` against a policy
 of another length). Every command that reads checkpoints (evaluate, export, train resume=,
 train warm_start=) must exit 1 with exactly one line on stderr, naming the file and the key, and
-no traceback. The cases run through ``risk_control.commands.main`` in ONE subprocess, so the
+no traceback. The cases run through ``risk_control.cli.commands.main`` in ONE subprocess, so the
 suite pays for one interpreter start; the unchanged file passes every command (the control).
 """
 from __future__ import annotations
@@ -25,9 +25,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from risk_control.app.checkpoint import FORMAT_VERSION, KIND, atomic_write, load_checkpoint, seal
-from risk_control.app.checkpoint_schema import NEEDS
-from risk_control.app.resume import override
+from risk_control.io.checkpoint import FORMAT_VERSION, KIND, load_checkpoint, seal
+from risk_control.io.atomic import atomic_write
+from risk_control.io.checkpoint_schema import NEEDS
+from risk_control.config.resume import override
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -53,7 +54,7 @@ FIXED_LENGTH = {"rng.python.1", "rng.numpy.key", "optimizer.param_groups",
 DRIVER = textwrap.dedent("""
     import contextlib, io, json, os, sys
     cases_file, results_file = sys.argv[1:3]
-    from risk_control.commands import main
+    from risk_control.cli.commands import main
     results = {}
     for case in json.load(open(cases_file)):
         out, err = io.StringIO(), io.StringIO()
@@ -204,7 +205,7 @@ def mutations(record: dict):
 def fuzzed(tmp_path_factory):
     """Every hostile variant of one tiny run (2 iterations, 64 paths, 20 steps), run by every
     command in one subprocess."""
-    from risk_control.app.training import train
+    from risk_control.training.loop import train
 
     root = tmp_path_factory.mktemp("fuzz")
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):

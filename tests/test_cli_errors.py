@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from risk_control.app.cli import StartupErrors, check_arguments, closest_key, flags_first
-from risk_control.app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
-from risk_control.app.help import yaml_comments
+from risk_control.cli.arguments import StartupErrors, check_arguments, closest_key, flags_first
+from risk_control.config.schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
+from risk_control.cli.help import yaml_comments
 
 HINT = "\nSet the environment variable HYDRA_FULL_ERROR=1 for a complete stack trace.\n"
 
@@ -54,7 +54,8 @@ def test_hydras_struct_error_becomes_did_you_mean_without_a_plus():
 
 
 def test_a_misspelled_choice_gets_the_closest_option():
-    from risk_control.app.schema import Choice, ConfigError
+    from risk_control.config.fields import Choice
+    from risk_control.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"must be one of gda, ru, exact; did you mean algorithm.method=gda\?$"):
         Choice(("gda", "ru", "exact")).check("algorithm.method", "gdaa")

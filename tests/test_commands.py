@@ -1,4 +1,4 @@
-"""The command line as an installed tool (risk_control/commands.py): ``risk-control <command>``
+"""The command line as an installed tool (risk_control/cli/commands.py): ``risk-control <command>``
 and ``python -m risk_control`` run from any folder on the configs shipped with the package; a
 user's own system joins through ``--config-dir`` from a folder outside the package; and a
 non-editable ``pip install .`` of the repository carries the configs and the entry point."""
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from risk_control.app.config import CONF_DIR
+from risk_control.config.compose import CONF_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=3", "logging.progress=false",
@@ -125,7 +125,7 @@ def test_a_non_editable_install_carries_the_configs_and_the_entry_point(tmp_path
     assert install.returncode == 0, install.stderr
     work = tmp_path / "elsewhere"
     work.mkdir()
-    where = _run([str(python), "-c", "import risk_control, risk_control.app.config as c; "
+    where = _run([str(python), "-c", "import risk_control, risk_control.config.compose as c; "
                   "print(risk_control.__file__); print(c.CONF_DIR)"], cwd=work)
     assert where.returncode == 0, f"the venv's python cannot import the installed package:\n{where.stderr[-3000:]}"
     module_file, conf_dir = where.stdout.strip().splitlines()
@@ -156,7 +156,7 @@ def test_a_sweep_job_resumes_from_its_own_config_with_nothing_restated(tmp_path)
     """``resume=<job>`` rebuilds the job's saved config (its α from the sweep, the tiny sizes):
     only the new budget is on the command line. A change on top is refused as before, also one
     back to the library default (named on the command line, so it counts)."""
-    from risk_control.app.checkpoint import load_checkpoint
+    from risk_control.io.checkpoint import load_checkpoint
     from omegaconf import OmegaConf
 
     sweep = _run([sys.executable, "-m", "risk_control", "train", "-m", "risk.alpha=0.2,1", *TINY,

@@ -1,4 +1,4 @@
-"""Tests of conf/ and risk_control.app.config: every group option composes and instantiates,
+"""Tests of conf/ and risk_control.config.compose: every group option composes and instantiates,
 the system configs list every constructor argument at its default, interpolations hold,
 and validate() rejects each bad value with a one-line message naming the key and the range.
 
@@ -15,9 +15,10 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from risk_control import risk as risk_module
-from risk_control.app.config import (ConfigError, build_optimizer, build_parts, build_risk, build_system,
-                                     describe_changes, register_resolvers, resume_changes, run_token, validate,
-                                     validate_evaluation)
+from risk_control.errors import ConfigError
+from risk_control.config.builders import build_optimizer, build_parts, build_risk, build_system
+from risk_control.config.resume import describe_changes, resume_changes
+from risk_control.config.compose import register_resolvers, run_token, validate, validate_evaluation
 from risk_control.systems import SYSTEMS, System
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -340,8 +341,8 @@ def test_resume_changes_lists_problem_keys_but_not_free_ones():
 def test_a_class_the_schema_does_not_list_gets_its_keys_from_its_signature():
     """A _target_ outside the schema (a user's own class) may take exactly its constructor's
     keyword arguments: a misspelled one is refused naming the ones that exist."""
-    from risk_control.app.config import TRAIN_SCHEMA
-    from risk_control.app.schema import check
+    from risk_control.config.schema import TRAIN_SCHEMA
+    from risk_control.config.fields import check
 
     node = OmegaConf.create({"system": {"_target_": "torch.nn.Linear", "in_features": 2, "out_featurs": 3}})
     with pytest.raises(ConfigError) as info:
@@ -353,7 +354,7 @@ def test_a_class_the_schema_does_not_list_gets_its_keys_from_its_signature():
 def test_a_resumed_run_writes_into_its_checkpoints_run_directory(tmp_path):
     """${resume_dir:...} (conf/train.yaml's output_dir) gives the resumed checkpoint's run directory
     for a run dir or a file in its checkpoints/, and the default otherwise."""
-    from risk_control.app.config import resume_directory
+    from risk_control.config.compose import resume_directory
 
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)
     (tmp_path / "run" / "checkpoints" / "last.pt").write_bytes(b"")

@@ -26,9 +26,10 @@ from hydra import compose, initialize_config_dir
 
 from problems import grazing_unicycle
 from risk_control.algorithms.gda import GDA
-from risk_control.app import evaluation_run
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.training import SCALARS, train
+from risk_control.cli import evaluate as evaluation_run
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.training.run import SCALARS
+from risk_control.training.loop import train
 from risk_control.engines import weighted_gradient
 from risk_control.evaluation import evaluate_policy
 from risk_control.feedback import MLPFeedback
@@ -400,12 +401,12 @@ def test_every_rank_stopped_by_a_signal_exits_with_the_shells_status(tmp_path, s
 
 
 def test_a_signal_to_the_launcher_ends_the_job_with_the_shells_status(tmp_path):
-    """``python -m risk_control.app.launch`` (torchrun's arguments): SIGTERM to it reaches both ranks,
+    """``python -m risk_control.cli.launch`` (torchrun's arguments): SIGTERM to it reaches both ranks,
     which stop after an iteration and keep last.pt; the job exits 143 (torchrun's own status is 1)
     with one line, no traceback, and resume= goes on from last.pt."""
     run_dir = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
-    launcher = subprocess.Popen([sys.executable, "-m", "risk_control.app.launch", "--nproc_per_node=2",
+    launcher = subprocess.Popen([sys.executable, "-m", "risk_control.cli.launch", "--nproc_per_node=2",
                                  "--master_addr=127.0.0.1", f"--master_port={_free_port()}", *_train_args(run_dir)],
                                 cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -442,8 +443,8 @@ def test_ranks_agree_to_stop_even_when_the_signal_lands_during_the_vote():
     """The stop vote is one all-reduce of each rank's flag. A signal that reaches this rank while
     the all-reduce is in flight (after its 0 was sent; the peers saw 0 too) must not make this
     rank stop alone: it answers with the reduced flag, like its peers, and stops at the next vote."""
-    from risk_control.app.cli import GracefulStop
-    from risk_control.app.training import _stop_requested
+    from risk_control.training.signals import GracefulStop
+    from risk_control.training.loop import _stop_requested
 
     stop = GracefulStop()
 

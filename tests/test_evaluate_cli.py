@@ -14,10 +14,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from risk_control.app import evaluation_run
-from risk_control.app.checkpoint import CheckpointError, load_checkpoint
-from risk_control.app.config import ConfigError, build_system
-from risk_control.app.training import train
+from risk_control.cli import evaluate as evaluation_run
+from risk_control.errors import CheckpointError
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.errors import ConfigError
+from risk_control.config.builders import build_system
+from risk_control.training.loop import train
 from risk_control.policy import Policy
 from risk_control.simulation import NoiseSource, simulate
 
@@ -139,7 +141,7 @@ def test_a_sweep_folder_stands_for_its_runs_in_job_order(tmp_path, runs):
     for job, risk in (("10_unicycle_cvar", "cvar"), ("9_unicycle_expectation", "expectation")):
         shutil.copytree(runs[risk], sweep / job)
     (sweep / "multirun.yaml").write_text("hydra: {}\n")
-    from risk_control.app.config import checkpoint_paths
+    from risk_control.config.compose import checkpoint_paths
     assert checkpoint_paths(_compose("evaluate", [f"checkpoint={sweep}"])) == [
         str(sweep / "9_unicycle_expectation"), str(sweep / "10_unicycle_cvar")]
     proc = _run(tmp_path, f"checkpoint={sweep}", "inflations=[]")

@@ -1,4 +1,4 @@
-"""Tests of risk_control.evaluation and risk_control.app.plots.
+"""Tests of risk_control.evaluation and risk_control.figures.
 
 Known answers come from closed forms (the Wilson and the zero-hit Clopper–Pearson
 intervals), a printed Student-t table, scipy's quantiles, closed forms for Exp(1) costs, from direct simulation on
@@ -17,8 +17,9 @@ import pytest
 import torch
 from scipy import stats
 
-from risk_control.app.plots import (cost_density_figure, cost_tail_figure, gradient_norm_figure, policy_figure,
-                                    trajectories_figure)
+from risk_control.figures.costs import cost_density_figure, cost_tail_figure, gradient_norm_figure
+from risk_control.figures.policy import policy_figure
+from risk_control.figures.paths import trajectories_figure
 from risk_control.evaluation import (TABLE_ROWS, EvaluationResult, chunk_rollouts, collision_interval, evaluate_policy,
                                      format_collision, inflation_sweep, inflation_table, markdown_table,
                                      mean_interval, risk_interval, sample_trajectories, simulation_threads,

@@ -1,4 +1,4 @@
-"""Export (risk_control/app/export.py, scripts/export.py): the files reproduce the trained Policy and
+"""Export (risk_control/io/export.py, scripts/export.py): the files reproduce the trained Policy and
 run without risk_control."""
 import subprocess
 import sys
@@ -9,10 +9,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.config import checkpoint_parts
-from risk_control.app.export import FeedbackLaw, export_policy
-from risk_control.app.training import train
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.config.builders import checkpoint_parts
+from risk_control.io.export import FeedbackLaw, export_policy
+from risk_control.training.loop import train
 from risk_control.policy import Policy
 
 ROOT = Path(__file__).resolve().parents[1]

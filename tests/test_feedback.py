@@ -216,11 +216,11 @@ def test_format2_state_loads_as_linear():
 def test_the_cli_trains_saves_reloads_and_exports_each_feedback(tmp_path, choice, target, keys):
     """``policy=<choice>`` trains end to end; the checkpoint carries the module's config node and
     state; checkpoint_parts rebuilds a policy with the same controls; the exported program agrees."""
-    from risk_control.app.builders import checkpoint_parts
-    from risk_control.app.checkpoint import load_checkpoint
-    from risk_control.app.config import compose_train
-    from risk_control.app.export import export_policy
-    from risk_control.app.training import train
+    from risk_control.config.builders import checkpoint_parts
+    from risk_control.io.checkpoint import load_checkpoint
+    from risk_control.config.compose import compose_train
+    from risk_control.io.export import export_policy
+    from risk_control.training.loop import train
 
     cfg = compose_train([f"policy={choice}", "policy.hidden=4" if choice == "mlp" else "policy.segments=3",
                          "system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=3", "logging.progress=false",
@@ -251,9 +251,9 @@ def test_the_cli_trains_saves_reloads_and_exports_each_feedback(tmp_path, choice
     (["policy=mlp", "+policy.state_dim=4"], "policy.state_dim"),
 ])
 def test_a_bad_policy_config_is_one_line_before_any_simulation(tmp_path, overrides, message):
-    from risk_control.app.builders import build_feedback, build_system
-    from risk_control.app.config import compose_train, validate
-    from risk_control.app.schema import ConfigError
+    from risk_control.config.builders import build_feedback, build_system
+    from risk_control.config.compose import compose_train, validate
+    from risk_control.errors import ConfigError
 
     with pytest.raises(ConfigError) as error:
         cfg = compose_train([*overrides, f"output_dir={tmp_path}"])

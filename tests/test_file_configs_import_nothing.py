@@ -12,7 +12,7 @@ trained run. Each plants, where the command would build it:
 Every command that reads such a file (train resume, warm_start, evaluate of a run and of a sweep
 folder, export, reproduce resume) must exit 1 with exactly one line on stderr, no traceback,
 nothing imported (the module stays out of ``sys.modules``, no marker, no Zen) and nothing
-resolved. The cases run through ``risk_control.commands.main`` in ONE subprocess started like
+resolved. The cases run through ``risk_control.cli.commands.main`` in ONE subprocess started like
 ``python -c`` (the current folder first on sys.path, as under ``python -m``), so the suite pays
 for one interpreter start; the reported case also runs as a real ``python -m risk_control``
 process. A control imports each planted module at the end: it would have run.
@@ -33,9 +33,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from risk_control.app.checkpoint import load_checkpoint, save_checkpoint
-from risk_control.app.config import ConfigError, compose_train, validate
-from risk_control.app.resume import override, quote
+from risk_control.io.checkpoint import load_checkpoint, save_checkpoint
+from risk_control.errors import ConfigError
+from risk_control.config.compose import compose_train, validate
+from risk_control.config.resume import override, quote
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -54,7 +55,7 @@ PATH_CASES = ("resume", "warm_start", "evaluate", "sweep", "export")
 DRIVER = textwrap.dedent("""
     import contextlib, importlib, io, json, os, sys, time
     cases_file, results_file, root = sys.argv[1:4]
-    from risk_control.commands import main
+    from risk_control.cli.commands import main
     def markers():
         return sorted(str(p) for p in __import__("pathlib").Path(root).rglob("*.ran"))
     results = {}
@@ -126,7 +127,7 @@ def _attack(kind: str, where: str, run_module: str) -> dict:
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """One tiny trained run (2 iterations, 64 paths, 20 steps)."""
-    from risk_control.app.training import train
+    from risk_control.training.loop import train
 
     run = tmp_path_factory.mktemp("base") / "run"
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
@@ -307,7 +308,7 @@ def test_a_quoted_override_composes_back_to_the_same_string(value):
 
 def test_a_resolver_in_a_study_config_is_refused_not_resolved(tmp_path, monkeypatch):
     """reproduce's resume reads the saved config.yaml as data: ${oc.env:...} in it is one line."""
-    from risk_control.app.resume import load_file_config
+    from risk_control.config.resume import load_file_config
 
     monkeypatch.setenv(SECRET_ENV, SECRET)
     (tmp_path / "config.yaml").write_text(f"size: test\ndocs_dir: ${{oc.env:{SECRET_ENV}}}\n")

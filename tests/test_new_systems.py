@@ -15,7 +15,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from problems import DoubleIntegrator, PlanarQuadrotor, open_loop
-from risk_control.app.training import train
+from risk_control.training.loop import train
 from risk_control.simulation import NoiseSource, fast_rollout
 from risk_control.simulation.reference import solve_reference
 

@@ -24,14 +24,16 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from risk_control.app import evaluation_run
-from risk_control.app import export as export_module
-from risk_control.app.builders import checkpoint_parts
-from risk_control.app.checkpoint import CheckpointError, WriteError, load_checkpoint, save_checkpoint
-from risk_control.app.config import CONF_DIR, ConfigError
-from risk_control.app.reference_cache import CACHE_ENV
-from risk_control.app.training import train
-from risk_control.commands import export as export_command
+from risk_control.cli import evaluate as evaluation_run
+from risk_control.io import export as export_module
+from risk_control.config.builders import checkpoint_parts
+from risk_control.errors import CheckpointError, WriteError
+from risk_control.io.checkpoint import load_checkpoint, save_checkpoint
+from risk_control.config.compose import CONF_DIR
+from risk_control.errors import ConfigError
+from risk_control.io.reference_cache import CACHE_ENV
+from risk_control.training.loop import train
+from risk_control.cli.commands import export as export_command
 
 TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=0",
         "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=20",

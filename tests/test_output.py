@@ -11,10 +11,12 @@ from hydra import compose, initialize_config_dir
 from matplotlib.colors import to_hex
 
 from risk_control.algorithms.schedule import Tracker
-from risk_control.app import export as export_module
-from risk_control.app.config import CONF_DIR
-from risk_control.app.plots import cost_density_figure, gain_figure, policy_figure, trajectories_figure
-from risk_control.app.training import stopping_status, train
+from risk_control.io import export as export_module
+from risk_control.config.compose import CONF_DIR
+from risk_control.figures.costs import cost_density_figure
+from risk_control.figures.policy import gain_figure, policy_figure
+from risk_control.figures.paths import trajectories_figure
+from risk_control.training.loop import stopping_status, train
 from risk_control.policy import Policy
 from risk_control.systems import Unicycle
 
@@ -110,7 +112,7 @@ def test_the_export_documents_its_input_dtype_and_the_npz_keys():
 def test_policy_pt2_takes_float64_as_well_as_the_runs_float32(tmp_path):
     """numpy's float64, uncast: the exported program returns u in the inputs' dtype, the float32
     policy's numbers evaluated in it, for each kind of feedback (a gain, gains along t, a module)."""
-    from risk_control.app.export import export_policy
+    from risk_control.io.export import export_policy
     from risk_control.feedback import MLPFeedback, TimeVaryingFeedback
 
     g = torch.Generator().manual_seed(0)

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from risk_control.app.checkpoint import load_checkpoint
+from risk_control.io.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # the system's own steps (50, from its config) stay: a resume restates nothing

@@ -38,7 +38,7 @@ def test_an_unknown_name_raises_attribute_error():
 def test_importing_the_package_loads_no_trainer():
     """``import risk_control`` alone does not import Hydra, TensorBoard or the trainer."""
     code = ("import sys, risk_control; "
-            "print(sorted(m for m in ('hydra', 'tensorboard', 'risk_control.app.training') if m in sys.modules))")
+            "print(sorted(m for m in ('hydra', 'tensorboard', 'risk_control.training.loop') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
@@ -50,46 +50,36 @@ def test_typing_marker_and_licence_ship():
     assert declared == "MIT" and (ROOT / "LICENSE").read_text().startswith("MIT License")
 
 
-@pytest.mark.filterwarnings("ignore:risk_control.* moved to:DeprecationWarning")
-@pytest.mark.parametrize("old, new", sorted(risk_control.MOVED.items()))
-def test_a_moved_module_imports_under_its_old_name_as_the_same_object(old, new):
-    """``risk_control.<old>`` (the flat layout's name) is the module at its new home, not a copy:
-    one set of globals, so a patch through either name is seen through both."""
-    import importlib
-    assert importlib.import_module(f"risk_control.{old}") is importlib.import_module(f"risk_control.{new}")
+def test_no_module_of_an_old_layout_imports():
+    """The flat layout (8fb4b20) and the app/ package were never released: their names are gone,
+    not aliased, so one module has one name."""
+    code = ("import importlib\n"
+            "for name in ('sde', 'gda', 'reference', 'training', 'commands', 'app', 'app.training', 'app.config'):\n"
+            "    try:\n"
+            "        importlib.import_module('risk_control.' + name)\n"
+            "    except ModuleNotFoundError:\n"
+            "        continue\n"
+            "    print(name)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["training"]  # risk_control.training is the trainer's package now
 
 
-def test_an_old_import_path_warns_and_names_the_new_home():
-    """A fresh interpreter that imports ``risk_control.gda`` is told where it went, in one line."""
-    proc = subprocess.run([sys.executable, "-W", "error::DeprecationWarning", "-c", "import risk_control.gda"],
-                          capture_output=True, text=True)
-    assert proc.returncode != 0
-    assert "risk_control.gda moved to risk_control.algorithms.gda" in proc.stderr.strip().splitlines()[-1]
+def test_saved_targets_keep_resolving(tmp_path):
+    """The ``_target_`` paths that checkpoints hold name the core classes, whose homes did not
+    move: a format-2 checkpoint of 8fb4b20 and a format-3 one written now both rebuild."""
+    from risk_control import checkpoint_parts, compose_train, load_checkpoint, train
+    from risk_control.systems import Unicycle
 
-
-def test_the_flat_layouts_readme_imports_still_work():
-    """The Python snippet of the README before the layer subpackages (8fb4b20) imported these
-    names from these modules; each still gives the object at its new home."""
-    code = ("from risk_control.systems import Unicycle\n"
-            "from risk_control.reference import solve_reference\n"
-            "from risk_control.policy import Policy\n"
-            "from risk_control.sde import NoiseSource\n"
-            "from risk_control.risk import CVaR\n"
-            "from risk_control.gda import GDA\n"
-            "from risk_control.gradients import weighted_gradient\n"
-            "from risk_control.evaluation import evaluate_policy\n"
-            "from risk_control.config import compose_train\n"
-            "from risk_control.training import train\n"
-            "from risk_control.checkpoint import load_checkpoint\n"
-            "import risk_control as rc, risk_control.algorithms.gda as g, risk_control.engines as e\n"
-            "assert GDA is g.GDA and weighted_gradient is e.weighted_gradient and train is rc.train\n"
-            "assert solve_reference is rc.solve_reference and NoiseSource is rc.NoiseSource\n"
-            "assert compose_train is rc.compose_train and load_checkpoint is rc.load_checkpoint\n"
-            "print('ok')\n")
-    proc = subprocess.run([sys.executable, "-W", "ignore::DeprecationWarning", "-c", code],
-                          capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "ok"
+    old = checkpoint_parts(load_checkpoint(ROOT / "tests" / "data" / "format2_8fb4b20_unicycle.pt"))
+    assert isinstance(old.system, Unicycle) and old.policy.feedforward.shape == (old.system.steps, old.system.control_dim)
+    result = train(compose_train(["scenarios.n_paths=32", "algorithm.iterations=2", "logging.progress=false",
+                                  "system.steps=20", "reference.cache=false", "reference.iterations=5",
+                                  f"output_dir={tmp_path}"]))
+    new = load_checkpoint(result.checkpoint)
+    from omegaconf import OmegaConf
+    assert new["format_version"] == 3
+    assert OmegaConf.create(new["config"]).system._target_ == "risk_control.systems.Unicycle"
+    assert isinstance(checkpoint_parts(new).system, Unicycle)
 
 
 def test_every_target_a_config_names_is_a_registered_class():
@@ -98,7 +88,7 @@ def test_every_target_a_config_names_is_a_registered_class():
     import importlib
     import re
 
-    from risk_control.app import registry
+    from risk_control.config import registry
     targets = {m for p in (ROOT / "conf").rglob("*.yaml") for m in re.findall(r"_target_:\s*([\w.]+)", p.read_text())}
     assert {"risk_control.risk.CVaR", "risk_control.systems.Unicycle", "risk_control.systems.Astrobee",
             "risk_control.feedback.TimeVaryingFeedback"} <= targets

@@ -1,4 +1,4 @@
-"""The reference solve cached by digest (risk_control/app/reference_cache.py): a second run reuses
+"""The reference solve cached by digest (risk_control/io/reference_cache.py): a second run reuses
 exactly the first one's solve and says so; the digest follows what the solve depends on and
 nothing else; racing processes, a damaged file and a planted pickle are all safe."""
 from __future__ import annotations
@@ -11,11 +11,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from risk_control.app import reference_cache
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.config import build_system, compose_train
-from risk_control.app.reference_cache import CACHE_ENV, reference_digest, reference_for
-from risk_control.app.training import reference_record, solve_config_reference, train
+from risk_control.io import reference_cache
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.config.builders import build_system
+from risk_control.config.compose import compose_train
+from risk_control.io.reference_cache import CACHE_ENV, reference_digest, reference_for
+from risk_control.training.loop import reference_record, solve_config_reference, train
 
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
         "logging.figure_every=0", "logging.n_trajectories=0", "logging.checkpoint_every=0", "reference.iterations=20",

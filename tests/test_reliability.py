@@ -29,11 +29,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.app.training_run as training_run
-from risk_control.app import evaluation_run
-from risk_control.app.checkpoint import load_checkpoint, non_finite_entries
-from risk_control.app.config import ConfigError
-from risk_control.app.training import SCALARS, TrainingDiverged, train
+import risk_control.training.run as training_run
+from risk_control.cli import evaluate as evaluation_run
+from risk_control.io.checkpoint import load_checkpoint, non_finite_entries
+from risk_control.errors import ConfigError
+from risk_control.training.run import SCALARS, TrainingDiverged
+from risk_control.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, TRAIN, EVALUATE = ROOT / "conf", ROOT / "scripts" / "train.py", ROOT / "scripts" / "evaluate.py"
@@ -91,8 +92,8 @@ def test_misspelled_keys_exit_1_with_one_line(tmp_path, script, args, expected):
 def test_hydra_reports_become_one_line():
     """StartupErrors turns Hydra's multi-line reports (copied from Hydra 1.3) into one line that
     keeps what matters: the missing option and the ones that exist; the unparsable override."""
-    from risk_control.app.cli import StartupErrors
-    from risk_control.app.config import TRAIN_SCHEMA
+    from risk_control.cli.arguments import StartupErrors
+    from risk_control.config.schema import TRAIN_SCHEMA
 
     hint = "\nSet the environment variable HYDRA_FULL_ERROR=1 for a complete stack trace.\n"
     missing = ("In 'train': Could not find 'system/foo'\n\nAvailable options in 'system':\n\tastrobee\n"
@@ -113,7 +114,7 @@ def test_hydra_reports_become_one_line():
 def test_graceful_stop_defers_the_first_signal_and_restores_the_handlers():
     """Deferring, a first SIGTERM is only recorded; a second raises KeyboardInterrupt; not
     deferring, the first raises at once; the previous handler is back afterwards."""
-    from risk_control.app.cli import GracefulStop
+    from risk_control.training.signals import GracefulStop
 
     before = signal.getsignal(signal.SIGTERM)
     with GracefulStop() as stop:
@@ -190,8 +191,8 @@ ZYGOTE = textwrap.dedent("""
     import os, sys, traceback
     from pathlib import Path
     from hydra import compose, initialize_config_dir
-    from risk_control.app.config import register_resolvers
-    from risk_control.app.training import train
+    from risk_control.config.compose import register_resolvers
+    from risk_control.training.loop import train
     register_resolvers()
     conf, run, *overrides = sys.argv[1:]
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
@@ -458,7 +459,7 @@ def test_interrupted_evaluation_run_again_gives_the_same_result(tmp_path, checkp
 def test_results_json_is_replaced_atomically(tmp_path, checkpoint, monkeypatch):
     """A crash while results.json is being rewritten (injected at the fsync, after the bytes are
     written to the temporary file) leaves the previous complete results.json and no temporary."""
-    import risk_control.app.checkpoint as checkpoint_module
+    import risk_control.io.checkpoint as checkpoint_module
 
     evaluation_run.evaluate(_evaluate_cfg(tmp_path, checkpoint))
     before = (tmp_path / "results.json").read_bytes()

@@ -18,8 +18,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.config import ConfigError, checkpoint_parts
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.errors import ConfigError
+from risk_control.config.builders import checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
 from risk_control.study.report import FEEDBACK_HEADING, SystemOutcome, checks, environment, seed_checks, settling
 from risk_control.study.reproduce import _validate

@@ -18,9 +18,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from risk_control.algorithms.gda import GDA
 from risk_control.algorithms.schedule import Tracker, lr_factor, problem_scales, scale_steps
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.config import ConfigError
-from risk_control.app.training import train
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.errors import ConfigError
+from risk_control.training.loop import train
 from risk_control.policy import Policy
 from risk_control.risk import CVaR
 

@@ -1,4 +1,4 @@
-"""Nothing in a checkpoint can name code to run (risk_control/app/registry.py).
+"""Nothing in a checkpoint can name code to run (risk_control/config/registry.py).
 
 Each attack below is a checkpoint with a valid digest, in the documented format, whose stored
 config names something that would touch a marker file if it were imported, called or
@@ -16,9 +16,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from risk_control.app.checkpoint import load_checkpoint, save_checkpoint
-from risk_control.app.config import ConfigError, build_optimizer, build_risk, build_system, checkpoint_parts
-from risk_control.app.registry import register_system, registered
+from risk_control.io.checkpoint import load_checkpoint, save_checkpoint
+from risk_control.errors import ConfigError
+from risk_control.config.builders import build_optimizer, build_risk, build_system, checkpoint_parts
+from risk_control.config.registry import register_system, registered
 from risk_control.systems import Unicycle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,7 +112,7 @@ def test_resume_and_warm_start_refuse_an_interpolation_in_the_checkpoint(tmp_pat
     interpolation: one ConfigError line naming it, before anything is resolved or trained."""
     from hydra import compose, initialize_config_dir
 
-    from risk_control.app.training import train
+    from risk_control.training.loop import train
 
     file = _checkpoint(tmp_path / "evil.pt", _attacks(tmp_path / "PWNED")["an interpolation (a resolver is code)"])
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
@@ -152,7 +153,7 @@ def _refused_fast(path) -> str:
     """load_checkpoint(path) raises CheckpointError within 10 s (an alarm ends a hang); its message."""
     import signal
 
-    from risk_control.app.checkpoint import CheckpointError
+    from risk_control.errors import CheckpointError
 
     def hang(signum, frame):
         raise AssertionError(f"load_checkpoint({path}) blocked")
@@ -205,7 +206,7 @@ def test_a_size_that_cannot_fit_is_refused_before_anything_is_allocated(tmp_path
     naming the key, the estimate and the limit, what the available memory cannot hold."""
     from hydra import compose, initialize_config_dir
 
-    from risk_control.app.config import validate
+    from risk_control.config.compose import validate
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=[f"output_dir={tmp_path}", override])
@@ -218,7 +219,7 @@ def test_a_size_that_cannot_fit_is_refused_before_anything_is_allocated(tmp_path
 def test_an_evaluation_chunk_beyond_the_2_gib_promise_is_refused():
     """10^6 Astrobee paths in one chunk would hold ~7 GB of noise: refused naming chunk_size; the
     default chunk (65536) fits, and 10^12 paths cannot keep their costs."""
-    from risk_control.app.config import check_evaluation_memory
+    from risk_control.config.compose import check_evaluation_memory
     from risk_control.systems import Astrobee
 
     bee = Astrobee().to(torch.float32)
@@ -247,7 +248,8 @@ def test_a_full_disk_while_writing_leaves_the_previous_file_and_says_so_in_one_l
     there before unchanged byte for byte, no temporary file left."""
     import errno
 
-    from risk_control.app.checkpoint import WriteError, atomic_write
+    from risk_control.errors import WriteError
+    from risk_control.io.atomic import atomic_write
 
     target = tmp_path / "last.pt"
     target.write_bytes(b"the previous checkpoint")

@@ -20,10 +20,10 @@ import pytest
 import yaml
 from hydra import compose, initialize_config_dir
 
-from risk_control.app.checkpoint import load_checkpoint, save_checkpoint
-from risk_control.app.config import CONF_DIR
-from risk_control.app.run_lock import LOCK_NAME
-from risk_control.app.training import train
+from risk_control.io.checkpoint import load_checkpoint, save_checkpoint
+from risk_control.config.compose import CONF_DIR
+from risk_control.io.run_folder import LOCK_NAME
+from risk_control.training.loop import train
 
 TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=0",
         "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=20",

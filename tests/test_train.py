@@ -1,4 +1,4 @@
-"""Tests of risk_control.app.training and scripts/train.py on tiny runs: the data flow
+"""Tests of risk_control.training.loop and scripts/train.py on tiny runs: the data flow
 (scenarios keyed by the seed, the reference as the start), TensorBoard contents read
 back with TensorBoard's own reader, checkpoints, resume, Ctrl-C, run directories,
 multirun and the command line's exit codes.
@@ -18,10 +18,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.app.training_run as training_run
-from risk_control.app.checkpoint import load_checkpoint
-from risk_control.app.config import build_risk, build_system
-from risk_control.app.training import SCALARS, TrainingDiverged, train
+import risk_control.training.run as training_run
+from risk_control.io.checkpoint import load_checkpoint
+from risk_control.config.builders import build_risk, build_system
+from risk_control.training.run import SCALARS, TrainingDiverged
+from risk_control.training.loop import train
 from risk_control.policy import Policy
 from risk_control.simulation import NoiseSource, simulate
 

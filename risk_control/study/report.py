@@ -19,7 +19,7 @@ import torch
 from matplotlib.figure import Figure
 from torch import Tensor
 
-from ..app import plots
+from .. import figures as plots
 from ..evaluation import TAIL_ALPHA, EvaluationResult, format_collision, format_interval, markdown, markdown_table
 from ..systems.base import System
 

@@ -36,13 +36,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from ..app.builders import build_system, resolve_dtype
-from ..app.checkpoint import atomic_write, atomic_write_text
-from ..app.cli import make_run_dir
-from ..app.config import ConfigError, check_evaluation_memory, validate
-from ..app.config_schema import MAX_SEED, MIN_EVALUATION_PATHS
-from ..app.resume import describe_changes, load_file_config, resume_changes
-from ..app.schema import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
+from ..config.builders import build_system, resolve_dtype
+from ..io.atomic import atomic_write, atomic_write_text
+from ..io.run_folder import make_run_dir
+from ..errors import ConfigError
+from ..config.compose import check_evaluation_memory, validate
+from ..config.schema import MAX_SEED, MIN_EVALUATION_PATHS
+from ..config.resume import describe_changes, load_file_config, resume_changes
+from ..config.fields import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
 from ..evaluation import sample_trajectories, tail_trajectories
 from .report import (Check, SystemOutcome, alpha_label, baseline_table, carry_sections, csv_text, environment,
                      figures, results_markdown, seed_checks, settings_lines, table1, table2)

@@ -3,7 +3,7 @@ at one training seed, its evaluations, and the stage files that make a rerun wit
 ``resume=true`` skip what is done. :mod:`risk_control.study.reproduce` strings them together.
 
 Every policy, the baselines and the warm-started retrainings included, is trained by
-:func:`risk_control.app.training.train` on a config composed from conf/train.yaml, exactly as
+:func:`risk_control.training.loop.train` on a config composed from conf/train.yaml, exactly as
 ``python scripts/train.py experiment=<system>_cvar risk.alpha=<α> scenarios.seed=<seed>``
 would compose it (plus logging keys, which change no number): the study has no training
 loop of its own, and the command line reproduces any of its policies.
@@ -34,11 +34,15 @@ import torch
 from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
-from ..app.builders import build_system, resolve_dtype
-from ..app.checkpoint import CheckpointError, atomic_write, atomic_write_text, load_checkpoint
-from ..app.config import ConfigError, compose_train
-from ..app.resume import override
-from ..app.training import TrainingDiverged, reference_record, solve_config_reference, train
+from ..config.builders import build_system, resolve_dtype
+from ..errors import CheckpointError
+from ..io.atomic import atomic_write, atomic_write_text
+from ..io.checkpoint import load_checkpoint
+from ..errors import ConfigError
+from ..config.compose import compose_train
+from ..config.resume import override
+from ..training.run import TrainingDiverged
+from ..training.loop import reference_record, solve_config_reference, train
 from ..evaluation import EvaluationResult, evaluate_policy, inflation_sweep
 from ..policy import Policy
 from ..risk import CVaR

@@ -6,7 +6,7 @@ the class is called with the node's plain arguments (numbers, strings, booleans,
 lists of them); there is no ``hydra.utils.instantiate``, so neither a nested ``_target_`` nor
 ``_args_``/``_recursive_`` can reach an import or a call. A target outside the tables, a
 mapping among the arguments or an interpolation left in a checkpoint's config is refused
-with one :class:`~risk_control.app.schema.ConfigError` line before anything is built.
+with one :class:`~risk_control.errors.ConfigError` line before anything is built.
 
 One exception, for the user's own command line: a *trusted* system or policy node (composed
 from conf/ by Hydra, i.e. written by whoever runs the command) may name a class that is not
@@ -35,13 +35,15 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch import nn
 
 from .. import risk as _risk
+from ..errors import ConfigError
 from ..feedback import LinearFeedback, MLPFeedback, TimeVaryingFeedback
 from ..systems import Astrobee, Unicycle
 from ..systems.base import System
-from .schema import ConfigError, find
+from .fields import find
 
 __all__ = ["register_system", "register_risk", "register_feedback", "admit", "build", "registered", "check_plain",
            "check_plain_tree", "registered_class", "command_classes", "check_file_config", "FILE_GROUPS"]
+
 
 _SYSTEMS: dict[str, type] = {"risk_control.systems.Unicycle": Unicycle, "risk_control.systems.Astrobee": Astrobee}
 _RISKS: dict[str, type] = {f"risk_control.risk.{c.__name__}": c for c in (
@@ -159,9 +161,9 @@ def _lookup(kind: str, target: Any, where: str, trusted: bool) -> type:
         if kind == "feedback" and isinstance(obj, type) and issubclass(obj, nn.Module):
             _FEEDBACKS[target] = obj
             return obj
-    hint = {"system": "; register your own with risk_control.app.registry.register_system, or pass its config "
+    hint = {"system": "; register your own with risk_control.config.registry.register_system, or pass its config "
                       "as system=...",
-            "feedback": "; register your own with risk_control.app.registry.register_feedback"}.get(kind, "")
+            "feedback": "; register your own with risk_control.config.registry.register_feedback"}.get(kind, "")
     raise ConfigError(f"{where}._target_={target!r} is not a registered {kind}; expected one of "
                       f"{', '.join(registered(kind))}{hint}")
 
@@ -331,8 +333,8 @@ def check_file_config(config: Any, where: str, command: DictConfig | None = None
                 raise ConfigError(f"{where} config.{error}") from None
             continue
         hint = (f"; to use your own, name its config in the command (--config-dir <folder> {key}=<its config>) "
-                f"or register it with risk_control.app.registry.register_{kind}" if kind in ("system", "feedback")
-                else f"; register your own with risk_control.app.registry.register_{kind}" if kind == "risk" else "")
+                f"or register it with risk_control.config.registry.register_{kind}" if kind in ("system", "feedback")
+                else f"; register your own with risk_control.config.registry.register_{kind}" if kind == "risk" else "")
         raise ConfigError(f"{where} {full} is not a registered {kind} nor a class the command's own configs name "
                           f"(nothing in it was imported); expected one of {', '.join(registered(kind))}{hint}")
     return node

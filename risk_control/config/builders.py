@@ -1,6 +1,6 @@
 """From config nodes to the run's objects: the system, the risk measure, the optimizer partial, the feedback.
 
-Each is built from its ``_target_`` node by registered name only (:mod:`risk_control.app.registry`:
+Each is built from its ``_target_`` node by registered name only (:mod:`risk_control.config.registry`:
 no ``instantiate``, so a config, least of all one read from a checkpoint, cannot name code to
 run), and library constructors only ever see plain numbers and lists. :func:`build_parts` builds
 what a validated training config needs, :func:`checkpoint_parts` what evaluating a checkpoint
@@ -15,19 +15,18 @@ from typing import Callable, Iterable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import CheckpointError, ConfigError
 from ..feedback import LINEAR_NODE, check_feedback
+from ..io.checkpoint_schema import check_record
 from ..policy import Policy, upgrade_state
 from ..risk import RiskMeasure
 from ..systems.base import System
 from . import registry
-from .checkpoint import CheckpointError
-from .checkpoint_schema import check_record
-from .schema import ConfigError
 
-__all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk",
-           "build_optimizer", "build_feedback",
-           "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts", "checkpoint_parts",
-           "checkpoint_policy"]
+__all__ = ["DTYPES", "DEVICES", "OptimizerFactory", "one_line", "build_system", "build_risk", "build_optimizer",
+           "build_feedback", "resolve_dtype", "resolve_device", "Parts", "build_parts", "CheckpointParts",
+           "checkpoint_parts", "checkpoint_policy"]
+
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda", "auto")
@@ -44,7 +43,7 @@ def one_line(error: BaseException) -> str:
 def build_system(node: DictConfig, *, dtype: torch.dtype = torch.float64,
                  device: torch.device | str = "cpu", trusted: bool = True) -> System:
     """The system a ``system`` node names (a registered ``_target_`` + plain constructor arguments,
-    :mod:`risk_control.app.registry`), moved to dtype/device. ``trusted=False`` for a config read
+    :mod:`risk_control.config.registry`), moved to dtype/device. ``trusted=False`` for a config read
     from a checkpoint: registered classes only, no interpolation."""
     system = registry.build("system", node, trusted=trusted)
     if not isinstance(system, System):
@@ -142,11 +141,11 @@ def _rebuilding(where: str):
 
 def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
                      device: torch.device | str = "cpu", command: str = "evaluate") -> CheckpointParts:
-    """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.app.checkpoint`).
+    """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.io.checkpoint`).
 
     ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable,
     CheckpointError naming the file and the key if its payload does not match the schema
-    (:func:`~risk_control.app.checkpoint_schema.check_record`, for ``command``).
+    (:func:`~risk_control.io.checkpoint_schema.check_record`, for ``command``).
     """
     where = f"checkpoint {record.get('path', '?')}"
     # the file's config names registered classes (or the command's own, registry.check_file_config):

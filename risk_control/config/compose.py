@@ -2,14 +2,14 @@
 
 :func:`compose_train` composes conf/train.yaml with overrides, as the scripts do.
 :func:`validate` checks a training config and :func:`validate_evaluation` an evaluation config
-before any simulation, against the schemas of :mod:`risk_control.app.config_schema` (every key with
-its type and range, see :mod:`risk_control.app.schema`), then what only the constructors can see,
+before any simulation, against the schemas of :mod:`risk_control.config.schema` (every key with
+its type and range, see :mod:`risk_control.config.fields`), then what only the constructors can see,
 then the memory the run needs. Both raise :class:`ConfigError` with a one-line message that
 names the full key, the value and the bound, e.g. ``scenarios.n_paths=-3 must be a positive
 integer`` or ``algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, ...``.
 
-The builders (:mod:`risk_control.app.builders`), the schemas and the resume policy
-(:mod:`risk_control.app.resume`) live in their own modules; their names are importable from here
+The builders (:mod:`risk_control.config.builders`), the schemas and the resume policy
+(:mod:`risk_control.config.resume`) live in their own modules; their names are importable from here
 too, as they were before the split.
 """
 from __future__ import annotations
@@ -24,24 +24,23 @@ from typing import Iterable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import ConfigError
 from ..risk import CVaR
 from ..systems.base import System
 from . import memory
-from .builders import (DEVICES, DTYPES, CheckpointParts, OptimizerFactory, Parts, build_optimizer, build_parts,
-                       build_risk, build_system, checkpoint_parts, one_line, resolve_device, resolve_dtype)
-from .config_schema import (EVALUATE_SCHEMA, EXPORT_SCHEMA, MAX_SEED, MIN_EVALUATION_PATHS, NON_NEGATIVE, POSITIVE,
-                            TRAIN_SCHEMA)
-from .resume import (ABSENT, FIXED_ON_RESUME, FREE_ON_RESUME, RUN_KEYS, check_resume_config, check_saved_config,
-                     command_line_keys, config_on_resume, describe_changes, resume_changes)
-from .schema import ConfigError, check
+from .builders import (
+    DTYPES,
+    build_optimizer,
+    build_risk,
+    build_system,
+    one_line,
+)
+from .fields import check
+from .schema import EVALUATE_SCHEMA, TRAIN_SCHEMA
 
-__all__ = ["ConfigError", "validate", "validate_evaluation", "resume_changes", "describe_changes",
-           "check_resume_config", "check_saved_config", "config_on_resume", "command_line_keys", "resume_directory",
-           "TRAIN_SCHEMA", "EVALUATE_SCHEMA", "EXPORT_SCHEMA", "FREE_ON_RESUME", "FIXED_ON_RESUME", "ABSENT",
-           "RUN_KEYS", "build_parts", "build_system", "build_risk", "build_optimizer", "checkpoint_parts",
-           "checkpoint_paths", "check_evaluation_memory", "compose_train", "register_resolvers", "run_token",
-           "resolve_device", "resolve_dtype", "Parts", "CheckpointParts", "OptimizerFactory", "DTYPES", "DEVICES",
-           "MAX_SEED", "MIN_EVALUATION_PATHS", "POSITIVE", "NON_NEGATIVE", "one_line", "CONF_DIR"]
+__all__ = ["validate", "validate_evaluation", "resume_directory", "checkpoint_paths", "check_evaluation_memory",
+           "compose_train", "register_resolvers", "run_token", "CONF_DIR"]
+
 
 
 # ----------------------------------------------------------------- resolvers
@@ -59,7 +58,8 @@ def resume_directory(resume: str | None, default: str) -> str:
     trainer's load then says so)."""
     if not resume:
         return default
-    from .checkpoint import CheckpointError, resolve_checkpoint_path, run_directory
+    from ..errors import CheckpointError
+    from ..io.checkpoint import resolve_checkpoint_path, run_directory
 
     try:
         found = run_directory(resolve_checkpoint_path(resume))
@@ -71,7 +71,7 @@ def resume_directory(resume: str | None, default: str) -> str:
 def _conf_dir() -> Path:
     """The configs' folder: conf/ of the source checkout this package was imported from (a
     checkout, or an editable install of one), else the installed package data ``risk_control.conf``."""
-    root = Path(__file__).resolve().parents[2]  # risk_control/app/config.py -> the checkout
+    root = Path(__file__).resolve().parents[2]  # risk_control/config/compose.py -> the checkout
     if (root / "pyproject.toml").is_file() and (root / "conf" / "train.yaml").is_file():
         return root / "conf"
     spec = importlib.util.find_spec("risk_control.conf")
@@ -231,7 +231,7 @@ def validate_evaluation(cfg: DictConfig) -> None:
 def checkpoint_paths(cfg: DictConfig) -> list[str]:
     """The checkpoints an evaluation config names: ``checkpoint`` (one, or a list) then
     ``checkpoints``; a sweep folder stands for each of its runs, in job order."""
-    from .checkpoint import sweep_runs
+    from ..io.checkpoint import sweep_runs
 
     single = cfg.get("checkpoint")
     paths = [] if single is None else [single] if isinstance(single, str) else list(single)
@@ -240,5 +240,3 @@ def checkpoint_paths(cfg: DictConfig) -> list[str]:
         runs = sweep_runs(str(path))
         out.extend([str(path)] if runs is None else [str(r) for r in runs])
     return out
-
-

@@ -1,11 +1,11 @@
-"""The live state of one training run (risk_control.app.training drives it).
+"""The live state of one training run (risk_control.training.loop drives it).
 
 :class:`TrainingRun` holds the policy, the method (GDA or a baseline, :mod:`risk_control.algorithms.methods`)
 with its optimizer and ζ, the training scenarios (this rank's shard), the safeguard's
 :class:`~risk_control.algorithms.schedule.Tracker` and the history. It gives the gradient and cost oracles
-(checked by :mod:`risk_control.app.guards`), the step sizes of each iteration, the recovery from a
+(checked by :mod:`risk_control.training.safeguard`), the step sizes of each iteration, the recovery from a
 rejected step and the returned iterate; :func:`checkpoint_payload` is what a checkpoint of it
-holds, and its :class:`~risk_control.app.training_log.TensorBoardLog` what TensorBoard shows.
+holds, and its :class:`~risk_control.training.writer.TensorBoardLog` what TensorBoard shows.
 """
 from __future__ import annotations
 
@@ -24,17 +24,16 @@ from tqdm.auto import tqdm
 from ..algorithms.gda import GDAStep
 from ..algorithms.methods import Method
 from ..algorithms.schedule import Tracker, Verdict, lr_factor, problem_scales, scale_steps
+from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
+from ..io.checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
+from ..io.run_folder import file_log
 from ..policy import Policy
 from ..risk import CVaR
 from ..risk.distributed import Communicator, DistributedRisk
-from ..simulation import fast_rollout
-from ..simulation import NoiseSource, simulate
-from .builders import Parts, build_feedback
-from .checkpoint import capture_rng_state, non_finite_entries, restore_rng_state, save_checkpoint
-from .cli import file_log
-from .guards import Rejected, check_costs, check_gradient, check_state
-from .training_log import TensorBoardLog
+from ..simulation import NoiseSource, fast_rollout, simulate
+from .safeguard import Rejected, check_costs, check_gradient, check_state
+from .writer import TensorBoardLog
 
 SCALARS = ("grad_norm", "step_norm", "risk", "objective", "mean_cost", "collision_rate",
            "zeta_max", "zeta_at_upper")
@@ -324,7 +323,7 @@ class TrainingRun:
 
 
 def checkpoint_payload(run: TrainingRun, method_state: dict, zeta: Tensor, tracker: dict, interrupted: bool) -> dict:
-    """What a checkpoint of ``run`` holds (format: risk_control.app.checkpoint): the config, the policy
+    """What a checkpoint of ``run`` holds (format: risk_control.io.checkpoint): the config, the policy
     (and the last iterate when the returned one is an earlier one), the method's optimizer state,
     the global ζ, the reference, RNG states, the history, the safeguard's state and the verdict."""
     return {

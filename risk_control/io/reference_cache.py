@@ -16,7 +16,7 @@ i.e. ``~/.cache/risk_control``); ``reference.cache=false`` (or ``RISK_CONTROL_CA
 solves every time.
 
 Safe when processes race: each writes its solve to a temporary file and moves it into place
-atomically (:func:`risk_control.app.checkpoint.atomic_write`), so a reader sees a whole file or
+atomically (:func:`risk_control.io.atomic.atomic_write`), so a reader sees a whole file or
 none; two solves of one digest are the same numbers, so the last move wins harmlessly. A file
 is read with ``torch.load(weights_only=True)`` (tensors and numbers only, nothing to run) and
 checked as data by :func:`check_record`: every key's presence and type, v_ref and x_ref float64
@@ -41,12 +41,14 @@ from typing import Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import WriteError
 from ..simulation import reference as _reference_module
 from ..simulation.reference import RECORD_KEYS, reference_figures
 from ..systems.base import System
-from .checkpoint import WriteError, atomic_write
+from .atomic import atomic_write
 
 __all__ = ["CACHE_ENV", "CacheEntryError", "cache_dir", "check_record", "reference_digest", "reference_for"]
+
 
 CACHE_ENV = "RISK_CONTROL_CACHE"
 

@@ -21,7 +21,7 @@ archive, no digest) cannot be verified and are refused.
 
 The payload is then data to check, not to trust: before any of it is used, every command that
 reads a checkpoint (train ``resume=`` and ``warm_start=``, evaluate, export) passes it through
-:func:`risk_control.app.checkpoint_schema.check_record`, the one schema of the record below: every
+:func:`risk_control.io.checkpoint_schema.check_record`, the one schema of the record below: every
 key's presence, type, dtype, shape against the config's sizes, finiteness and range, refused in
 one line naming the file and the key.
 
@@ -76,20 +76,20 @@ import hashlib
 import io
 import math
 import os
-import stat
 import pickle
 import random
-import re
-import secrets
+import stat
 from pathlib import Path
-from typing import Any, Callable, IO
+from typing import Any
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from ..errors import CheckpointError
 from ..feedback import LINEAR_NODE
 from ..policy import upgrade_state
+from .atomic import atomic_write
 
 FORMAT_VERSION = 3
 KIND = "risk_control.checkpoint"  # the file format's name: fixed, whatever module writes it
@@ -98,106 +98,6 @@ MAGIC = b"RCCKPT2\n"
 _LENGTH_BYTES, _DIGEST_BYTES = 8, 32
 HEADER_BYTES = len(MAGIC) + _LENGTH_BYTES
 _ZIP_MAGIC = b"PK\x03\x04"  # what a bare torch.save archive (format 1) starts with
-# .<target name>.<pid>.<random>.tmp, see atomic_write
-_TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)\.[0-9a-f]+\.tmp$")
-
-
-class CheckpointError(Exception):
-    """A missing, unreadable, corrupted or foreign checkpoint file; the message is one line naming the file."""
-
-    def __init__(self, path: str | os.PathLike, reason: str):
-        self.path, self.reason = str(path), reason
-        super().__init__(f"checkpoint {self.path}: {reason}")
-
-
-class WriteError(CheckpointError):
-    """A file (a checkpoint, a result) that could not be written: disk full, a size limit, no
-    permission. Nothing was replaced; the message is one line naming the file."""
-
-    def __init__(self, path: str | os.PathLike, reason: str):
-        Exception.__init__(self, f"{path}: {reason}")
-        self.path, self.reason = str(path), reason
-
-
-# ----------------------------------------------------------------- crash-safe writes
-def _fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # e.g. Windows cannot open directories; the rename is still atomic
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _process_runs(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: it runs
-        return True
-    return True
-
-
-# public: export's folder swap (risk_control/app/export.py) fsyncs and finds killed writers the same way
-fsync_directory, process_runs = _fsync_directory, _process_runs
-
-
-def remove_stale_temporaries(directory: str | os.PathLike) -> list[Path]:
-    """Delete the temporary files in ``directory`` whose writer no longer runs; return them.
-
-    A temporary file is ``.<name>.<pid>.<random>.tmp`` (see :func:`atomic_write`); one whose
-    process still runs may be mid-write and is left alone.
-    """
-    directory, removed = Path(directory), []
-    try:
-        names = os.listdir(directory)
-    except FileNotFoundError:
-        return removed
-    for name in names:
-        match = _TEMPORARY.match(name)
-        if match and not _process_runs(int(match.group("pid"))):
-            try:
-                os.unlink(directory / name)
-                removed.append(directory / name)
-            except FileNotFoundError:  # another process cleaned it first
-                pass
-    return removed
-
-
-def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, then move it into place atomically.
-
-    Stale temporary files in the directory (from killed writers) are removed first.
-    """
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(path.parent)
-        with open(tmp, "xb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException as error:
-        # Also on Ctrl-C: never leave a half-written temporary file behind.
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(error, OSError):  # disk full, a file-size limit, no permission: one line
-            raise WriteError(path, f"could not be written ({type(error).__name__}: {error.strerror or error}); "
-                                   "the file there before, if any, is unchanged") from None
-        raise
-    _fsync_directory(path.parent)
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
 # ----------------------------------------------------------------- framing

@@ -17,12 +17,14 @@ from typing import Any, Iterable
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import ConfigError
 from . import registry
-from .schema import ConfigError, show
+from .fields import show
 
 __all__ = ["FREE_ON_RESUME", "FIXED_ON_RESUME", "ABSENT", "RUN_KEYS", "resume_changes", "describe_changes",
-           "check_saved_config", "config_on_resume", "command_line_keys", "check_resume_config", "load_file_config",
-           "quote", "override", "shown_value"]
+           "check_saved_config", "config_on_resume", "command_line_keys", "check_resume_config",
+           "load_file_config", "quote", "override", "shown_value"]
+
 
 # Keys a resumed run may change freely: how long it runs, how it logs, where and in what
 # pieces it computes. A prefix covers its whole group.
@@ -71,7 +73,7 @@ def describe_changes(changes: list[tuple[str, Any, Any]]) -> str:
 
 def check_saved_config(saved: Any, where: str, command: DictConfig | None = None) -> DictConfig:
     """A checkpoint's config (YAML text) is data, checked before anything in it is imported or
-    resolved (:func:`~risk_control.app.registry.check_file_config`): plain values only, no
+    resolved (:func:`~risk_control.config.registry.check_file_config`): plain values only, no
     interpolation (a resolver is code), and every class it names registered or named by the
     command's own configs (``command``, the composed command line, and the search path); else one
     ConfigError line prefixed with ``where``. Returns it as a DictConfig."""
@@ -183,5 +185,3 @@ def check_resume_config(saved: str, cfg: DictConfig, where: str) -> None:
     if changes and not cfg.get("allow_config_change", False):
         raise ConfigError(f"{where}: the config changes the problem ({describe_changes(changes)}); resume with "
                           "the checkpoint's values, or pass allow_config_change=true to go on with these")
-
-

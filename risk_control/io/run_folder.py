@@ -1,9 +1,14 @@
-"""One training process per run folder: an exclusive lock on ``<run>/.lock`` while it trains.
+"""A run's folder: created with a one-line refusal, locked while a process trains in it, its log file.
+
+:func:`make_run_dir` creates a folder or names the key whose path cannot be made;
+:func:`file_log` writes a line to the run's log file only (the console gets it plainly).
+
+One training process per run folder: an exclusive lock on ``<run>/.lock`` while it trains.
 
 Two ``train resume=<run>`` at once would both write the run's checkpoints and TensorBoard logs,
 and final.pt would hold whichever finished last. :func:`run_lock` takes an exclusive
 ``fcntl.flock`` on the lock file (never waiting) for the run; a second process is refused with one
-:class:`~risk_control.app.schema.ConfigError` line naming the folder (and the holder's pid).
+:class:`~risk_control.errors.ConfigError` line naming the folder (and the holder's pid).
 
 The kernel releases a flock when its process ends, however it ends, so a lock file left by a
 killed process blocks nothing: the next run simply takes it. A run that ends normally (an error
@@ -13,14 +18,15 @@ Under torchrun the ranks share one folder: rank 0 holds the lock.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from pathlib import Path
 from typing import Iterator
 
-from .cli import make_run_dir
-from .schema import ConfigError
+from ..errors import ConfigError
 
-__all__ = ["run_lock", "LOCK_NAME"]
+__all__ = ["run_lock", "LOCK_NAME", "make_run_dir", "file_log"]
+
 
 LOCK_NAME = ".lock"
 
@@ -84,3 +90,19 @@ def run_lock(run_dir: str | os.PathLike | None, key: str = "output_dir") -> Iter
                 made.rmdir()
             except OSError:
                 break
+
+def file_log(message: str, level: int = logging.INFO) -> None:
+    """Write ``message`` to the run's log file (``train.log``, ``evaluate.log``: Hydra's job
+    logging) without repeating it on the console, where the scripts print it plainly."""
+    record = logging.LogRecord("risk_control", level, __file__, 0, message, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+
+
+def make_run_dir(path: str | os.PathLike, key: str) -> None:
+    """Create a run's output folder (and its parents), or refuse with one line naming ``key``."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(f"{key}={path} cannot be created ({error.strerror or error})") from None

@@ -2,7 +2,7 @@
 
 The same commands run as ``python -m risk_control <command> ...`` and as the repository's
 ``python scripts/<command>.py ...`` (thin wrappers of :func:`run`). Each is a Hydra app on the
-configs shipped with the package (:data:`risk_control.app.config.CONF_DIR`, the repository's
+configs shipped with the package (:data:`risk_control.config.compose.CONF_DIR`, the repository's
 conf/), so every override, ``-m`` sweep, ``--help`` and ``--config-dir`` works the same way
 through each door::
 
@@ -23,7 +23,7 @@ that folder (tests/test_own_system.py runs each line)::
 
 The training summary ends with the evaluate command of its run, these flags included.
 ``--help`` lists the command's groups and every key with its value, range and meaning
-(:mod:`risk_control.app.help`); ``--version`` prints the versions. Hydra's flags may stand
+(:mod:`risk_control.cli.help`); ``--version`` prints the versions. Hydra's flags may stand
 anywhere on the line.
 
 Exit codes: 0 done; 1 a bad configuration or checkpoint, or a diverged run (one line on
@@ -44,15 +44,18 @@ from typing import Callable, Sequence
 import hydra
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from .app.checkpoint import CheckpointError, load_checkpoint, non_finite_entries, run_directory
-from .app.cli import (EXIT_ERROR, GracefulStop, StartupErrors, check_arguments, flags_first, discard_refused_run,
-                      file_log, hydra_run_dir, make_run_dir, signal_exit_code)
-from .app.config import CONF_DIR, ConfigError, register_resolvers
-from .app.config_schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
-from .app.resume import shown_value
-from .app.schema import Node, check
+from ..config.compose import CONF_DIR, register_resolvers
+from ..config.fields import Node, check
+from ..config.resume import shown_value
+from ..config.schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
+from ..errors import CheckpointError, ConfigError
+from ..io.checkpoint import load_checkpoint, non_finite_entries, run_directory
+from ..io.run_folder import file_log, make_run_dir
+from ..training.signals import GracefulStop, signal_exit_code
+from .arguments import EXIT_ERROR, StartupErrors, check_arguments, discard_refused_run, flags_first, hydra_run_dir
 
 __all__ = ["main", "run", "COMMANDS"]
+
 
 register_resolvers()
 _state: dict[str, object] = {"startup": None, "invoked_as": "risk-control"}
@@ -169,8 +172,9 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
 
 @_hydra_app("train")
 def _train(cfg: DictConfig) -> float:
-    from .app.run_lock import run_lock
-    from .app.training import TrainingDiverged, train
+    from ..io.run_folder import run_lock
+    from ..training.loop import train
+    from ..training.run import TrainingDiverged
 
     _begin(_exit_now)
     try:  # one process trains in a run folder at a time: a second resume of it is refused in one line
@@ -197,7 +201,7 @@ def _train(cfg: DictConfig) -> float:
 
 @_hydra_app("evaluate")
 def _evaluate(cfg: DictConfig) -> None:
-    from .app.evaluation_run import evaluate
+    from .evaluate import evaluate
 
     _begin(_interrupt)
     try:
@@ -214,8 +218,8 @@ def _evaluate(cfg: DictConfig) -> None:
 def _reproduce(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from .study.reproduce import run_study
-    from .study.stages import StudyDiverged
+    from ..study.reproduce import run_study
+    from ..study.stages import StudyDiverged
 
     _begin(_interrupt)
     if cfg.command is None:  # how to run this study again, for the report
@@ -239,9 +243,9 @@ def export(cfg: DictConfig) -> list[Path]:
     System is built, so a checkpoint of your own system exports without its class (a ``system=``
     on the command line is accepted and not needed); your own feedback module's class comes
     from ``policy=`` (``--config-dir``), as for evaluation."""
-    from .app import registry
-    from .app.builders import checkpoint_policy
-    from .app.export import export_policy
+    from ..config import registry
+    from ..config.builders import checkpoint_policy
+    from ..io.export import export_policy
 
     check(cfg, EXPORT_SCHEMA)
     if cfg.checkpoint is None:
@@ -281,7 +285,7 @@ def _export(cfg: DictConfig) -> None:
 
 
 def _reproduce_schema() -> Node:
-    from .study.reproduce import SCHEMA
+    from ..study.reproduce import SCHEMA
 
     return SCHEMA
 
@@ -301,7 +305,8 @@ COMMANDS: dict[str, tuple[Callable[[], object], Callable[[], Node], str]] = {
 
 def version() -> str:
     """``risk-control <version> (Hydra ..., torch ...)``: what ``--version`` prints."""
-    from importlib.metadata import PackageNotFoundError, version as installed
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
 
     def of(package: str) -> str:
         try:
@@ -313,9 +318,9 @@ def version() -> str:
 
 def _help(name: str, app: Callable[[], object], schema: Node, invoked_as: str) -> str:
     """The command's help: its groups, then each key with its value, range and meaning."""
-    from .app.help import capture_stdout, render_help
-
     from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from .help import capture_stdout, render_help
 
     parser = OverridesParser.create()
 

@@ -50,8 +50,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..errors import WriteError
 from ..policy import Policy
-from .checkpoint import WriteError, fsync_directory, non_finite_entries, process_runs
+from .atomic import fsync_directory, process_runs
+from .checkpoint import non_finite_entries
 
 FORMATS = ("pt2", "npz")
 _ROUNDING = 1e-6  # of a step: t = k·Δt in floating point lands on step k, not k − 1

@@ -3,7 +3,7 @@
 Before a step uses them, the costs of the iterate and the gradient must be finite and its
 training risk not far above the best (:class:`~risk_control.algorithms.schedule.Tracker` decides how far);
 after the step, ζ, the policy and the reported scalars must be finite. A rejected iterate is
-undone by the training loop (risk_control.app.training_run), which goes back to the best iterate
+undone by the training loop (risk_control.training.run), which goes back to the best iterate
 with smaller steps.
 """
 from __future__ import annotations
@@ -18,6 +18,7 @@ from ..policy import Policy
 from ..risk.distributed import Communicator
 
 __all__ = ["Rejected", "check_costs", "check_gradient", "check_state"]
+
 
 
 class Rejected(Exception):

@@ -27,17 +27,14 @@ from typing import Any, Sequence
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from ..checks import is_int, is_real
+from ..errors import ConfigError
 
-__all__ = ["ConfigError", "Field", "Int", "Real", "Bool", "Text", "Choice", "Reals", "RealOrReals", "Discs",
-           "Texts", "TextOrTexts", "Node", "Variants", "check", "show", "META_KEYS", "find", "locate",
-           "PYTHONPATH_HINT"]
+__all__ = ["Field", "Int", "Real", "Bool", "Text", "Choice", "Reals", "RealOrReals", "Discs", "Texts", "TextOrTexts",
+           "Node", "Variants", "check", "show", "META_KEYS", "find", "locate", "PYTHONPATH_HINT"]
+
 
 # Keys Hydra's instantiate reads; any instantiable node may carry them.
 META_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
-
-
-class ConfigError(ValueError):
-    """A bad configuration value; the message is one line naming the key and what was expected."""
 
 
 def show(value: Any) -> str:
@@ -305,7 +302,7 @@ def _why(error: BaseException) -> str:
 def find(target: str) -> tuple[Any, str | None]:
     """The object a dotted ``_target_`` names (module attributes, submodules, nested classes), and
     None or why it is not there. It imports: call it only on a *trusted* name (the command's own
-    config), never on one read from a file (see :func:`risk_control.app.registry.check_file_config`).
+    config), never on one read from a file (see :func:`risk_control.config.registry.check_file_config`).
 
     The reason names the module: ``there is no module 'my_mod'; is it on PYTHONPATH? ...`` or
     ``importing module 'my_mod' failed (NameError: ...)``; it is None when the modules import but
@@ -342,7 +339,7 @@ def locate(target: str) -> Any:
 def _signature_node(target: str, where: str) -> Node:
     """A class the schema does not list: its constructor's keyword names, any value (the constructor checks).
 
-    A registered class (:mod:`risk_control.app.registry`) is taken from the registry, never imported by name."""
+    A registered class (:mod:`risk_control.config.registry`) is taken from the registry, never imported by name."""
     from . import registry  # registry imports this module
 
     obj, why = registry.registered_class(target), None

@@ -1,5 +1,4 @@
-"""Command-line glue for scripts/train.py and scripts/evaluate.py: one-line startup errors,
-exit codes, and the graceful stop on SIGINT / SIGTERM the trainer installs.
+"""The command line checked before Hydra runs a command: one-line startup errors and exit codes.
 
 Hydra reports a bad command line (a misspelled key written without ``+``, an
 unknown group option, an override it cannot parse) in several lines, before the
@@ -26,21 +25,14 @@ import logging
 import os
 import re
 import shutil
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Sequence
 
-from .schema import ConfigError, Node, Variants
+from ..config.fields import Node, Variants
 
 EXIT_ERROR = 1  # what Hydra exits with on a bad command line, and our scripts on any refusal
 _HINT = "Set the environment variable HYDRA_FULL_ERROR=1"
-
-
-def signal_exit_code(signum: int) -> int:
-    """The shell's convention for a process stopped by signal ``signum``: 128 + signum."""
-    return 128 + int(signum)
 
 
 def _fields(spec: object) -> dict:
@@ -199,61 +191,6 @@ class StartupErrors:
             if line:
                 kept.append(line)
         return " ".join(" ".join(kept).split())
-
-
-class GracefulStop:
-    """SIGINT and SIGTERM handlers for a loop of iterations (the trainer's).
-
-    While ``deferring`` is False (before the loop: imports, the reference solve) a signal
-    raises KeyboardInterrupt at once, as Python's default SIGINT does. While True, the
-    first signal is only recorded in ``signum``: the loop finishes its iteration, checks
-    ``signum``, writes its checkpoint and stops. A second signal raises KeyboardInterrupt
-    (an impatient user). Installs nothing outside the main thread (Python only delivers
-    signals there); the previous handlers come back on exit.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self.deferring = False
-        self._previous: dict[int, object] = {}
-
-    def _handle(self, signum, frame) -> None:
-        first = self.signum is None
-        if first:
-            self.signum = signum
-        if not (self.deferring and first):
-            raise KeyboardInterrupt
-
-    def __enter__(self) -> "GracefulStop":
-        if threading.current_thread() is threading.main_thread():
-            for signum in self.SIGNALS:
-                self._previous[signum] = signal.signal(signum, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> bool:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous.clear()
-        return False
-
-
-def file_log(message: str, level: int = logging.INFO) -> None:
-    """Write ``message`` to the run's log file (``train.log``, ``evaluate.log``: Hydra's job
-    logging) without repeating it on the console, where the scripts print it plainly."""
-    record = logging.LogRecord("risk_control", level, __file__, 0, message, None, None)
-    for handler in logging.getLogger().handlers:
-        if isinstance(handler, logging.FileHandler):
-            handler.handle(record)
-
-
-def make_run_dir(path: str | os.PathLike, key: str) -> None:
-    """Create a run's output folder (and its parents), or refuse with one line naming ``key``."""
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise ConfigError(f"{key}={path} cannot be created ({error.strerror or error})") from None
 
 
 def discard_refused_run(directory: str | os.PathLike | None) -> None:

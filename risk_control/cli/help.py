@@ -1,5 +1,5 @@
 """``risk-control <command> --help``: the command's groups, then every key of its composed config
-with its value, its range (from the schema, :mod:`risk_control.app.config_schema`) and what it
+with its value, its range (from the schema, :mod:`risk_control.config.schema`) and what it
 means (the comment beside it in its conf/ file).
 
 The config is the one the command line composes (``--config-dir``, ``system=...`` and every
@@ -15,9 +15,11 @@ from typing import Callable, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from .schema import META_KEYS, ConfigError, Field, Node, Variants
+from ..config.fields import META_KEYS, Field, Node, Variants
+from ..errors import ConfigError
 
 __all__ = ["render_help", "yaml_comments"]
+
 
 _KEY = re.compile(r"^(?P<indent>\s*)(?P<key>[A-Za-z_][\w]*)\s*:(?P<rest>.*)$")
 

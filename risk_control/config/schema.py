@@ -1,6 +1,6 @@
 """The schemas of the configs: every key of conf/train.yaml, conf/evaluate.yaml and
-conf/export.yaml with its type and range (:mod:`risk_control.app.schema` checks a config against
-them, and :func:`risk_control.app.config.validate` runs that check first).
+conf/export.yaml with its type and range (:mod:`risk_control.config.fields` checks a config against
+them, and :func:`risk_control.config.compose.validate` runs that check first).
 """
 from __future__ import annotations
 
@@ -9,16 +9,30 @@ from ..algorithms.methods import METHODS
 from ..algorithms.schedule import SCHEDULES, SELECTIONS, STEP_SCALES
 from ..engines import ENGINES
 from ..feedback import INTERPOLATIONS
+from ..io.export import FORMATS as EXPORT_FORMATS
 from ..simulation import SCHEMES
 from ..simulation.reference import SOLVERS
 from .builders import DEVICES, DTYPES
-from .export import FORMATS as EXPORT_FORMATS
-from .schema import (Bool, Choice, Choices, Discs, Int, Node, Real, RealOrReals, Reals, Text, TextOrTexts, Texts,
-                     Variants)
+from .fields import (
+    Bool,
+    Choice,
+    Choices,
+    Discs,
+    Int,
+    Node,
+    Real,
+    RealOrReals,
+    Reals,
+    Text,
+    TextOrTexts,
+    Texts,
+    Variants,
+)
 
 __all__ = ["TRAIN_SCHEMA", "EVALUATE_SCHEMA", "EXPORT_SCHEMA", "SYSTEM_SCHEMA", "POLICY_SCHEMA", "RISK_SCHEMA",
-           "OPTIMIZER_SCHEMA",
-           "MIN_EVALUATION_PATHS", "MAX_SEED", "POSITIVE", "NON_NEGATIVE", "MAX_HORIZON", "MAX_STEP", "MAX_TIMEOUT_S"]
+           "OPTIMIZER_SCHEMA", "MIN_EVALUATION_PATHS", "MAX_SEED", "POSITIVE", "NON_NEGATIVE",
+           "MAX_HORIZON", "MAX_STEP", "MAX_TIMEOUT_S"]
+
 
 # evaluate_policy's ρ interval cuts the paths into 20 sections (its default ``batches``).
 MIN_EVALUATION_PATHS = 20
@@ -163,5 +177,3 @@ EXPORT_SCHEMA = Node({
     "formats": Choices(EXPORT_FORMATS),
     "output_dir": Text(nullable=True),
 })
-
-

@@ -7,7 +7,7 @@ parameters with their gradient, optimizer moments and copies, ``policy.hidden``,
 evaluation (its chunk, the kept costs of every checkpoint) and of the figure sample
 (``n_trajectories``) are estimated from the shapes, and checked against the
 machine's available memory (/proc/meminfo's MemAvailable, else the physical memory). A size
-that cannot fit is refused with one :class:`~risk_control.app.schema.ConfigError` line naming the
+that cannot fit is refused with one :class:`~risk_control.errors.ConfigError` line naming the
 key, the estimate and the limit, instead of dying in the allocator (or swapping) later.
 
 The estimates are upper bounds of what the code allocates, per process (a torchrun rank
@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .schema import ConfigError
+from ..errors import ConfigError
 
 # The fraction of the available memory a run may plan to use: the rest is Python, torch and the OS.
 USABLE = 0.8

@@ -1,6 +1,6 @@
 """A checkpoint's payload, validated as data before any of it is used (issue 28, point 3).
 
-:func:`check_record` holds the one schema of the record that :mod:`risk_control.app.checkpoint`
+:func:`check_record` holds the one schema of the record that :mod:`risk_control.io.checkpoint`
 documents: every key's presence (what the command needs: :data:`NEEDS`), type, dtype, shape
 (against the sizes of the file's own config: ``system.steps`` S, ``scenarios.n_paths`` N, the
 state and control dimensions n and m, and the feedback's parameters), finiteness and range (the
@@ -17,10 +17,11 @@ from typing import Any, Iterable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import CheckpointError
 from ..policy import upgrade_state
-from .checkpoint import CheckpointError
 
 __all__ = ["NEEDS", "check_record", "check_feedback_state"]
+
 
 BASE = ("config", "system", "iteration", "policy")
 # the keys each command reads, beyond which every present key is still checked

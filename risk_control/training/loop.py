@@ -7,7 +7,7 @@ that writes files during training, all under ``cfg.output_dir``::
     <run>/tb/                     TensorBoard: train/* scalars every iteration,
                                   cost and ζ histograms, figures, config, hparams
     <run>/checkpoints/last.pt     every logging.checkpoint_every iterations, and on a stop
-    <run>/checkpoints/final.pt    at the end (format: risk_control.app.checkpoint)
+    <run>/checkpoints/final.pt    at the end (format: risk_control.io.checkpoint)
 
 Reliability (tests/test_reliability.py): ``resume=`` restores policy, optimizer state, ζ,
 iteration, history and the safeguard's state, and nothing else is random, so a stopped-and-resumed
@@ -67,19 +67,23 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from ..algorithms.schedule import Verdict
+from ..config.builders import Parts, build_feedback, build_parts, build_system
+from ..config.compose import compose_train, validate
+from ..config.resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume, override
+from ..errors import ConfigError, WriteError
+from ..io.atomic import remove_stale_temporaries
+from ..io.checkpoint import load_checkpoint
+from ..io.checkpoint_schema import check_record
+from ..io.reference_cache import reference_for
+from ..io.run_folder import file_log, make_run_dir
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
 from ..simulation.reference import ReferenceWarning, solve_reference, starts_line
-from .builders import Parts, build_feedback, build_parts, build_system
-from .checkpoint import WriteError, load_checkpoint, remove_stale_temporaries
-from .checkpoint_schema import check_record
-from .cli import GracefulStop, file_log, make_run_dir
-from .config import ConfigError, compose_train, validate
-from .guards import Rejected
-from .reference_cache import reference_for
-from .resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume, override
-from .training_run import SCALARS, TrainingDiverged, TrainingRun
+from .run import TrainingRun
+from .safeguard import Rejected
+from .signals import GracefulStop
 
-__all__ = ["train", "TrainResult", "TrainingDiverged", "SCALARS", "reference_record", "solve_config_reference"]
+__all__ = ["train", "TrainResult", "reference_record", "solve_config_reference"]
+
 
 
 @dataclass
@@ -451,4 +455,3 @@ def _stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
     if flag:
         stop.signum = stop.signum or flag
     return flag != 0
-

@@ -1,4 +1,4 @@
-"""``python -m risk_control.app.launch``: torchrun, with the shell's exit status for a signal.
+"""``python -m risk_control.cli.launch``: torchrun, with the shell's exit status for a signal.
 
 It takes torchrun's own arguments and runs torchrun in this process. The one difference is
 what a SIGINT or SIGTERM to the launcher ends in:
@@ -11,7 +11,7 @@ what a SIGINT or SIGTERM to the launcher ends in:
 
 Any other ending (success, a failed rank) is torchrun's own, unchanged.
 
-    python -m risk_control.app.launch --standalone --nproc_per_node=2 scripts/train.py \\
+    python -m risk_control.cli.launch --standalone --nproc_per_node=2 scripts/train.py \\
         scenarios.device=cpu output_dir=runs/x hydra.run.dir=runs/x
 """
 from __future__ import annotations

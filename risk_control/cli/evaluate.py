@@ -15,7 +15,7 @@ its jobs) is refused in one line before anything is loaded.
 Under ``torchrun --nproc_per_node=K`` each process simulates a contiguous shard of the fresh
 paths; collision counts are all-reduced (exactly the single-process counts) and the costs
 gathered for the statistics; rank 0 writes. The command line is ``risk-control evaluate``
-(risk_control/commands.py).
+(risk_control/cli/commands.py).
 """
 from __future__ import annotations
 
@@ -29,17 +29,29 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..evaluation import (TAIL_ALPHA, evaluate_policy, format_collision, inflation_table, markdown_table,
-                          sample_trajectories, summary_fields, tail_trajectories)
+from .. import figures as plots
+from ..config import registry
+from ..config.builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
+from ..config.compose import check_evaluation_memory, checkpoint_paths, validate_evaluation
+from ..config.schema import MIN_EVALUATION_PATHS
+from ..errors import ConfigError
+from ..evaluation import (
+    TAIL_ALPHA,
+    evaluate_policy,
+    format_collision,
+    inflation_table,
+    markdown_table,
+    sample_trajectories,
+    summary_fields,
+    tail_trajectories,
+)
+from ..io.atomic import atomic_write, atomic_write_text
+from ..io.checkpoint import load_checkpoint, resolve_checkpoint_path, run_directory
+from ..io.run_folder import file_log, make_run_dir
 from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
-from . import plots, registry
-from .builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
-from .checkpoint import atomic_write, atomic_write_text, load_checkpoint, resolve_checkpoint_path, run_directory
-from .cli import file_log, make_run_dir
-from .config import ConfigError, check_evaluation_memory, checkpoint_paths, validate_evaluation
-from .config_schema import MIN_EVALUATION_PATHS
 
 __all__ = ["evaluate", "SEED_OFFSET"]
+
 
 SEED_OFFSET = 1_000_003  # default evaluation seed = training seed + this: fresh paths, reproducibly
 

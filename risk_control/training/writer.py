@@ -1,4 +1,4 @@
-"""Rank 0's TensorBoard record of one training run (risk_control.app.training drives it).
+"""Rank 0's TensorBoard record of one training run (risk_control.training.loop drives it).
 
 Per iteration: every :class:`~risk_control.algorithms.gda.GDAStep` scalar, the best risk and the step
 size; histograms of the costs and of ζ every ``logging.interval`` iterations. Every
@@ -19,13 +19,14 @@ from torch.utils.tensorboard.summary import hparams
 
 from ..algorithms.gda import GDAStep
 from ..algorithms.schedule import Verdict
+from ..config.builders import Parts
 from ..evaluation import tail_indices
 from ..policy import Policy
 from ..risk.distributed import Communicator
 from ..simulation import simulate
-from .builders import Parts
 
 __all__ = ["TensorBoardLog", "hparam_dict"]
+
 
 
 def hparam_dict(cfg: DictConfig, parts: Parts) -> dict:
@@ -86,7 +87,7 @@ class TensorBoardLog:
         costs = self.comm.all_gather(costs)
         if self.writer is None:
             return
-        from . import plots  # matplotlib only once a figure is due
+        from .. import figures as plots  # matplotlib only once a figure is due
 
         # rank 0's shard starts at path 0, so these are paths 0..n-1 whatever the number of ranks
         n = min(int(self.cfg.logging.n_trajectories), noise.shape[1])
@@ -128,7 +129,7 @@ class TensorBoardLog:
                                            f"{verdict.criterion}; returned iterate {returned_iteration}; "
                                            f"{recoveries} recoveries", iteration)
         if grad_norms:
-            from . import plots
+            from .. import figures as plots
 
             writer.add_figure("figures/gradient_norm", plots.gradient_norm_figure(
                 {f"γ = {float(self.cfg.algorithm.gamma):g}": grad_norms}), iteration)
