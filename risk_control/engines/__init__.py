@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from ..policy import Policy
-from ..simulation import Rollout
+from ..simulation import Rollout, chunk_bounds
 from ..systems.base import System
 from .adjoint import adjoint_gradient
 from .pathwise import pathwise_gradient
@@ -61,8 +61,8 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
         if p.grad is None:
             p.grad = torch.zeros_like(p)
     parts = []
-    for start in range(0, n_paths, chunk):
-        sl = slice(start, min(start + chunk, n_paths))
+    for lo, hi in chunk_bounds(n_paths, chunk):
+        sl = slice(lo, hi)
         rollout, grads = run_engine(system, policy, noise[:, sl], weights[sl] / n_paths, scheme)
         for p, g in zip(params, grads):
             p.grad.add_(g)

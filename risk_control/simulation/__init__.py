@@ -7,10 +7,10 @@ solves the noise-free problem that gives v_ref and x_ref. The layer sits on the 
 policy, the systems, :mod:`risk_control.checks`) and may import only them. The public names of
 the noise, the scheme and the rollouts are re-exported here.
 """
-from .noise import BLOCK, NoiseSource, block_seed
+from .noise import BLOCK, NoiseSource, block_seed, chunk_bounds
 from .scheme import SCHEMES, additive_diffusions, check_scheme, diffusion_term, euler_step
 from .sde import Rollout, check_inputs, simulate
 from .sweep import fast_method, fast_rollout
 
-__all__ = ["BLOCK", "NoiseSource", "block_seed", "SCHEMES", "additive_diffusions", "check_scheme", "diffusion_term",
-           "euler_step", "Rollout", "check_inputs", "simulate", "fast_method", "fast_rollout"]
+__all__ = ["BLOCK", "NoiseSource", "block_seed", "chunk_bounds", "SCHEMES", "additive_diffusions", "check_scheme",
+           "diffusion_term", "euler_step", "Rollout", "check_inputs", "simulate", "fast_method", "fast_rollout"]

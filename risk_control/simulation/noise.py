@@ -3,6 +3,8 @@
 Path i sees the same increments whatever the batch, chunk, process or device order. Paths are
 grouped in fixed blocks of ``BLOCK`` indices; block b is drawn from its own generator seeded by
 (seed, b), then sliced, so any chunking gives the same noise (docs/method.md §4).
+:func:`chunk_bounds` is the one chunking of a path range, which every chunked loop of the
+package (noise, rollouts, gradients, evaluation, training) walks.
 """
 from __future__ import annotations
 
@@ -16,10 +18,20 @@ from torch import Tensor
 from ..checks import is_int
 from ..systems.base import System
 
-__all__ = ["BLOCK", "block_seed", "NoiseSource"]
+__all__ = ["BLOCK", "block_seed", "chunk_bounds", "NoiseSource"]
 
 BLOCK = 1024
 _MASK64 = (1 << 64) - 1
+
+
+def chunk_bounds(n_paths: int, chunk_size: int) -> list[tuple[int, int]]:
+    """[(lo, hi), ...]: [0, n_paths) cut into consecutive chunks of ``chunk_size`` paths, the last
+    one shorter when chunk_size does not divide n_paths; none when n_paths = 0."""
+    if not is_int(chunk_size) or chunk_size < 1:
+        raise ValueError(f"chunk_size={chunk_size!r} must be a positive integer")
+    if not is_int(n_paths) or n_paths < 0:
+        raise ValueError(f"n_paths={n_paths!r} must be an integer >= 0")
+    return [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
 
 
 def _splitmix64(z: int) -> int:
@@ -85,7 +97,7 @@ class NoiseSource:
         """
         if chunk_size <= 0:
             raise ValueError(f"chunk_size={chunk_size} must be > 0")
-        bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
+        bounds = chunk_bounds(n_paths, chunk_size)
         draw = lambda lo, hi: self.increments(offset + lo, offset + hi, **kw)  # noqa: E731
         if not prefetch:
             for lo, hi in bounds:

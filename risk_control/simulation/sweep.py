@@ -24,6 +24,7 @@ from torch import Tensor
 from ..checks import is_int
 from ..policy import Policy
 from ..systems.base import System
+from .noise import chunk_bounds
 from .scheme import additive_diffusions, diffusion_term, euler_step
 from .sde import Rollout, check_inputs
 
@@ -201,7 +202,7 @@ def path_blocks(system: System, n_paths: int, chunk_size: int | None) -> list[sl
         chunk_size = max(1024, BLOCK_ELEMENTS // system.state_dim)
     if not is_int(chunk_size) or chunk_size <= 0:
         raise ValueError(f"chunk_size={chunk_size!r} must be a positive integer or None")
-    return [slice(start, min(start + chunk_size, n_paths)) for start in range(0, max(n_paths, 1), chunk_size)]
+    return [slice(lo, hi) for lo, hi in chunk_bounds(n_paths, chunk_size)] or [slice(0, 0)]  # 0 paths: one empty
 
 
 def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "euler", *,
