@@ -6,13 +6,14 @@ above the algorithms and below the app: it may import the engines, the simulatio
 measures, the policy and the systems, never the app or the study. Its public names are
 re-exported here, so ``from risk_control.evaluation import evaluate_policy`` works.
 """
-from .paths import (TAIL_ALPHA, TAIL_LIMIT, EvaluationResult, chunk_rollouts, default_workers, evaluate_policy,
-                    inflation_sweep, sample_trajectories, simulation_threads, tail_indices, tail_trajectories)
+from .paths import (SEED_OFFSET, TAIL_ALPHA, TAIL_LIMIT, EvaluationResult, chunk_rollouts, default_workers,
+                    evaluate_policy, inflation_sweep, sample_trajectories, simulation_threads, tail_indices,
+                    tail_trajectories)
 from .statistics import (QUANTILES, Interval, as_count, collision_interval, mean_interval, quantiles, risk_interval,
                          student_t_quantile, summary_fields)
 from .tables import TABLE_ROWS, format_collision, format_interval, inflation_table, markdown, markdown_table
 
-__all__ = ["EvaluationResult", "chunk_rollouts", "default_workers", "evaluate_policy", "inflation_sweep",
+__all__ = ["SEED_OFFSET", "EvaluationResult", "chunk_rollouts", "default_workers", "evaluate_policy", "inflation_sweep",
            "sample_trajectories", "simulation_threads",
            "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories",
            "QUANTILES", "Interval", "as_count", "collision_interval", "mean_interval", "quantiles", "risk_interval",

@@ -4,9 +4,10 @@ Simulates a policy on n fresh noise paths, chunk by chunk, and summarises them w
 statistics of :mod:`.statistics`: the collision rate, the mean cost and ρ(J) with confidence
 intervals, the quantiles; the obstacle-inflation sweep (the paper's Table 2); and the paths the
 figures draw, the costliest tail first. Nothing here writes files (the evaluation command in
-:mod:`risk_control.app.evaluation_run` does). The caller chooses the evaluation ``seed``: it
+:mod:`risk_control.cli.evaluate` does). The caller chooses the evaluation ``seed``: it
 must differ from the training seed, so that the paths are fresh and never the training
-scenarios. May import the engines, the simulation, the risk measures and the foundations.
+scenarios; by default it is the training seed + :data:`SEED_OFFSET`. May import the engines,
+the simulation, the risk measures and the foundations.
 """
 from __future__ import annotations
 
@@ -26,12 +27,17 @@ from tqdm.auto import tqdm
 from ..checks import is_int
 from ..policy import Policy
 from ..risk import Expectation, RiskMeasure
-from ..simulation import NoiseSource, Rollout, fast_rollout, simulate
+from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
 from ..systems.base import System
 from .statistics import Interval, as_count, summary_fields
 
-__all__ = ["EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts", "evaluate_policy",
-           "inflation_sweep", "sample_trajectories", "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices", "tail_trajectories"]
+__all__ = ["SEED_OFFSET", "EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts",
+           "evaluate_policy", "inflation_sweep", "sample_trajectories", "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices",
+           "tail_trajectories"]
+
+# The default evaluation seed is the training seed + SEED_OFFSET: fresh paths, never the training
+# scenarios, and the same ones for every evaluation of a run.
+SEED_OFFSET = 1_000_003
 
 
 @dataclass
@@ -143,7 +149,7 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
         free.append(dw)
         return rollout
 
-    bounds = [(lo, min(lo + chunk_size, n_paths)) for lo in range(0, n_paths, chunk_size)]
+    bounds = chunk_bounds(n_paths, chunk_size)
     if workers == 1:
         for lo, hi in bounds:
             yield lo, hi, run(lo, hi)
