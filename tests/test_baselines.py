@@ -8,8 +8,9 @@ import torch
 
 from problems import open_loop
 from risk_control.algorithms.baselines import BaselineStep, ExactMax, RockafellarUryasev, value_at_risk
+from risk_control.algorithms.methods import METHODS, TrainingMethod, make_method
 from risk_control.engines import weighted_gradient
-from risk_control.risk import CVaR
+from risk_control.risk import Communicator, CVaR
 from risk_control.simulation import NoiseSource, simulate
 from risk_control.simulation.reference import solve_reference
 from risk_control.systems import Unicycle
@@ -162,3 +163,37 @@ def test_ru_refuses_a_threshold_the_optimizer_does_not_hold(problem):
     t = torch.zeros((), dtype=torch.float64, requires_grad=True)
     with pytest.raises(ValueError, match="does not hold threshold"):
         RockafellarUryasev(policy, torch.optim.SGD(policy.parameters(), lr=0.1), ALPHA, t, N)
+
+
+@pytest.mark.parametrize("name", ["gda", "ru", "exact"])
+def test_every_method_builds_from_the_one_signature_steps_and_restores(problem, name):
+    """METHODS maps each name to a TrainingMethod built from the trainer's one call; a step moves the
+    iteration and ζ, and load_state_dict(state_dict()) restores ζ, the iteration and (RU) the threshold."""
+    system, ref, noise = problem
+    policy = _policy(system, ref)
+    gradient, costs = _oracles(system, policy, noise)
+    method = make_method(name, policy, lambda groups: torch.optim.SGD(groups, lr=1e-6), policy.parameter_groups(),
+                         CVaR(ALPHA), N, beta=0.5, cost_oracle=costs)
+    assert isinstance(method, METHODS[name]) and isinstance(method, TrainingMethod) and method.name == name
+    assert method.step_groups == 2 and method.n_total == N and method.zeta.shape == (N,)
+    saved = method.state_dict()
+    step = method.step(gradient, costs)
+    assert method.iteration == 1 and step.zeta.shape == (N,) and not torch.equal(method.zeta, saved["zeta"])
+    method.load_state_dict(saved)
+    assert method.iteration == 0 and torch.equal(method.zeta, saved["zeta"])
+    if name == "ru":
+        assert torch.equal(method.threshold.detach(), saved["threshold"])
+    method.load_state_dict(saved, iteration=5)
+    assert method.iteration == 5
+
+
+def test_the_baselines_refuse_a_sharded_run(problem):
+    """Only GDA runs under torchrun: building a baseline with a 2-process communicator raises."""
+    system, ref, _ = problem
+    policy = _policy(system, ref)
+    for name in ("ru", "exact"):
+        with pytest.raises(ValueError, match=f"method={name} runs in one process"):
+            make_method(name, policy, torch.optim.SGD, policy.parameter_groups(), CVaR(ALPHA), N, beta=0.5,
+                        communicator=Communicator(0, 2), cost_oracle=lambda: None)
+    with pytest.raises(ValueError, match="method='sgd'; expected one of gda, ru, exact"):
+        make_method("sgd", policy, torch.optim.SGD, policy.parameter_groups(), CVaR(ALPHA), N, beta=0.5)

@@ -18,7 +18,7 @@ import torch
 
 from problems import grazing_unicycle
 from risk_control.policy import Policy
-from risk_control.simulation import BLOCK, NoiseSource, block_seed, simulate
+from risk_control.simulation import BLOCK, NoiseSource, block_seed, chunk_bounds, simulate
 from risk_control.systems import Obstacles, System
 
 F64 = torch.float64
@@ -382,3 +382,13 @@ def test_general_noise_matches_additive():
         a = simulate(additive, _zero_policy(additive), noise).terminal
         g = simulate(general, _zero_policy(general), noise).terminal
     torch.testing.assert_close(a, g, rtol=1e-12, atol=1e-14)
+
+
+def test_chunk_bounds_cut_the_paths_in_order():
+    """chunk_bounds cuts [0, n) into consecutive chunks of the given size, the last one shorter, and
+    refuses a size that is not a positive integer."""
+    assert chunk_bounds(5, 2) == [(0, 2), (2, 4), (4, 5)] and chunk_bounds(4, 4) == [(0, 4)]
+    assert chunk_bounds(0, 3) == [] and chunk_bounds(3, 10) == [(0, 3)]
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="chunk_size=.* must be a positive integer"):
+            chunk_bounds(5, bad)
