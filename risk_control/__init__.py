@@ -20,7 +20,7 @@ except PackageNotFoundError:  # run from a source tree that was never installed
 # public name -> the submodule that defines it
 _EXPORTS = {
     "compose_train": "config.compose", "checkpoint_parts": "config.builders", "build_parts": "config.builders",
-    "train": "training.loop", "TrainResult": "training.loop", "TrainingDiverged": "training.run",
+    "train": "training.loop", "TrainResult": "training.result", "TrainingDiverged": "training.safeguard",
     "load_checkpoint": "io.checkpoint", "CheckpointError": "errors", "ConfigError": "errors",
     "evaluate_policy": "evaluation", "EvaluationResult": "evaluation",
     "Policy": "policy", "LinearFeedback": "feedback", "TimeVaryingFeedback": "feedback", "MLPFeedback": "feedback",

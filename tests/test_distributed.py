@@ -1,4 +1,4 @@
-"""Tests of risk_control.risk.distributed: sharded GDA over 2 gloo processes equals one process.
+"""Tests of sharded training (risk_control.risk.communicator): sharded GDA over 2 gloo processes equals one process.
 
 The multi-process tests launch this very file with torchrun (loopback only, a free port):
 ``python -m torch.distributed.run --nproc_per_node=2 tests/test_distributed.py <mode> <dir>``
@@ -28,14 +28,14 @@ from problems import grazing_unicycle
 from risk_control.algorithms.gda import GDA
 from risk_control.cli import evaluate as evaluation_run
 from risk_control.io.checkpoint import load_checkpoint
-from risk_control.training.run import SCALARS
+from risk_control.training.state import SCALARS
 from risk_control.training.loop import train
 from risk_control.engines import weighted_gradient
 from risk_control.evaluation import evaluate_policy
 from risk_control.feedback import MLPFeedback
 from risk_control.policy import Policy
 from risk_control.risk import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, RiskMeasure, WorstCase
-from risk_control.risk.distributed import Communicator, DistributedRisk
+from risk_control.risk import Communicator, DistributedRisk
 from risk_control.simulation import NoiseSource
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -444,7 +444,7 @@ def test_ranks_agree_to_stop_even_when_the_signal_lands_during_the_vote():
     the all-reduce is in flight (after its 0 was sent; the peers saw 0 too) must not make this
     rank stop alone: it answers with the reduced flag, like its peers, and stops at the next vote."""
     from risk_control.training.signals import GracefulStop
-    from risk_control.training.loop import _stop_requested
+    from risk_control.training.signals import stop_requested
 
     stop = GracefulStop()
 
@@ -461,8 +461,8 @@ def test_ranks_agree_to_stop_even_when_the_signal_lands_during_the_vote():
             return tensor.clone()               # the peer's 0 does not raise the max
 
     comm = Voting()
-    assert _stop_requested(stop, comm) is False            # the vote said 0: go on with the peer
-    assert _stop_requested(stop, comm) is True             # the next vote carries the signal
+    assert stop_requested(stop, comm) is False            # the vote said 0: go on with the peer
+    assert stop_requested(stop, comm) is True             # the next vote carries the signal
     assert comm.sent == [0, int(signal.SIGTERM)] and stop.signum == signal.SIGTERM
 
 

@@ -16,7 +16,8 @@ from risk_control.config.compose import CONF_DIR
 from risk_control.figures.costs import cost_density_figure
 from risk_control.figures.policy import gain_figure, policy_figure
 from risk_control.figures.paths import trajectories_figure
-from risk_control.training.loop import stopping_status, train
+from risk_control.training.loop import train
+from risk_control.training.safeguard import stopping_status
 from risk_control.policy import Policy
 from risk_control.systems import Unicycle
 

@@ -71,7 +71,8 @@ def test_saved_targets_keep_resolving(tmp_path):
     from risk_control.systems import Unicycle
 
     old = checkpoint_parts(load_checkpoint(ROOT / "tests" / "data" / "format2_8fb4b20_unicycle.pt"))
-    assert isinstance(old.system, Unicycle) and old.policy.feedforward.shape == (old.system.steps, old.system.control_dim)
+    assert isinstance(old.system, Unicycle)
+    assert old.policy.feedforward.shape == (old.system.steps, old.system.control_dim)
     result = train(compose_train(["scenarios.n_paths=32", "algorithm.iterations=2", "logging.progress=false",
                                   "system.steps=20", "reference.cache=false", "reference.iterations=5",
                                   f"output_dir={tmp_path}"]))

@@ -16,7 +16,8 @@ from risk_control.io.checkpoint import load_checkpoint
 from risk_control.config.builders import build_system
 from risk_control.config.compose import compose_train
 from risk_control.io.reference_cache import CACHE_ENV, reference_digest, reference_for
-from risk_control.training.loop import reference_record, solve_config_reference, train
+from risk_control.training.loop import train
+from risk_control.training.start import reference_record, solve_config_reference
 
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
         "logging.figure_every=0", "logging.n_trajectories=0", "logging.checkpoint_every=0", "reference.iterations=20",

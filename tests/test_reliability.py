@@ -29,11 +29,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.training.run as training_run
+import risk_control.training.problem as training_problem
 from risk_control.cli import evaluate as evaluation_run
 from risk_control.io.checkpoint import load_checkpoint, non_finite_entries
 from risk_control.errors import ConfigError
-from risk_control.training.run import SCALARS, TrainingDiverged
+from risk_control.training.safeguard import TrainingDiverged
+from risk_control.training.state import SCALARS
 from risk_control.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -335,7 +336,7 @@ def test_too_large_a_step_stops_naming_the_iteration_and_keeps_the_last_finite_c
 def _poison_at(monkeypatch, call: int, what: str, snapshot: dict, last: Path):
     """Make the oracle's call number ``call`` (0-based) return a NaN cost or gradient (or nothing
     wrong: "none"); record last.pt's bytes at that moment in ``snapshot``."""
-    real, calls = training_run.weighted_gradient, []
+    real, calls = training_problem.weighted_gradient, []
 
     def oracle(system, policy, *args, **kw):
         rollout = real(system, policy, *args, **kw)
@@ -348,7 +349,7 @@ def _poison_at(monkeypatch, call: int, what: str, snapshot: dict, last: Path):
         calls.append(1)
         return rollout
 
-    monkeypatch.setattr(training_run, "weighted_gradient", oracle)
+    monkeypatch.setattr(training_problem, "weighted_gradient", oracle)
 
 
 @pytest.mark.parametrize("what,named", [("cost", "1 of 64 path costs are not finite"),

@@ -18,10 +18,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
-import risk_control.training.run as training_run
+import risk_control.training.problem as training_problem
 from risk_control.io.checkpoint import load_checkpoint
 from risk_control.config.builders import build_risk, build_system
-from risk_control.training.run import SCALARS, TrainingDiverged
+from risk_control.training.safeguard import TrainingDiverged
+from risk_control.training.state import SCALARS
 from risk_control.training.loop import train
 from risk_control.policy import Policy
 from risk_control.simulation import NoiseSource, simulate
@@ -132,7 +133,7 @@ def test_resume_refuses_other_scenarios(tmp_path, tiny_run):
 def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
     """Ctrl-C in iteration 2 (0-based) ends cleanly: last.pt holds the 2 finished iterations, marked
     interrupted, and the event file is complete enough for TensorBoard to read."""
-    interrupt_on_call(training_run, "weighted_gradient", 3)
+    interrupt_on_call(training_problem, "weighted_gradient", 3)
     result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0"))
     assert result.interrupted and result.iterations == 2
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")

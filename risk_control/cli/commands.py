@@ -174,7 +174,7 @@ def evaluate_command(cfg: DictConfig, run_dir: str | Path) -> str:
 def _train(cfg: DictConfig) -> float:
     from ..io.run_folder import run_lock
     from ..training.loop import train
-    from ..training.run import TrainingDiverged
+    from ..training.safeguard import TrainingDiverged
 
     _begin(_exit_now)
     try:  # one process trains in a run folder at a time: a second resume of it is refused in one line

@@ -36,6 +36,7 @@ from ..config.compose import check_evaluation_memory, checkpoint_paths, validate
 from ..config.schema import MIN_EVALUATION_PATHS
 from ..errors import ConfigError
 from ..evaluation import (
+    SEED_OFFSET,
     TAIL_ALPHA,
     evaluate_policy,
     format_collision,
@@ -48,12 +49,10 @@ from ..evaluation import (
 from ..io.atomic import atomic_write, atomic_write_text
 from ..io.checkpoint import load_checkpoint, resolve_checkpoint_path, run_directory
 from ..io.run_folder import file_log, make_run_dir
-from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
+from ..risk import DEFAULT_TIMEOUT_S, Communicator
 
-__all__ = ["evaluate", "SEED_OFFSET"]
+__all__ = ["evaluate"]
 
-
-SEED_OFFSET = 1_000_003  # default evaluation seed = training seed + this: fresh paths, reproducibly
 
 
 def _slug(label: str, taken: set[str]) -> str:

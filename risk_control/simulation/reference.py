@@ -75,6 +75,13 @@ class Reference:
             out[f.name] = list(value) if isinstance(value, list) else value
         return out
 
+    @classmethod
+    def from_record(cls, record: dict) -> "Reference":
+        """The solve a :meth:`record` (a checkpoint's or the cache's ``reference``) holds; keys that
+        an older record lacks take the field's default."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: (list(v) if isinstance(v, list) else v) for k, v in record.items() if k in names})
+
     def summary(self) -> str:
         return (f"reference: cost {self.cost:.4g}, terminal miss {self.miss_distance:.3g} m, "
                 f"min clearance {self.min_clearance:.3f} r, min wall gap {self.min_wall_gap:.3f} m, "

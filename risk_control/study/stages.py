@@ -41,8 +41,9 @@ from ..io.checkpoint import load_checkpoint
 from ..errors import ConfigError
 from ..config.compose import compose_train
 from ..config.resume import override
-from ..training.run import TrainingDiverged
-from ..training.loop import reference_record, solve_config_reference, train
+from ..training.safeguard import TrainingDiverged
+from ..training.loop import train
+from ..training.start import reference_record, solve_config_reference
 from ..evaluation import EvaluationResult, evaluate_policy, inflation_sweep
 from ..policy import Policy
 from ..risk import CVaR

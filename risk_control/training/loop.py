@@ -1,5 +1,11 @@
 """The training loop: config → parts → GDA iterations → TensorBoard logs and checkpoints.
 
+The loop is the only code that changes a run's :class:`~risk_control.training.state.TrainingState`:
+it builds the state from the :class:`~risk_control.training.problem.TrainingProblem` (and a
+resumed or warm-start checkpoint), steps it, undoes rejected steps through the
+:class:`~risk_control.training.safeguard.Safeguard`, selects the returned iterate and hands the
+state to the :class:`~risk_control.training.writer.RunWriter` to save.
+
 :func:`train` is a plain function of a composed config (conf/train.yaml);
 ``scripts/train.py`` only wraps it with ``@hydra.main``. It is the only place
 that writes files during training, all under ``cfg.output_dir``::
@@ -33,13 +39,8 @@ training objective; the stopping rule ends a run whose ρ has settled. The resul
 it converged and by which criterion. ``warm_start`` begins a run at iteration 0 from a trained
 checkpoint (a retraining); ``train(cfg, reference=...)`` reuses a solved reference.
 
-Data flow: the reference (v_ref, x_ref) is solved once in float64 on the CPU;
-the policy starts at (v_ref, Λ = 0); the N training scenarios (S, N, d) are
-drawn once in the run's dtype and device, keyed by (seed, path); each iteration
-is one ``GDA.step`` whose oracle is :func:`weighted_gradient` on those scenarios.
-
 Under ``torchrun --nproc_per_node=K`` each rank draws and simulates only its
-contiguous shard of the N paths (:mod:`risk_control.risk.distributed`); GDA all-reduces
+contiguous shard of the N paths (:mod:`risk_control.risk.communicator`); GDA all-reduces
 the gradient and makes ζ's projection and every statistic global. Rank 0 alone
 writes TensorBoard and checkpoints; a checkpoint holds the gathered ζ (N,), so a
 run resumes with any K. A collective that waits ``distributed.timeout_s`` (default
@@ -51,188 +52,58 @@ gathered and the last periodic ``last.pt`` stands.
 """
 from __future__ import annotations
 
+import copy
+import logging
 import math
-import re
 import sys
 import threading
 import time
-import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
-from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
-from ..algorithms.schedule import Verdict
-from ..config.builders import Parts, build_feedback, build_parts, build_system
-from ..config.compose import compose_train, validate
-from ..config.resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume, override
-from ..errors import ConfigError, WriteError
-from ..io.atomic import remove_stale_temporaries
-from ..io.checkpoint import load_checkpoint
-from ..io.checkpoint_schema import check_record
+from ..algorithms.methods import make_method
+from ..algorithms.schedule import scale_steps
+from ..config.builders import Parts, build_parts
+from ..config.compose import validate
+from ..errors import WriteError
+from ..io.checkpoint import load_checkpoint, restore_rng_state
 from ..io.reference_cache import reference_for
-from ..io.run_folder import file_log, make_run_dir
-from ..risk.distributed import DEFAULT_TIMEOUT_S, Communicator
-from ..simulation.reference import ReferenceWarning, solve_reference, starts_line
-from .run import TrainingRun
-from .safeguard import Rejected
-from .signals import GracefulStop
+from ..io.run_folder import file_log
+from ..risk import DEFAULT_TIMEOUT_S, Communicator
+from ..simulation.reference import Reference, starts_line
+from .problem import TrainingProblem
+from .result import TrainResult, train_result
+from .safeguard import Rejected, Safeguard, check_state, stopping_status
+from .signals import GracefulStop, stop_requested
+from .start import (
+    check_resume,
+    check_warm_start,
+    reference_record,
+    reference_verdict,
+    resumed_config,
+    solve_config_reference,
+)
+from .state import SCALARS, History, TrainingState
+from .writer import RunWriter, quiet_writer_thread
 
-__all__ = ["train", "TrainResult", "reference_record", "solve_config_reference"]
-
-
-
-@dataclass
-class TrainResult:
-    """What a run produced. ``final`` holds the final policy's figures on the training paths."""
-
-    run_dir: Path
-    checkpoint: Path | None          # final.pt, or last.pt when interrupted (None if nothing to save)
-    iterations: int                  # GDA iterations done
-    final: dict[str, float]          # risk, mean_cost, collision_rate of u_final on the N training paths
-    history: dict[str, list[float]]  # GDAStep.scalars() per iteration
-    reference: dict                  # miss_distance, min_clearance, ... of the reference solve
-    interrupted: bool = False
-    wall_time_s: float = 0.0
-    stop_signal: int | None = None   # the SIGINT / SIGTERM that stopped the run, if one did
-    labels: dict = field(default_factory=dict)  # system, risk, n_paths, dtype, device, rank, world_size
-    convergence: Verdict | None = None  # whether the run converged, and by which criterion (None: interrupted)
-    start: dict = field(default_factory=dict)   # risk, mean_cost, collision_rate of the first iterate
-    best_iteration: int = -1         # the iterate the run returned (selection best), or the last
-    recoveries: int = 0              # too-large steps caught and undone
-    gradient_evaluations: int = 0    # iterations plus the rejected ones
-    times: list = field(default_factory=list)   # wall seconds at the end of each iteration
-    rejected_at: list = field(default_factory=list)  # the history length at each rejected step
-    # the command that evaluates this run (default: risk-control evaluate checkpoint=<run>)
-    evaluate_command: str = ""
-
-    def warnings(self) -> list[str]:
-        """One line each: a run that did not converge, or whose policy collides more than it started."""
-        out = []
-        if self.convergence is not None and not self.convergence.converged:
-            out.append(f"warning: not converged: {self.convergence.criterion}; raise algorithm.iterations "
-                       "or resume= the run")
-        before, after = self.start.get("collision_rate"), self.final.get("collision_rate")
-        if before is not None and after is not None and after > before:
-            out.append(f"warning: the trained policy collides on {100 * after:.3g} % of the training paths, "
-                       f"more than the policy it started from ({100 * before:.3g} %)")
-        return out
-
-    def summary(self) -> str:
-        """One paragraph: what ran, the final figures and where the outputs went."""
-        if self.labels.get("rank", 0) != 0:
-            state = "interrupted" if self.interrupted else "done"
-            return f"rank {self.labels['rank']} of {self.labels['world_size']} {state}; rank 0 reports the run."
-        if not self.final:
-            return (f"Interrupted before the first iteration; outputs in {self.run_dir}, "
-                    f"checkpoint {self.checkpoint or 'none'}.")
-        f, r, lab, s0 = self.final, self.reference, self.labels, self.start
-        head = "Interrupted" if self.interrupted else "Trained"
-        first = (f" (the first iterate: ρ(J) = {s0['risk']:.4g}, collision rate {100 * s0['collision_rate']:.3g} %)"
-                 if {"risk", "collision_rate"} <= s0.keys() else "")
-        verdict = "" if self.convergence is None else (
-            f" {'Converged' if self.convergence.converged else 'Not converged'}: {self.convergence.criterion}; "
-            f"returned iterate {self.best_iteration}"
-            + (f", after {self.recoveries} {'recovery' if self.recoveries == 1 else 'recoveries'} from "
-               "too-large steps" if self.recoveries else "") + ".")
-        return (f"{head} {lab.get('system')} under {lab.get('risk')} for {self.iterations} GDA iterations "
-                f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
-                f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
-                f"{self.wall_time_s:.1f} s. Final policy on the training paths: ρ(J) = {f['risk']:.4g}, "
-                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %{first}.{verdict} "
-                f"Reference: terminal miss {r['miss_distance']:.3g} m, min clearance {r['min_clearance']:.3f} r"
-                f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
-                f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "
-                f"{self.checkpoint if self.checkpoint else 'none'}. Evaluate on fresh paths with: "
-                f"{self.evaluate_command or f'risk-control evaluate checkpoint={self.run_dir}'}")
-
-
-def _say(console: bool):
-    """A note for the run's log file (train.log), also on stderr clear of the progress bar when
-    ``console`` (with the bar on: a run with it off keeps stderr for its one-line errors)."""
-    def say(line: str) -> None:
-        if console:
-            tqdm.write(line, file=sys.stderr)
-        file_log(line)
-    return say
-
-
-def solve_config_reference(cfg: DictConfig, system=None):
-    """The reference solve that the config's ``reference`` group asks for, of ``system`` (default:
-    ``cfg.system`` in float64 on the CPU): a :class:`~risk_control.simulation.reference.Reference`."""
-    system = build_system(cfg.system) if system is None else system
-    with warnings.catch_warnings():  # the record says whether it converged; the run logs it in one line
-        warnings.simplefilter("ignore", ReferenceWarning)
-        return solve_reference(system, continuation=tuple(float(s) for s in cfg.reference.continuation),
-                               iterations=int(cfg.reference.iterations),
-                               solver=str(OmegaConf.select(cfg, "reference.solver", default="lbfgs")))
-
-
-def reference_verdict(record: dict) -> str | None:
-    """One line when the reference solve did not pass its first-order test (None when it did, or
-    for a record written before the test existed)."""
-    if record.get("converged", True):
-        return None
-    return (f"reference: {record.get('solver', 'the solver')} did not converge (‖∇F‖ = "
-            f"{record.get('gradient_norm', float('nan')):.3g} after {record.get('iterations', '?')} iterations, "
-            f"{record.get('gradient_norm', float('nan')) / record.get('initial_gradient_norm', float('nan')):.2g} "
-            "of its value at the last stage's start): v_ref is an iterate, not a solution")
-
-
-def reference_record(ref) -> dict:
-    """The reference solve as a checkpoint stores it (:meth:`Reference.record`)."""
-    return ref.record()
-
-
-def _check_resume(cfg: DictConfig, parts: Parts, resume: dict) -> None:
-    if resume["system"] != parts.system.name:
-        raise ConfigError(f"resume={cfg.resume}: the checkpoint's system is {resume['system']!r}, "
-                          f"the config's is {parts.system.name!r}")
-    check_resume_config(resume["config"], cfg, f"resume={cfg.resume}")
-    _check_payload(cfg, parts, resume, "resume")
-
-
-def _check_payload(cfg: DictConfig, parts: Parts, record: dict, command: str) -> None:
-    """The checkpoint's payload against the schema, with this run's dimensions and feedback module."""
-    check_record(record, OmegaConf.create(record["config"]), command, state_dim=parts.system.state_dim,
-                 control_dim=parts.system.control_dim, feedback=build_feedback(cfg.get("policy"), parts.train_system))
-
-
-_EVENT_SECOND = re.compile(r"events\.out\.tfevents\.(\d+)\.")
-
-
-def _wait_for_a_later_second(tb_dir: Path) -> None:
-    """Sleep (< 1 s) until the clock is past the second in the newest event file's name.
-
-    TensorBoard reads a directory's event files in name order, and a name starts with the
-    second it was created in; a resumed run's purge only works if its file comes last.
-    """
-    seconds = [int(m.group(1)) for p in tb_dir.glob("events.out.tfevents.*") if (m := _EVENT_SECOND.match(p.name))]
-    while seconds and time.time() < max(seconds) + 1:
-        time.sleep(0.05)
+__all__ = ["train"]
 
 
 def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
     """Run GDA as the config says; returns a :class:`TrainResult`. Raises ConfigError on bad input.
 
-    SIGINT / SIGTERM stop cleanly after the current iteration (see the module docstring):
-    ``last.pt`` is written, TensorBoard flushed and closed, and the result has
+    ``reference``: a solved reference's record (:meth:`Reference.record`) to start from instead
+    of the config's solve. SIGINT / SIGTERM stop cleanly after the current iteration (see the
+    module docstring): ``last.pt`` is written, TensorBoard flushed and closed, and the result has
     ``interrupted=True`` and ``stop_signal``. A KeyboardInterrupt raised inside an iteration
     saves ``last.pt`` too, unless the step had begun changing the state.
-    Raises :class:`TrainingDiverged` on non-finite numbers.
+    Raises :class:`~risk_control.training.safeguard.TrainingDiverged` on non-finite numbers.
     """
-    resume = load_checkpoint(cfg.resume) if cfg.get("resume") else None
-    if resume is not None:  # the run's own saved config, with the command line's changes on top
-        # checked as data first: a class it names is imported only if registered or named by this
-        # command's own configs, and no interpolation in it is resolved
-        saved = check_saved_config(resume["config"], f"resume={cfg.resume}", command=cfg)
-        check_record(resume, saved, "resume")  # the payload as data: every key's type, shape, range
-        cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume["config"],
-                               explicit=command_line_keys())
+    cfg, resume = resumed_config(cfg)  # the run's own saved config, with the command line's changes on top
     validate(cfg)
     threads = torch.get_num_threads()
     if cfg.logging.num_threads:
@@ -253,6 +124,36 @@ def train(cfg: DictConfig, reference: dict | None = None) -> TrainResult:
         torch.set_num_threads(threads)  # the thread count is process-wide: give the caller's back
 
 
+def _say(console: bool):
+    """A note for the run's log file (train.log), also on stderr clear of the progress bar when
+    ``console`` (with the bar on: a run with it off keeps stderr for its one-line errors)."""
+    def say(line: str) -> None:
+        if console:
+            tqdm.write(line, file=sys.stderr)
+        file_log(line)
+    return say
+
+
+def _warn(line: str) -> None:
+    tqdm.write(line, file=sys.stderr)
+    file_log(line, logging.WARNING)
+
+
+def _reference(cfg: DictConfig, parts: Parts, comm: Communicator, origin: dict | None, given: dict | None) -> dict:
+    """The reference record the run starts from: a checkpoint's, the caller's, or the cache's solve."""
+    if origin is not None:
+        return origin["reference"]
+    if given is not None:
+        return given
+    say = _say(bool(cfg.logging.progress) and comm.is_main)  # solved once per system and settings, then cached
+    record = reference_for(cfg, parts.system, lambda: reference_record(solve_config_reference(cfg, parts.system)),
+                           say=say)
+    for line in (starts_line(record), reference_verdict(record)):
+        if line is not None:
+            say(line)
+    return record
+
+
 def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None,
            resume: dict | None = None) -> TrainResult:
     """One run, from its parts to its result. It is one function past 60 lines because every write
@@ -261,197 +162,212 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     began = time.perf_counter()
     parts = build_parts(cfg)
     if resume is not None:  # the checkpoint train() read
-        _check_resume(cfg, parts, resume)
+        check_resume(cfg, parts, resume)
     warm = load_checkpoint(cfg.warm_start) if cfg.get("warm_start") and resume is None else None
     if warm is not None:
-        _check_warm_start(cfg, parts, warm)
+        check_warm_start(cfg, parts, warm)
     run_dir = Path(cfg.output_dir)
     labels = {"system": parts.system.name, "risk": repr(parts.risk), "n_paths": int(cfg.scenarios.n_paths),
               "dtype": cfg.scenarios.dtype, "device": str(parts.device), "rank": comm.rank,
               "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
-    writer = _open_writer(run_dir, comm, resume)
+    writer = RunWriter(run_dir, cfg, parts, comm, resume)
     previous_hook = threading.excepthook
-    threading.excepthook = _quiet_writer_thread(previous_hook)
+    threading.excepthook = quiet_writer_thread(previous_hook)
     failed: OSError | None = None
-    run: TrainingRun | None = None
+    state: TrainingState | None = None
     final: dict[str, float] = {}
     checkpoint: Path | None = None
     interrupted = False
     try:
-        origin = resume if resume is not None else warm
-        if origin is not None:
-            reference = origin["reference"]
-        elif reference is None:  # solved once per system and settings, then read from the cache
-            say = _say(bool(cfg.logging.progress) and comm.is_main)
-            reference = reference_for(cfg, parts.system,
-                                      lambda: reference_record(solve_config_reference(cfg, parts.system)), say=say)
-            for line in (starts_line(reference), reference_verdict(reference)):
-                if line is not None:
-                    say(line)
-        run = TrainingRun(cfg, parts, run_dir, writer, reference, resume, comm, warm)
-        run.log.start(None if resume is None else int(resume["iteration"]))
+        reference = _reference(cfg, parts, comm, resume if resume is not None else warm, reference)
+        problem = TrainingProblem(cfg, parts, Reference.from_record(reference), comm)
+        writer.start(problem.reference, reference, None if resume is None else int(resume["iteration"]))
+        state, base_lrs = _initial_state(problem, resume, warm)
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
-        stopped, checkpoint = _iterate(run, cfg, comm, stop)
+        stopped, checkpoint = _iterate(problem, state, writer, base_lrs, stop)
         if stopped:  # every rank agreed to stop after this iteration
             interrupted = True
-            final = {k: run.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in run.metrics}
-            checkpoint = run.save("last.pt", interrupted=True)
+            final = _last_figures(state)
+            checkpoint = writer.save(state, "last.pt", interrupted=True)
         else:
-            final = run.select()
-            run.verdict = run.tracker.verdict(run.stopped_early, stalled=run.stalled)
-            run.metrics = dict(final)
-            run.log_figures(run.final_costs, run.iteration)
-            checkpoint = run.save("final.pt")  # the last collective: rank 0's remaining writes keep no one waiting
-            run.log.final(final, run.iteration, run.verdict, run.returned_iteration, run.tracker.recoveries,
-                          run.history["grad_norm"])
+            final = _select(problem, state)
+            state.verdict = state.safeguard.tracker.verdict(state.stopped_early, stalled=state.stalled)
+            state.metrics = dict(final)
+            writer.log.figures(state.policy, problem.noise, state.final_costs, state.iteration)
+            # the last collective: rank 0's remaining writes keep no one waiting
+            checkpoint = writer.save(state, "final.pt")
+            writer.log.final(final, state.iteration, state.verdict, state.returned_iteration,
+                             state.safeguard.tracker.recoveries, state.history.scalars["grad_norm"])
     except KeyboardInterrupt:
         interrupted = True
-        if run is not None:
-            final = {k: run.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in run.metrics}
+        if state is not None:
+            final = _last_figures(state)
             # see the module docstring: the ranks may be mid-collective; and a half-done step is no state
-            if not comm.distributed and not run.mid_step:
-                checkpoint = run.save("last.pt", interrupted=True)
-            elif checkpoint is None and run.saved_iteration is not None:  # the loop's last periodic one
+            if not comm.distributed and not state.mid_step:
+                checkpoint = writer.save(state, "last.pt", interrupted=True)
+            elif checkpoint is None and writer.saved_iteration is not None:  # the loop's last periodic one
                 checkpoint = run_dir / "checkpoints" / "last.pt"
     except OSError as error:  # TensorBoard's event file or a figure: disk full, a file-size limit
         failed = error
     finally:
-        if writer is not None:
+        if writer.summary is not None:
             try:
                 writer.close()
             except OSError as error:
                 failed = failed or error
             threading.excepthook = previous_hook
     if failed is not None:
-        kept = (f"checkpoints/last.pt (iteration {run.saved_iteration}) is kept" if run is not None
-                and run.saved_iteration is not None else "no checkpoint was written")
+        kept = (f"checkpoints/last.pt (iteration {writer.saved_iteration}) is kept" if state is not None
+                and writer.saved_iteration is not None else "no checkpoint was written")
         raise WriteError(run_dir / "tb", f"the run's logs could not be written ({failed.strerror or failed}); {kept}")
-    return _result(run, run_dir, checkpoint, final, interrupted, reference, time.perf_counter() - began, labels,
+    return train_result(state, run_dir, checkpoint, final, interrupted, reference, time.perf_counter() - began, labels,
                    stop.signum if interrupted else None)
 
 
-def _result(run: TrainingRun | None, run_dir: Path, checkpoint: Path | None, final: dict[str, float],
-            interrupted: bool, reference: dict | None, wall_time_s: float, labels: dict,
-            stop_signal: int | None) -> TrainResult:
-    """The :class:`TrainResult` of a run (``run`` None: stopped before its state was built)."""
-    tracker = run.tracker if run is not None else None
-    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=run.iteration if run else 0,
-                       final=final, history=run.history if run else {}, interrupted=interrupted,
-                       reference={k: v for k, v in (reference or {}).items() if not isinstance(v, Tensor)},
-                       wall_time_s=wall_time_s, labels=labels, stop_signal=stop_signal,
-                       convergence=run.verdict if run is not None else None,
-                       start=dict(tracker.start) if tracker else {},
-                       best_iteration=run.returned_iteration if run else -1,
-                       recoveries=tracker.recoveries if tracker else 0,
-                       gradient_evaluations=(len(run.history["risk"]) + tracker.recoveries) if run else 0,
-                       times=list(run.times) if run else [],
-                       rejected_at=list(tracker.rejected_at) if tracker else [])
+def _last_figures(state: TrainingState) -> dict[str, float]:
+    return {k: state.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in state.metrics}
 
 
-def _open_writer(run_dir: Path, comm: Communicator, resume: dict | None) -> SummaryWriter | None:
-    """Rank 0 makes the run directory, removes a killed predecessor's half-written checkpoint files
-    and opens the TensorBoard writer of ``run_dir/tb``; other ranks write nothing (None). A resume
-    from iteration k drops the steps >= k that were logged after its checkpoint."""
-    if not comm.is_main:
-        return None
-    make_run_dir(run_dir, "output_dir")
-    remove_stale_temporaries(run_dir / "checkpoints")
-    purge_step = None
+def _initial_state(problem: TrainingProblem, resume: dict | None,
+                   warm: dict | None) -> tuple[TrainingState, list[float]]:
+    """The state at the run's first iteration (fresh at (v_ref, Λ = 0), resumed, or warm-started)
+    and the configured step of each scheduled group, which the schedule and the safeguard scale."""
+    cfg, comm, a = problem.cfg, problem.comm, problem.cfg.algorithm
+    policy = problem.initial_policy(resume if resume is not None else warm, resumed=resume is not None)
+    problem.draw_noise()
+    start, stop = problem.shard
+    groups = policy.parameter_groups(a.get("eta_feedforward"), a.get("eta_gain"))
+    method = make_method(str(a.method), policy, problem.parts.optimizer, groups, problem.parts.risk, stop - start,
+                         beta=float(a.beta), gamma=float(a.gamma), beta_scale=str(a.beta_scale), communicator=comm,
+                         cost_oracle=lambda: problem.costs(policy), threshold_lr=float(a.ru_threshold_lr))
+    v_scale, gain_scale = problem.step_scales(policy)
+    if v_scale is not None or gain_scale is not None:
+        params = list(policy.params())
+        scale_steps(method.optimizer, params, [v_scale if v_scale is not None else torch.ones_like(params[0])]
+                    + gain_scale)
+    # the configured steps, before any loaded optimizer state replaces the groups' lr
+    base_lrs = [float(g["lr"]) for g in method.optimizer.param_groups[:method.step_groups]]
+    state = TrainingState(policy, method, Safeguard(cfg.algorithm, comm, problem.shard), History())
     if resume is not None:
-        purge_step = int(resume["iteration"])
-        _wait_for_a_later_second(run_dir / "tb")
-    return SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
+        method.load_state_dict({**resume, "zeta": resume["zeta"][start:stop]})
+        state.history = History.from_checkpoint(resume)
+        if "trainer" in resume:
+            state.safeguard.load_state_dict(resume["trainer"], like=policy.feedforward)
+        if "rng" in resume:
+            restore_rng_state(resume["rng"])
+    elif warm is not None:
+        method.load_state_dict({**warm, "zeta": warm["zeta"][start:stop]}, iteration=0)
+    with torch.no_grad():  # every rank starts from rank 0's u_0, whatever rounding its own solve had
+        for tensor in (*policy.params(), *policy.buffers()):
+            comm.broadcast_(tensor)
+    return state, base_lrs
 
 
-def _iterate(run: TrainingRun, cfg: DictConfig, comm: Communicator, stop: GracefulStop) -> tuple[bool, Path | None]:
+# ------------------------------------------------------------------ the iterations
+def _set_step_sizes(problem: TrainingProblem, state: TrainingState, base_lrs: list[float]) -> None:
+    """Every scheduled group's lr = its configured step × the schedule's factor × the safeguard's shrink."""
+    factor = problem.schedule_factor(state.iteration)
+    for group, base in zip(state.method.optimizer.param_groups, base_lrs):
+        group["lr"] = base * factor * state.safeguard.tracker.lr_scale
+
+
+def _oracles(problem: TrainingProblem, state: TrainingState):
+    """The gradient and cost oracles of one step: the gradient oracle's iterate is checked by the
+    safeguard (:class:`Rejected`) and observed by its tracker before the step may use it."""
+    def gradient(weights: Tensor):
+        rollout = problem.gradient(state.policy, weights)
+        n_total = state.method.n_total
+        risk = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total)
+        start = state.safeguard.start_figures(rollout, risk, n_total)  # the first iterate: unless resumed or warm
+        state.safeguard.tracker.observe(state.iteration, risk, state.snapshot, start)
+        state.mid_step = True
+        return rollout
+
+    return gradient, lambda: problem.costs(state.policy)
+
+
+def _recover(problem: TrainingProblem, state: TrainingState, writer: RunWriter, reason: str, iteration: int,
+             finite: bool = False) -> None:
+    """Back to the best iterate with smaller steps, going on at ``iteration`` (the iterations
+    already logged stay: the count is of steps taken). Without a recovery left: TrainingDiverged;
+    but a ``finite`` rejection in a run that has improved on its start goes back to the best
+    iterate and ends the run there (``stalled``): what it learned is kept."""
+    tracker = state.safeguard.tracker
+    try:
+        tracker.recover(lambda snapshot: state.restore(snapshot, iteration))
+    except RuntimeError:
+        if not (finite and tracker.best_state is not None and tracker.best_iteration > 0):
+            raise state.safeguard.divergence(reason, iteration, problem.cfg.algorithm.eta,
+                                             writer.saved_iteration) from None
+        state.restore(copy.deepcopy(tracker.best_state), iteration)
+        state.stalled = (f"{tracker.failures} steps in a row were undone with no better iterate "
+                         f"between them (the last: {reason})")
+        _warn(f"iteration {state.iteration}: {state.stalled}; the run ends at its best iterate")
+        return
+    writer.log.recovery(tracker.recoveries, state.iteration)
+    _warn(f"iteration {state.iteration}: {reason}; back to iteration {tracker.best_iteration} with "
+          f"the steps × {tracker.lr_scale:g} (recovery {tracker.failures} of "
+          f"{tracker.max_recoveries} in a row, {tracker.recoveries} in all)")
+
+
+def _iterate(problem: TrainingProblem, state: TrainingState, writer: RunWriter, base_lrs: list[float],
+             stop: GracefulStop) -> tuple[bool, Path | None]:
     """The iterations: until the budget, the stopping rule, a safeguard that gave up on a finite
-    best iterate, or a stop that every rank agreed on. A rejected step is undone (``run.recover``).
+    best iterate, or a stop that every rank agreed on. A rejected step is undone (:func:`_recover`).
     Returns whether it was stopped, and the last checkpoint it wrote (None if none)."""
+    cfg, comm = problem.cfg, problem.comm
     total, log = int(cfg.algorithm.iterations), cfg.logging
     checkpoint = None
-    loop_began = time.perf_counter() - (run.times[-1] if run.times else 0.0)
+    gradient, costs = _oracles(problem, state)
+    loop_began = time.perf_counter() - (state.history.times[-1] if state.history.times else 0.0)
     # The budget is a bound, not a goal (the stopping rule ends a settled run sooner): the bar counts
     # iterations against it, with no ETA, and says where the stopping rule stands.
-    with tqdm(total=None, initial=min(run.iteration, total), disable=not (log.progress and comm.is_main),
+    with tqdm(total=None, initial=min(state.iteration, total), disable=not (log.progress and comm.is_main),
               desc=str(cfg.algorithm.method).upper(), unit="it", dynamic_ncols=True,
               bar_format=f"{{desc}}: {{n_fmt}} it (≤ {total:,}) [{{elapsed}}, {{rate_fmt}}{{postfix}}]") as bar:
-        while run.iteration < total and not run.stopped_early and run.stalled is None:
-            if _stop_requested(stop, comm):
+        while state.iteration < total and not state.stopped_early and state.stalled is None:
+            if stop_requested(stop, comm):
                 return True, checkpoint
-            run.set_step_sizes()
-            iteration = run.iteration
+            _set_step_sizes(problem, state, base_lrs)
+            iteration = state.iteration
             try:
-                step = run.method.step(run.oracle, run.cost_oracle)
-                run.check_step(step)
+                step = state.method.step(gradient, costs)
+                check_state(state.method.zeta, state.policy, step.scalars(), SCALARS)  # ζ, u and scalars finite
+                state.mid_step = False
             except Rejected as rejected:
-                run.recover(str(rejected), iteration, finite=rejected.finite)
+                _recover(problem, state, writer, str(rejected), iteration, finite=rejected.finite)
                 continue
-            run.record_step(step, time.perf_counter() - loop_began)
-            done = run.iteration
-            run.metrics = step.scalars()
-            run.stopped_early = run.tracker.converged()
+            scalars = step.scalars()  # built first: the history grows whole
+            state.history.append(scalars, time.perf_counter() - loop_began)
+            writer.log.step(step, scalars, state.safeguard.tracker.best_risk,
+                            state.method.optimizer.param_groups[0]["lr"])
+            done = state.iteration
+            state.metrics = step.scalars()
+            state.stopped_early = state.safeguard.tracker.converged()
             if log.figure_every and done % int(log.figure_every) == 0 and done < total:
-                run.log_figures(step.costs, done)
+                writer.log.figures(state.policy, problem.noise, step.costs, done)
             if log.checkpoint_every and done % int(log.checkpoint_every) == 0:
-                checkpoint = run.save("last.pt")
+                checkpoint = writer.save(state, "last.pt")
             bar.set_postfix_str(f"ρ(J)={step.risk:.4g} |g|={step.grad_norm:.3g} "
-                                f"coll={100 * step.collision_rate:.2f}% | {stopping_status(run.tracker)}",
+                                f"coll={100 * step.collision_rate:.2f}% | {stopping_status(state.safeguard.tracker)}",
                                 refresh=False)
             bar.update(1)
     return False, checkpoint
 
 
-def stopping_status(tracker) -> str:
-    """Where the stopping rule stands, for the progress bar: filling its window, or how much the
-    training ρ moved over the window against the bound that stops the run."""
-    window, seen = int(tracker.window), len(tracker.trace)
-    if window <= 0:
-        return "stop: budget only (window 0)"
-    if seen <= window:
-        return f"stop: window {seen}/{window} it"
-    recent = tracker.trace[-window - 1:]
-    if not all(math.isfinite(r) for r in recent):
-        return "stop: ρ not finite in the window"
-    low, high = min(recent), max(recent)
-    change = (high - low) / max(abs(low), 1e-300)
-    return f"stop: Δρ {100 * change:.3g}% over {window} it (stops < {100 * tracker.rtol:g}%)"
-
-
-def _quiet_writer_thread(previous):
-    """A thread hook that drops the OSError of TensorBoard's writer thread (disk full): the
-    writer raises it again in this thread at its next call, where it ends the run in one line."""
-    def hook(args) -> None:
-        if not (isinstance(args.exc_value, OSError) and type(args.thread).__name__ == "_AsyncWriterThread"):
-            previous(args)
-    return hook
-
-
-def _check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
-    """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
-    risk measure) may differ: that is what a retraining changes."""
-    where = f"warm_start={cfg.warm_start}"
-    check_record(warm, check_saved_config(warm["config"], where, command=cfg), "warm_start")
-    if warm["system"] != parts.system.name:
-        raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
-                          f"{parts.system.name!r}")
-    for key, value in (("system.steps", int(cfg.system.steps)), ("scenarios.n_paths", int(cfg.scenarios.n_paths))):
-        saved = OmegaConf.select(OmegaConf.create(warm["config"]), key)
-        if saved is not None and int(saved) != value:
-            raise ConfigError(f"{where}: {key}={value} differs from the checkpoint's {saved}; the saved "
-                              "policy and ζ have its shape")
-    _check_payload(cfg, parts, warm, "warm_start")
-
-
-def _stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
-    """Whether to stop before the next iteration; under torchrun the ranks agree (one tiny
-    all-reduce), so that all of them stop after the same iteration and can gather ζ to save it."""
-    if not comm.distributed:
-        return stop.signum is not None
-    # The answer is the reduced flag alone, the same on every rank: a signal that lands on this
-    # rank after its own flag was read is counted at the next iteration, not now (deciding on the
-    # local stop.signum here let one rank stop while its peer stepped on, and both waited out
-    # the collective timeout).
-    flag = int(comm.all_reduce_max(torch.tensor([stop.signum or 0], device=comm.device))[0])
-    if flag:
-        stop.signum = stop.signum or flag
-    return flag != 0
+def _select(problem: TrainingProblem, state: TrainingState) -> dict[str, float]:
+    """The returned policy: the final iterate, or (selection ``best``) the iterate of lowest
+    training ρ, u_0 included; returns its figures on the training paths."""
+    risk, n_total, tracker = state.method.risk, state.method.n_total, state.safeguard.tracker
+    final, state.final_costs = problem.training_figures(state.policy, risk, n_total)
+    state.returned_iteration = state.iteration
+    # the tracker itself stays as the iterations left it, so that a resume goes on exactly
+    blown = not math.isfinite(final["risk"])  # the last step was never checked: the safeguard's job too
+    better = tracker.selection == "best" and tracker.best_risk < final["risk"]
+    if tracker.best_state is not None and (blown or better):
+        state.returned_iteration = tracker.best_iteration
+        # a resume goes on from the last iterate (policy, optimizer, ζ), not from the selected one
+        state.last_policy = {k: v.detach().clone() for k, v in state.policy.state_dict().items()}
+        state.policy.load_state_dict(tracker.best_state["policy"])
+        final, state.final_costs = problem.training_figures(state.policy, risk, n_total)
+    return final

@@ -1,24 +1,34 @@
-"""The safeguard's checks of one training iteration: pure functions that raise :class:`Rejected`.
+"""The safeguard of a training run: the checks of each iteration and the best-iterate tracker.
 
 Before a step uses them, the costs of the iterate and the gradient must be finite and its
 training risk not far above the best (:class:`~risk_control.algorithms.schedule.Tracker` decides how far);
-after the step, ζ, the policy and the reported scalars must be finite. A rejected iterate is
-undone by the training loop (risk_control.training.run), which goes back to the best iterate
-with smaller steps.
+after the step, ζ, the policy and the reported scalars must be finite. The checks are pure
+functions that raise :class:`Rejected`; :class:`Safeguard` owns them and the tracker (the best
+iterate, the step scale, the recoveries, the stopping rule). A rejected iterate is undone by the
+training loop (:mod:`risk_control.training.loop`), which goes back to the best iterate with
+smaller steps; a run that cannot recover ends with :class:`TrainingDiverged`.
 """
 from __future__ import annotations
 
 import math
 
 import torch
+from omegaconf import DictConfig
 from torch import Tensor
 
+from ..algorithms.schedule import Tracker
 from ..checks import non_finite
 from ..policy import Policy
-from ..risk.distributed import Communicator
+from ..risk import Communicator, RiskMeasure
+from ..simulation import Rollout
 
-__all__ = ["Rejected", "check_costs", "check_gradient", "check_state"]
+__all__ = ["Rejected", "TrainingDiverged", "Safeguard", "check_costs", "check_gradient", "check_state",
+           "stopping_status"]
 
+
+class TrainingDiverged(RuntimeError):
+    """A cost, gradient, ζ or policy entry became non-finite (a too-large step); the message is
+    one line naming the iteration and the quantity."""
 
 
 class Rejected(Exception):
@@ -66,3 +76,81 @@ def check_state(zeta: Tensor, policy: Policy, scalars: dict[str, float], names: 
     for key, value in scalars.items():
         if key in names and not math.isfinite(value):
             raise Rejected(f"the reported {key} is {value}")
+
+
+class Safeguard:
+    """The checks of each iteration with the best-iterate tracker they feed (module docstring).
+
+    ``comm`` and ``shard`` (this rank's paths) let a checkpoint hold the best iterate's ζ for all
+    N paths, so that a run resumes with any number of processes.
+    """
+
+    def __init__(self, algorithm: DictConfig, comm: Communicator, shard: tuple[int, int]):
+        a = algorithm
+        self.tracker = Tracker(selection=str(a.selection), window=int(a.stopping.window), rtol=float(a.stopping.rtol),
+                               tolerance=float(a.safeguard.tolerance), shrink=float(a.safeguard.shrink),
+                               max_recoveries=int(a.safeguard.max_recoveries), regrow=int(a.safeguard.regrow))
+        self.comm, self.shard = comm, shard
+
+    def check_iterate(self, rollout: Rollout, policy: Policy, risk: RiskMeasure, n_total: int) -> float:
+        """The training risk ρ(J) of the iterate about to be stepped from, once its costs and
+        gradient are finite and ρ is not far above the best; else :class:`Rejected`."""
+        check_costs(rollout.costs, self.comm, n_total)
+        check_gradient(policy)
+        value = float(risk.value(rollout.costs))
+        if not self.tracker.acceptable(value):
+            raise Rejected(f"the training risk ρ(J) = {value:.4g} is more than {self.tracker.tolerance:g} "
+                           f"(relative) above the best, {self.tracker.best_risk:.4g}", finite=True)
+        return value
+
+    def start_figures(self, rollout: Rollout, risk: float, n_total: int) -> dict | None:
+        """ρ, mean cost and collision rate of the run's first iterate (None once it is known:
+        after the first iteration, or when resumed)."""
+        if self.tracker.start:
+            return None
+        sums = self.comm.all_reduce_sum_(torch.stack([rollout.collided.double().sum(), rollout.costs.double().sum()]))
+        return {"risk": risk, "mean_cost": float(sums[1]) / n_total, "collision_rate": float(sums[0]) / n_total}
+
+    def divergence(self, what: str, iteration: int, eta: float, saved_iteration: int | None) -> TrainingDiverged:
+        """The error for a non-finite ``what`` in ``iteration``, naming what is kept on disk."""
+        kept = ("no checkpoint was written" if saved_iteration is None else
+                f"checkpoints/last.pt (iteration {saved_iteration}) is kept as the last finite state")
+        recovered = f" after {self.tracker.recoveries} recoveries" if self.tracker.recoveries else ""
+        return TrainingDiverged(f"iteration {iteration}: {what}; the run diverged{recovered}, try a smaller "
+                                f"algorithm.eta (now {eta}); {kept}")
+
+    def state_dict(self) -> dict:
+        """The tracker's state with the best iterate's ζ gathered (N,): resumable with any K."""
+        state = self.tracker.state_dict()
+        best = state["best_state"]
+        if best is not None and self.comm.distributed:
+            state["best_state"] = {**best, "method": {**best["method"],
+                                                      "zeta": self.comm.all_gather(best["method"]["zeta"])}}
+        return state
+
+    def load_state_dict(self, state: dict, like: Tensor) -> None:
+        """A saved tracker state, its best iterate's ζ cut to this rank's shard, in ``like``'s dtype and device."""
+        best = state.get("best_state")
+        if best is not None:
+            start, stop = self.shard
+            move = {"dtype": like.dtype, "device": like.device}
+            best = {"policy": {k: v.to(**move) for k, v in best["policy"].items()},
+                    "method": {**best["method"], "zeta": best["method"]["zeta"][start:stop].to(**move)}}
+            state = {**state, "best_state": best}
+        self.tracker.load_state_dict(state)
+
+
+def stopping_status(tracker) -> str:
+    """Where the stopping rule stands, for the progress bar: filling its window, or how much the
+    training ρ moved over the window against the bound that stops the run."""
+    window, seen = int(tracker.window), len(tracker.trace)
+    if window <= 0:
+        return "stop: budget only (window 0)"
+    if seen <= window:
+        return f"stop: window {seen}/{window} it"
+    recent = tracker.trace[-window - 1:]
+    if not all(math.isfinite(r) for r in recent):
+        return "stop: ρ not finite in the window"
+    low, high = min(recent), max(recent)
+    change = (high - low) / max(abs(low), 1e-300)
+    return f"stop: Δρ {100 * change:.3g}% over {window} it (stops < {100 * tracker.rtol:g}%)"

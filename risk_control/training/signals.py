@@ -8,6 +8,10 @@ from __future__ import annotations
 import signal
 import threading
 
+import torch
+
+from ..risk import Communicator
+
 
 def signal_exit_code(signum: int) -> int:
     """The shell's convention for a process stopped by signal ``signum``: 128 + signum."""
@@ -50,3 +54,16 @@ class GracefulStop:
             signal.signal(signum, handler)
         self._previous.clear()
         return False
+
+
+def stop_requested(stop: GracefulStop, comm: Communicator) -> bool:
+    """Whether to stop before the next iteration; under torchrun the ranks agree (one tiny
+    all-reduce of the largest signal number), so that all of them stop after the same iteration
+    and can gather ζ to save it. The answer is the reduced flag alone, the same on every rank: a
+    signal that lands on a rank after its flag was read counts at the next iteration."""
+    if not comm.distributed:
+        return stop.signum is not None
+    flag = int(comm.all_reduce_max(torch.tensor([stop.signum or 0], device=comm.device))[0])
+    if flag:
+        stop.signum = stop.signum or flag
+    return flag != 0

@@ -1,0 +1,128 @@
+"""What a training run optimises, fixed for its whole length: the problem and its oracles.
+
+:class:`TrainingProblem` holds the config, the built parts, the reference solve and this rank's
+training scenarios (S, N_rank, d), drawn once in the run's dtype and device and keyed by (seed,
+path). It answers questions about a policy without changing it: the costs (:meth:`costs`), the
+weighted gradient into the policy's ``.grad`` (:meth:`gradient`), the figures on the training
+paths (:meth:`training_figures`), the starting policy and the step sizes of each iteration.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from omegaconf import DictConfig
+from torch import Tensor
+
+from ..algorithms.schedule import lr_factor, problem_scales
+from ..config.builders import Parts, build_feedback
+from ..engines import weighted_gradient
+from ..policy import Policy
+from ..risk import Communicator, CVaR, RiskMeasure
+from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
+from ..simulation.reference import Reference
+
+__all__ = ["TrainingProblem", "CVAR_05"]
+
+CVAR_05 = CVaR(0.05)  # reported beside the training risk, whatever the risk measure
+
+
+class TrainingProblem:
+    """The config, the parts, the reference and this rank's training paths (module docstring)."""
+
+    def __init__(self, cfg: DictConfig, parts: Parts, reference: Reference, comm: Communicator):
+        self.cfg, self.parts, self.reference, self.comm = cfg, parts, reference, comm
+        self.n_paths = int(cfg.scenarios.n_paths)
+        self.shard = comm.shard(self.n_paths)  # this rank's paths; all N in one process
+        self.system = parts.train_system
+        self.scheme = str(cfg.scenarios.scheme)
+        self.noise: Tensor | None = None
+
+    def initial_policy(self, start: dict | None, resumed: bool) -> Policy:
+        """(v_ref, Λ = 0) with the config's feedback; ``start`` a checkpoint record whose policy it
+        takes (a resume goes on from the last iterate, a warm start from the returned policy)."""
+        dtype, device = self.parts.dtype, self.parts.device
+        policy = Policy(self.reference.feedforward.to(dtype=dtype, device=device),
+                        self.reference.states.to(dtype=dtype, device=device), self.system.horizon,
+                        feedback=build_feedback(self.cfg.get("policy"), self.system))
+        if start is not None:
+            state = start.get("last_policy", start["policy"]) if resumed else start["policy"]
+            policy.load_state_dict({k: v.to(dtype=dtype, device=device) for k, v in state.items()})
+        return policy
+
+    def draw_noise(self) -> None:
+        """This rank's training scenarios, once."""
+        start, stop = self.shard
+        self.noise = NoiseSource.for_system(self.system, int(self.cfg.scenarios.seed)).increments(
+            start, stop, dtype=self.parts.dtype, device=self.parts.device)
+
+    # -------------------------------------------------------------- oracles (the policy is only read)
+    def costs(self, policy: Policy) -> Rollout:
+        """The costs of ``policy`` on this rank's training paths, without a gradient."""
+        with torch.no_grad():
+            return fast_rollout(self.system, policy, self.noise, self.scheme)
+
+    def gradient(self, policy: Policy, weights: Tensor) -> Rollout:
+        """∂/∂(v, λ) of mean(weights · J) accumulated into ``policy``'s ``.grad``; the rollout's costs."""
+        a = self.cfg.algorithm
+        return weighted_gradient(self.system, policy, self.noise, weights, scheme=self.scheme,
+                                 chunk_size=a.chunk_size, engine=a.engine)
+
+    def training_figures(self, policy: Policy, risk: RiskMeasure, n_total: int) -> tuple[dict[str, float], Tensor]:
+        """ρ, mean cost, collision rate and CVaR₀.₀₅ of ``policy`` on the N training paths, and its
+        costs on this rank's. A path with a non-finite cost (an iterate the safeguard would undo)
+        makes ρ, the mean and the CVaR infinite."""
+        chunk = self.cfg.algorithm.chunk_size or self.noise.shape[1]
+        costs, hits = [], []
+        with torch.no_grad():
+            for lo, hi in chunk_bounds(self.noise.shape[1], chunk):
+                roll = simulate(self.system, policy, self.noise[:, lo:hi], scheme=self.scheme)
+                costs.append(roll.costs)
+                hits.append(roll.collided)
+        final_costs, hits = torch.cat(costs), torch.cat(hits)
+        bad = (~torch.isfinite(final_costs)).double().sum()
+        sums = self.comm.all_reduce_sum_(torch.stack([final_costs.double().sum(), hits.double().sum(), bad]))
+        if float(sums[2]) > 0:
+            return ({"risk": math.inf, "mean_cost": math.inf, "collision_rate": float(sums[1]) / n_total,
+                     "cvar_05": math.inf}, final_costs)
+        return ({"risk": float(risk.value(final_costs)), "mean_cost": float(sums[0]) / n_total,
+                 "collision_rate": float(sums[1]) / n_total, "cvar_05": float(CVAR_05.value(final_costs, self.comm))},
+                final_costs)
+
+    # -------------------------------------------------------------- step sizes
+    def step_scales(self, policy: Policy) -> tuple[Tensor | None, list[Tensor] | None]:
+        """Per-entry step multipliers of v and of each feedback parameter, or (None, None): none at all.
+
+        ``step_scale`` other than absolute scales v and each gain matrix of a feedback linear in δ
+        (Λ_j, (.., m, n)) by the problem's scales; the parameters of any other feedback step by the
+        module's ``step_scale`` (1 unless it says otherwise), in every mode."""
+        step_scale = str(self.cfg.algorithm.step_scale)
+        feedback = policy.feedback_params()
+        module_scale = float(getattr(policy.feedback, "step_scale", 1.0))
+        affine = policy.gain_schedule() is not None
+        if step_scale == "absolute":
+            if affine or module_scale == 1.0:
+                return None, None
+            return None, [torch.full_like(p, module_scale) for p in feedback]
+        v_scale, gain_scale = self._problem_scales(min(self.n_paths, 256), per_state=step_scale == "problem")
+        return v_scale, [gain_scale if affine and p.shape[-2:] == gain_scale.shape else torch.full_like(p, module_scale)
+                         for p in feedback]
+
+    def _problem_scales(self, n: int, per_state: bool) -> tuple[Tensor, Tensor]:
+        """:func:`~risk_control.algorithms.schedule.problem_scales` of the open loop (v_ref, Λ = 0) on training
+        paths 0..n-1: the same on every rank and on resume, whatever the policy is now."""
+        dtype, device = self.parts.dtype, self.parts.device
+        v_ref = self.reference.feedforward.to(dtype=dtype, device=device)
+        x_ref = self.reference.states.to(dtype=dtype, device=device)
+        noise = NoiseSource.for_system(self.system, int(self.cfg.scenarios.seed)).increments(0, n, dtype=dtype,
+                                                                                               device=device)
+        with torch.no_grad():
+            states = simulate(self.system, Policy(v_ref, x_ref, self.system.horizon), noise, scheme=self.scheme,
+                              keep_states=True).states
+        deviations = torch.nan_to_num(states - x_ref[:, None, :], nan=0.0, posinf=0.0, neginf=0.0)
+        return problem_scales(v_ref, deviations, per_state)
+
+    def schedule_factor(self, iteration: int) -> float:
+        """The step-size schedule's factor at ``iteration`` of the configured budget."""
+        s = self.cfg.algorithm.schedule
+        return lr_factor(str(s.name), iteration, int(self.cfg.algorithm.iterations), float(s.fraction))
