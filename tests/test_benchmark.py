@@ -1,63 +1,72 @@
-"""scripts/benchmark.py's evaluation section: every row does the work it names, and the
-table prints whichever sections were measured.
+"""benchmarks/benchmark.py, run as a command on a tiny size: its evaluation section's rows do the
+work they name, the table prints whichever sections were measured, and the parser checks the
+sections.
 
 Timings are never asserted (a slow machine must not fail a test): the rows are checked for
 the work they do, the table for what it reports.
 """
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-import benchmark  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "benchmark.py"
+PATHS, CHUNK = 3000, 1000
 
-from risk_control.evaluation import evaluate_policy  # noqa: E402
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 @pytest.fixture(scope="module")
-def problem():
-    return benchmark.make_problem(20)
+def evaluation(tmp_path_factory):
+    """An evaluation-only run (--sections evaluation) of the open loop on 20 steps: its JSON and stdout."""
+    out = tmp_path_factory.mktemp("benchmark") / "bench.json"
+    proc = _run("--sections", "evaluation", "--quick", "--open-loop", "--steps", "20", "--threads", "1",
+                "--eval-paths", str(PATHS), "--eval-chunk", str(CHUNK), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(out.read_text()), proc.stdout
 
 
-def test_the_project_row_is_evaluate_policys_simulation(problem):
-    """The project's evaluation row counts the collisions that evaluate_policy counts on the
-    same paths (its chunk pipeline, without the statistics), and the plain loop agrees with it."""
-    system, policy = problem
-    policy = benchmark.Policy(policy.feedforward, policy.reference, system.horizon, gain=policy.gain * 0)
-    n = 3000
-    expected = evaluate_policy(system, policy, n_paths=n, seed=benchmark.EVAL_SEED, chunk_size=1000).collisions
-    assert expected > 0  # open loop: the noise alone makes some paths collide
-    assert benchmark.eval_pass("adjoint", system, policy, n, 1000) == expected / n
-    assert benchmark.eval_pass("plain", system, policy, n, 1000) == expected / n
-    for noise_only in ("noise", "noise_workers"):
-        assert benchmark.eval_pass(noise_only, system, policy, 2500, 1000) == 0.0
+def test_every_simulating_row_counts_the_same_collisions(evaluation):
+    """The project's row (evaluate_policy's chunk_rollouts, without the statistics), simulate and
+    the plain loop over the system's methods count the same collisions on the same fresh paths;
+    the open loop makes some of them collide, so the check is not vacuous. The noise rows simulate
+    nothing."""
+    results, _ = evaluation
+    rates = results["evaluation"]["collision_rate"]
+    assert results["open_loop"] and results["evaluation"]["paths"] == PATHS
+    assert rates["adjoint"] > 0
+    assert rates["autograd"] == rates["adjoint"] and rates["plain"] == rates["adjoint"]
+    assert rates["noise"] == rates["noise_workers"] == 0.0
 
 
-def test_the_table_prints_the_sections_that_were_measured():
-    """An evaluation-only run (--sections evaluation) prints its rows and each share of the
-    noise rates; the missing sections are left out, not a KeyError."""
-    row = lambda rate: {"seconds": 1.0, "rate": rate, "rate_min": rate, "rate_max": rate,  # noqa: E731
-                        "cpu_seconds": 1.0}
-    results = {"machine": {"cpu": "cpu", "cores": 2}, "threads": 2, "omp_wait_policy": "unset", "torch": "2",
-               "date": "today", "load_average_start": (0.5, 0.5, 0.5), "training": {},
-               "evaluation": {"paths": 10, "chunk": 5, "workers": 2,
-                              "methods": {"adjoint": row(30e6), "plain": row(5e6), "noise": row(50e6),
-                                          "noise_workers": row(100e6)}}}
-    table = benchmark.table(results)
-    assert "evaluation, N = 10 in chunks of 5, 2 worker(s)" in table and "training memory" not in table
-    assert "(0.60 of the noise rate, 0.30 of the workers' noise rate)" in table
-    assert "6.0×" in table  # vs the plain loop
+def test_the_table_prints_the_sections_that_were_measured(evaluation):
+    """An evaluation-only run prints its rows, each share of the noise rates and the ratio to the
+    plain loop; the sections not measured are left out, not a KeyError."""
+    results, stdout = evaluation
+    table = results["table"]
+    assert table in stdout
+    workers = results["evaluation"]["workers"]
+    assert f"evaluation, N = {PATHS} in chunks of {CHUNK}, {workers} worker(s)" in table
+    assert "training, N =" not in table and "training memory" not in table
+    project = next(line for line in table.splitlines() if "evaluate_policy's chunk_rollouts" in line)
+    assert "of the noise rate, " in project and "of the workers' noise rate)" in project
+    assert "×" in project  # vs the plain loop
 
 
-def test_the_sections_are_checked_by_the_parser(capsys):
+def test_the_sections_are_checked_by_the_parser():
     """--sections takes training, evaluation, memory and reference only: another name exits with usage
     code 2 and one line naming it and the choices."""
-    with pytest.raises(SystemExit) as stop:
-        benchmark.main(["--sections", "speed"])
-    assert stop.value.code == 2
-    message = capsys.readouterr().err.strip().splitlines()[-1]
+    proc = _run("--sections", "speed")
+    assert proc.returncode == 2
+    message = proc.stderr.strip().splitlines()[-1]
     assert "--sections: invalid choice: 'speed'" in message  # the choices' quoting varies with Python
     assert all(name in message for name in ("training", "evaluation", "memory"))

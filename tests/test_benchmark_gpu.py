@@ -1,4 +1,4 @@
-"""scripts/benchmark_gpu.py, the command to run when a GPU is lent, runs its whole path here on the CPU.
+"""benchmarks/benchmark_gpu.py, the command to run when a GPU is lent, runs its whole path here on the CPU.
 
 Without a GPU these tests check that the device-generic code (problem on the device, every
 method's agreement with the adjoint engine, the evaluation rows, the table, the atomic JSON)
@@ -16,7 +16,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "scripts" / "benchmark_gpu.py"
+SCRIPT = ROOT / "benchmarks" / "benchmark_gpu.py"
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

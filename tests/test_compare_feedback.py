@@ -1,4 +1,4 @@
-"""scripts/compare_feedback.py's publishing, and the results.md sections it shares with the study.
+"""risk_control.study.feedback_comparison's publishing, and the results.md sections it shares with the study.
 
 The comparison's verdict is computed from its records (which feedback has the lowest
 out-of-sample CVaR_0.05, at how many seeds it beats the linear gain, and each gain, penalty and
@@ -9,23 +9,20 @@ study's use of them in tests/test_reproduce.py.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from risk_control.evaluation import EvaluationResult, Interval
-from risk_control.study.report import FEEDBACK_HEADING, carry_sections, markdown_section, with_section
+from risk_control.study import feedback_comparison
+from risk_control.study.feedback_comparison import FEEDBACK_HEADING
+from risk_control.study.reproduce import CARRIED_SECTIONS
+from risk_control.study.results_page import carry_sections, markdown_section, with_section
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("compare_feedback", ROOT / "scripts" / "compare_feedback.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _record(system: str, feedback: str, seed: int, cvar: float, collision: float, gain: float = 1.0,
@@ -52,7 +49,7 @@ RECORDS = [
 
 
 def test_verdict_names_the_winner_its_seeds_and_the_ratios():
-    lines = _script().verdict(RECORDS)
+    lines = feedback_comparison.verdict(RECORDS)
     head = lines[0]
     assert head.startswith("- **unicycle** (3 seeds): the lowest out-of-sample CVaR₀.₀₅ is **time_varying**'s, 0.9 ")
     assert "(linear 1, lower at 2 of 3 seeds; mlp 0.95, lower at 2 of 3 seeds)" in head
@@ -65,7 +62,7 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
 
 
 def test_verdict_without_a_linear_row_names_the_winner_only():
-    lines = _script().verdict([r for r in RECORDS if r["feedback"] != "linear"])
+    lines = feedback_comparison.verdict([r for r in RECORDS if r["feedback"] != "linear"])
     assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]
     assert lines[0].endswith("the fewest collisions, **mlp**'s: 0.1 % (3 of 3,000 paths).")
     assert "linear" not in lines[0]
@@ -75,7 +72,7 @@ def test_verdict_without_a_linear_row_names_the_winner_only():
 def test_the_linear_rows_are_checked_against_the_studys_table():
     """Equal collision counts and CVaR at both (system, seed) pairs the study has; one changed
     count makes it 1 of 2; no shared pair, no line."""
-    module = _script()
+    module = feedback_comparison
     linear = [r for r in RECORDS if r["feedback"] == "linear"]
     table1 = [{"system": "unicycle", "seed": seed, "key": "gda_a0.05", "collisions": 2,
                "cvar_05": 1.0} for seed in (1, 2)] + [{"system": "unicycle", "seed": 1, "key": "gda_a1",
@@ -102,19 +99,20 @@ def test_section_helpers_replace_append_and_refuse():
 
 
 def test_carry_sections_keeps_the_comparison_and_drops_the_old_study():
+    assert FEEDBACK_HEADING in CARRIED_SECTIONS  # the study's publishing carries the comparison's section
     old = f"# old\n\n## Checks\n\nstale\n\n{FEEDBACK_HEADING}\n\nkept\n"
     new = "# new\n\n## Checks\n\nfresh\n"
-    assert carry_sections(old, new) == new + f"\n{FEEDBACK_HEADING}\n\nkept\n"
-    assert carry_sections("", new) == new  # nothing published before
+    assert carry_sections(old, new, CARRIED_SECTIONS) == new + f"\n{FEEDBACK_HEADING}\n\nkept\n"
+    assert carry_sections("", new, CARRIED_SECTIONS) == new  # nothing published before
     own = new + f"\n{FEEDBACK_HEADING}\n\nits own\n"
-    assert carry_sections(old, own) == own  # a section the new file has is not overwritten
+    assert carry_sections(old, own, CARRIED_SECTIONS) == own  # a section the new file has is not overwritten
 
 
 def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     """--publish replaces docs/results.md's feedback section (the rest stays byte for byte) and
     writes feedback_comparison.md, from the finished records (no training here: _run is the
     records' lookup); a second publish gives the same file."""
-    module = _script()
+    module = feedback_comparison
     lookup = {(r["system"], r["feedback"], r["seed"]): r for r in RECORDS}
     monkeypatch.setattr(module, "_run", lambda system, feedback, seed, root, n_paths: lookup[(system, feedback, seed)])
     docs, out = tmp_path / "docs", tmp_path / "out"
@@ -124,7 +122,7 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     study = "# Results\n\n## Checks\n\nok\n"
     (docs / "results.md").write_text(study + f"\n{FEEDBACK_HEADING}\n\nan old comparison\n")
     args = ["--systems", "unicycle", "--seeds", "1", "2", "3", "--out", str(out), "--publish", str(docs)]
-    assert module.main(args) == 0
+    assert module.main(args, invoked_as="python scripts/compare_feedback.py") == 0
     results = (docs / "results.md").read_text()
     assert results.startswith(study + "\n" + FEEDBACK_HEADING) and "an old comparison" not in results
     section = markdown_section(results, FEEDBACK_HEADING)
@@ -136,4 +134,14 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     assert json.loads((out / "results.json").read_text()) == [lookup[(s, f, k)] for k in (1, 2, 3)
                                                               for s in ("unicycle",)
                                                               for f in ("linear", "time_varying", "mlp")]
-    assert module.main(args) == 0 and (docs / "results.md").read_text() == results
+    assert module.main(args, invoked_as="python scripts/compare_feedback.py") == 0
+    assert (docs / "results.md").read_text() == results
+
+
+def test_the_script_is_the_modules_main():
+    """scripts/compare_feedback.py and ``python -m risk_control.study.feedback_comparison`` run the
+    same command line (here refusing too few paths before any training)."""
+    for command in ([str(ROOT / "scripts" / "compare_feedback.py")], ["-m", "risk_control.study.feedback_comparison"]):
+        proc = subprocess.run([sys.executable, *command, "--paths", "10"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 2 and "--paths=10; expected at least 20" in proc.stderr, proc.stderr

@@ -22,7 +22,11 @@ from risk_control.io.checkpoint import load_checkpoint
 from risk_control.errors import ConfigError
 from risk_control.config.builders import checkpoint_parts
 from risk_control.evaluation import EvaluationResult, Interval, collision_interval
-from risk_control.study.report import FEEDBACK_HEADING, SystemOutcome, checks, environment, seed_checks, settling
+from risk_control.study.claims import checks, seed_checks
+from risk_control.study.feedback_comparison import FEEDBACK_HEADING
+from risk_control.study.outcome import SystemOutcome
+from risk_control.study.results_page import environment
+from risk_control.study.tables import settling
 from risk_control.study.reproduce import _validate
 from risk_control.study.stages import gamma_values, key_of
 
@@ -33,7 +37,7 @@ FIGURES = [f"fig{i}_{kind}_{s}.png" for s in SYSTEMS
            for i, kind in ((1, "gradient_norm"), (2, "trajectories"), (3, "cost_density"), (4, "cost_tail"),
                            (5, "policy"))]
 FEEDBACK_SECTION = f"{FEEDBACK_HEADING}\n\nwritten by scripts/compare_feedback.py --publish\n\n### a table\n\n| a |"
-TIMEOUT = 600  # generous: the tiny study takes ~15 s alone, minutes on a loaded 2-core machine
+TIMEOUT = 600  # generous: on a loaded machine the tiny study runs many times slower than alone
 
 
 def _run(*overrides: str, preset: str = "test") -> subprocess.CompletedProcess:
@@ -129,7 +133,7 @@ def _stop_bound(startup_s: float, floor_s: float) -> float:
     """How long a stop may take, from the startup just measured: ``floor_s`` (the promise, on an
     idle machine), or the startup when the machine is so loaded that starting took longer than
     that. Stopping computes nothing new and imports nothing, so under the same load it takes
-    less than the start did: seconds on an idle 2-core machine, where the startup is ~15-30 s."""
+    less than the start did (a stop takes seconds on an idle machine, a small part of the startup)."""
     return max(floor_s, startup_s)
 
 

@@ -16,7 +16,7 @@ after a warm-started retraining. Then write, under the run directory::
     results.md                     all of it, with machine, versions, commit and command
 
 ``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``; the published
-results.md keeps the sections another command writes there (report.CARRIED_SECTIONS: the feedback comparison).
+results.md keeps the sections another command writes there (CARRIED_SECTIONS: the feedback comparison).
 ``resume=true`` (the latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
 """
 from __future__ import annotations
@@ -43,12 +43,19 @@ from ..errors import ConfigError
 from ..config.compose import check_evaluation_memory, validate
 from ..config.schema import MAX_SEED, MIN_EVALUATION_PATHS
 from ..config.resume import describe_changes, load_file_config, resume_changes
-from ..config.fields import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts, check
+from ..config.check import check
+from ..config.fields import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts
 from ..evaluation import sample_trajectories, tail_trajectories
-from .report import (Check, SystemOutcome, alpha_label, baseline_table, carry_sections, csv_text, environment,
-                     figures, results_markdown, seed_checks, settings_lines, table1, table2)
+from .claims import Check, seed_checks
+from .feedback_comparison import FEEDBACK_HEADING
+from .figures import figures
+from .outcome import SystemOutcome, alpha_label
+from .results_page import carry_sections, environment, results_markdown, settings_lines
+from .tables import baseline_table, csv_text, table1, table2
 from .stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
 
+# The results.md sections that another command writes, which publishing the study carries over.
+CARRIED_SECTIONS = (FEEDBACK_HEADING,)
 # Keys that may differ between a run and its resumption: they change no number.
 FREE_ON_RESUME = ("resume", "publish", "docs_dir", "progress", "num_threads", "jobs", "strict", "run_dir", "command")
 
@@ -368,8 +375,9 @@ def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutco
     if cfg.publish:
         docs = Path(cfg.docs_dir)
         (docs / "figures").mkdir(parents=True, exist_ok=True)
-        published = docs / "results.md"  # keeps the sections another command owns (report.CARRIED_SECTIONS)
-        atomic_write_text(published, carry_sections(published.read_text() if published.is_file() else "", markdown))
+        published = docs / "results.md"  # keeps the sections another command owns (CARRIED_SECTIONS)
+        atomic_write_text(published, carry_sections(published.read_text() if published.is_file() else "", markdown,
+                                                     CARRIED_SECTIONS))
         for name in names:
             shutil.copyfile(root / "figures" / name, docs / "figures" / name)
         (docs / "tables").mkdir(exist_ok=True)  # every seed's values, behind the mean ± sd cells

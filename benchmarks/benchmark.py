@@ -1,11 +1,11 @@
 """Throughput and memory of risk_control against torchsde and a plain autograd loop (System B, float32).
 
-    python scripts/benchmark.py --out results.json          # the full run (minutes on 2 cores)
-    python scripts/benchmark.py --quick                     # a smoke run (well under a minute)
-    python scripts/benchmark.py --sections evaluation       # the evaluation alone (minutes)
-    python scripts/benchmark.py --sections reference        # the reference solvers alone
+    python benchmarks/benchmark.py --out results.json          # the full run (minutes)
+    python benchmarks/benchmark.py --quick                     # a smoke run (about a minute)
+    python benchmarks/benchmark.py --sections evaluation       # the evaluation alone
+    python benchmarks/benchmark.py --sections reference        # the reference solvers alone
 
-One run measures, interleaved on the same machine and the same work (Astrobee,
+One run measures, interleaved on the same machine and the same work (the package's Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
 
 - training: forward + backward sample-steps/s of (a) the project's adjoint
@@ -15,14 +15,16 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
   its output; (c) a per-step autograd loop written the obvious way;
 - evaluation: forward-only sample-steps/s over 10^6 fresh paths in chunks,
   noise generation, costs and collision checks included (the project's row runs
-  evaluate_policy's chunk_rollouts: two workers on a 2-core CPU), against its ceiling, the
+  evaluate_policy's chunk_rollouts, with its worker threads), against its ceiling, the
   noise alone drawn as one stream, and the noise alone drawn by the same workers;
 - memory: peak RSS per sample-step of one training step, each in a fresh process (3 of them).
 
-The baselines (b) and (c) share one set of straightforward formulas (drift by
-``torch.stack``, obstacle potential by the (N, J, 2) broadcast), so their gap is
-the framework alone. Timings are medians over repeats after a warm-up; every
-method's costs are checked against the adjoint engine's first.
+The baselines (b) and (c) call the system's own public methods (``drift``, ``diffusion``,
+``running_cost``, ``terminal_cost``, ``collides``), as a user who writes the loop by hand does, so
+every row simulates the same model: a ratio to (b) or (c) is what the project's engine gains over
+that hand-written loop, and (b) against (c) is torchsde's own cost. Timings are medians over
+repeats after a warm-up; every method's costs are checked against the adjoint engine's first,
+and each evaluation row's collision rate is recorded (the rows that simulate count the same).
 """
 from __future__ import annotations
 
@@ -97,58 +99,38 @@ def make_weights(n_paths: int) -> torch.Tensor:
     return 2.0 * torch.rand(n_paths, generator=torch.Generator().manual_seed(2), dtype=DTYPE)
 
 
-# ----- (c) the plain loop, and the formulas both baselines share ---------------
-class Plain:
-    """System B's drift and costs written the obvious way, independent of the library."""
+# ----- (c) the plain loop, and what both baselines share --------------------------
+# Both baselines step the package's own Astrobee through its public System methods (drift,
+# diffusion, running_cost, terminal_cost, collides): the code a user writes by hand around the
+# library's model, with autograd recording every step. The project's engines run the same model
+# through their own sweeps, so each ratio measures the engine, not a different model.
+def penalty(system: Astrobee, feedforward: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+    """c_v Δt Σ_k |v_k|² + c_λ |Λ|²: the controls' price in every path's cost."""
+    return system.feedforward_weight * system.dt * (feedforward**2).sum() + system.gain_weight * (gain**2).sum()
 
-    def __init__(self, system: Astrobee):
-        ob = system.obstacles
-        self.dt, self.steps, self.x0, self.sigma = system.dt, system.steps, system.x0, system.sigma
-        self.q, self.w_obs = system.tracking_weight, system.obstacle_weight
-        self.c_v, self.c_gain = system.feedforward_weight, system.gain_weight
-        self.mass, self.inertia = system.mass, system.inertia
-        self.centers, self.radii, self.margin = ob.centers, ob.effective_radii, ob.margin
-        self.y_max, self.wall_weight, self.wall_offset = ob.y_max, ob.wall_weight, ob.wall_offset
 
-    def drift(self, x, u):
-        c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
-        return torch.stack([x[..., 3], x[..., 4], x[..., 5], (c * u[..., 0] - s * u[..., 1]) / self.mass,
-                            (s * u[..., 0] + c * u[..., 1]) / self.mass, u[..., 2] / self.inertia], dim=-1)
-
-    def _d2(self, p):
-        return ((p[..., None, :] - self.centers) ** 2).sum(-1) / self.radii**2
-
-    def potential(self, p):
-        wall = torch.relu(p[..., 1].abs() - (self.y_max - self.wall_offset)) ** 2
-        return (torch.relu(self.margin - self._d2(p)) ** 2).sum(-1) + self.wall_weight * wall
-
-    def collides(self, p):
-        return (self._d2(p) < 1.0).any(-1) | (p[..., 1].abs() > self.y_max)
-
-    def running_cost(self, x, x_ref):
-        return ((x - x_ref) ** 2 * self.q).sum(-1) + self.w_obs * self.potential(x[..., :2])
-
-    def penalty(self, feedforward, gain):
-        return self.c_v * self.dt * (feedforward**2).sum() + self.c_gain * (gain**2).sum()
-
-    def rollout(self, feedforward, gain, reference, noise):
-        """Costs (N,) and collision flags (N,) by the per-step loop."""
-        x = self.x0.expand(noise.shape[1], -1)
-        running, collided = 0.0, self.collides(x[:, :2])
-        for k in range(self.steps):
-            u = feedforward[k] + (x - reference[k]) @ gain.T
-            running = running + self.running_cost(x, reference[k]) * self.dt
-            x = x + self.drift(x, u) * self.dt + noise[k] @ self.sigma.T
-            collided = collided | self.collides(x[:, :2])
-        return running + self.penalty(feedforward, gain), collided
+def plain_rollout(system: Astrobee, feedforward, gain, reference, noise):
+    """Costs (N,) and collision flags (N,) of u = v_k + Λ (x − x_ref,k) by the per-step
+    Euler–Maruyama loop over the system's methods (its noise is additive: σ is (n, d))."""
+    dt = system.dt
+    x = system.x0.expand(noise.shape[1], -1)
+    running, collided = 0.0, system.collides(x)
+    for k in range(system.steps):
+        t = k * dt
+        u = feedforward[k] + (x - reference[k]) @ gain.T
+        running = running + system.running_cost(t, x, u, reference[k]) * dt
+        x = x + system.drift(t, x, u) * dt + noise[k] @ system.diffusion(t, x).T
+        collided = collided | system.collides(x)
+    return running + system.terminal_cost(x, reference[-1]) + penalty(system, feedforward, gain), collided
 
 
 # ----- (b) torchsde -------------------------------------------------------------
-def torchsde_rollout(plain: Plain, policy: Policy, noise: torch.Tensor):
+def torchsde_rollout(system: Astrobee, policy: Policy, noise: torch.Tensor):
     """Costs (N,) and collisions (N,) from ``torchsde.sdeint`` states (S+1, N, n).
 
     Time is the step index (dt = 1, the drift scaled by Δt), so torchsde steps exactly on
-    the grid; the increments are ours, served by a BrownianMotion-like object.
+    the grid; the increments are ours, served by a BrownianMotion-like object. The costs are
+    the system's, on all the returned states at once.
     """
     import torchsde
 
@@ -170,25 +152,30 @@ def torchsde_rollout(plain: Plain, policy: Policy, noise: torch.Tensor):
         shape = property(lambda self: self.increments.shape[1:])
         levy_area_approximation = "none"
 
+    dt = system.dt
+
     class Model(torch.nn.Module):
         noise_type, sde_type = "additive", "ito"
 
         def f(self, t, y):
-            return plain.drift(y, policy(int(t), y)) * plain.dt
+            k = int(t)
+            return system.drift(k * dt, y, policy(k, y)) * dt
 
         def g(self, t, y):
-            return plain.sigma.expand(y.shape[0], -1, -1)
+            return system.diffusion(int(t) * dt, y).expand(y.shape[0], -1, -1)
 
         def g_prod(self, t, y, v):  # torchsde's hook for additive noise: no (N, n, d) bmm
-            return v @ plain.sigma.T
+            return v @ system.diffusion(int(t) * dt, y).T
 
     steps, n_paths, _ = noise.shape
-    y0 = plain.x0.expand(n_paths, -1)
+    y0 = system.x0.expand(n_paths, -1)
     ts = torch.arange(steps + 1, dtype=noise.dtype)
     ys = torchsde.sdeint(Model(), y0, ts, method="euler", dt=1.0, bm=PreDrawn(noise))
-    running = plain.running_cost(ys[:-1], policy.reference[:-1, None, :]).sum(0) * plain.dt
-    collided = plain.collides(ys[..., :2]).any(0)
-    return running + plain.penalty(policy.feedforward, policy.gain), collided
+    reference = policy.reference[:-1, None, :]
+    controls = policy.feedforward[:, None, :] + (ys[:-1] - reference) @ policy.gain.T
+    running = system.running_cost(0.0, ys[:-1], controls, reference).sum(0) * dt  # Astrobee's f ignores t
+    terminal = system.terminal_cost(ys[-1], policy.reference[-1])
+    return running + terminal + penalty(system, policy.feedforward, policy.gain), system.collides(ys).any(0)
 
 
 def time_varying(policy: Policy, segments: int = 10) -> Policy:
@@ -220,9 +207,9 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
         policy.zero_grad(set_to_none=False)
         return weighted_gradient(system, policy, noise, weights, engine="reverse").costs
     if method == "torchsde":
-        costs, _ = torchsde_rollout(Plain(system), policy, noise)
+        costs, _ = torchsde_rollout(system, policy, noise)
     elif method == "plain":
-        costs, _ = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, noise)
+        costs, _ = plain_rollout(system, policy.feedforward, policy.gain, policy.reference, noise)
     else:
         raise ValueError(f"method={method!r}")
     torch.autograd.grad((weights * costs).sum() / n_paths, params)
@@ -249,7 +236,7 @@ def eval_pass(method: str, system: Astrobee, policy: Policy, n_paths: int, chunk
             if method == "autograd":
                 collided = simulate(system, policy, dw).collided
             else:
-                collided = Plain(system).rollout(policy.feedforward, policy.gain, policy.reference, dw)[1]
+                collided = plain_rollout(system, policy.feedforward, policy.gain, policy.reference, dw)[1]
             hits += int(collided.sum())
     return hits / n_paths
 
@@ -354,7 +341,7 @@ def _ratio(value: float, base: float | None, higher_is_better: bool = True) -> s
 def table(results: dict) -> str:
     names = {"adjoint": "project: adjoint engine", "adjoint_tv": "project: adjoint, time-varying gain",
              "autograd": "project: simulate + autograd",
-             "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop"}
+             "torchsde": "(b) torchsde.sdeint euler", "plain": "(c) plain autograd loop, System methods"}
     eval_names = {"adjoint": "project: evaluate_policy's chunk_rollouts", "autograd": "project: simulate, no_grad",
                   "plain": "(c) plain loop, no_grad", "noise": "NoiseSource increments alone (a ceiling)",
                   "noise_workers": "the increments alone, by the same workers"}
@@ -440,6 +427,9 @@ def main(argv=None) -> int:
                         help="OMP_WAIT_POLICY for this run and its memory probes (default: the environment's)")
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
                         help="what to measure (default: all); e.g. --sections evaluation for the evaluation alone")
+    parser.add_argument("--open-loop", action="store_true",
+                        help="the policy's gain set to 0, so that noisy paths collide: a check that the evaluation "
+                             "rows count the same collisions")
     parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--probe-paths", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -454,11 +444,13 @@ def main(argv=None) -> int:
     eval_paths = args.eval_paths or (65536 if args.quick else 10**6)
     methods = ("adjoint", "adjoint_tv", "autograd", "torchsde", "plain")
     system, policy = make_problem(args.steps)
+    if args.open_loop:
+        policy = Policy(policy.feedforward, policy.reference, system.horizon, gain=torch.zeros_like(policy.gain))
     results = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
                "machine": machine(), "torch": torch.__version__, "threads": torch.get_num_threads(),
                "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset (libgomp spins)"),
                "load_average_start": os.getloadavg(), "steps": args.steps, "dtype": str(DTYPE),
-               "repeats": repeats, "training": {}, "agreement": {}}
+               "open_loop": args.open_loop, "repeats": repeats, "training": {}, "agreement": {}}
     for n_paths in sizes if "training" in args.sections else ():
         noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
         weights = make_weights(n_paths)

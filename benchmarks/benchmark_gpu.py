@@ -1,9 +1,9 @@
 """The GPU benchmark: one device's training and evaluation rates, against torchsde and a plain loop.
 
-    python scripts/benchmark_gpu.py --out outputs/benchmark_gpu.json   # on a CUDA machine (a few minutes)
-    python scripts/benchmark_gpu.py --device cpu --quick               # a smoke run of the same code here
+    python benchmarks/benchmark_gpu.py --out outputs/benchmark_gpu.json   # on a CUDA machine (a few minutes)
+    python benchmarks/benchmark_gpu.py --device cpu --quick               # a smoke run of the same code here
 
-The problem is scripts/benchmark.py's (Astrobee, S = 200, float32, a tracking policy with a
+The problem is benchmarks/benchmark.py's (Astrobee, S = 200, float32, a tracking policy with a
 nonzero gain, non-uniform weights), moved to the device. Each figure is timed after a warm-up,
 with CUDA events on a GPU (the wall clock elsewhere), over ``--repeats`` rounds, and reported as
 min / median / max:

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The device check for a machine with a CUDA GPU: the CUDA tests, then scripts/benchmark_gpu.py
+# The device check for a machine with a CUDA GPU: the CUDA tests, then benchmarks/benchmark_gpu.py
 # (training fwd+bwd at N = 10^5 and 10^6, evaluation of 10^7 paths, against the plain loop and
 # torchsde on the same GPU), with the log and the JSON results under $OUT (default outputs/gpu).
 #
-#   scripts/gpu_check.sh wheels   # on a machine with the package index: the pure-Python wheels
+#   benchmarks/gpu_check.sh wheels   # on a machine with the package index: the pure-Python wheels
 #                                 # that a GPU image without internet lacks, into .whl/
-#   scripts/gpu_check.sh          # on the GPU machine, from the repository root
+#   benchmarks/gpu_check.sh          # on the GPU machine, from the repository root
 #
 # The GPU machine's own CUDA torch is used (constraints.txt names the CPU wheel, for CI only), so
 # the project runs from the checkout (PYTHONPATH) rather than being pip-installed there.
@@ -33,4 +33,4 @@ python -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; pri
 # the tests that need a GPU (each skips itself on a machine without one)
 python -m pytest -q -p no:cacheprovider -o addopts="" -k "cuda or gpu" tests/test_adjoint.py \
     tests/test_distributed.py tests/test_benchmark_gpu.py 2>&1 | tee "$OUT/cuda_tests.log"
-python scripts/benchmark_gpu.py --out "$OUT/benchmark_gpu.json" 2>&1 | tee "$OUT/benchmark_gpu.log"
+python benchmarks/benchmark_gpu.py --out "$OUT/benchmark_gpu.json" 2>&1 | tee "$OUT/benchmark_gpu.log"
