@@ -342,7 +342,7 @@ def test_a_class_the_schema_does_not_list_gets_its_keys_from_its_signature():
     """A _target_ outside the schema (a user's own class) may take exactly its constructor's
     keyword arguments: a misspelled one is refused naming the ones that exist."""
     from risk_control.config.schema import TRAIN_SCHEMA
-    from risk_control.config.fields import check
+    from risk_control.config.check import check
 
     node = OmegaConf.create({"system": {"_target_": "torch.nn.Linear", "in_features": 2, "out_featurs": 3}})
     with pytest.raises(ConfigError) as info:

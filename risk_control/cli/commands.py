@@ -45,7 +45,8 @@ import hydra
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..config.compose import CONF_DIR, register_resolvers
-from ..config.fields import Node, check
+from ..config.check import check
+from ..config.fields import Node
 from ..config.resume import shown_value
 from ..config.schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
 from ..errors import CheckpointError, ConfigError

@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.check import variant_node
 from ..config.fields import META_KEYS, Field, Node, Variants
 from ..errors import ConfigError
 
@@ -83,7 +84,7 @@ def _spec(schema: Node, dotted: str, cfg: DictConfig):
         if isinstance(node, Variants):
             target = OmegaConf.select(cfg, ".".join(parts[:i] + ["_target_"]), default=None)
             try:
-                node = node.node_for(str(target), ".".join(parts[:i])) if target else None
+                node = variant_node(node, str(target), ".".join(parts[:i])) if target else None
             except ConfigError:  # a class that does not import: no ranges to show
                 return None
         if not isinstance(node, Node):

@@ -1,6 +1,7 @@
 """Configuration: what a run is asked to do, checked before anything is built.
 
-* :mod:`.fields` -- the typed fields a schema is made of, and the one-line check of a config;
+* :mod:`.fields` -- the typed fields a schema is made of;
+* :mod:`.check` -- a config checked against its schema in one line, and ``_target_`` classes found;
 * :mod:`.schema` -- the schemas of the train, evaluate and export configs;
 * :mod:`.compose` -- Hydra composition of ``conf/`` and the full validation of a config,
   its memory budget included (:mod:`.memory`);

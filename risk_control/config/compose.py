@@ -9,8 +9,7 @@ names the full key, the value and the bound, e.g. ``scenarios.n_paths=-3 must be
 integer`` or ``algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, ...``.
 
 The builders (:mod:`risk_control.config.builders`), the schemas and the resume policy
-(:mod:`risk_control.config.resume`) live in their own modules; their names are importable from here
-too, as they were before the split.
+(:mod:`risk_control.config.resume`) live in their own modules.
 """
 from __future__ import annotations
 
@@ -35,7 +34,7 @@ from .builders import (
     build_system,
     one_line,
 )
-from .fields import check
+from .check import check
 from .schema import EVALUATE_SCHEMA, TRAIN_SCHEMA
 
 __all__ = ["validate", "validate_evaluation", "resume_directory", "checkpoint_paths", "check_evaluation_memory",

@@ -39,7 +39,7 @@ from ..errors import ConfigError
 from ..feedback import LinearFeedback, MLPFeedback, TimeVaryingFeedback
 from ..systems import Astrobee, Unicycle
 from ..systems.base import System
-from .fields import find
+from .check import find
 
 __all__ = ["register_system", "register_risk", "register_feedback", "admit", "build", "registered", "check_plain",
            "check_plain_tree", "registered_class", "command_classes", "check_file_config", "FILE_GROUPS"]

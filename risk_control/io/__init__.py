@@ -2,7 +2,8 @@
 
 * :mod:`.atomic` -- crash-safe writes (a temporary file, fsync, rename);
 * :mod:`.checkpoint` -- the checkpoint file format (framing, digest, format upgrades, RNG state);
-* :mod:`.checkpoint_schema` -- a checkpoint's payload validated key by key before any use;
+* :mod:`.checkpoint_schema` -- a checkpoint's payload validated key by key before any use, from the
+  leaf checks of :mod:`.payload`;
 * :mod:`.reference_cache` -- the cache of deterministic reference solves;
 * :mod:`.export` -- a trained policy as deployable files;
 * :mod:`.run_folder` -- a run's folder: created, locked while a process trains in it, its log file.

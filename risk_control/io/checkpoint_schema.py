@@ -1,4 +1,4 @@
-"""A checkpoint's payload, validated as data before any of it is used (issue 28, point 3).
+"""A checkpoint's payload, validated as data before any of it is used.
 
 :func:`check_record` holds the one schema of the record that :mod:`risk_control.io.checkpoint`
 documents: every key's presence (what the command needs: :data:`NEEDS`), type, dtype, shape
@@ -12,13 +12,14 @@ line naming the file and the dotted key (``checkpoint run/checkpoints/final.pt: 
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..errors import CheckpointError
 from ..policy import upgrade_state
+from .payload import Bad, integer, number, numbers, of_type, shape_text, tensor_value
 
 __all__ = ["NEEDS", "check_record", "check_feedback_state"]
 
@@ -28,69 +29,7 @@ BASE = ("config", "system", "iteration", "policy")
 NEEDS = {"export": BASE, "evaluate": (*BASE, "reference"),
          "warm_start": (*BASE, "reference", "optimizer", "zeta"),
          "resume": (*BASE, "reference", "optimizer", "zeta", "history")}
-FLOATS = (torch.float32, torch.float64)
-MAX_INT = 2**62
 _TORCH_RNG_BYTES = int(torch.get_rng_state().numel())
-
-
-class _Bad(Exception):
-    def __init__(self, key: str, reason: str):
-        super().__init__(f"{key}: {reason}")
-
-
-def _shape(shape: Iterable[int]) -> str:
-    return "(" + ", ".join(str(int(s)) for s in shape) + ("," if len(tuple(shape)) == 1 else "") + ")"
-
-
-def _tensor(value: Any, key: str, shape: tuple | None = None, dtypes: tuple = FLOATS,
-            nonnegative: bool = False, why: str = "") -> torch.Tensor:
-    if not isinstance(value, torch.Tensor):
-        raise _Bad(key, f"is {type(value).__name__}, expected a tensor")
-    if value.dtype not in dtypes:
-        raise _Bad(key, f"dtype {str(value.dtype).removeprefix('torch.')}, expected "
-                        + " or ".join(str(d).removeprefix("torch.") for d in dtypes))
-    if value.layout != torch.strided:
-        raise _Bad(key, "is not a dense tensor")
-    if shape is not None and tuple(value.shape) != tuple(shape):
-        raise _Bad(key, f"shape {_shape(value.shape)}, expected {_shape(shape)}" + (f" ({why})" if why else ""))
-    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-        raise _Bad(key, "holds NaN or inf")
-    if nonnegative and bool((value < 0).any()):
-        raise _Bad(key, "holds negative entries")
-    return value
-
-
-def _int(value: Any, key: str, low: int = 0, high: int = MAX_INT) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _Bad(key, f"is {type(value).__name__} {value!r:.40}, expected an integer")
-    if not low <= value <= high:
-        raise _Bad(key, f"is {value}, outside {low} … {high}")
-    return value
-
-
-def _float(value: Any, key: str, *, finite: bool = True, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _Bad(key, f"is {type(value).__name__} {value!r:.40}, expected a number")
-    value = float(value)
-    if math.isnan(value) or (finite and not math.isfinite(value)):
-        raise _Bad(key, f"is {value}, expected a finite number")
-    if (positive and not value > 0) or (nonnegative and value < 0):
-        raise _Bad(key, f"is {value}, expected a {'positive' if positive else 'non-negative'} number")
-    return value
-
-
-def _type(value: Any, key: str, kinds: type | tuple) -> Any:
-    if isinstance(value, bool) and bool not in (kinds if isinstance(kinds, tuple) else (kinds,)):
-        raise _Bad(key, "is bool")
-    if not isinstance(value, kinds):
-        names = " or ".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
-        raise _Bad(key, f"is {type(value).__name__}, expected {names}")
-    return value
-
-
-def _numbers(value: Any, key: str, **limits) -> None:
-    for i, item in enumerate(_type(value, key, (list, tuple))):
-        _float(item, f"{key}.{i}", **limits)
 
 
 def _size(config: DictConfig, key: str, low: int = 1) -> int | None:
@@ -98,9 +37,9 @@ def _size(config: DictConfig, key: str, low: int = 1) -> int | None:
     if value is None:
         return None
     try:
-        return _int(value, f"config.{key}", low)
-    except _Bad as error:
-        raise _Bad(f"config.{key}", str(error).split(": ", 1)[1]) from None
+        return integer(value, f"config.{key}", low)
+    except Bad as error:
+        raise Bad(f"config.{key}", str(error).split(": ", 1)[1]) from None
 
 
 class _Sizes:
@@ -114,25 +53,25 @@ class _Sizes:
 
 
 def _policy(state: Any, key: str, sizes: _Sizes) -> None:
-    _type(state, key, dict)
+    of_type(state, key, dict)
     for name in ("feedforward", "reference"):
         if name not in state:
-            raise _Bad(f"{key}.{name}", "is missing")
-        tensor = _tensor(state[name], f"{key}.{name}")
+            raise Bad(f"{key}.{name}", "is missing")
+        tensor = tensor_value(state[name], f"{key}.{name}")
         if tensor.dim() != 2:
-            raise _Bad(f"{key}.{name}", f"shape {_shape(tensor.shape)}, expected a matrix")
+            raise Bad(f"{key}.{name}", f"shape {shape_text(tensor.shape)}, expected a matrix")
     feedforward, reference = state["feedforward"], state["reference"]
     sizes.m = sizes.m if sizes.m is not None else int(feedforward.shape[1])
     sizes.n = sizes.n if sizes.n is not None else int(reference.shape[1])
     steps = sizes.steps if sizes.steps is not None else int(feedforward.shape[0])
-    _tensor(feedforward, f"{key}.feedforward", (steps, sizes.m), why=sizes.why_steps)
-    _tensor(reference, f"{key}.reference", (steps + 1, sizes.n), why=sizes.why_steps)
+    tensor_value(feedforward, f"{key}.feedforward", (steps, sizes.m), why=sizes.why_steps)
+    tensor_value(reference, f"{key}.reference", (steps + 1, sizes.n), why=sizes.why_steps)
     for name, tensor in state.items():
-        _type(name, f"{key} key", str)
+        of_type(name, f"{key} key", str)
         if name not in ("feedforward", "reference"):
             if not name.startswith("feedback.") and name != "gain":
-                raise _Bad(f"{key}.{name}", "is not a policy entry (feedforward, reference, feedback.*)")
-            _tensor(tensor, f"{key}.{name}")
+                raise Bad(f"{key}.{name}", "is not a policy entry (feedforward, reference, feedback.*)")
+            tensor_value(tensor, f"{key}.{name}")
 
 
 def _param_shapes(record: dict, feedback: torch.nn.Module | None) -> list[tuple] | None:
@@ -149,20 +88,20 @@ BOOL_FIELDS = ("amsgrad", "maximize", "capturable", "differentiable", "nesterov"
 
 def _group_field(value: Any, key: str, name: str) -> None:
     if name in ("lr", "eps", "weight_decay", "momentum", "dampening", "initial_lr"):
-        _float(value, key, nonnegative=True)
+        number(value, key, nonnegative=True)
     elif name == "betas":
-        _numbers(value, key, nonnegative=True)
+        numbers(value, key, nonnegative=True)
         if len(value) != 2 or not all(0 <= b < 1 for b in value):
-            raise _Bad(key, f"is {value!r:.60}, expected two numbers in [0, 1)")
+            raise Bad(key, f"is {value!r:.60}, expected two numbers in [0, 1)")
     elif name in BOOL_FIELDS:
-        _type(value, key, bool)
+        of_type(value, key, bool)
     elif name in ("foreach", "fused"):
         if value is not None:
-            _type(value, key, bool)
+            of_type(value, key, bool)
     elif not isinstance(value, (bool, str, type(None), int, float)):
-        raise _Bad(key, f"is {type(value).__name__}, expected a plain value")
+        raise Bad(key, f"is {type(value).__name__}, expected a plain value")
     elif isinstance(value, float) and not math.isfinite(value):
-        raise _Bad(key, f"is {value}, expected a finite number")
+        raise Bad(key, f"is {value}, expected a finite number")
 
 
 def _optimizer(state: Any, key: str, shapes: list[tuple] | None, v: tuple, threshold: bool,
@@ -171,21 +110,21 @@ def _optimizer(state: Any, key: str, shapes: list[tuple] | None, v: tuple, thres
     every group with the same fields, every parameter's state with the same entries, shaped like
     the parameter (a scalar step count aside). Where the command does not ``use`` it, an empty
     one (no groups, no state) passes too."""
-    _type(state, key, dict)
+    of_type(state, key, dict)
     for name in ("state", "param_groups"):
         if name not in state:
-            raise _Bad(f"{key}.{name}", "is missing")
+            raise Bad(f"{key}.{name}", "is missing")
     groups, fields = [], None
-    for i, group in enumerate(_type(state["param_groups"], f"{key}.param_groups", list)):
+    for i, group in enumerate(of_type(state["param_groups"], f"{key}.param_groups", list)):
         where = f"{key}.param_groups.{i}"
-        _type(group, where, dict)
+        of_type(group, where, dict)
         for name in ("params", "lr"):
             if name not in group:
-                raise _Bad(f"{where}.{name}", "is missing")
-        groups.append([_int(p, f"{where}.params.{j}") for j, p in enumerate(_type(group["params"], f"{where}.params",
-                                                                                  list))])
+                raise Bad(f"{where}.{name}", "is missing")
+        params = of_type(group["params"], f"{where}.params", list)
+        groups.append([integer(p, f"{where}.params.{j}") for j, p in enumerate(params)])
         if fields is not None and set(group) != fields:
-            raise _Bad(where, f"has the fields {sorted(group)}, the first group {sorted(fields)}")
+            raise Bad(where, f"has the fields {sorted(group)}, the first group {sorted(fields)}")
         fields = set(group)
         for name, value in group.items():
             if name != "params":
@@ -196,133 +135,133 @@ def _optimizer(state: Any, key: str, shapes: list[tuple] | None, v: tuple, thres
     feedback = (len(shapes) if shapes is not None else count) - 1 - int(threshold)
     expected = [[0], list(range(1, 1 + feedback))] + ([[1 + feedback]] if threshold else [])
     if groups != expected:
-        raise _Bad(f"{key}.param_groups", f"group the parameters as {groups}, expected {expected} (v, the "
+        raise Bad(f"{key}.param_groups", f"group the parameters as {groups}, expected {expected} (v, the "
                                           "feedback's" + (", t)" if threshold else ")"))
     entries = None
-    for index, entry in _type(state["state"], f"{key}.state", dict).items():
+    for index, entry in of_type(state["state"], f"{key}.state", dict).items():
         where = f"{key}.state.{index}"
-        _int(index, f"{key}.state key {index!r}", 0, count - 1)
-        if entries is not None and set(_type(entry, where, dict)) != entries:
-            raise _Bad(where, f"has the entries {sorted(entry)}, another parameter's {sorted(entries)}")
-        entries = set(_type(entry, where, dict))
+        integer(index, f"{key}.state key {index!r}", 0, count - 1)
+        if entries is not None and set(of_type(entry, where, dict)) != entries:
+            raise Bad(where, f"has the entries {sorted(entry)}, another parameter's {sorted(entries)}")
+        entries = set(of_type(entry, where, dict))
         for name, value in entry.items():
             if isinstance(value, torch.Tensor):
                 shape = (None if name == "step" else v if index == 0 else
                          shapes[index] if shapes is not None else None)
-                tensor = _tensor(value, f"{where}.{name}", shape)
+                tensor = tensor_value(value, f"{where}.{name}", shape)
                 if name == "step" and tensor.numel() != 1:
-                    raise _Bad(f"{where}.{name}", f"shape {_shape(tensor.shape)}, expected a scalar")
+                    raise Bad(f"{where}.{name}", f"shape {shape_text(tensor.shape)}, expected a scalar")
             else:
-                _float(value, f"{where}.{name}", nonnegative=name == "step")
+                number(value, f"{where}.{name}", nonnegative=name == "step")
 
 
 def _reference(ref: Any, key: str, sizes: _Sizes) -> None:
-    _type(ref, key, dict)
+    of_type(ref, key, dict)
     steps = sizes.steps
     for name, shape in (("feedforward", (steps, sizes.m)), ("states", (steps + 1, sizes.n))):
         if name not in ref:
-            raise _Bad(f"{key}.{name}", "is missing")
-        _tensor(ref[name], f"{key}.{name}", shape, why=sizes.why_steps)
+            raise Bad(f"{key}.{name}", "is missing")
+        tensor_value(ref[name], f"{key}.{name}", shape, why=sizes.why_steps)
     for name in ("cost", "miss_distance"):
         if name in ref:
-            _float(ref[name], f"{key}.{name}")
+            number(ref[name], f"{key}.{name}")
     for name in ("min_clearance", "min_wall_gap"):  # inf where the system has no obstacle or wall
         if name in ref:
-            _float(ref[name], f"{key}.{name}", finite=False)
+            number(ref[name], f"{key}.{name}", finite=False)
     for name in ("gradient_norm", "initial_gradient_norm"):
         if name in ref:
-            _float(ref[name], f"{key}.{name}", finite=False, nonnegative=True)
+            number(ref[name], f"{key}.{name}", finite=False, nonnegative=True)
     for name in ("collision_free", "converged"):
         if name in ref:
-            _type(ref[name], f"{key}.{name}", bool)
+            of_type(ref[name], f"{key}.{name}", bool)
     if "iterations" in ref:
-        _int(ref["iterations"], f"{key}.iterations")
+        integer(ref["iterations"], f"{key}.iterations")
     for name in ("solver", "start"):
         if name in ref:
-            _type(ref[name], f"{key}.{name}", str)
+            of_type(ref[name], f"{key}.{name}", str)
     for name, kind in (("start_names", str), ("start_valid", bool)):
-        for i, value in enumerate(_type(ref.get(name, []), f"{key}.{name}", list)):
-            _type(value, f"{key}.{name}.{i}", kind)
+        for i, value in enumerate(of_type(ref.get(name, []), f"{key}.{name}", list)):
+            of_type(value, f"{key}.{name}.{i}", kind)
     if "start_costs" in ref:
-        _numbers(ref["start_costs"], f"{key}.start_costs", finite=False)
+        numbers(ref["start_costs"], f"{key}.start_costs", finite=False)
 
 
 def _rng(rng: Any, key: str) -> None:
-    _type(rng, key, dict)
+    of_type(rng, key, dict)
     for name in ("torch", "python", "numpy"):
         if name not in rng:
-            raise _Bad(f"{key}.{name}", "is missing")
-    _tensor(rng["torch"], f"{key}.torch", (_TORCH_RNG_BYTES,), (torch.uint8,))
-    for i, state in enumerate(_type(rng.get("cuda", []), f"{key}.cuda", list)):
-        _tensor(state, f"{key}.cuda.{i}", None, (torch.uint8,))
-    python = _type(rng["python"], f"{key}.python", (tuple, list))
+            raise Bad(f"{key}.{name}", "is missing")
+    tensor_value(rng["torch"], f"{key}.torch", (_TORCH_RNG_BYTES,), (torch.uint8,))
+    for i, state in enumerate(of_type(rng.get("cuda", []), f"{key}.cuda", list)):
+        tensor_value(state, f"{key}.cuda.{i}", None, (torch.uint8,))
+    python = of_type(rng["python"], f"{key}.python", (tuple, list))
     if len(python) != 3:
-        raise _Bad(f"{key}.python", f"has {len(python)} entries, expected 3")
-    _int(python[0], f"{key}.python.0", 1, 3)
-    internal = _type(python[1], f"{key}.python.1", (tuple, list))
+        raise Bad(f"{key}.python", f"has {len(python)} entries, expected 3")
+    integer(python[0], f"{key}.python.0", 1, 3)
+    internal = of_type(python[1], f"{key}.python.1", (tuple, list))
     if len(internal) != 625:
-        raise _Bad(f"{key}.python.1", f"has {len(internal)} entries, expected 625")
+        raise Bad(f"{key}.python.1", f"has {len(internal)} entries, expected 625")
     if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32 for v in internal[:624]):
-        raise _Bad(f"{key}.python.1", "holds entries other than 32-bit words")
-    _int(internal[624], f"{key}.python.1.624", 0, 624)
+        raise Bad(f"{key}.python.1", "holds entries other than 32-bit words")
+    integer(internal[624], f"{key}.python.1.624", 0, 624)
     if python[2] is not None:
-        _float(python[2], f"{key}.python.2")
-    numpy = _type(rng["numpy"], f"{key}.numpy", dict)
+        number(python[2], f"{key}.python.2")
+    numpy = of_type(rng["numpy"], f"{key}.numpy", dict)
     for name in ("bit_generator", "key", "pos", "has_gauss", "cached_gaussian"):
         if name not in numpy:
-            raise _Bad(f"{key}.numpy.{name}", "is missing")
+            raise Bad(f"{key}.numpy.{name}", "is missing")
     if numpy["bit_generator"] != "MT19937":
-        raise _Bad(f"{key}.numpy.bit_generator", f"is {numpy['bit_generator']!r:.40}, expected 'MT19937'")
-    words = _type(numpy["key"], f"{key}.numpy.key", list)
+        raise Bad(f"{key}.numpy.bit_generator", f"is {numpy['bit_generator']!r:.40}, expected 'MT19937'")
+    words = of_type(numpy["key"], f"{key}.numpy.key", list)
     if len(words) != 624 or not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32
                                     for v in words):
-        raise _Bad(f"{key}.numpy.key", "is not 624 32-bit words")
-    _int(numpy["pos"], f"{key}.numpy.pos", 0, 624)
-    _int(numpy["has_gauss"], f"{key}.numpy.has_gauss", 0, 1)
-    _float(numpy["cached_gaussian"], f"{key}.numpy.cached_gaussian")
+        raise Bad(f"{key}.numpy.key", "is not 624 32-bit words")
+    integer(numpy["pos"], f"{key}.numpy.pos", 0, 624)
+    integer(numpy["has_gauss"], f"{key}.numpy.has_gauss", 0, 1)
+    number(numpy["cached_gaussian"], f"{key}.numpy.cached_gaussian")
 
 
 def _history(history: Any, key: str, iteration: int) -> None:
-    for name, values in _type(history, key, dict).items():
-        _type(name, f"{key} key", str)
-        _numbers(values, f"{key}.{name}")
+    for name, values in of_type(history, key, dict).items():
+        of_type(name, f"{key} key", str)
+        numbers(values, f"{key}.{name}")
         if len(values) > iteration:
-            raise _Bad(f"{key}.{name}", f"has {len(values)} entries, more than the iteration {iteration}")
+            raise Bad(f"{key}.{name}", f"has {len(values)} entries, more than the iteration {iteration}")
 
 
 def _trainer(trainer: Any, key: str, sizes: _Sizes, record: dict, iteration: int) -> None:
-    _type(trainer, key, dict)
+    of_type(trainer, key, dict)
     for name in ("best_risk", "best_iteration", "best_state", "lr_scale", "recoveries", "start", "trace"):
         if name not in trainer:
-            raise _Bad(f"{key}.{name}", "is missing")
-    _float(trainer["best_risk"], f"{key}.best_risk", finite=False)
-    _int(trainer["best_iteration"], f"{key}.best_iteration", -1, iteration)
-    _float(trainer["lr_scale"], f"{key}.lr_scale", positive=True)
-    _int(trainer["recoveries"], f"{key}.recoveries")
+            raise Bad(f"{key}.{name}", "is missing")
+    number(trainer["best_risk"], f"{key}.best_risk", finite=False)
+    integer(trainer["best_iteration"], f"{key}.best_iteration", -1, iteration)
+    number(trainer["lr_scale"], f"{key}.lr_scale", positive=True)
+    integer(trainer["recoveries"], f"{key}.recoveries")
     for name in ("streak", "failures"):
         if name in trainer:
-            _int(trainer[name], f"{key}.{name}")
-    for name, value in _type(trainer["start"], f"{key}.start", dict).items():
-        _float(value, f"{key}.start.{name}", finite=False)
-    _numbers(trainer["trace"], f"{key}.trace", finite=False)
-    for i, value in enumerate(_type(trainer.get("rejected_at", []), f"{key}.rejected_at", list)):
-        _int(value, f"{key}.rejected_at.{i}", 0, iteration)
+            integer(trainer[name], f"{key}.{name}")
+    for name, value in of_type(trainer["start"], f"{key}.start", dict).items():
+        number(value, f"{key}.start.{name}", finite=False)
+    numbers(trainer["trace"], f"{key}.trace", finite=False)
+    for i, value in enumerate(of_type(trainer.get("rejected_at", []), f"{key}.rejected_at", list)):
+        integer(value, f"{key}.rejected_at.{i}", 0, iteration)
     best = trainer["best_state"]
     if best is None:
         return
     where = f"{key}.best_state"
-    _type(best, where, dict)
+    of_type(best, where, dict)
     for name in ("policy", "method"):
         if name not in best:
-            raise _Bad(f"{where}.{name}", "is missing")
+            raise Bad(f"{where}.{name}", "is missing")
     _policy(best["policy"], f"{where}.policy", sizes)
-    method = _type(best["method"], f"{where}.method", dict)
+    method = of_type(best["method"], f"{where}.method", dict)
     for name in ("zeta", "iteration", "optimizer"):
         if name not in method:
-            raise _Bad(f"{where}.method.{name}", "is missing")
-    _tensor(method["zeta"], f"{where}.method.zeta", (sizes.paths,) if sizes.paths else None, nonnegative=True,
+            raise Bad(f"{where}.method.{name}", "is missing")
+    tensor_value(method["zeta"], f"{where}.method.zeta", (sizes.paths,) if sizes.paths else None, nonnegative=True,
             why=sizes.why_paths)
-    _int(method["iteration"], f"{where}.method.iteration", 0, iteration)
+    integer(method["iteration"], f"{where}.method.iteration", 0, iteration)
     _optimizer(method["optimizer"], f"{where}.method.optimizer", sizes.shapes,
                tuple(record["policy"]["feedforward"].shape), "threshold" in record)
 
@@ -330,18 +269,18 @@ def _trainer(trainer: Any, key: str, sizes: _Sizes, record: dict, iteration: int
 def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedback: torch.nn.Module | None) -> None:
     for name in needs:
         if name not in record:
-            raise _Bad(name, "is missing")
-    _type(record["config"], "config", str)
-    _type(record["system"], "system", str)
+            raise Bad(name, "is missing")
+    of_type(record["config"], "config", str)
+    of_type(record["system"], "system", str)
     if sizes.budget is None:
-        iteration = _int(record["iteration"], "iteration")
+        iteration = integer(record["iteration"], "iteration")
     else:
-        iteration = _int(record["iteration"], "iteration")
+        iteration = integer(record["iteration"], "iteration")
         if iteration > sizes.budget:
-            raise _Bad("iteration", f"is {iteration}, more than the config's budget algorithm.iterations="
+            raise Bad("iteration", f"is {iteration}, more than the config's budget algorithm.iterations="
                                     f"{sizes.budget}")
     if "horizon" in record:
-        _float(record["horizon"], "horizon", positive=True)
+        number(record["horizon"], "horizon", positive=True)
     _policy(record["policy"], "policy", sizes)
     if sizes.steps is None:
         sizes.steps = int(record["policy"]["feedforward"].shape[0])
@@ -351,13 +290,13 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
         check_feedback_state(record, feedback, policies_only=True)
         sizes.shapes = _param_shapes(record, feedback)
     if "zeta" in record:
-        _tensor(record["zeta"], "zeta", (sizes.paths,) if sizes.paths else None, nonnegative=True,
+        tensor_value(record["zeta"], "zeta", (sizes.paths,) if sizes.paths else None, nonnegative=True,
                 why=sizes.why_paths)
         if record["zeta"].dim() != 1:
-            raise _Bad("zeta", f"shape {_shape(record['zeta'].shape)}, expected a vector")
+            raise Bad("zeta", f"shape {shape_text(record['zeta'].shape)}, expected a vector")
     if "threshold" in record:
         value = record["threshold"]
-        _tensor(value, "threshold", ()) if isinstance(value, torch.Tensor) else _float(value, "threshold")
+        tensor_value(value, "threshold", ()) if isinstance(value, torch.Tensor) else number(value, "threshold")
     if "optimizer" in record:
         _optimizer(record["optimizer"], "optimizer", sizes.shapes, tuple(record["policy"]["feedforward"].shape),
                    "threshold" in record, used="optimizer" in needs)
@@ -368,23 +307,23 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
     if "history" in record:
         _history(record["history"], "history", iteration)
     if "times" in record:
-        _numbers(record["times"], "times", nonnegative=True)
-    for name, value in _type(record.get("metrics", {}), "metrics", dict).items():
-        _float(value, f"metrics.{name}", finite=False)
+        numbers(record["times"], "times", nonnegative=True)
+    for name, value in of_type(record.get("metrics", {}), "metrics", dict).items():
+        number(value, f"metrics.{name}", finite=False)
     if "interrupted" in record:
-        _type(record["interrupted"], "interrupted", bool)
+        of_type(record["interrupted"], "interrupted", bool)
     if "world_size" in record:
-        _int(record["world_size"], "world_size", 1)
+        integer(record["world_size"], "world_size", 1)
     if "trainer" in record:
         _trainer(record["trainer"], "trainer", sizes, record, iteration)
     if "convergence" in record:
-        convergence = _type(record["convergence"], "convergence", dict)
+        convergence = of_type(record["convergence"], "convergence", dict)
         if "converged" in convergence:
-            _type(convergence["converged"], "convergence.converged", bool)
+            of_type(convergence["converged"], "convergence.converged", bool)
         if "criterion" in convergence:
-            _type(convergence["criterion"], "convergence.criterion", str)
+            of_type(convergence["criterion"], "convergence.criterion", str)
         if "returned_iteration" in convergence:
-            _int(convergence["returned_iteration"], "convergence.returned_iteration", -1, iteration)
+            integer(convergence["returned_iteration"], "convergence.returned_iteration", -1, iteration)
 
 
 def check_record(record: dict, config: DictConfig, command: str, *, state_dim: int | None = None,
@@ -397,7 +336,7 @@ def check_record(record: dict, config: DictConfig, command: str, *, state_dim: i
     path = record.get("path", "?")
     try:
         _check(record, config, NEEDS[command], _Sizes(config, state_dim, control_dim), feedback)
-    except _Bad as error:
+    except Bad as error:
         raise CheckpointError(path, str(error)) from None
     if feedback is not None:
         check_feedback_state(record, feedback)
@@ -425,6 +364,6 @@ def check_feedback_state(record: dict, feedback: torch.nn.Module, policies_only:
                 raise CheckpointError(record.get("path", "?"), f"{key}.{name}: is not a parameter of the config's "
                                                                "policy")
             if found[name] != expected[name]:
-                raise CheckpointError(record.get("path", "?"), f"{key}.{name}: shape {_shape(found[name])}, "
-                                                               f"expected {_shape(expected[name])} (the config's "
+                raise CheckpointError(record.get("path", "?"), f"{key}.{name}: shape {shape_text(found[name])}, "
+                                                               f"expected {shape_text(expected[name])} (the config's "
                                                                "policy)")
