@@ -5,5 +5,5 @@ Rockafellar–Uryasev and exact-max methods; all three implement the one protoco
 :mod:`.protocol`, and :mod:`.methods` is their registry by name; :mod:`.schedule` the step-size
 schedules and the stopping rule.
 The layer may import the gradient engines, the risk measures, the simulation and the
-foundations, never the evaluation, the app or the study.
+foundations, never the evaluation or any layer above it.
 """

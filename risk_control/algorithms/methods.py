@@ -17,7 +17,7 @@ from .baselines import ExactMax, RockafellarUryasev
 from .gda import GDA
 from .protocol import CostOracle, TrainingMethod
 
-__all__ = ["METHODS", "make_method", "Method", "TrainingMethod"]
+__all__ = ["METHODS", "make_method", "TrainingMethod"]
 
 METHODS: dict[str, type[TrainingMethod]] = {cls.name: cls for cls in (GDA, RockafellarUryasev, ExactMax)}
 
@@ -33,5 +33,3 @@ def make_method(name: str, policy: Policy, optimizer_factory: Callable, groups: 
                                beta_scale=beta_scale, communicator=communicator, cost_oracle=cost_oracle,
                                threshold_lr=threshold_lr)
 
-
-Method = make_method  # the trainer's name for it: Method(name, policy, ...) builds the named method

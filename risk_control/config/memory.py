@@ -13,7 +13,7 @@ key, the estimate and the limit, instead of dying in the allocator (or swapping)
 The estimates are upper bounds of what the code allocates, per process (a torchrun rank
 holds its shard of the paths): bytes per sample-step ≈ itemsize × (d for the noise, plus what
 each engine keeps per step: the adjoint the states, reverse mode the autograd graph, the
-pathwise engine the fundamental matrices). ``scripts/benchmark.py`` measures the adjoint
+pathwise engine the fundamental matrices). ``benchmarks/benchmark.py`` measures the adjoint
 engine's real peak, which the estimate bounds from above.
 """
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 :mod:`.paths` simulates the fresh paths and keeps their costs, :mod:`.statistics` turns costs
 and collision counts into intervals and quantiles, :mod:`.tables` prints them. The layer sits
-above the algorithms and below the app: it may import the engines, the simulation, the risk
-measures, the policy and the systems, never the app or the study. Its public names are
+above the algorithms and below the figures, files, configs and the trainer: it may import the
+engines, the simulation, the risk measures, the policy and the systems, nothing above them. Its public names are
 re-exported here, so ``from risk_control.evaluation import evaluate_policy`` works.
 """
 from .paths import (SEED_OFFSET, TAIL_ALPHA, TAIL_LIMIT, EvaluationResult, chunk_rollouts, default_workers,

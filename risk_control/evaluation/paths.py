@@ -99,9 +99,10 @@ def simulation_threads(device: torch.device | str, workers: int = 2) -> Iterator
 
 def default_workers(device: torch.device | str) -> int:
     """The simulating threads of :func:`chunk_rollouts` by default: two on a CPU with two cores
-    or more for this process (measured on 2 cores: each core drawing a chunk's noise and sweeping
-    it beats one core drawing the next chunk while the other sweeps), whatever torch's thread
-    count (the workers share it, one thread each at least); one elsewhere."""
+    or more for this process (each core drawing a chunk's noise and sweeping it keeps both cores
+    on the same kind of work, where one drawing while the other sweeps leaves one idle whenever
+    the two take different times), whatever torch's thread count (the workers share it, one
+    thread each at least); one elsewhere."""
     if torch.device(device).type != "cpu":
         return 1
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

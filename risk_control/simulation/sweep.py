@@ -31,8 +31,9 @@ from .sde import Rollout, check_inputs
 __all__ = ["BLOCK_ELEMENTS", "fast_method", "Methods", "Sweep", "forward_sweep", "finish", "path_blocks",
            "fast_rollout"]
 
-# Paths per block × state dimension: one (n, block) float32 tensor of 768 KiB, so that the
-# few of them alive at a step stay in a 2 MiB L2 (larger blocks spill out of it and run slower).
+# Paths per block × state dimension: one (n, block) float32 tensor is 768 KiB, and a step keeps a
+# few of them alive, so a block's working set stays in the caches instead of streaming from memory.
+# It is a speed setting only: paths are independent, so the results do not depend on it.
 BLOCK_ELEMENTS = 6 * 32768
 
 # fast method -> the methods whose values or derivatives it reproduces

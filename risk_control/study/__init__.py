@@ -8,5 +8,6 @@ claims), :mod:`.tables`, :mod:`.figures` and :mod:`.results_page` (results.md), 
 vs MLP feedback, which owns a section of results.md) and :mod:`.convergence` (gradient
 evaluations to convergence, the old recipe against the defaults) are commands of their own,
 ``python -m risk_control.study.<name>``.
-The study may import the app and every layer below it; only the entry points import it.
+The study may import the trainer (:mod:`risk_control.training`) and every layer below it; only
+the command line imports it.
 """
