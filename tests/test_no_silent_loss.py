@@ -102,7 +102,7 @@ def test_two_sweeps_with_the_same_job_names_keep_both_results(tmp_path, run):
 def test_two_files_of_one_run_get_their_file_names(tmp_path, run):
     shutil.copy(run / "checkpoints" / "final.pt", run / "checkpoints" / "last.pt")
     try:
-        labels = [label for label, _, _ in evaluation_run._load(_compose("evaluate", [
+        labels = [label for label, _ in evaluation_run._load(_compose("evaluate", [
             *TINY_EVAL, f"checkpoints=[{run / 'checkpoints' / 'final.pt'},{run / 'checkpoints' / 'last.pt'}]"]))]
     finally:
         (run / "checkpoints" / "last.pt").unlink()

@@ -83,6 +83,28 @@ def test_saved_targets_keep_resolving(tmp_path):
     assert isinstance(checkpoint_parts(new).system, Unicycle)
 
 
+def test_a_checkpoint_crosses_modules_as_one_typed_record(tmp_path):
+    """What the trainer, evaluate and export are handed is a Checkpoint, not the file's dict: its
+    fields are the file's keys, format 2 (upgraded on load) as format 3, and record() gives back
+    exactly the keys that were read, so checking it again checks the same data."""
+    import torch
+
+    from risk_control import checkpoint_parts, load_checkpoint
+    from risk_control.io.record import Checkpoint
+
+    raw = load_checkpoint(ROOT / "tests" / "data" / "format2_8fb4b20_unicycle.pt")
+    parts = checkpoint_parts(raw)
+    checkpoint = parts.checkpoint
+    assert isinstance(checkpoint, Checkpoint)
+    assert (checkpoint.path, checkpoint.system, checkpoint.iteration) == (raw["path"], "unicycle", raw["iteration"])
+    assert set(checkpoint.record()) == set(raw) - {"kind"}
+    assert torch.equal(checkpoint.zeta, raw["zeta"])
+    state = checkpoint.method_state(2, 5)
+    assert torch.equal(state["zeta"], raw["zeta"][2:5]) and state["iteration"] == raw["iteration"]
+    again = checkpoint_parts(checkpoint)  # a Checkpoint is accepted where the dict is, and checked again
+    assert torch.equal(again.policy.feedforward, parts.policy.feedforward)
+
+
 def test_every_target_a_config_names_is_a_registered_class():
     """Each ``_target_`` of the shipped configs (what a saved config or checkpoint names) is in
     the allowlist and is the class its dotted path reaches by import."""

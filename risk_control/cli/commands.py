@@ -51,6 +51,7 @@ from ..config.resume import shown_value
 from ..config.schema import EVALUATE_SCHEMA, EXPORT_SCHEMA, TRAIN_SCHEMA
 from ..errors import CheckpointError, ConfigError
 from ..io.checkpoint import load_checkpoint, non_finite_entries, run_directory
+from ..io.record import Checkpoint
 from ..io.run_folder import file_log, make_run_dir
 from ..training.signals import GracefulStop, signal_exit_code
 from .arguments import EXIT_ERROR, StartupErrors, check_arguments, discard_refused_run, flags_first, hydra_run_dir
@@ -257,15 +258,16 @@ def export(cfg: DictConfig) -> list[Path]:
     if bad := non_finite_entries(record["policy"], "policy."):  # a NaN controller is no controller
         raise CheckpointError(record["path"], f"{bad[0]} holds NaN or inf; export writes only a finite policy")
     policy = checkpoint_policy(record)
-    run_dir = run_directory(record["path"])
-    target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(record["path"]).parent) / "export"
+    checkpoint = Checkpoint.from_record(record)  # checked by checkpoint_policy
+    run_dir = run_directory(checkpoint.path)
+    target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(checkpoint.path).parent) / "export"
     make_run_dir(target.parent, "output_dir")  # the folder itself is made only whole, by export_policy
     dtype = str(policy.feedforward.dtype).removeprefix("torch.")
     _state["export_note"] = (f"note: policy.pt2 takes t (N,) and x (N, {policy.reference.shape[1]}) in float32 or "
                              f"float64 and returns u = program(t, x) (N, {policy.feedforward.shape[1]}) in their "
                              f"dtype; its numbers are the run's {dtype}" if "pt2" in cfg.formats else "")
     try:
-        return export_policy(policy, target, list(cfg.formats), system=str(record["system"]),
+        return export_policy(policy, target, list(cfg.formats), system=checkpoint.system,
                              say=lambda line: print(line, file=sys.stderr))
     except ValueError as error:  # a feedback that npz or torch.export cannot hold
         raise ConfigError(str(error)) from None

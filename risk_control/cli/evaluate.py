@@ -31,7 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import figures as plots
 from ..config import registry
-from ..config.builders import build_system, checkpoint_parts, resolve_device, resolve_dtype
+from ..config.builders import CheckpointParts, build_system, checkpoint_parts, resolve_device, resolve_dtype
 from ..config.compose import check_evaluation_memory, checkpoint_paths, validate_evaluation
 from ..config.schema import MIN_EVALUATION_PATHS
 from ..errors import ConfigError
@@ -70,8 +70,8 @@ def _save_figure(path: Path, figure) -> None:
     atomic_write(path, lambda handle: figure.savefig(handle, format="png", dpi=150))
 
 
-def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
-    """(label, checkpoint record, parts) for every checkpoint; every check before any simulation."""
+def _load(cfg: DictConfig) -> list[tuple[str, CheckpointParts]]:
+    """(label, parts) for every checkpoint; every check before any simulation."""
     requested = build_system(cfg.system).name if cfg.get("system") else None
     if cfg.get("policy"):  # the user's own feedback class, named by the command's own config
         registry.admit("feedback", cfg.policy)
@@ -81,22 +81,22 @@ def _load(cfg: DictConfig) -> list[tuple[str, dict, object]]:
     paths = checkpoint_paths(cfg)
     _refuse_duplicates(paths)
     for i, path in enumerate(paths):
-        record = load_checkpoint(path)
-        if requested is not None and record["system"] != requested:
-            raise ConfigError(f"system={requested} does not match checkpoint {record['path']}, "
-                              f"which was trained on {record['system']!r}")
-        parts = checkpoint_parts(record, dtype=dtype, device=device)
+        parts = checkpoint_parts(load_checkpoint(path), dtype=dtype, device=device)
+        record = parts.checkpoint
+        if requested is not None and record.system != requested:
+            raise ConfigError(f"system={requested} does not match checkpoint {record.path}, "
+                              f"which was trained on {record.system!r}")
         for key, chunk_key in (("n_paths", "chunk_size"), ("inflation_n_paths", "chunk_size")):
             check_evaluation_memory(int(cfg[key]), int(cfg.chunk_size), parts.system, key=key, chunk_key=chunk_key,
                                     feedback=parts.policy.feedback,
                                     n_trajectories=int(cfg.n_trajectories) if key == "n_paths" else 0)
         if cfg.seed is not None and int(cfg.seed) == parts.training_seed:
-            raise ConfigError(f"seed={cfg.seed} is the training seed of {record['path']}; evaluation needs fresh "
+            raise ConfigError(f"seed={cfg.seed} is the training seed of {record.path}; evaluation needs fresh "
                               f"paths: pass another seed (or null for {parts.training_seed + SEED_OFFSET})")
         label = str(cfg.labels[i]) if cfg.labels else repr(parts.risk)
-        loaded.append((label, record, parts))
-    labels = unique_labels([label for label, _, _ in loaded], [record["path"] for _, record, _ in loaded])
-    return [(label, record, parts) for label, (_, record, parts) in zip(labels, loaded)]
+        loaded.append((label, parts))
+    labels = unique_labels([label for label, _ in loaded], [parts.checkpoint.path for _, parts in loaded])
+    return [(label, parts) for label, (_, parts) in zip(labels, loaded)]
 
 
 def _refuse_duplicates(paths: list[str]) -> None:
@@ -179,11 +179,11 @@ def _trajectories(parts, result, label: str, system_name: str, n: int, seed: int
         title=f"{system_name}, {label}: collisions {rate} on {result.n_paths:,} fresh paths")
 
 
-def _by_system(entries) -> dict[str, list]:
-    """The loaded checkpoints grouped by system (one policy figure per system: same shapes)."""
-    groups: dict[str, list] = {}
-    for entry in entries:
-        groups.setdefault(str(entry[1]["system"]), []).append(entry)
+def _by_system(entries: list[tuple[str, CheckpointParts]]) -> dict[str, dict[str, CheckpointParts]]:
+    """The loaded checkpoints, label → parts, grouped by system (one policy figure per system: same shapes)."""
+    groups: dict[str, dict[str, CheckpointParts]] = {}
+    for label, parts in entries:
+        groups.setdefault(parts.checkpoint.system, {})[label] = parts
     return groups
 
 
@@ -209,13 +209,14 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
         make_run_dir(out, "output_dir")
     entries = _load(cfg)
     results, sweeps, report, slugs = {}, {}, {}, set()
-    for label, record, parts in entries:
+    for label, parts in entries:
+        record = parts.checkpoint
         seed = int(cfg.seed) if cfg.seed is not None else parts.training_seed + SEED_OFFSET
         scheme = cfg.scheme or parts.scheme
         common = dict(seed=seed, chunk_size=int(cfg.chunk_size), risk=parts.risk, scheme=scheme,
                       progress=bool(cfg.progress) and comm.is_main)
         if comm.is_main:
-            line = f"evaluating {label} ({record['path']}) on {int(cfg.n_paths):,} fresh paths, seed {seed}"
+            line = f"evaluating {label} ({record.path}) on {int(cfg.n_paths):,} fresh paths, seed {seed}"
             print(line, file=sys.stderr)
             file_log(line)
         result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
@@ -224,12 +225,12 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
                                  parts.policy, n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)
                  for p in cfg.inflations]
         results[label], sweeps[label] = result, sweep
-        report[label] = {"checkpoint": record["path"], "system": record["system"],
-                         "training_iterations": int(record["iteration"]), "training_seed": parts.training_seed,
+        report[label] = {"checkpoint": record.path, "system": record.system,
+                         "training_iterations": record.iteration, "training_seed": parts.training_seed,
                          "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
         if int(cfg.n_trajectories) > 0 and comm.is_main:
             _save_figure(out / f"trajectories_{_slug(label, slugs)}.png",
-                         _trajectories(parts, result, label, record["system"], int(cfg.n_trajectories), seed, scheme))
+                         _trajectories(parts, result, label, record.system, int(cfg.n_trajectories), seed, scheme))
     payload = {"config": OmegaConf.to_container(cfg, resolve=True), "results": report}
     if not comm.is_main:
         return payload
@@ -241,14 +242,14 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
         _save_figure(out / "cost_tail.png", plots.cost_tail_figure(
             costs, alpha=TAIL_ALPHA, title=f"the cost's tail on {int(cfg.n_paths):,} fresh paths"))
     for system_name, group in _by_system(entries).items():
+        first = next(iter(group.values()))
+        policies = {label: parts.policy for label, parts in group.items()}
+        names = dict(control_names=first.system.control_names, state_names=first.system.state_names)
         _save_figure(out / f"policy_{system_name}.png", plots.policy_figure(
-            {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
-            v_ref=group[0][1]["reference"]["feedforward"], control_names=group[0][2].system.control_names,
-            state_names=group[0][2].system.state_names, title=f"{system_name}: the learned feedforward and gain"))
+            policies, first.system.horizon, v_ref=first.checkpoint.reference["feedforward"], **names,
+            title=f"{system_name}: the learned feedforward and gain"))
         _save_figure(out / f"gain_{system_name}.png", plots.gain_figure(
-            {label: parts.policy for label, _, parts in group}, group[0][2].system.horizon,
-            control_names=group[0][2].system.control_names, state_names=group[0][2].system.state_names,
-            title=f"{system_name}: the feedback gain along the path"))
+            policies, first.system.horizon, **names, title=f"{system_name}: the feedback gain along the path"))
     table = markdown_table(results)
     markdown = f"# Evaluation on {int(cfg.n_paths):,} fresh paths per policy\n\n{table}"
     if any(sweeps.values()):

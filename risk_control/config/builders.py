@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..errors import CheckpointError, ConfigError
 from ..feedback import LINEAR_NODE, check_feedback
 from ..io.checkpoint_schema import check_record
+from ..io.record import Checkpoint
 from ..policy import Policy, upgrade_state
 from ..risk import RiskMeasure
 from ..systems.base import System
@@ -123,6 +124,7 @@ class CheckpointParts:
     risk: RiskMeasure         # the training risk measure
     training_seed: int
     scheme: str
+    checkpoint: Checkpoint    # the file's checked record: path, system, iteration, ...
 
 
 @contextlib.contextmanager
@@ -139,55 +141,58 @@ def _rebuilding(where: str):
         raise ConfigError(f"{where}: cannot rebuild the policy ({one_line(error)})") from None
 
 
-def checkpoint_parts(record: dict, *, dtype: torch.dtype | None = None,
+def checkpoint_parts(record: dict | Checkpoint, *, dtype: torch.dtype | None = None,
                      device: torch.device | str = "cpu", command: str = "evaluate") -> CheckpointParts:
-    """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.io.checkpoint`).
+    """Rebuild system, policy and risk from a loaded checkpoint (see :mod:`risk_control.io.checkpoint`):
+    what :func:`~risk_control.io.checkpoint.load_checkpoint` returns, or its checked Checkpoint.
 
     ``dtype`` None keeps the training dtype. Raises ConfigError naming the file if its config is unusable,
     CheckpointError naming the file and the key if its payload does not match the schema
     (:func:`~risk_control.io.checkpoint_schema.check_record`, for ``command``).
     """
+    record = record.record() if isinstance(record, Checkpoint) else record
     where = f"checkpoint {record.get('path', '?')}"
     # the file's config names registered classes (or the command's own, registry.check_file_config):
     # nothing else in it is imported or run, and no interpolation in it is resolved (a resolver is code too)
     config = registry.check_file_config(record.get("config"), f"{where}:")
-    check_record(record, config, command)  # the payload as data, before anything is built from its config
+    checkpoint = check_record(record, config, command)  # the payload as data, before anything is built from it
     with _rebuilding(where):
         dtype = dtype or resolve_dtype(str(config.scenarios.dtype))
         system = build_system(config.system, dtype=dtype, device=device, trusted=False)
         plot_system = build_system(config.system, trusted=False)
         risk = build_risk(config.risk, trusted=False)
-        state = record["policy"]
         feedback = build_feedback(config.get("policy"), system, trusted=False)
-        check_record(record, config, command, state_dim=system.state_dim, control_dim=system.control_dim,
+        check_record(checkpoint, config, command, state_dim=system.state_dim, control_dim=system.control_dim,
                      feedback=feedback)
-        policy = Policy.from_state(state, system.horizon, dtype, device, feedback=feedback)
+        policy = Policy.from_state(checkpoint.policy, system.horizon, dtype, device, feedback=feedback)
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
-    if system.name != record["system"]:
-        raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {record['system']!r}")
-    return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme)
+    if system.name != checkpoint.system:
+        raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {checkpoint.system!r}")
+    return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme, checkpoint)
 
 
-def checkpoint_policy(record: dict) -> Policy:
+def checkpoint_policy(record: dict | Checkpoint) -> Policy:
     """The trained policy of a loaded checkpoint from its tensors alone (float64 stays float64):
     no System is built, so a checkpoint of a user's own system exports without its class. The
     feedback module is built by registered name, as :func:`checkpoint_parts` builds it; the horizon
     is the checkpoint's ``horizon`` (older files: the config's ``system.horizon``, else the
     rebuilt system's)."""
+    record = record.record() if isinstance(record, Checkpoint) else record
     where = f"checkpoint {record.get('path', '?')}"
     # data only: the system's, risk's and optimizer's names are never looked up nor imported here
     config = registry.check_file_config(record.get("config"), f"{where}:", unbuilt=("system", "risk", "optimizer"))
     with _rebuilding(where):
-        check_record(record, config, "export")
-        horizon = record.get("horizon", OmegaConf.select(config, "system.horizon", default=None))
+        checkpoint = check_record(record, config, "export")
+        horizon = checkpoint.horizon if checkpoint.horizon is not None else OmegaConf.select(
+            config, "system.horizon", default=None)
         if horizon is None:
-            return checkpoint_parts(record, command="export").policy
-        state = upgrade_state(record["policy"])
+            return checkpoint_parts(checkpoint, command="export").policy
+        state = upgrade_state(checkpoint.policy)
         feedforward, reference = state["feedforward"], state["reference"]
         context = {"state_dim": int(reference.shape[1]), "control_dim": int(feedforward.shape[1]),
                    "horizon": float(horizon), "dtype": feedforward.dtype}
         node = config.get("policy")
         feedback = registry.build("feedback", LINEAR_NODE if node is None else node, trusted=False, where="policy",
                                   context=context)
-        check_record(record, config, "export", feedback=feedback)
+        check_record(checkpoint, config, "export", feedback=feedback)
         return Policy.from_state(state, float(horizon), feedback=feedback)

@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..errors import CheckpointError
 from ..policy import upgrade_state
+from .record import Checkpoint
 from .payload import Bad, integer, number, numbers, of_type, shape_text, tensor_value
 
 __all__ = ["NEEDS", "check_record", "check_feedback_state"]
@@ -326,13 +327,17 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
             integer(convergence["returned_iteration"], "convergence.returned_iteration", -1, iteration)
 
 
-def check_record(record: dict, config: DictConfig, command: str, *, state_dim: int | None = None,
-                 control_dim: int | None = None, feedback: torch.nn.Module | None = None) -> None:
-    """Refuse, in one CheckpointError line naming the file and the key, a loaded checkpoint whose
-    payload does not match the schema (module docstring) for ``command`` (a key of :data:`NEEDS`).
-    ``config`` is the file's own config, already checked as data; ``state_dim``/``control_dim``
-    (n, m) and ``feedback`` (the module its config builds) where the command has them, else the
-    shapes only need to agree with one another."""
+def check_record(record: dict | Checkpoint, config: DictConfig, command: str, *, state_dim: int | None = None,
+                 control_dim: int | None = None, feedback: torch.nn.Module | None = None) -> Checkpoint:
+    """The typed :class:`~risk_control.io.record.Checkpoint` of a loaded record (what
+    :func:`~risk_control.io.checkpoint.load_checkpoint` returns, or a Checkpoint to check again
+    with the run's dimensions). Refuse, in one CheckpointError line naming the file and the key, a
+    payload that does not match the schema (module docstring) for ``command`` (a key of
+    :data:`NEEDS`). ``config`` is the file's own config, already checked as data;
+    ``state_dim``/``control_dim`` (n, m) and ``feedback`` (the module its config builds) where the
+    command has them, else the shapes only need to agree with one another."""
+    if isinstance(record, Checkpoint):
+        record = record.record()
     path = record.get("path", "?")
     try:
         _check(record, config, NEEDS[command], _Sizes(config, state_dim, control_dim), feedback)
@@ -340,6 +345,7 @@ def check_record(record: dict, config: DictConfig, command: str, *, state_dim: i
         raise CheckpointError(path, str(error)) from None
     if feedback is not None:
         check_feedback_state(record, feedback)
+    return Checkpoint.from_record(record)
 
 
 def check_feedback_state(record: dict, feedback: torch.nn.Module, policies_only: bool = False) -> None:

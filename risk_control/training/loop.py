@@ -70,7 +70,8 @@ from ..algorithms.schedule import scale_steps
 from ..config.builders import Parts, build_parts
 from ..config.compose import validate
 from ..errors import WriteError
-from ..io.checkpoint import load_checkpoint, restore_rng_state
+from ..io.checkpoint import restore_rng_state
+from ..io.record import Checkpoint
 from ..io.reference_cache import reference_for
 from ..io.run_folder import file_log
 from ..risk import DEFAULT_TIMEOUT_S, Communicator
@@ -81,11 +82,11 @@ from .safeguard import Rejected, Safeguard, check_state, stopping_status
 from .signals import GracefulStop, stop_requested
 from .start import (
     check_resume,
-    check_warm_start,
     reference_record,
     reference_verdict,
     resumed_config,
     solve_config_reference,
+    warm_start,
 )
 from .state import SCALARS, History, TrainingState
 from .writer import RunWriter, quiet_writer_thread
@@ -139,10 +140,11 @@ def _warn(line: str) -> None:
     file_log(line, logging.WARNING)
 
 
-def _reference(cfg: DictConfig, parts: Parts, comm: Communicator, origin: dict | None, given: dict | None) -> dict:
+def _reference(cfg: DictConfig, parts: Parts, comm: Communicator, origin: Checkpoint | None,
+               given: dict | None) -> dict:
     """The reference record the run starts from: a checkpoint's, the caller's, or the cache's solve."""
     if origin is not None:
-        return origin["reference"]
+        return origin.reference
     if given is not None:
         return given
     say = _say(bool(cfg.logging.progress) and comm.is_main)  # solved once per system and settings, then cached
@@ -155,7 +157,7 @@ def _reference(cfg: DictConfig, parts: Parts, comm: Communicator, origin: dict |
 
 
 def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: dict | None = None,
-           resume: dict | None = None) -> TrainResult:
+           resume: Checkpoint | None = None) -> TrainResult:
     """One run, from its parts to its result. It is one function past 60 lines because every write
     in its ``try`` shares one clean-up (the writer closed, the thread hook put back) and one path
     for a full disk; the iterations themselves are :func:`_iterate`."""
@@ -163,9 +165,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     parts = build_parts(cfg)
     if resume is not None:  # the checkpoint train() read
         check_resume(cfg, parts, resume)
-    warm = load_checkpoint(cfg.warm_start) if cfg.get("warm_start") and resume is None else None
-    if warm is not None:
-        check_warm_start(cfg, parts, warm)
+    warm = warm_start(cfg, parts) if resume is None else None
     run_dir = Path(cfg.output_dir)
     labels = {"system": parts.system.name, "risk": repr(parts.risk), "n_paths": int(cfg.scenarios.n_paths),
               "dtype": cfg.scenarios.dtype, "device": str(parts.device), "rank": comm.rank,
@@ -181,7 +181,7 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     try:
         reference = _reference(cfg, parts, comm, resume if resume is not None else warm, reference)
         problem = TrainingProblem(cfg, parts, Reference.from_record(reference), comm)
-        writer.start(problem.reference, reference, None if resume is None else int(resume["iteration"]))
+        writer.start(problem.reference, reference, None if resume is None else resume.iteration)
         state, base_lrs = _initial_state(problem, resume, warm)
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
         stopped, checkpoint = _iterate(problem, state, writer, base_lrs, stop)
@@ -228,8 +228,8 @@ def _last_figures(state: TrainingState) -> dict[str, float]:
     return {k: state.metrics[k] for k in ("risk", "mean_cost", "collision_rate") if k in state.metrics}
 
 
-def _initial_state(problem: TrainingProblem, resume: dict | None,
-                   warm: dict | None) -> tuple[TrainingState, list[float]]:
+def _initial_state(problem: TrainingProblem, resume: Checkpoint | None,
+                   warm: Checkpoint | None) -> tuple[TrainingState, list[float]]:
     """The state at the run's first iteration (fresh at (v_ref, Λ = 0), resumed, or warm-started)
     and the configured step of each scheduled group, which the schedule and the safeguard scale."""
     cfg, comm, a = problem.cfg, problem.comm, problem.cfg.algorithm
@@ -249,14 +249,14 @@ def _initial_state(problem: TrainingProblem, resume: dict | None,
     base_lrs = [float(g["lr"]) for g in method.optimizer.param_groups[:method.step_groups]]
     state = TrainingState(policy, method, Safeguard(cfg.algorithm, comm, problem.shard), History())
     if resume is not None:
-        method.load_state_dict({**resume, "zeta": resume["zeta"][start:stop]})
+        method.load_state_dict(resume.method_state(start, stop))
         state.history = History.from_checkpoint(resume)
-        if "trainer" in resume:
-            state.safeguard.load_state_dict(resume["trainer"], like=policy.feedforward)
-        if "rng" in resume:
-            restore_rng_state(resume["rng"])
+        if resume.trainer is not None:
+            state.safeguard.load_state_dict(resume.trainer, like=policy.feedforward)
+        if resume.rng is not None:
+            restore_rng_state(resume.rng)
     elif warm is not None:
-        method.load_state_dict({**warm, "zeta": warm["zeta"][start:stop]}, iteration=0)
+        method.load_state_dict(warm.method_state(start, stop), iteration=0)
     with torch.no_grad():  # every rank starts from rank 0's u_0, whatever rounding its own solve had
         for tensor in (*policy.params(), *policy.buffers()):
             comm.broadcast_(tensor)

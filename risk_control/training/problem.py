@@ -17,6 +17,7 @@ from torch import Tensor
 from ..algorithms.schedule import lr_factor, problem_scales
 from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
+from ..io.record import Checkpoint
 from ..policy import Policy
 from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
@@ -38,15 +39,15 @@ class TrainingProblem:
         self.scheme = str(cfg.scenarios.scheme)
         self.noise: Tensor | None = None
 
-    def initial_policy(self, start: dict | None, resumed: bool) -> Policy:
-        """(v_ref, Λ = 0) with the config's feedback; ``start`` a checkpoint record whose policy it
+    def initial_policy(self, start: Checkpoint | None, resumed: bool) -> Policy:
+        """(v_ref, Λ = 0) with the config's feedback; ``start`` a checkpoint whose policy it
         takes (a resume goes on from the last iterate, a warm start from the returned policy)."""
         dtype, device = self.parts.dtype, self.parts.device
         policy = Policy(self.reference.feedforward.to(dtype=dtype, device=device),
                         self.reference.states.to(dtype=dtype, device=device), self.system.horizon,
                         feedback=build_feedback(self.cfg.get("policy"), self.system))
         if start is not None:
-            state = start.get("last_policy", start["policy"]) if resumed else start["policy"]
+            state = start.last_policy if resumed and start.last_policy is not None else start.policy
             policy.load_state_dict({k: v.to(dtype=dtype, device=device) for k, v in state.items()})
         return policy
 

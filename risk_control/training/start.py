@@ -1,8 +1,9 @@
 """Where a run starts from: a fresh start at the reference solve, a resume, or a warm start.
 
 :func:`resumed_config` reads ``resume=``'s checkpoint as data and puts the command line's
-changes on top of its saved config; :func:`check_resume` and :func:`check_warm_start` check a
-checkpoint against the run's parts before any of it is used. :func:`solve_config_reference`
+changes on top of its saved config; :func:`check_resume` checks it against the run's parts, and
+:func:`warm_start` reads and checks ``warm_start=``'s, before any of it is used. Both come back
+as the typed :class:`~risk_control.io.record.Checkpoint`. :func:`solve_config_reference`
 is the deterministic solve a fresh run starts from, and :func:`reference_verdict` its one-line
 warning when it did not converge.
 """
@@ -18,13 +19,14 @@ from ..config.resume import check_resume_config, check_saved_config, command_lin
 from ..errors import ConfigError
 from ..io.checkpoint import load_checkpoint
 from ..io.checkpoint_schema import check_record
+from ..io.record import Checkpoint
 from ..simulation.reference import Reference, ReferenceWarning, solve_reference
 
-__all__ = ["resumed_config", "check_resume", "check_warm_start", "solve_config_reference", "reference_record",
+__all__ = ["resumed_config", "check_resume", "warm_start", "solve_config_reference", "reference_record",
            "reference_verdict"]
 
 
-def resumed_config(cfg: DictConfig) -> tuple[DictConfig, dict | None]:
+def resumed_config(cfg: DictConfig) -> tuple[DictConfig, Checkpoint | None]:
     """The config to run and ``resume=``'s checkpoint record (None without ``resume``).
 
     The record is checked as data first: a class its config names is imported only if registered
@@ -32,42 +34,47 @@ def resumed_config(cfg: DictConfig) -> tuple[DictConfig, dict | None]:
     its payload has its type, shape and range."""
     if not cfg.get("resume"):
         return cfg, None
-    resume = load_checkpoint(cfg.resume)
-    saved = check_saved_config(resume["config"], f"resume={cfg.resume}", command=cfg)
-    check_record(resume, saved, "resume")
-    cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume["config"],
+    record = load_checkpoint(cfg.resume)
+    saved = check_saved_config(record["config"], f"resume={cfg.resume}", command=cfg)
+    resume = check_record(record, saved, "resume")
+    cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume.config,
                            explicit=command_line_keys())
     return cfg, resume
 
 
-def check_resume(cfg: DictConfig, parts: Parts, resume: dict) -> None:
+def check_resume(cfg: DictConfig, parts: Parts, resume: Checkpoint) -> None:
     """The resumed checkpoint is of this system, its config allows the changes, its payload fits."""
-    if resume["system"] != parts.system.name:
-        raise ConfigError(f"resume={cfg.resume}: the checkpoint's system is {resume['system']!r}, "
+    if resume.system != parts.system.name:
+        raise ConfigError(f"resume={cfg.resume}: the checkpoint's system is {resume.system!r}, "
                           f"the config's is {parts.system.name!r}")
-    check_resume_config(resume["config"], cfg, f"resume={cfg.resume}")
+    check_resume_config(resume.config, cfg, f"resume={cfg.resume}")
     _check_payload(cfg, parts, resume, "resume")
 
 
-def check_warm_start(cfg: DictConfig, parts: Parts, warm: dict) -> None:
-    """A warm start needs the same system class and shapes; the rest (obstacles, steps sizes,
-    risk measure) may differ: that is what a retraining changes."""
+def warm_start(cfg: DictConfig, parts: Parts) -> Checkpoint | None:
+    """``warm_start=``'s checkpoint, checked (None without one). A warm start needs the same
+    system class and shapes; the rest (obstacles, steps sizes, risk measure) may differ: that is
+    what a retraining changes."""
+    if not cfg.get("warm_start"):
+        return None
     where = f"warm_start={cfg.warm_start}"
-    check_record(warm, check_saved_config(warm["config"], where, command=cfg), "warm_start")
-    if warm["system"] != parts.system.name:
-        raise ConfigError(f"{where}: the checkpoint's system is {warm['system']!r}, the config's is "
+    record = load_checkpoint(cfg.warm_start)
+    warm = check_record(record, check_saved_config(record["config"], where, command=cfg), "warm_start")
+    if warm.system != parts.system.name:
+        raise ConfigError(f"{where}: the checkpoint's system is {warm.system!r}, the config's is "
                           f"{parts.system.name!r}")
     for key, value in (("system.steps", int(cfg.system.steps)), ("scenarios.n_paths", int(cfg.scenarios.n_paths))):
-        saved = OmegaConf.select(OmegaConf.create(warm["config"]), key)
+        saved = OmegaConf.select(warm.settings, key)
         if saved is not None and int(saved) != value:
             raise ConfigError(f"{where}: {key}={value} differs from the checkpoint's {saved}; the saved "
                               "policy and ζ have its shape")
     _check_payload(cfg, parts, warm, "warm_start")
+    return warm
 
 
-def _check_payload(cfg: DictConfig, parts: Parts, record: dict, command: str) -> None:
+def _check_payload(cfg: DictConfig, parts: Parts, checkpoint: Checkpoint, command: str) -> None:
     """The checkpoint's payload against the schema, with this run's dimensions and feedback module."""
-    check_record(record, OmegaConf.create(record["config"]), command, state_dim=parts.system.state_dim,
+    check_record(checkpoint, checkpoint.settings, command, state_dim=parts.system.state_dim,
                  control_dim=parts.system.control_dim, feedback=build_feedback(cfg.get("policy"), parts.train_system))
 
 

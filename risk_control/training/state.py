@@ -15,6 +15,7 @@ from torch import Tensor
 
 from ..algorithms.methods import TrainingMethod
 from ..algorithms.schedule import Verdict
+from ..io.record import Checkpoint
 from ..policy import Policy
 from .safeguard import Safeguard
 
@@ -33,9 +34,9 @@ class History:
     times: list[float] = field(default_factory=list)
 
     @classmethod
-    def from_checkpoint(cls, record: dict) -> "History":
-        saved = record.get("history", {})
-        return cls({k: list(saved.get(k, [])) for k in SCALARS}, list(record.get("times", [])))
+    def from_checkpoint(cls, checkpoint: Checkpoint) -> "History":
+        saved = checkpoint.history or {}
+        return cls({k: list(saved.get(k, [])) for k in SCALARS}, list(checkpoint.times or []))
 
     def append(self, scalars: dict[str, float], elapsed_s: float) -> None:
         for key in SCALARS:

@@ -31,6 +31,7 @@ from ..config.builders import Parts
 from ..evaluation import tail_indices
 from ..io.atomic import remove_stale_temporaries
 from ..io.checkpoint import capture_rng_state, non_finite_entries, save_checkpoint
+from ..io.record import Checkpoint
 from ..io.run_folder import make_run_dir
 from ..policy import Policy
 from ..risk import Communicator
@@ -199,11 +200,11 @@ class RunWriter:
     logged after its checkpoint.
     """
 
-    def __init__(self, run_dir: Path, cfg: DictConfig, parts: Parts, comm: Communicator, resume: dict | None):
+    def __init__(self, run_dir: Path, cfg: DictConfig, parts: Parts, comm: Communicator, resume: Checkpoint | None):
         self.run_dir, self.cfg, self.parts, self.comm = run_dir, cfg, parts, comm
         self.config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
         # last.pt's iteration (None: none written by this run or the one it resumes), for messages
-        self.saved_iteration: int | None = int(resume["iteration"]) if resume is not None else None
+        self.saved_iteration: int | None = resume.iteration if resume is not None else None
         self.summary: SummaryWriter | None = None
         self.log: TensorBoardLog | None = None
         if comm.is_main:
@@ -211,7 +212,7 @@ class RunWriter:
             remove_stale_temporaries(run_dir / "checkpoints")
             purge_step = None
             if resume is not None:
-                purge_step = int(resume["iteration"])
+                purge_step = resume.iteration
                 _wait_for_a_later_second(run_dir / "tb")
             self.summary = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge_step)
 
