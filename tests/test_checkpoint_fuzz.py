@@ -88,7 +88,8 @@ _GROUP, GROUP_FIELDS = ("optimizer", "param_groups", 0), ("lr", "betas", "amsgra
 # the commands in turn, to keep the suite's time
 EVERY_COMMAND = {"nan:policy.feedback.gain", "reshape:policy.reference", "reshape:zeta", "drop:reference",
                  "reshape:optimizer.state.1.exp_avg", "reshape:rng.torch", "drop:trainer.best_state",
-                 "retype:history", "config:a list", "config:system.steps=21", "iteration=1000000000000000000",
+                 "retype:history", "config:a list", "config:system.steps=21", "config:scenarios.scheme=rk4",
+                 "iteration=1000000000000000000",
                  "iteration=-5"}
 
 
@@ -192,10 +193,16 @@ def mutations(record: dict):
         if needed_by:
             yield f"drop:{dotted}", _set(record, path, _DROP), needed_by
     config = OmegaConf.create(record["config"])
-    for key, value in (("system.steps", 21), ("scenarios.n_paths", 65), ("system.steps", "many")):
+    for key, value in (("system.steps", 21), ("scenarios.n_paths", 65), ("system.steps", "many"),
+                       ("scenarios.scheme", "rk4")):
         changed = config.copy()
         OmegaConf.update(changed, key, value)
         yield f"config:{key}={value}", {**record, "config": OmegaConf.to_yaml(changed)}, COMMANDS
+    for key, value in (("system.horizon", 1e308), ("risk.alpha", 7.0)):  # out of the schema's bounds
+        changed = config.copy()
+        OmegaConf.update(changed, key, value)  # export builds only the feedback, so reads neither
+        yield f"config:{key}={value}", {**record, "config": OmegaConf.to_yaml(changed)}, ("evaluate", "resume",
+                                                                                           "warm_start")
     yield "config:a list", {**record, "config": "- 1\n- 2\n"}, COMMANDS
     for iteration in (10**18, -5, True):
         yield f"iteration={iteration}", {**record, "iteration": iteration}, COMMANDS

@@ -144,7 +144,8 @@ def _stage_files(run_dir: Path) -> set[Path]:
 
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
 def test_killing_the_study_leaves_no_worker_behind(tmp_path):
-    """SIGKILL the command while its two system workers compute: they end soon after (they watch
+    """A second ``resume=`` of the running study is one line naming the folder. Then SIGKILL the
+    command while its two system workers compute: they end soon after (they watch
     their parent) instead of computing on as orphans into the run directory. A worker still
     starting (importing torch under load) notices only once started, so the bound is derived
     from the startup measured here rather than fixed."""
@@ -155,6 +156,11 @@ def test_killing_the_study_leaves_no_worker_behind(tmp_path):
         startup = _wait_for(proc, "*/reference.pt", run_dir, began)  # a worker computes
         workers = _spawned_children(proc.pid)
         assert len(workers) == 2, f"the study runs {len(workers)} workers, not 2"
+        # one study process per folder: a second resume of it while it runs is refused in one line
+        second = _run(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'second'}")
+        lines = [line for line in second.stderr.splitlines() if line.strip()]
+        assert second.returncode == 1 and len(lines) == 1, second.stderr[-2000:]
+        assert str(run_dir) in lines[0] and "in use by another" in lines[0] and f"pid {proc.pid}" in lines[0], lines
     finally:
         proc.kill()
         proc.wait()

@@ -294,3 +294,29 @@ def test_a_warm_start_begins_at_iteration_zero_from_the_checkpoints_policy(tmp_p
     assert OmegaConf.create(record["config"]).system.inflation == 0.1
     trained = load_checkpoint(first.checkpoint)["policy"]["feedback.gain"]
     assert not torch.equal(trained, torch.zeros_like(trained))
+
+
+def test_a_run_ended_at_any_point_of_a_recovery_reports_the_iterate_it_returns(tmp_path):
+    """SGD at η = 1e3 makes the first steps blow up, and the safeguard undoes them: a budget of
+    k = 1 … 5 ends the run before, during and after those recoveries. Whatever k, the summary's
+    ρ(J) is the training ρ of final.pt's policy, recomputed here from the file on the training
+    noise, finite and no worse than the start's, and the checkpoint names the iterate it holds."""
+    from risk_control import checkpoint_parts
+    from risk_control.simulation import NoiseSource, simulate
+
+    recoveries = set()
+    for k in range(1, 6):
+        result = train(_cfg(tmp_path / f"k{k}", "optimizer=sgd", "algorithm.eta=1000", f"algorithm.iterations={k}",
+                            "algorithm.safeguard.max_recoveries=30", "algorithm.stopping.window=0"))
+        recoveries.add(result.recoveries)
+        record = load_checkpoint(result.checkpoint)
+        parts = checkpoint_parts(record)
+        noise = NoiseSource.for_system(parts.system, parts.training_seed).increments(
+            0, 64, dtype=parts.policy.feedforward.dtype)
+        with torch.no_grad():
+            rho = float(parts.risk.value(simulate(parts.system, parts.policy, noise, scheme=parts.scheme).costs))
+        assert math.isfinite(result.final["risk"]) and result.final["risk"] == pytest.approx(rho, rel=1e-9), k
+        assert result.final["risk"] <= result.start["risk"] * (1 + 1e-12), k
+        assert record["convergence"]["returned_iteration"] == result.best_iteration <= k
+        assert record["metrics"]["risk"] == pytest.approx(rho, rel=1e-9)
+    assert len(recoveries) > 1  # the budgets did end the run at different points of the recoveries

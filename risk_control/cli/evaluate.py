@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
 
 from .. import figures as plots
 from ..config import registry
@@ -70,8 +71,9 @@ def _save_figure(path: Path, figure) -> None:
     atomic_write(path, lambda handle: figure.savefig(handle, format="png", dpi=150))
 
 
-def _load(cfg: DictConfig) -> list[tuple[str, CheckpointParts]]:
-    """(label, parts) for every checkpoint; every check before any simulation."""
+def _load(cfg: DictConfig, progress: bool = False) -> list[tuple[str, CheckpointParts]]:
+    """(label, parts) for every checkpoint; every check before any simulation (with ``progress``,
+    a bar on stderr while two or more are read and checked)."""
     requested = build_system(cfg.system).name if cfg.get("system") else None
     if cfg.get("policy"):  # the user's own feedback class, named by the command's own config
         registry.admit("feedback", cfg.policy)
@@ -80,7 +82,9 @@ def _load(cfg: DictConfig) -> list[tuple[str, CheckpointParts]]:
     loaded = []
     paths = checkpoint_paths(cfg)
     _refuse_duplicates(paths)
-    for i, path in enumerate(paths):
+    bar = tqdm(paths, desc="reading checkpoints", unit="file", file=sys.stderr, leave=False,
+               disable=not progress or len(paths) < 2)
+    for i, path in enumerate(bar):
         parts = checkpoint_parts(load_checkpoint(path), dtype=dtype, device=device)
         record = parts.checkpoint
         if requested is not None and record.system != requested:
@@ -207,7 +211,7 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     out = Path(cfg.output_dir)
     if comm.is_main:
         make_run_dir(out, "output_dir")
-    entries = _load(cfg)
+    entries = _load(cfg, progress=bool(cfg.progress) and comm.is_main)
     results, sweeps, report, slugs = {}, {}, {}, set()
     for label, parts in entries:
         record = parts.checkpoint

@@ -155,6 +155,8 @@ def checkpoint_parts(record: dict | Checkpoint, *, dtype: torch.dtype | None = N
     # the file's config names registered classes (or the command's own, registry.check_file_config):
     # nothing else in it is imported or run, and no interpolation in it is resolved (a resolver is code too)
     config = registry.check_file_config(record.get("config"), f"{where}:")
+    from .compose import check_file_values  # compose builds on this module: imported at use
+    check_file_values(config, f"{where}:")
     checkpoint = check_record(record, config, command)  # the payload as data, before anything is built from it
     with _rebuilding(where):
         dtype = dtype or resolve_dtype(str(config.scenarios.dtype))

@@ -109,15 +109,17 @@ def variant_node(variants: Variants, target: str, where: str) -> Node:
     return Node({"_target_": Text(), **node.fields}, extra=(*node.extra, *META_KEYS))
 
 
-def check(cfg: DictConfig, schema: Node, prefix: str = "", where: str | None = None) -> None:
+def check(cfg: DictConfig, schema: Node, prefix: str = "", where: str | None = None, *,
+          partial: bool = False) -> None:
     """Check ``cfg`` against ``schema``; raise :class:`ConfigError` (one line) at the first problem.
 
     ``prefix`` is the full key of ``cfg`` plus a dot ("" at the root); ``where`` names the
     node in messages. Unknown keys are reported first: a misspelled key is the likeliest
-    cause of what follows.
+    cause of what follows. ``partial`` checks only the values present that the schema knows,
+    as for a config that a file holds (an older version may have written fewer or other keys).
     """
     allowed = set(schema.fields) | set(schema.extra)
-    for key in map(str, cfg.keys()):
+    for key in [] if partial else map(str, cfg.keys()):
         if key in allowed or "*" in schema.extra or (prefix == "" and key == "hydra"):
             continue
         full, value = _first_leaf(OmegaConf.to_container(cfg, resolve=False)[key], prefix + key)
@@ -129,7 +131,7 @@ def check(cfg: DictConfig, schema: Node, prefix: str = "", where: str | None = N
     for key, spec in schema.fields.items():
         full = prefix + key
         if key not in cfg or OmegaConf.is_missing(cfg, key):
-            if spec.required:
+            if spec.required and not partial:
                 raise ConfigError(f"{full} is missing from the config")
             continue
         value = _value(cfg, key, full)
@@ -150,6 +152,7 @@ def check(cfg: DictConfig, schema: Node, prefix: str = "", where: str | None = N
             target = value.get("_target_")
             if not isinstance(target, str) or not target:
                 raise ConfigError(f"{full}._target_={target!r} must name the class to build")
-            check(value, variant_node(spec, target, full), full + ".", where=f"{full} ({target.rsplit('.', 1)[-1]})")
+            check(value, variant_node(spec, target, full), full + ".", where=f"{full} ({target.rsplit('.', 1)[-1]})",
+                  partial=partial)
         else:
-            check(value, spec, full + ".")
+            check(value, spec, full + ".", partial=partial)

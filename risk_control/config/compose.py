@@ -213,6 +213,17 @@ def check_evaluation_memory(n_paths: int, chunk_size: int, system: System, *, ke
                           n_trajectories, memory.trajectory_bytes(n_trajectories=n_trajectories, **shape) + work)
 
 
+def check_file_values(config: DictConfig, where: str) -> None:
+    """The values of a training config read from a file (a checkpoint's), already checked as data
+    by :func:`~risk_control.config.registry.check_file_config`, within the training schema's
+    types and bounds, so that nothing is built from an out-of-range value; the keys the schema
+    knows are checked where present. One ConfigError line prefixed with ``where``."""
+    try:
+        check(config, TRAIN_SCHEMA, partial=True)
+    except ConfigError as error:
+        raise ConfigError(f"{where} config: {error}") from None
+
+
 def validate_evaluation(cfg: DictConfig) -> None:
     """Check an evaluation config (conf/evaluate.yaml); the checkpoint's own checks come after loading."""
     check(cfg, EVALUATE_SCHEMA)

@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..errors import CheckpointError
 from ..policy import upgrade_state
+from ..simulation.scheme import SCHEMES
 from .record import Checkpoint
 from .payload import Bad, integer, number, numbers, of_type, shape_text, tensor_value
 
@@ -273,13 +274,12 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
             raise Bad(name, "is missing")
     of_type(record["config"], "config", str)
     of_type(record["system"], "system", str)
-    if sizes.budget is None:
-        iteration = integer(record["iteration"], "iteration")
-    else:
-        iteration = integer(record["iteration"], "iteration")
-        if iteration > sizes.budget:
-            raise Bad("iteration", f"is {iteration}, more than the config's budget algorithm.iterations="
-                                    f"{sizes.budget}")
+    iteration = integer(record["iteration"], "iteration")
+    if sizes.budget is not None and iteration > sizes.budget:
+        raise Bad("iteration", f"is {iteration}, more than the config's budget algorithm.iterations={sizes.budget}")
+    scheme = OmegaConf.select(config, "scenarios.scheme", default=None)
+    if scheme is not None and scheme not in SCHEMES:  # the scheme every command simulates the policy with
+        raise Bad("config.scenarios.scheme", f"is {scheme!r}; expected one of {', '.join(SCHEMES)}")
     if "horizon" in record:
         number(record["horizon"], "horizon", positive=True)
     _policy(record["policy"], "policy", sizes)

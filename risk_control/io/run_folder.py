@@ -45,16 +45,18 @@ def _holder(path: Path) -> str:
 
 
 @contextlib.contextmanager
-def run_lock(run_dir: str | os.PathLike | None, key: str = "output_dir") -> Iterator[None]:
+def run_lock(run_dir: str | os.PathLike | None, key: str = "output_dir", folder_key: str = "output_dir"
+             ) -> Iterator[None]:
     """Hold ``run_dir``'s lock for the ``with`` block; ConfigError (naming ``key`` and the folder)
-    when another living process holds it. No folder (a config the checks will refuse) locks nothing."""
+    when another living process holds it. The folder is made first (a failure names ``folder_key``,
+    the config key of the folder). No folder (a config the checks will refuse) locks nothing."""
     if (fcntl is None or os.environ.get("RANK", "0") not in ("", "0")
             or not isinstance(run_dir, (str, os.PathLike)) or str(run_dir) == ""):
         yield
         return
     folder = Path(run_dir)
     created = [p for p in [folder, *folder.parents] if not p.exists()]  # removed again if left empty
-    make_run_dir(folder, "output_dir")
+    make_run_dir(folder, folder_key)
     path = folder / LOCK_NAME
     while True:
         try:

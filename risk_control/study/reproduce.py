@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from ..config.builders import build_system, resolve_dtype
 from ..io.atomic import atomic_write, atomic_write_text
-from ..io.run_folder import make_run_dir
+from ..io.run_folder import run_lock
 from ..errors import ConfigError
 from ..config.compose import check_evaluation_memory, validate
 from ..config.schema import MAX_SEED, MIN_EVALUATION_PATHS
@@ -318,30 +318,36 @@ def run_study(cfg: DictConfig) -> dict:
     threads = torch.get_num_threads()
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
-    root = stages = None
+    root = None
     try:
         root, resumed = _run_directory(cfg)
-        make_run_dir(root, "run_dir")
-        if not resumed:
-            atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        stages = Stages(root, resumed, began)
-        common = _common(cfg)
-        stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}: systems "
-                   f"{', '.join(cfg.systems)} at training seeds {', '.join(map(str, common.training_seeds))}")
-        settings = [_settings(cfg, name) for name in cfg.systems]
-        if int(cfg.jobs) > 1:
-            _run_in_workers(cfg, root, resumed, began, settings, common.training_seeds)
-            stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
-        outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
-                    for s in settings}
-        return _write(cfg, root, stages, outcomes, time.time() - began)
+        # one study process per folder: a second resume of it while the first runs is one line
+        with run_lock(root, f"resume={cfg.resume}" if resumed else "run_dir", folder_key="run_dir"):
+            return _run(cfg, root, resumed, began)
     except KeyboardInterrupt:
-        if stages is not None:
-            stages.log(f"stopped: {_finished_stages(root)} finished stages kept in {root}, the ones in progress "
-                       f"abandoned; resume={root} goes on from them")
+        if root is not None and root.is_dir():
+            Stages(root, True, began).log(f"stopped: {_finished_stages(root)} finished stages kept in {root}, the "
+                                          f"ones in progress abandoned; resume={root} goes on from them")
         raise
     finally:
         torch.set_num_threads(threads)
+
+
+def _run(cfg: DictConfig, root: Path, resumed: bool, began: float) -> dict:
+    """The study's stages in ``root`` (its lock held), then its report."""
+    if not resumed:
+        atomic_write_text(root / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    stages = Stages(root, resumed, began)
+    common = _common(cfg)
+    stages.log(f"study {cfg.size} in {root}{' (resumed)' if resumed else ''}: systems "
+               f"{', '.join(cfg.systems)} at training seeds {', '.join(map(str, common.training_seeds))}")
+    settings = [_settings(cfg, name) for name in cfg.systems]
+    if int(cfg.jobs) > 1:
+        _run_in_workers(cfg, root, resumed, began, settings, common.training_seeds)
+        stages = Stages(root, True, began)  # every stage is on disk now: read, not recompute
+    outcomes = {s.name: [study_system(SystemRun(s, common, stages, seed)) for seed in common.training_seeds]
+                for s in settings}
+    return _write(cfg, root, stages, outcomes, time.time() - began)
 
 
 def _write(cfg, root: Path, stages: Stages, outcomes: dict[str, list[SystemOutcome]], wall_s: float) -> dict:

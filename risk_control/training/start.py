@@ -14,7 +14,7 @@ import warnings
 from omegaconf import DictConfig, OmegaConf
 
 from ..config.builders import Parts, build_feedback, build_system
-from ..config.compose import compose_train
+from ..config.compose import check_file_values, compose_train
 from ..config.resume import check_resume_config, check_saved_config, command_line_keys, config_on_resume, override
 from ..errors import ConfigError
 from ..io.checkpoint import load_checkpoint
@@ -36,6 +36,7 @@ def resumed_config(cfg: DictConfig) -> tuple[DictConfig, Checkpoint | None]:
         return cfg, None
     record = load_checkpoint(cfg.resume)
     saved = check_saved_config(record["config"], f"resume={cfg.resume}", command=cfg)
+    check_file_values(saved, f"resume={cfg.resume}: the checkpoint's")
     resume = check_record(record, saved, "resume")
     cfg = config_on_resume(cfg, compose_train([override("resume", cfg.resume)]), resume.config,
                            explicit=command_line_keys())
@@ -59,7 +60,9 @@ def warm_start(cfg: DictConfig, parts: Parts) -> Checkpoint | None:
         return None
     where = f"warm_start={cfg.warm_start}"
     record = load_checkpoint(cfg.warm_start)
-    warm = check_record(record, check_saved_config(record["config"], where, command=cfg), "warm_start")
+    saved = check_saved_config(record["config"], where, command=cfg)
+    check_file_values(saved, f"{where}: the checkpoint's")
+    warm = check_record(record, saved, "warm_start")
     if warm.system != parts.system.name:
         raise ConfigError(f"{where}: the checkpoint's system is {warm.system!r}, the config's is "
                           f"{parts.system.name!r}")
