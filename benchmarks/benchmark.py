@@ -4,6 +4,7 @@
     python benchmarks/benchmark.py --quick                     # a smoke run (about a minute)
     python benchmarks/benchmark.py --sections evaluation       # the evaluation alone
     python benchmarks/benchmark.py --sections reference        # the reference solvers alone
+    python benchmarks/benchmark.py --sections small_n --threads 1  # the project against JAX at small N
 
 One run measures, interleaved on the same machine and the same work (the package's Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
@@ -17,7 +18,11 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
   noise generation, costs and collision checks included (the project's row runs
   evaluate_policy's chunk_rollouts, with its worker threads), against its ceiling, the
   noise alone drawn as one stream, and the noise alone drawn by the same workers;
-- memory: peak RSS per sample-step of one training step, each in a fresh process (3 of them).
+- memory: peak RSS per sample-step of one training step, each in a fresh process (3 of them);
+- small_n: the adjoint engine's gradient against a JAX peer, ``jax.jit(jax.value_and_grad(loss))``
+  over ``jax.lax.scan`` of the same problem (benchmarks/jax_peer.py), at N = 256 to 32768,
+  interleaved: per-gradient seconds (min, median, max), the JAX compile time apart, and the
+  peer's costs and gradients checked against the engine's on the same increments.
 
 The baselines (b) and (c) call the system's own public methods (``drift``, ``diffusion``,
 ``running_cost``, ``terminal_cost``, ``collides``), as a user who writes the loop by hand does, so
@@ -63,7 +68,8 @@ from risk_control.systems import Astrobee  # noqa: E402
 
 DTYPE = torch.float32
 TRAIN_SEED, EVAL_SEED = 0, 1
-SECTIONS = ("training", "evaluation", "memory", "reference")
+SECTIONS = ("training", "evaluation", "memory", "reference", "small_n")
+SMALL_SIZES = (256, 1024, 4096, 32768)  # the small_n section's path counts
 
 
 # ----- the problem ------------------------------------------------------------
@@ -284,6 +290,70 @@ def _spread(row: dict) -> str:
     return f"{row['rate_min'] / 1e6:.2f}–{row['rate_max'] / 1e6:.2f}" if "rate_min" in row else "—"
 
 
+# ----- small N: the adjoint engine against a JAX peer ------------------------------
+def _relative(a, b) -> float:
+    """‖a − b‖ / ‖b‖ of two arrays (anything numpy reads), in float64."""
+    import numpy as np
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def peer_agreement(peer, system: Astrobee, policy: Policy, noise, weights) -> dict:
+    """The JAX peer's costs (max relative, per path) and gradients (relative norm) against the adjoint
+    engine's on the same increments and weights."""
+    import numpy as np
+
+    costs = train_step("adjoint", system, policy, noise, weights).numpy()
+    (_, peer_costs), (grad_v, grad_gain) = peer()
+    return {"costs": float(np.max(np.abs(np.asarray(peer_costs, dtype=np.float64) - costs) / np.abs(costs))),
+            "grad_feedforward": _relative(grad_v, policy.feedforward.grad.numpy()),
+            "grad_gain": _relative(grad_gain, policy.gain.grad.numpy())}
+
+
+def small_n(system: Astrobee, policy: Policy, sizes, repeats: int) -> dict:
+    """At each N: the agreement check, the JAX compile time (lower + compile, outside the rounds), then
+    the adjoint gradient and the compiled JAX one interleaved, repeats × max(1, 4096 // N) rounds."""
+    import jax_peer  # benchmarks/, the script's folder, is on sys.path
+
+    out = {}
+    for n_paths in sizes:
+        noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
+        weights = make_weights(n_paths)
+        peer = jax_peer.Peer(system, policy, noise, weights)
+        compile_seconds = peer.compile()
+        agreement = peer_agreement(peer, system, policy, noise, weights)
+        rounds = repeats * max(1, 4096 // n_paths)
+        times = interleaved({"adjoint": lambda: train_step("adjoint", system, policy, noise, weights),
+                             "jax": peer}, rounds)
+        rows = {m: {**_summary(t, n_paths * system.steps), "seconds_min": min(t["wall"]),
+                    "seconds_max": max(t["wall"])} for m, t in times.items()}
+        out[n_paths] = {"rounds": rounds, "compile_seconds": compile_seconds, "agreement": agreement,
+                        "methods": rows, "ratio": rows["adjoint"]["rate"] / rows["jax"]["rate"]}
+        print(f"small_n N={n_paths}: adjoint {rows['adjoint']['seconds'] * 1e3:.1f} ms, jax "
+              f"{rows['jax']['seconds'] * 1e3:.1f} ms (compile {compile_seconds:.2f} s), agreement "
+              + ", ".join(f"{k} {v:.1e}" for k, v in agreement.items()), flush=True)
+        noise = peer = None
+    return out
+
+
+def _small_n_lines(small: dict) -> list[str]:
+    """The small_n rows: per-gradient milliseconds, the rate, project/JAX (the ratio of the rates:
+    above 1, the project is faster) and the JAX compile time."""
+    names = {"adjoint": "project: adjoint engine", "jax": "JAX jit(value_and_grad), lax.scan"}
+    lines = [f"small N, forward + backward per gradient ({small['threads']}), JAX {small['jax']}",
+             f"  {'N':>6}  {'method':<36}{'min ms':>9}{'median ms':>11}{'max ms':>9}{'M/s':>8}"
+             f"{'project/JAX':>13}{'compile s':>11}"]
+    for n_paths, entry in small["sizes"].items():
+        for method, row in entry["methods"].items():
+            project = method == "adjoint"
+            lines.append(f"  {n_paths:>6}  {names[method]:<36}{row['seconds_min'] * 1e3:>9.1f}"
+                         f"{row['seconds'] * 1e3:>11.1f}{row['seconds_max'] * 1e3:>9.1f}{row['rate'] / 1e6:>8.2f}"
+                         f"{(format(entry['ratio'], '.2f') + '×') if project else '':>13}"
+                         f"{'' if project else format(entry['compile_seconds'], '.2f'):>11}")
+    return lines
+
+
 # ----- memory: one training step in a fresh process -----------------------------
 def _rss_kib(key: str) -> int:
     with open("/proc/self/status") as status:
@@ -382,6 +452,8 @@ def table(results: dict) -> str:
             spread = f"{row['bytes_min']:.1f}–{row['bytes_max']:.1f}" if "bytes_min" in row else "—"
             lines.append(f"  {names[method]:<46}{v:>10.1f}{spread:>14}{_ratio(v, b, False):>9}"
                          f"{_ratio(v, c, False):>9}")
+    if results.get("small_n"):
+        lines += _small_n_lines(results["small_n"])
     return "\n".join(lines)
 
 
@@ -435,6 +507,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if importlib.util.find_spec("torchsde") is None and "training" in args.sections:
         parser.error("torchsde is not installed, and baseline (b) needs it: pip install -e '.[bench]'")
+    if importlib.util.find_spec("jax") is None and "small_n" in args.sections:
+        parser.error("jax is not installed, and the small_n section's JAX rows need it: pip install -e '.[bench]'")
+    if "small_n" in args.sections:  # before anything imports jax: XLA reads its flags once
+        import jax_peer
+
+        xla_threads = jax_peer.configure_threads(args.threads)
     torch.set_num_threads(args.threads)
     if args.memory_probe:
         print(json.dumps(memory_probe(args.memory_probe, args.probe_paths, args.steps)))
@@ -463,6 +541,11 @@ def main(argv=None) -> int:
         print(f"training N={n_paths}: " + ", ".join(f"{m} {r['seconds']:.3f}s (cpu {r['cpu_seconds']:.3f}s)"
                                                     for m, r in results["training"][n_paths].items()), flush=True)
         noise = None  # the increments go before the next size is drawn
+    if "small_n" in args.sections:
+        import jax
+
+        results["small_n"] = {"threads": f"{torch.get_num_threads()} torch thread(s), {xla_threads}",
+                              "jax": jax.__version__, "sizes": small_n(system, policy, SMALL_SIZES, repeats)}
     if "evaluation" in args.sections:
         eval_methods = ("adjoint", "autograd", "plain", "noise", "noise_workers")
         rates = {}

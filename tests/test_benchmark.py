@@ -70,3 +70,49 @@ def test_the_sections_are_checked_by_the_parser():
     message = proc.stderr.strip().splitlines()[-1]
     assert "--sections: invalid choice: 'speed'" in message  # the choices' quoting varies with Python
     assert all(name in message for name in ("training", "evaluation", "memory"))
+
+
+def _load(name: str, path: Path):
+    """A benchmarks/ script imported as a module (the folder is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_jax_peer_computes_the_projects_costs_and_gradients():
+    """benchmarks/jax_peer.py, the small_n section's second implementation, on the adjoint engine's
+    increments and weights (N = 64, S = 50): its per-path costs and both gradients (v and Λ) agree with
+    the engine's to 1e-4 relative in float32, and to 1e-10 in float64 (jax's x64 mode)."""
+    jax = pytest.importorskip("jax")
+    import torch
+
+    if hasattr(jax, "enable_x64"):  # jax >= 0.8; before, the experimental context manager
+        enable_x64 = jax.enable_x64
+    else:
+        from jax.experimental import enable_x64
+
+    from risk_control.policy import Policy
+    from risk_control.simulation import NoiseSource
+    from risk_control.systems import Astrobee
+
+    bench = _load("benchmark_script", SCRIPT)
+    peer_module = _load("jax_peer", ROOT / "benchmarks" / "jax_peer.py")
+    steps, n_paths = 50, 64
+    system, policy = bench.make_problem(steps)
+    for dtype, tolerance in ((torch.float32, 1e-4), (torch.float64, 1e-10)):
+        if dtype == torch.float64:
+            system = Astrobee(steps=steps).to(dtype)
+            policy = Policy(policy.feedforward.detach().to(dtype), policy.reference.to(dtype), system.horizon,
+                            gain=policy.gain.detach().to(dtype))
+        noise = NoiseSource.for_system(system, bench.TRAIN_SEED).increments(0, n_paths, dtype=dtype)
+        weights = bench.make_weights(n_paths).to(dtype)
+        with enable_x64(dtype == torch.float64):
+            peer = peer_module.Peer(system, policy, noise, weights)
+            agreement = bench.peer_agreement(peer, system, policy, noise, weights)
+            (_, costs), grads = peer()
+        assert str(costs.dtype) == str(dtype).removeprefix("torch.") and len(grads) == 2
+        assert max(agreement.values()) < tolerance, (dtype, agreement)
+        assert float(policy.gain.grad.abs().sum()) > 0  # the engine's gradient is there to compare
