@@ -1,9 +1,11 @@
 """The stagewise Newton solver of the reference problem (risk_control/simulation/newton.py).
 
 Its pieces against known answers: the costate gradient against autograd, the Riccati step against
-the dense Newton step −H⁻¹∇F (H from autograd, float64); then the solve: it ends at a point whose
-gradient, recomputed independently by autograd, passes the first-order test, and its result does
-not depend on torch's thread count, on a second run, or on the batched (autonomous) derivatives.
+the dense shifted Newton step −(H + σI)⁻¹∇F and its count of negative pivots against H's spectrum
+(H from autograd, float64), the batched line search against one rollout per step length; then the
+solve: it ends at a point whose gradient, recomputed independently by autograd, passes the
+first-order test, and its result does not depend on torch's thread count, on a second run, on the
+other problems of the batch, or on the batched (autonomous) derivatives.
 """
 from __future__ import annotations
 
@@ -19,9 +21,10 @@ from risk_control.systems import Astrobee, Unicycle
 from risk_control.systems.base import System
 
 
-def _stage(system, scale=1.0):
-    return lambda x, u: system.dt * (system.feedforward_weight * u.square().sum(-1)
-                                     + scale * system.reference_running_cost(x))
+def _costs(system, scale=1.0):
+    """The reference problem's ℓ_x, φ and ρ (the obstacle weight scaled by ``scale``)."""
+    stage = lambda x, rows: system.dt * scale * system.reference_running_cost(x)  # noqa: E731
+    return newton._Costs(stage, system.reference_terminal_cost, system.dt * system.feedforward_weight)
 
 
 def _autograd_gradient(system, v):
@@ -31,19 +34,24 @@ def _autograd_gradient(system, v):
 
 
 def _model(system, v):
-    stage = _stage(system)
+    """The LQ model at v (S, m): ∂b/∂z, ∇ℓ, the Lagrangian's Hessian W, ∇φ, ∇²φ and ∇F (batch of 1)."""
     with torch.no_grad():
         states = newton._rollout(system, v[None])
-    jac, l_grad, l_hess, t_grad, t_hess = newton._derivatives(system, v[None], states, stage,
-                                                             system.reference_terminal_cost)
+    jac, l_grad, l_hess, t_grad, t_hess = newton._derivatives(system, v[None], states, _costs(system),
+                                                             torch.arange(1))
     p, grad = newton._costates(system.dt, system.state_dim, jac, l_grad, t_grad)
     lag = l_hess + system.dt * newton._dynamics_hessian(system, states[:, :-1], v[None],
                                                         torch.as_tensor(p[:, 1:])).numpy()
     return jac, l_grad, lag, t_grad, t_hess, grad
 
 
+def _dense_hessian(system, v):
+    return torch.autograd.functional.hessian(lambda w: reference_cost(system, w)[0], v).reshape(
+        v.numel(), -1).numpy()
+
+
 def test_the_costates_give_the_gradient_that_autograd_gives():
-    """∇_v F = ∇_u ℓ + B_kᵀ p_{k+1} from the costate recursion equals autograd's ∇F to 1e-12 (relative)."""
+    """∇_v F = 2ρv + B_kᵀ p_{k+1} from the costate recursion equals autograd's ∇F to 1e-12 (relative)."""
     torch.manual_seed(0)
     for system in (Unicycle(steps=30), Astrobee(steps=30)):
         v = 0.05 * torch.randn(system.steps, system.control_dim, dtype=torch.float64)
@@ -66,26 +74,89 @@ class _Pendulum(System):
         return torch.zeros(2, 1, dtype=x.dtype)
 
 
-def test_the_riccati_step_is_the_dense_newton_step():
-    """At a point where ∇²F ≻ 0 the Riccati recursion's step, propagated through the linearised
-    dynamics (δu_k = d_k + K_k δx_k), equals −H⁻¹∇F with H the dense autograd Hessian (float64)."""
+def _riccati(system, v, shift):
+    jac, l_grad, lag, t_grad, t_hess, grad = _model(system, v)
+    K, slope, negative = newton._riccati(newton._lq_model(system.dt, system.state_dim, jac, lag, l_grad),
+                                         t_grad, t_hess, np.array([shift]))
+    n, dx, steps = system.state_dim, np.zeros(system.state_dim), []
+    for k in range(system.steps):   # δu_k = d_k + K_k δx_k through the linearised dynamics
+        steps.append(K[0, k, :, n] + K[0, k, :, :n] @ dx)
+        dx = dx + system.dt * (jac[0, k, :, :n] @ dx + jac[0, k, :, n:] @ steps[-1])
+    return np.concatenate(steps), float(slope[0]), int(negative[0]), grad[0].ravel()
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.7])
+def test_the_riccati_step_is_the_dense_shifted_newton_step(shift):
+    """At a point where ∇²F ≻ 0 the recursion's step, propagated through the linearised dynamics,
+    equals −(H + σI)⁻¹∇F with H the dense autograd Hessian (float64), and its slope is ∇Fᵀd."""
     system = _Pendulum()
     v = 0.3 * torch.sin(torch.arange(system.steps, dtype=torch.float64))[:, None]
-    jac, l_grad, lag, t_grad, t_hess, _ = _model(system, v)
-    d, K, dv1, _, ok = newton._riccati(system.dt, system.state_dim, jac, lag, l_grad, t_grad, t_hess,
-                                       np.zeros(1), np.ones(1, dtype=bool), np.ones(1))
-    hessian = torch.autograd.functional.hessian(lambda w: reference_cost(system, w)[0], v).reshape(
-        system.steps * system.control_dim, -1).numpy()
-    assert np.linalg.eigvalsh(hessian)[0] > 0 and ok[0]
-    gradient = _autograd_gradient(system, v).numpy().ravel()
+    hessian = _dense_hessian(system, v) + shift * np.eye(system.steps)
+    step, slope, negative, gradient = _riccati(system, v, shift)
+    assert np.linalg.eigvalsh(hessian)[0] > 0 and negative == 0
     dense = -np.linalg.solve(hessian, gradient)
-    dx, steps = np.zeros(system.state_dim), []
-    for k in range(system.steps):
-        du = d[0, k] + K[0, k] @ dx
-        steps.append(du)
-        dx = dx + system.dt * (jac[0, k, :, :system.state_dim] @ dx + jac[0, k, :, system.state_dim:] @ du)
-    assert np.abs(np.concatenate(steps) - dense).max() <= 1e-9 * np.abs(dense).max()
-    assert dv1[0] == pytest.approx(float(gradient @ dense), rel=1e-9)   # the model's first-order decrease
+    assert np.abs(step - dense).max() <= 1e-9 * np.abs(dense).max()
+    assert slope == pytest.approx(float(gradient @ dense), rel=1e-9)
+
+
+def test_the_negative_pivots_count_the_hessians_eigenvalues_below_the_shift():
+    """Sylvester's law of inertia: with the shift −c the recursion's Q_uu have as many eigenvalues
+    ≤ 0 as the dense Hessian of F (an indefinite one, an Astrobee path) has eigenvalues below c."""
+    system = Astrobee(steps=25, horizon=7.5)
+    torch.manual_seed(1)
+    v = 0.3 * torch.randn(system.steps, system.control_dim, dtype=torch.float64)
+    spectrum = np.linalg.eigvalsh(_dense_hessian(system, v))
+    negatives = int((spectrum < 0).sum())
+    assert negatives > 0
+    for k in (negatives, 5, 49):   # c halfway between the k-th and (k+1)-th eigenvalue, a clear gap
+        assert spectrum[k] - spectrum[k - 1] > 1.0
+        assert _riccati(system, v, -0.5 * (spectrum[k - 1] + spectrum[k]))[2] == k
+
+
+def test_the_batched_line_search_is_one_rollout_per_step_length():
+    """Each α's path of the batched line search is the feedback rollout u = v + α d + K (x̂ − x)
+    taken alone (to rounding), its F is F of that path, and it is what a plain rollout of its
+    controls gives (the next iteration's states)."""
+    system = Astrobee(steps=40)
+    costs = _costs(system)
+    torch.manual_seed(2)
+    v = 0.1 * torch.randn(2, system.steps, system.control_dim, dtype=torch.float64)
+    x = newton._rollout(system, v)
+    K = 0.01 * np.random.default_rng(0).normal(size=(2, system.steps, system.control_dim, system.state_dim + 1))
+    K[..., :system.state_dim] *= 0.01   # a mild feedback: the closed loop stays near v
+    rows = torch.arange(2)
+    values, controls, states = newton._line_search(system, v, x, K, costs, rows)
+    n, gains = system.state_dim, torch.as_tensor(K)
+    for a, alpha in enumerate(newton.ALPHAS):
+        xh, path = system.x0.expand(2, -1), [system.x0.expand(2, -1)]
+        for k in range(system.steps):
+            u = v[:, k] + alpha * gains[:, k, :, n] + (gains[:, k, :, :n] @ (xh - x[:, k])[..., None])[..., 0]
+            xh = xh + system.dt * system.drift(k * system.dt, xh, u)
+            path.append(xh)
+        assert torch.allclose(states[:, a], torch.stack(path, dim=1), rtol=1e-12, atol=1e-12)
+        assert torch.equal(newton._rollout(system, controls[:, a]), states[:, a])
+        assert np.allclose(values[:, a], newton._total_cost(states[:, a], controls[:, a], costs, rows).numpy(),
+                           rtol=1e-12)
+
+
+def test_a_problems_solve_does_not_depend_on_the_others_and_margin_stops_the_far_behind():
+    """Two starts solved together give each one's solve alone (bit for bit); a start whose F is
+    far above the other's stops after PRUNE_AFTER iterations under ``margin`` (not converged)."""
+    system = Unicycle(steps=30)
+    costs = _costs(system)
+    torch.manual_seed(3)
+    v0 = 0.2 * torch.randn(2, system.steps, 1, dtype=torch.float64)
+    solve = lambda v, **kw: newton.newton_solve(system, v, costs.state, costs.terminal, costs.weight,  # noqa: E731
+                                                rtol=1e-8, max_iterations=40, **kw)
+    both = solve(v0)
+    for b in range(2):
+        alone = solve(v0[b:b + 1])
+        assert torch.equal(alone.controls[0], both.controls[b]) and alone.iterations[0] == both.iterations[b]
+    behind = lambda x, rows: costs.state(x, rows) + 10.0 * (rows == 1).to(x.dtype)[:, None, None]  # noqa: E731
+    pruned = newton.newton_solve(system, v0, behind, costs.terminal, costs.weight, rtol=1e-8, max_iterations=40,
+                                 margin=0.25)
+    assert pruned.converged[0] and not pruned.converged[1] and pruned.iterations[1] == newton.PRUNE_AFTER
+    assert torch.equal(pruned.controls[0], both.controls[0])
 
 
 def test_the_newton_solve_passes_the_first_order_test_the_same_way_every_time():
@@ -150,3 +221,7 @@ def test_bad_solver_settings_are_refused_in_one_line():
         solve_reference(Unicycle(steps=10), solver="ipopt")
     with pytest.raises(ValueError, match=r"rtol=2\.0"):
         solve_reference(Unicycle(steps=10), rtol=2.0)
+    system = Unicycle(steps=10)
+    with pytest.raises(ValueError, match=r"control_weight=0\.0"):
+        newton.newton_solve(system, torch.zeros(1, 10, 1, dtype=torch.float64), lambda x, rows: x[..., 0],
+                            system.reference_terminal_cost, 0.0)

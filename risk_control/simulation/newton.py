@@ -1,35 +1,42 @@
 """Stagewise Newton for a deterministic optimal control problem in discrete time, B problems at once.
 
-    min_v F(v) = Σ_{k<S} ℓ(x_k, v_k) + φ(x_S),   x_{k+1} = x_k + Δt b(t_k, x_k, v_k),   x_0 fixed
+    min_v F(v) = Σ_{k<S} ℓ_x(x_k) + ρ |v_k|² + φ(x_S),   x_{k+1} = x_k + Δt b(t_k, x_k, v_k),   x_0 fixed
 
-Each iteration takes the exact Newton step of F (Pantoja's stagewise Newton, the exact-Hessian
-form of DDP), computed in O(S) by a Riccati recursion instead of a dense (S·m)² Hessian:
+Each iteration takes the Newton step of F shifted by σ ≥ 0, d = −(∇²F + σI)⁻¹ ∇F (Pantoja's
+stagewise Newton, the exact-Hessian form of DDP, with a Levenberg–Marquardt shift), in O(S) by
+a Riccati recursion instead of a dense (S·m)² Hessian:
 
-1. one sweep of the dynamics gives x, the Jacobians ∂b/∂(x, u) and the second derivatives
-   ∂²b_i/∂(x, u)² at every grid time, by autograd on replicated copies of each step's inputs
-   (the system's own torch functions, no second copy of the dynamics);
-2. the costates p_S = ∇φ(x_S), p_k = ∇_x ℓ_k + A_kᵀ p_{k+1} give ∇_{v_k} F = ∇_u ℓ_k + B_kᵀ p_{k+1}
-   and the Lagrangian's Hessian W_k = ∇²ℓ_k + Δt Σ_i p_{k+1,i} ∇²b_i (A_k = I + Δt ∂_x b,
-   B_k = Δt ∂_u b);
-3. the Riccati recursion of the linear–quadratic model (W_k, ∇ℓ_k, A_k, B_k) gives the Newton
-   step d_k and the feedback K_k. The model has a unique minimiser exactly when every Q_uu is
-   positive definite; where one is not (far from a minimum), Q_uu is shifted by μ times the
-   controls' own curvature (Levenberg–Marquardt), and past a shift of ``MU_SWITCH`` the step
-   is the Gauss–Newton one (the costs' Hessians projected onto the PSD cone, no ∇²b term);
+1. autograd on replicated copies of each step's inputs gives the Jacobians ∂b/∂(x, u), the
+   Hessians of ℓ_x and φ, and ∂²(p·b)/∂(x, u)², from the system's own torch functions;
+2. the costates p_S = ∇φ(x_S), p_k = ∇ℓ_x + A_kᵀ p_{k+1} give ∇_{v_k} F = 2ρ v_k + B_kᵀ p_{k+1} and
+   the Lagrangian's Hessian W_k = ∇²ℓ_k + Δt ∇²(p_{k+1} · b) (A_k = I + Δt ∂_x b, B_k = Δt ∂_u b);
+3. in homogeneous coordinates z̃_k = (u_k, x_k, 1), x̃ = (x, 1), with W̃_k = [[W_k + σ_u, ∇ℓ_k],
+   [∇ℓ_kᵀ, 0]] (σ on the controls' block), G̃_k = [[B_k, A_k, 0], [0, 0, 1]] and
+   Ṽ_S = [[∇²φ, ∇φ], [∇φᵀ, 0]], the recursion
+
+       Q̃_k = W̃_k + G̃_kᵀ Ṽ_{k+1} G̃_k,   K̃_k = −(Q̃_k^uu)⁻¹ Q̃_k^{u·},   Ṽ_k = Q̃_k^{··} + Q̃_k^{·u} K̃_k
+
+   (· = (x, 1)) gives the feedback and the step, K̃_k = [K_k, d_k], and Ṽ_0's corner is the slope
+   ∇Fᵀd = −∇Fᵀ(∇²F + σI)⁻¹∇F. The Q_uu are the pivots of a block LDLᵀ of ∇²F + σI, so by
+   Sylvester's law of inertia their eigenvalues ≤ 0 count those of ∇²F + σI: the model is
+   taken where there are none. σ = μ · 2ρ; μ rises while the model is indefinite, and past
+   ``MU_SWITCH`` (or with more than ``MANY_NEGATIVE`` such eigenvalues, far from a minimum) the
+   model is the Gauss–Newton one (∇²ℓ projected onto the PSD cone, no ∇²b term), with its own μ;
 4. a line search over α, all values in one batched sweep, rolls out u_k = v_k + α d_k +
-   K_k (x̂_k − x_k) and keeps the largest α whose decrease is ≥ 1/10 of the model's; μ falls
-   after a success and rises after a failure, so near a strict local minimum the steps are
-   unregularised Newton steps and converge quadratically.
+   K_k (x̂_k − x_k) and keeps the largest α whose decrease is ≥ ``ACCEPT`` × the model's,
+   α (1 − α/2) ∇Fᵀd; μ falls after a success and rises after a failure, so near a strict local
+   minimum the steps are unshifted Newton steps and converge quadratically. The accepted
+   rollout gives the next iteration's states and F.
 
 A problem stops when ‖∇F‖ ≤ ``rtol`` × its value at the start of the solve (the first-order
-test), and is reported as not converged when the iteration budget ends first. The Riccati
-recursion and the line search's choice run in NumPy float64: small matrices, no thread pool,
-so the result does not depend on torch's thread count.
+test); one that ends its iteration budget first is reported as not converged. The recursion
+and the line search's choice run in NumPy float64 on small matrices (no thread pool), so the
+result does not depend on torch's thread count, nor on which other problems are still running.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -40,17 +47,21 @@ from .sweep import fast_method
 
 __all__ = ["NewtonResult", "newton_solve"]
 
-# ℓ and φ see R copies of each input (derivatives are taken on copies):
-StageCost = Callable[[Tensor, Tensor], Tensor]      # (x (B, S, R, n), v (B, S, R, m)) -> ℓ (B, S, R)
-TerminalCost = Callable[[Tensor], Tensor]           # x_S (B, R, n) -> φ (B, R)
+# ℓ_x and φ see R copies of each input (derivatives are taken on copies); ``rows`` (b,) are the
+# indices of the problems the b leading entries belong to:
+StateCost = Callable[[Tensor, Tensor], Tensor]    # (x (b, S, R, n), rows) -> ℓ_x (b, S, R)
+TerminalCost = Callable[[Tensor], Tensor]         # x_S (b, R, n) -> φ (b, R)
 
 ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003)   # line-search step fractions, tried in one sweep
 ACCEPT = 0.1          # a step is kept if its decrease is ≥ ACCEPT × the quadratic model's
-MU_FACTOR = 10.0      # μ is multiplied / divided by this after a failure / success
-MU_START = 1e-4      # the first shift after a failure (in units of the controls' own curvature)
-MU_SWITCH = 1e2     # beyond this shift of the exact Hessian, the Gauss–Newton model
+MU_UP = 2.0           # the i-th failure in one iteration multiplies μ by MU_UP^i
+MU_DOWN = 3.0         # a success divides μ by this
+MU_START = 1e-4       # the first shift after a failure, in units of 2ρ (the controls' own curvature)
+MU_SWITCH = 1e2       # beyond this shift of the exact Hessian, the Gauss–Newton model
+MANY_NEGATIVE = 10    # an exact model with more eigenvalues ≤ 0 than this: Gauss–Newton at once
 MU_MIN = 1e-9         # below this μ is set to 0: a plain Newton step
 MU_MAX = 1e12         # a problem whose μ exceeds this has no descent left: it stops, not converged
+PRUNE_AFTER = 3       # iterations before ``margin`` stops the problems far behind
 
 
 @dataclass
@@ -67,9 +78,16 @@ class NewtonResult:
     converged: np.ndarray
 
 
-def _total_cost(states: Tensor, v: Tensor, stage: StageCost, terminal: TerminalCost) -> Tensor:
-    """F (B,) of states (B, S+1, n) and controls (B, S, m)."""
-    return stage(states[:, :-1, None], v[:, :, None])[..., 0].sum(-1) + terminal(states[:, -1, None])[:, 0]
+class _Costs(NamedTuple):
+    state: StateCost
+    terminal: TerminalCost
+    weight: float         # ρ
+
+
+def _total_cost(states: Tensor, v: Tensor, costs: _Costs, rows: Tensor) -> Tensor:
+    """F (b,) of states (b, S+1, n) and controls (b, S, m)."""
+    running = costs.state(states[:, :-1, None], rows)[..., 0].sum(-1) + costs.weight * v.square().sum((1, 2))
+    return running + costs.terminal(states[:, -1, None])[:, 0]
 
 
 def _rows(z: Tensor, copies: int) -> Tensor:
@@ -77,94 +95,78 @@ def _rows(z: Tensor, copies: int) -> Tensor:
     return z.detach().unsqueeze(-2).expand(*z.shape[:-1], copies, z.shape[-1]).clone().requires_grad_(True)
 
 
-def _second_derivatives(total: Tensor, leaves: list[Tensor], pick: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-    """First and second derivatives of a sum over replicated rows: returns the gradients G of
-    ``total`` w.r.t. each leaf (..., R, q) and the gradients of Σ_r G[..., r, pick[r]]."""
-    grads = torch.autograd.grad(total, leaves, create_graph=True, allow_unused=True)
+def _second_derivatives(total: Tensor, leaves: list[Tensor], second: bool = True):
+    """The gradients G of ``total`` w.r.t. each leaf (..., R, q) and, when ``second``, the
+    gradients of Σ_r G[..., r, r] (row r of each Hessian); zeros where a leaf is unused."""
+    if not total.requires_grad:   # a constant (e.g. no obstacles)
+        return [torch.zeros_like(z) for z in leaves], [torch.zeros_like(z) for z in leaves] if second else None
+    grads = torch.autograd.grad(total, leaves, create_graph=second, allow_unused=True)
     grads = [torch.zeros_like(z) if g is None else g for g, z in zip(grads, leaves)]
-    picked = sum(g.gather(-1, pick.expand(*g.shape[:-1], 1)).sum() for g in grads)
-    if not picked.requires_grad:  # every second derivative is zero (e.g. a linear function)
-        return [g.detach() for g in grads], [torch.zeros_like(z) for z in leaves]
-    seconds = torch.autograd.grad(picked, leaves, allow_unused=True)
+    if not second:
+        return grads, None
+    picked = sum(g.diagonal(dim1=-2, dim2=-1).sum() for g in grads)
+    seconds = (torch.autograd.grad(picked, leaves, allow_unused=True) if picked.requires_grad
+               else [None] * len(leaves))          # every second derivative is zero (a linear function)
     return [g.detach() for g in grads], [torch.zeros_like(z) if h is None else h for h, z in zip(seconds, leaves)]
 
 
 def _drift_fn(system: System) -> Callable[[float, Tensor, Tensor], Tensor]:
     """b(t, x, u) (N, n): the system's ``drift_columns`` fast path where it is valid, else drift."""
     columns = fast_method(system, "drift_columns")
-    if columns is None:
-        return system.drift
-    return lambda t, x, u: torch.stack(columns(t, x, u), dim=-1)
+    return system.drift if columns is None else lambda t, x, u: torch.stack(columns(t, x, u), dim=-1)
 
 
-def _per_point(system: System, x: Tensor, v: Tensor, copies: int,
-               scalar: Callable[[Tensor, int | None], Tensor], second: bool) -> tuple[Tensor, Tensor | None]:
-    """Derivatives of ``scalar`` summed over ``copies`` copies of each z_k = (x_k, v_k) (B, S, q),
-    at every grid time: the gradient w.r.t. the copies (B, S, copies, q) and, when ``second``,
-    the gradient of Σ_r G[..., r, r] (row r: ∂/∂z of ∂/∂z_r). ``scalar(b, k)`` gets the drift
-    b (B, S, copies, n) at all times (k None) for an autonomous system (``system.autonomous``:
-    b ignores t), else b (B, copies, n) at step k, one call per step at its own t_k."""
-    drift = _drift_fn(system)
-    n, m = x.shape[-1], v.shape[-1]
+def _per_point(system: System, x: Tensor, v: Tensor, copies: int, scalar: Callable[[Tensor, slice | int], Tensor],
+               second: bool) -> tuple[Tensor, Tensor | None]:
+    """:func:`_second_derivatives` of ``scalar`` over ``copies`` copies of each z_k = (x_k, v_k)
+    (B, S, q): (B, S, copies, q) each. ``scalar(b, k)`` gets the drift b (B, S, copies, n) at all
+    times (k a slice) for an autonomous system (``system.autonomous``: b ignores t), else
+    b (B, copies, n) at step k, one call per step at its own t_k."""
+    drift, n, m = _drift_fn(system), x.shape[-1], v.shape[-1]
     with torch.enable_grad():
         if getattr(system, "autonomous", False):
             z = [_rows(torch.cat([x, v], dim=-1), copies)]                                   # (B, S, R, q)
-            b = drift(0.0, z[0][..., :n].reshape(-1, n), z[0][..., n:].reshape(-1, m)).reshape(z[0].shape[:-1] + (n,))
-            total = scalar(b, None)
+            total = scalar(drift(0.0, z[0][..., :n].reshape(-1, n), z[0][..., n:].reshape(-1, m)).reshape(
+                z[0].shape[:-1] + (n,)), slice(None))
         else:
-            z, total = [], 0.0
-            for k in range(x.shape[1]):
-                zk = _rows(torch.cat([x[:, k], v[:, k]], dim=-1), copies)                    # (B, R, q)
-                b = drift(k * system.dt, zk[..., :n].reshape(-1, n), zk[..., n:].reshape(-1, m))
-                z.append(zk)
-                total = total + scalar(b.reshape(zk.shape[:-1] + (n,)), k)
-        if not second:
-            grads = torch.autograd.grad(total, z, allow_unused=True)
-            grads = [torch.zeros_like(zk) if g is None else g for g, zk in zip(grads, z)]
-            return (grads[0] if len(z) == 1 else torch.stack(grads, dim=1)), None
-        pick = torch.arange(copies, device=v.device)[:, None]
-        grads, seconds = _second_derivatives(total, z, pick)
-    if len(z) == 1:
-        return grads[0], seconds[0]
-    return torch.stack(grads, dim=1), torch.stack(seconds, dim=1)
+            z = [_rows(torch.cat([x[:, k], v[:, k]], dim=-1), copies) for k in range(x.shape[1])]   # (B, R, q)
+            total = sum(scalar(drift(k * system.dt, zk[..., :n].reshape(-1, n), zk[..., n:].reshape(-1, m)).reshape(
+                zk.shape[:-1] + (n,)), k) for k, zk in enumerate(z))
+        grads, seconds = _second_derivatives(total, z, second)
+    join = (lambda t: t[0]) if len(z) == 1 else (lambda t: torch.stack(t, dim=1))  # noqa: E731
+    return join(grads).detach(), None if seconds is None else join(seconds)
 
 
 def _jacobian(system: System, x: Tensor, v: Tensor) -> Tensor:
     """∂b/∂(x, u) (B, S, n, q) at x_k (B, S, n), v_k (B, S, m): copy i picks output b_i."""
-    n = x.shape[-1]
-    eye = torch.eye(n, dtype=v.dtype, device=v.device)
-    jac, _ = _per_point(system, x, v, n, lambda b, k: (b * eye).sum(), second=False)
-    return jac
+    eye = torch.eye(x.shape[-1], dtype=v.dtype, device=v.device)
+    return _per_point(system, x, v, x.shape[-1], lambda b, k: (b * eye).sum(), second=False)[0]
 
 
 def _dynamics_hessian(system: System, x: Tensor, v: Tensor, p_next: Tensor) -> Tensor:
     """∇²_z (p_{k+1} · b(t_k, z)) (B, S, q, q) at z_k = (x_k, v_k), for costates p_{k+1} (B, S, n)."""
-    q = x.shape[-1] + v.shape[-1]
-
-    def scalar(b, k):
-        lam = p_next if k is None else p_next[:, k]
-        return (b * lam.unsqueeze(-2)).sum()
-
-    _, hess = _per_point(system, x, v, q, scalar, second=True)
-    return hess
+    scalar = lambda b, k: (b * p_next[:, k].unsqueeze(-2)).sum()  # noqa: E731
+    return _per_point(system, x, v, x.shape[-1] + v.shape[-1], scalar, second=True)[1]
 
 
-def _derivatives(system: System, v: Tensor, states: Tensor, stage: StageCost, terminal: TerminalCost):
-    """The first-order part of a Newton step at v (B, S, m) with its states (B, S+1, n), as float64
-    NumPy arrays: ∂b/∂z (B, S, n, q) with q = n + m, ∇ℓ (B, S, q), ∇²ℓ (B, S, q, q), ∇φ (B, n),
-    ∇²φ (B, n, n)."""
-    n, q = system.state_dim, system.state_dim + system.control_dim
+def _derivatives(system: System, v: Tensor, states: Tensor, costs: _Costs, rows: Tensor):
+    """At v (b, S, m) with its states (b, S+1, n), as float64 NumPy arrays: ∂b/∂z (b, S, n, q)
+    with q = n + m, ∇ℓ (b, S, q), ∇²ℓ (b, S, q, q), ∇φ (b, n), ∇²φ (b, n, n)."""
+    n, m = system.state_dim, system.control_dim
     jac = _jacobian(system, states[:, :-1], v)
-    pick = torch.arange(q, device=v.device)[:, None]
     with torch.enable_grad():
-        zs = _rows(torch.cat([states[:, :-1], v], dim=-1), q)                               # (B, S, q, q)
-        (l_grad,), (l_hess,) = _second_derivatives(stage(zs[..., :n], zs[..., n:]).sum(), [zs], pick)
-        zt = _rows(states[:, -1], n)                                                         # (B, n, n)
-        (t_grad,), (t_hess,) = _second_derivatives(terminal(zt).sum(), [zt], pick[:n])
+        xs, zt = _rows(states[:, :-1], n), _rows(states[:, -1], n)                           # (b, S, n, n), (b, n, n)
+        (x_grad,), (x_hess,) = _second_derivatives(costs.state(xs, rows).sum(), [xs])
+        (t_grad,), (t_hess,) = _second_derivatives(costs.terminal(zt).sum(), [zt])
     as_np = lambda t: t.detach().cpu().numpy()  # noqa: E731
-    return as_np(jac), as_np(l_grad[..., 0, :]), as_np(l_hess), as_np(t_grad[:, 0]), as_np(t_hess)
+    l_grad = np.concatenate([as_np(x_grad[..., 0, :]), 2.0 * costs.weight * as_np(v)], axis=-1)
+    l_hess = np.zeros(l_grad.shape + (n + m,))
+    l_hess[..., :n, :n] = as_np(x_hess)
+    l_hess[..., range(n, n + m), range(n, n + m)] = 2.0 * costs.weight
+    return as_np(jac), l_grad, l_hess, as_np(t_grad[:, 0]), as_np(t_hess)
 
 
+@torch.inference_mode()
 def _rollout(system: System, v: Tensor) -> Tensor:
     """States (B, S+1, n) of x_{k+1} = x_k + Δt b(t_k, x_k, v_k) from x_0 for controls v (B, S, m)."""
     dt, x, drift = system.dt, system.x0.expand(v.shape[0], -1), _drift_fn(system)
@@ -184,181 +186,200 @@ def _psd(blocks: np.ndarray) -> np.ndarray:
 def _costates(dt: float, n: int, jac, l_grad, t_grad):
     """p (B, S+1, n) with p_S = ∇φ, p_k = ∇_x ℓ_k + A_kᵀ p_{k+1}; and ∇_v F (B, S, m)."""
     batch, steps = jac.shape[:2]
-    p = np.empty((batch, steps + 1, n))
+    p, step = np.empty((batch, steps + 1, n)), np.empty((batch, steps, jac.shape[-1]))
     p[:, -1] = t_grad
-    grad = np.empty((batch, steps, jac.shape[-1] - n))
     for k in range(steps - 1, -1, -1):
-        lam = p[:, k + 1]
-        step = dt * np.einsum("bi,biq->bq", lam, jac[:, k])                # Δt (∂b/∂z)ᵀ p_{k+1}
-        p[:, k] = l_grad[:, k, :n] + lam + step[:, :n]
-        grad[:, k] = l_grad[:, k, n:] + step[:, n:]
-    return p, grad
+        step[:, k] = (p[:, k + 1, None, :] @ jac[:, k])[:, 0]                # (∂b/∂z)ᵀ p_{k+1}
+        p[:, k] = l_grad[:, k, :n] + p[:, k + 1] + dt * step[:, k, :n]
+    return p, l_grad[..., n:] + dt * step[..., n:]
 
 
-def _riccati(dt: float, n: int, jac, lag_hess, l_grad, t_grad, t_hess, mu: np.ndarray, todo: np.ndarray,
-             control_scale: np.ndarray):
-    """The Newton step of the LQ model for the problems ``todo`` (B,) bool: d (B, S, m),
-    K (B, S, m, n), the model's decrease terms (Σ dᵀQ_u, ½ Σ dᵀQ_uu d) (B,) each, and which
-    problems had every Q_uu + μ positive definite (False outside ``todo``)."""
+def _lq_model(dt: float, n: int, jac, hess, l_grad):
+    """G̃ (b, S, n+1, q+1), its transpose and W̃ (b, S, q+1, q+1) without shift (module docstring)."""
     batch, steps, _, q = jac.shape
+    G = np.zeros((batch, steps, n + 1, q + 1))
+    G[:, :, :n, :q - n], G[:, :, :n, q - n:q], G[:, :, n, q] = dt * jac[..., n:], dt * jac[..., :n] + np.eye(n), 1.0
+    order = np.r_[n:q, 0:n]                                                 # (x, u) -> (u, x)
+    W = np.zeros((batch, steps, q + 1, q + 1))
+    W[:, :, :q, :q] = hess[:, :, order][:, :, :, order]
+    W[:, :, :q, q] = W[:, :, q, :q] = l_grad[:, :, order]
+    return G, np.ascontiguousarray(np.swapaxes(G, -1, -2)), W
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a⁻¹ b for (b, m, m) and (b, m, r); NaN for a singular a."""
+    if a.shape[-1] == 1:
+        return b / a
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        if len(a) == 1:
+            return np.full(b.shape, np.nan)
+        return np.concatenate([_solve(a[i:i + 1], b[i:i + 1]) for i in range(len(a))])
+
+
+def _riccati(model: tuple, t_grad, t_hess, shift):
+    """The step of the LQ model ``model`` = (G̃, G̃ᵀ, W̃) with the shift σ (b,) on the controls, for
+    b problems: K̃ = [K, d] (b, S, m, n+1), the slope ∇Fᵀd (b,) and the number of eigenvalues
+    ≤ 0 of ∇²F + σI (b,), S·m where the recursion broke down. The recursion goes on through an
+    indefinite Q_uu (the step is then discarded); the pivots' eigenvalues are taken at the end."""
+    G, Gt, W = model
+    batch, steps, n, q = G.shape[0], G.shape[1], G.shape[2] - 1, G.shape[3] - 1
     m = q - n
-    rows = np.flatnonzero(todo)
-    jac, lag_hess, l_grad = jac[rows], lag_hess[rows], l_grad[rows]
-    shift = mu[rows] * np.maximum(control_scale[rows], 1e-12)
-    count = len(rows)
-    eye_m = np.eye(m)
-    A_all = np.eye(n) + dt * jac[..., :n]                                   # (b, S, n, n)
-    B_all = dt * jac[..., n:]                                               # (b, S, n, m)
-    AB = np.concatenate([A_all, B_all], axis=-1)                            # (b, S, n, q)
-    P, s = t_hess[rows].copy(), t_grad[rows].copy()
-    d = np.zeros((batch, steps, m))
-    K = np.zeros((batch, steps, m, n))
-    dv1, dv2 = np.zeros(batch), np.zeros(batch)
-    ok = np.ones(count, dtype=bool)
-    for k in range(steps - 1, -1, -1):
-        G = AB[:, k]                                                        # (b, n, q)
-        Gt = np.swapaxes(G, 1, 2)
-        Q = lag_hess[:, k] + Gt @ P @ G                                     # (b, q, q)
-        Qz = l_grad[:, k] + (Gt @ s[..., None])[..., 0]                     # (b, q)
-        quu = 0.5 * (Q[:, n:, n:] + np.swapaxes(Q[:, n:, n:], 1, 2))
-        qux, qu = Q[:, n:, :n], Qz[:, n:]
-        shifted = quu + shift[:, None, None] * eye_m
-        ok &= np.linalg.eigvalsh(shifted)[:, 0] > 0
-        if not ok.any():
-            break
-        safe = np.where(ok[:, None, None], shifted, eye_m)
-        sol = -np.linalg.solve(safe, np.concatenate([qu[..., None], qux], axis=-1))
-        dk, Kk = sol[..., 0], sol[..., 1:]
-        Kt = np.swapaxes(Kk, 1, 2)
-        quu_d = (quu @ dk[..., None])[..., 0]
-        s = Qz[:, :n] + (Kt @ (quu_d + qu)[..., None])[..., 0] + (np.swapaxes(qux, 1, 2) @ dk[..., None])[..., 0]
-        KtQux = Kt @ qux
-        P = Q[:, :n, :n] + Kt @ quu @ Kk + KtQux + np.swapaxes(KtQux, 1, 2)
-        P = 0.5 * (P + np.swapaxes(P, 1, 2))
-        P[~ok], s[~ok] = 0.0, 0.0      # a failed problem's recursion stops here (finite values only)
-        dv1[rows] += np.einsum("bi,bi->b", dk, qu)
-        dv2[rows] += 0.5 * np.einsum("bi,bi->b", dk, quu_d)
-        d[rows, k], K[rows, k] = dk, Kk
-    full = np.zeros(batch, dtype=bool)
-    full[rows] = ok
-    return d, K, dv1, dv2, full
+    W = W.copy()
+    W[:, :, range(m), range(m)] += shift[:, None, None]
+    V = np.zeros((batch, n + 1, n + 1))
+    V[:, :n, :n], V[:, :n, n], V[:, n, :n] = t_hess, t_grad, t_grad
+    gains, Q = np.empty((batch, steps, m, n + 1)), np.empty((batch, steps, q + 1, q + 1))
+    with np.errstate(all="ignore"):
+        for k in range(steps - 1, -1, -1):
+            Qk = Q[:, k]
+            np.matmul(Gt[:, k], V @ G[:, k], out=Qk)
+            Qk += W[:, k]
+            gains[:, k] = _solve(Qk[:, :m, :m], Qk[:, :m, m:])
+            V = Qk[:, m:, m:] - Qk[:, m:, :m] @ gains[:, k]
+        quu = Q[:, :, :m, :m]
+        finite = np.isfinite(quu).all(axis=(2, 3)) & np.isfinite(gains).all(axis=(2, 3))
+        negative = (np.linalg.eigvalsh(np.where(finite[..., None, None], quu, np.eye(m))) <= 0).sum(axis=(1, 2))
+    negative[~(finite.all(axis=1) & np.isfinite(V[:, n, n]))] = steps * m
+    return -gains, V[:, n, n], negative
 
 
-def _line_search(system: System, v: Tensor, x: Tensor, d, K, stage: StageCost, terminal: TerminalCost):
-    """Costs (B, A) and controls (B, A, S, m) of the feedback rollouts u = v + α d + K (x̂ − x)
-    for every α of :data:`ALPHAS`, all in one batched sweep."""
+@torch.inference_mode()
+def _line_search(system: System, v: Tensor, x: Tensor, K: np.ndarray, costs: _Costs, rows: Tensor):
+    """F (b, A), controls (b, A, S, m) and states (b, A, S+1, n) of the feedback rollouts
+    u = v + α d + K (x̂ − x) for every α of :data:`ALPHAS`, all in one batched sweep."""
     batch, steps, m = v.shape
-    n, dt = system.state_dim, system.dt
+    n, dt, count = system.state_dim, system.dt, len(ALPHAS)
+    gains = torch.as_tensor(K, dtype=v.dtype, device=v.device)
     alphas = torch.tensor(ALPHAS, dtype=v.dtype, device=v.device)
-    count = len(ALPHAS)
-    d_t = torch.as_tensor(d, dtype=v.dtype, device=v.device)
-    K_t = torch.as_tensor(K, dtype=v.dtype, device=v.device)
-    rep = lambda t: t.repeat_interleave(count, dim=0)  # noqa: E731 - (B, ...) -> (B·A, ...)
-    v_r, x_r, d_r, K_r = rep(v), rep(x), rep(d_t), rep(K_t)
-    scale = alphas.repeat(batch)[:, None]
+    feedback = gains[..., :n]                                                   # (b, S, m, n)
+    offset = v - (feedback @ x[:, :-1, :, None])[..., 0]                         # u = offset + α d + K x̂
+    offset = (offset[:, None] + alphas[:, None, None] * gains[:, None, :, :, n]).reshape(-1, steps, m, 1)
     xh, drift = system.x0.expand(batch * count, -1), _drift_fn(system)
     states, controls = [xh], []
-    for k in range(steps):
-        u = v_r[:, k] + scale * d_r[:, k] + (K_r[:, k] @ (xh - x_r[:, k])[..., None])[..., 0]
-        xh = xh + dt * drift(k * dt, xh, u)
+    for k, (c, gain) in enumerate(zip(offset.unbind(1), feedback.repeat_interleave(count, dim=0).unbind(1))):
+        controls.append(torch.baddbmm(c, gain, xh[..., None])[..., 0])
+        xh = xh + dt * drift(k * dt, xh, controls[-1])
         states.append(xh)
-        controls.append(u)
-    # (B·A, ...) -> (B, S, A, ...): the α values are the copies that ℓ and φ accept
-    states_t = torch.stack(states, dim=1).reshape(batch, count, steps + 1, n).transpose(1, 2)
-    controls_t = torch.stack(controls, dim=1).reshape(batch, count, steps, m).transpose(1, 2)
-    cost = stage(states_t[:, :-1], controls_t).sum(1) + terminal(states_t[:, -1])
-    return cost.cpu().numpy(), controls_t.transpose(1, 2)
+    states_t = torch.stack(states, dim=1).reshape(batch, count, steps + 1, n)
+    controls_t = torch.stack(controls, dim=1).reshape(batch, count, steps, m)
+    cost = (costs.state(states_t[:, :, :-1].transpose(1, 2), rows).sum(1)
+            + costs.weight * controls_t.square().sum((2, 3)) + costs.terminal(states_t[:, :, -1]))
+    return cost.cpu().numpy(), controls_t, states_t
 
 
-def _step(system, v, states, cost, d, K, dv1, dv2, stage, terminal, todo):
-    """Line search of the steps (d, K) for the problems ``todo``: returns which found an α (B,)
-    bool and their new controls (B, S, m) (v elsewhere)."""
-    costs, controls = _line_search(system, v, states, d, K, stage, terminal)
+def _step(system, v, states, cost, K, slope, costs, rows):
+    """Line search of the steps K̃ for b problems: whether an α passed (b,) bool, and the
+    controls (b, S, m), states (b, S+1, n) and F (b,) of the largest that did."""
+    values, controls, paths = _line_search(system, v, states, K, costs, rows)
     alphas = np.asarray(ALPHAS)
-    expected = alphas[None] * dv1[:, None] + alphas[None] ** 2 * dv2[:, None]      # < 0: a decrease
-    good = todo[:, None] & (expected < 0) & np.isfinite(costs) & ((costs - cost[:, None]) <= ACCEPT * expected)
-    found = good.any(axis=1)
+    expected = slope[:, None] * alphas[None] * (1.0 - 0.5 * alphas[None])       # < 0: a decrease
+    good = (expected < 0) & np.isfinite(values) & ((values - cost[:, None]) <= ACCEPT * expected)
     first = good.argmax(axis=1)
-    new = v.clone()
-    for b in np.flatnonzero(found):
-        new[b] = controls[b, first[b]]
-    return found, new
+    pick, first_t = torch.arange(len(first)), torch.as_tensor(first)
+    return good.any(axis=1), controls[pick, first_t], paths[pick, first_t], values[np.arange(len(first)), first]
 
 
-def newton_solve(system: System, v0: Tensor, stage: StageCost, terminal: TerminalCost, *,
-                 rtol: float = 1e-8, max_iterations: int = 100, beaten_stop: bool = False) -> NewtonResult:
-    """Minimise F for each of the B initial controls v0 (B, S, m) in the system's dtype (float64
-    recommended); see the module docstring. ``stage`` and ``terminal`` must accept extra leading
-    dimensions (they are evaluated on replicated inputs to get their derivatives).
+def _iterate(system: System, v: Tensor, states: Tensor, cost: np.ndarray, costs: _Costs, rows: np.ndarray,
+             model: tuple, mu: np.ndarray, mu_gn: np.ndarray, active: np.ndarray) -> None:
+    """One Newton iteration of the problems ``rows``, in place on v, states, cost, μ and ``active``:
+    each raises its shift until its model is positive definite (module docstring), then all
+    share one line search; those it fails for raise their shift and search again. ``model`` is
+    (∂b/∂z, W, ∇²ℓ, ∇ℓ, ∇φ, ∇²φ) of ``rows``."""
+    jac, hess, l_hess, l_grad, t_grad, t_hess = model
+    dt, n, count = system.dt, system.state_dim, len(rows)
+    G, Gt, W = _lq_model(dt, n, jac, hess, l_grad)
+    gauss_newton, searching, failures = np.zeros(count, bool), np.ones(count, bool), np.zeros(count, int)
+    gains, slopes = np.empty(jac.shape[:2] + (jac.shape[-1] - n, n + 1)), np.empty(count)
+
+    def fail(local, negative):
+        factor = MU_UP ** (1 + failures[local])
+        failures[local] += 1
+        exact, gn = ~gauss_newton[local], gauss_newton[local]
+        mu[rows[local[exact]]] = np.maximum(mu[rows[local[exact]]] * factor[exact], MU_START)
+        mu_gn[rows[local[gn]]] = np.maximum(mu_gn[rows[local[gn]]] * factor[gn], MU_START)
+        switch = local[exact & ((mu[rows[local]] > MU_SWITCH) | (negative > MANY_NEGATIVE))]
+        mu[rows[switch]], gauss_newton[switch] = MU_SWITCH, True
+        if len(switch):
+            W[switch] = _lq_model(dt, n, jac[switch], _psd(l_hess[switch]), l_grad[switch])[2]
+        stuck = local[gn & (mu_gn[rows[local]] > MU_MAX)]
+        active[rows[stuck]] = searching[stuck] = False
+
+    while searching.any():
+        probe = searching.copy()
+        while probe.any():
+            at = np.flatnonzero(probe)
+            shift = np.where(gauss_newton[at], mu_gn[rows[at]], mu[rows[at]]) * 2.0 * costs.weight
+            K, slope, negative = _riccati((G[at], Gt[at], W[at]), t_grad[at], t_hess[at], shift)
+            ok = negative == 0
+            gains[at[ok]], slopes[at[ok]], probe[at[ok]] = K[ok], slope[ok], False
+            fail(at[~ok], negative[~ok])
+            probe &= searching
+        at = np.flatnonzero(searching)
+        if not len(at):
+            break
+        idx = torch.as_tensor(rows[at])
+        found, new_v, new_x, new_cost = _step(system, v[idx], states[idx], cost[rows[at]], gains[at], slopes[at],
+                                              costs, idx)
+        won = at[found]
+        v[idx[found]], states[idx[found]], cost[rows[won]] = new_v[found], new_x[found], new_cost[found]
+        for level, which in ((mu, won[~gauss_newton[won]]), (mu_gn, won[gauss_newton[won]])):
+            level[rows[which]] = np.where(level[rows[which]] / MU_DOWN < MU_MIN, 0.0, level[rows[which]] / MU_DOWN)
+        searching[won] = False
+        fail(at[~found], np.zeros(int((~found).sum()), dtype=int))
+
+
+def newton_solve(system: System, v0: Tensor, stage: StateCost, terminal: TerminalCost, control_weight: float, *,
+                 rtol: float = 1e-8, max_iterations: int = 100, beaten_stop: bool = False,
+                 margin: float | None = None, admissible: Callable[[Tensor], Tensor] | None = None) -> NewtonResult:
+    """Minimise F, with ℓ_x = ``stage``, φ = ``terminal`` and ρ = ``control_weight`` > 0, from each
+    of the B initial controls v0 (B, S, m) in the system's dtype (float64 recommended); see the
+    module docstring. ``stage`` and ``terminal`` must accept extra leading dimensions (they are
+    evaluated on replicated inputs to get their derivatives).
 
     ``beaten_stop``: once a problem has converged, stop every problem whose F is already above
     the lowest converged F (it is left not converged): for starts of one problem, where only the
-    lowest stationary point is wanted.
-
-    Each iteration tries the exact Newton step first. Where its model has no minimiser (an
-    indefinite Hessian, far from a minimum) or its line search fails, it takes the step of the
-    model whose stage Hessians are projected onto the positive semidefinite cone (a Gauss–Newton
-    like step, always a descent direction), shifted by μ while even that fails."""
+    lowest stationary point is wanted. ``margin``: from the ``PRUNE_AFTER``-th iteration on, also
+    stop every problem whose F is above (1 + margin) × the lowest F among the running or
+    converged problems that ``admissible(states (B, S+1, n)) -> (B,) bool`` accepts (all,
+    without it): a start that far behind after a few Newton steps is taken to lead to a worse
+    minimum."""
     if v0.dim() != 3 or v0.shape[1:] != (system.steps, system.control_dim):
         raise ValueError(f"v0 has shape {tuple(v0.shape)}; expected (B, {system.steps}, {system.control_dim})")
+    if not control_weight > 0:
+        raise ValueError(f"control_weight={control_weight} must be > 0")
+    costs = _Costs(stage, terminal, float(control_weight))
     batch, n, dt = v0.shape[0], system.state_dim, system.dt
     v = v0.detach().clone().to(system.x0)
-    mu = np.zeros(batch)
-    iterations = np.zeros(batch, dtype=int)
-    active = np.ones(batch, dtype=bool)
-    converged = np.zeros(batch, dtype=bool)
-    mu_gn = np.zeros(batch)
-    q = n + system.control_dim
+    states = _rollout(system, v).clone()   # a normal tensor: updated in place
+    with torch.no_grad():
+        cost = _total_cost(states, v, costs, torch.arange(batch)).cpu().numpy()
+    mu, mu_gn, gnorm = np.zeros(batch), np.zeros(batch), np.full(batch, np.nan)
+    iterations, active, converged = np.zeros(batch, int), np.ones(batch, bool), np.zeros(batch, bool)
     g0 = None
     while True:
-        with torch.no_grad():
-            states = _rollout(system, v)
-            cost = _total_cost(states, v, stage, terminal).cpu().numpy()
-        jac, l_grad, l_hess, t_grad, t_hess = _derivatives(system, v, states, stage, terminal)
+        rows = np.flatnonzero(active)
+        idx = torch.as_tensor(rows)
+        jac, l_grad, l_hess, t_grad, t_hess = _derivatives(system, v[idx], states[idx], costs, idx)
         p, grad = _costates(dt, n, jac, l_grad, t_grad)
-        gnorm = np.sqrt((grad ** 2).sum(axis=(1, 2)))
-        if g0 is None:
-            g0 = gnorm.copy()
+        gnorm[rows] = np.sqrt((grad ** 2).sum(axis=(1, 2)))
+        g0 = gnorm.copy() if g0 is None else g0
         newly = active & (gnorm <= rtol * g0)
         converged |= newly
         active &= ~newly & (iterations < max_iterations) & np.isfinite(gnorm)
         if beaten_stop and converged.any():  # a descent only lowers F: these can still win, the rest stop
             active &= cost < cost[converged].min()
+        if margin is not None and iterations.max() >= PRUNE_AFTER:
+            fine = (active | converged) & (True if admissible is None else admissible(states).cpu().numpy())
+            if fine.any():
+                active &= cost <= (1.0 + margin) * cost[fine].min()
         if not active.any():
-            break
-        iterations[active] += 1
-        p_next = torch.as_tensor(p[:, 1:], dtype=v.dtype, device=v.device)
-        lag_hess = l_hess + dt * _dynamics_hessian(system, states[:, :-1], v, p_next).cpu().numpy()
-        control_scale = np.abs(np.trace(l_hess[:, :, n:, n:], axis1=2, axis2=3)).mean(axis=1) / (q - n)
-        # Exact Hessian shifted by μ (0 near a strict minimum: Newton's step); where even a shift
-        # of MU_SWITCH × the controls' own curvature fails, the Gauss–Newton model instead.
-        found = np.zeros(batch, dtype=bool)
-        v_new = v.clone()
-        rest = active.copy()
-        while rest.any():
-            d, K, dv1, dv2, ok = _riccati(dt, n, jac, lag_hess, l_grad, t_grad, t_hess, mu, rest, control_scale)
-            hit, v_try = _step(system, v, states, cost, d, K, dv1, dv2, stage, terminal, ok)
-            v_new[hit] = v_try[hit]
-            mu[hit] = np.where(mu[hit] / MU_FACTOR < MU_MIN, 0.0, mu[hit] / MU_FACTOR)
-            found |= hit
-            rest &= ~hit
-            mu[rest] = np.maximum(mu[rest] * MU_FACTOR, MU_START)
-            rest &= mu <= MU_SWITCH
-        rest = active & ~found
-        if rest.any():   # Gauss–Newton: the costs' Hessians (projected onto the PSD cone), shifted by μ_gn
-            mu[rest] = MU_SWITCH
-            gn_hess = np.zeros_like(l_hess)
-            gn_hess[rest] = _psd(l_hess[rest])
-            while rest.any():
-                d, K, dv1, dv2, ok = _riccati(dt, n, jac, gn_hess, l_grad, t_grad, t_hess, mu_gn, rest, control_scale)
-                hit, v_try = _step(system, v, states, cost, d, K, dv1, dv2, stage, terminal, ok)
-                v_new[hit] = v_try[hit]
-                mu_gn[hit] = np.where(mu_gn[hit] / MU_FACTOR < MU_MIN, 0.0, mu_gn[hit] / MU_FACTOR)
-                found |= hit
-                rest &= ~hit
-                mu_gn[rest] = np.maximum(mu_gn[rest] * MU_FACTOR, MU_START)
-                stuck = rest & (mu_gn > MU_MAX)
-                active &= ~stuck
-                rest &= ~stuck
-        v = v_new
-    return NewtonResult(v, states, cost, gnorm, g0, iterations, converged)
+            return NewtonResult(v, states, cost, gnorm, g0, iterations, converged)
+        keep = active[rows]
+        rows, idx = rows[keep], idx[torch.as_tensor(keep)]
+        iterations[rows] += 1
+        p_next = torch.as_tensor(p[keep, 1:], dtype=v.dtype, device=v.device)
+        hess = l_hess[keep] + dt * _dynamics_hessian(system, states[idx, :-1], v[idx], p_next).cpu().numpy()
+        model = (jac[keep], hess, l_hess[keep], l_grad[keep], t_grad[keep], t_hess[keep])
+        _iterate(system, v, states, cost, costs, rows, model, mu, mu_gn, active)

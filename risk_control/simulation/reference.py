@@ -34,7 +34,8 @@ from .newton import newton_solve
 
 SOLVERS = ("lbfgs", "newton")
 GUIDE_WEIGHT = 100.0     # the guide's pull in the first stage, per m² and second
-LEAD_SHARE = 4           # a stage before the last stops at 1e-3 or a quarter of the budget: it only leads there
+LEAD_SHARE = 8           # a stage before the last stops at 1e-3 or an eighth of the budget: it only leads there
+BEHIND = 0.25           # in the last stage, a start whose cost is this far above the best collision-free one stops
 MAX_GUIDED_DISCS = 4     # at most 2^4 guided starts: beyond, only the discs nearest the line
 
 
@@ -189,6 +190,32 @@ def reference_figures(system: System, v: Tensor) -> tuple[float, Tensor, float, 
     return float(cost), states, miss, clearance, wall, free
 
 
+def _start_figures(system: System, v: Tensor) -> list[tuple[float, Tensor, float, float, float, bool]]:
+    """:func:`reference_figures` of each start v (B, S, m), from one batched rollout."""
+    dt = system.dt
+    with torch.no_grad():
+        x = system.x0.expand(len(v), -1)
+        states = [x]
+        for k in range(system.steps):
+            x = x + system.drift(k * dt, x, v[:, k]) * dt
+            states.append(x)
+        states = torch.stack(states, dim=1)
+        running = system.reference_running_cost(states[:, :-1]).sum(-1) * dt
+        cost = system.feedforward_weight * dt * v.square().sum((1, 2)) + running + system.reference_terminal_cost(
+            states[:, -1])
+        if system.obstacles is None:
+            miss = (states[:, -1] - system.goal).norm(dim=-1)
+            clearance = wall = torch.full_like(miss, math.inf)
+        else:
+            pos = system.position(states)
+            miss = (pos[:, -1] - system.goal[list(system.position_indices)]).norm(dim=-1)
+            clearance = system.obstacles.clearance(pos).min(-1).values
+            wall = system.obstacles.wall_gap(pos).min(-1).values
+        free = ~system.collides(states).any(-1)
+    return [(float(cost[b]), states[b], float(miss[b]), float(clearance[b]), float(wall[b]), bool(free[b]))
+            for b in range(len(v))]
+
+
 def _gradient_norm(system: System, v: Tensor, scale: float) -> float:
     """‖∇F(v)‖ of the reference problem with the obstacle weight scaled by ``scale``."""
     with torch.enable_grad():
@@ -236,16 +263,17 @@ def _newton(system: System, first: Tensor, continuation: Sequence[float], iterat
         last = index == len(continuation) - 1
         weight = pull if index == 0 else torch.zeros_like(pull)
 
-        def stage(x, u, scale=scale, weight=weight):
-            cost = c_v * u.square().sum(-1) + scale * system.reference_running_cost(x)
-            if bool((weight > 0).any()):
-                miss = system.position(x) - guide[:, :, None]
-                cost = cost + weight[:, None, None] * miss.square().sum(-1)
+        def stage(x, rows, scale=scale, weight=weight):
+            cost = scale * system.reference_running_cost(x)
+            if bool((weight[rows] > 0).any()):
+                miss = system.position(x) - guide[rows][:, :, None]
+                cost = cost + weight[rows][:, None, None] * miss.square().sum(-1)
             return dt * cost
 
-        result = newton_solve(system, v, stage, system.reference_terminal_cost, rtol=rtol if last else 1e-3,
+        result = newton_solve(system, v, stage, system.reference_terminal_cost, dt * c_v, rtol=rtol if last else 1e-3,
                               max_iterations=iterations if last else max(1, iterations // LEAD_SHARE),
-                              beaten_stop=last)
+                              beaten_stop=last, margin=BEHIND if last else None,
+                              admissible=lambda states: ~system.collides(states).any(-1))
         v = result.controls
         total = total + result.iterations
     return v, result, total, names
@@ -298,7 +326,7 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         first = torch.zeros(shape, dtype=torch.float64) if initial_feedforward is None \
             else initial_feedforward.detach().to(device="cpu", dtype=torch.float64)
         v, result, total, names = _newton(solver_system, first, continuation, iterations, rtol, guided, start_name)
-        figures = [reference_figures(solver_system, v[b]) for b in range(len(names))]
+        figures = _start_figures(solver_system, v)
         valid = [bool(result.converged[b]) and figures[b][5] for b in range(len(names))]
         costs = [f[0] for f in figures]
         best = min(range(len(names)), key=lambda b: (not valid[b], not figures[b][5], costs[b]))
