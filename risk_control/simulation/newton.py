@@ -311,7 +311,8 @@ def _iterate(system: System, v: Tensor, states: Tensor, cost: np.ndarray, costs:
         while probe.any():
             at = np.flatnonzero(probe)
             shift = np.where(gauss_newton[at], mu_gn[rows[at]], mu[rows[at]]) * 2.0 * costs.weight
-            K, slope, negative = _riccati((G[at], Gt[at], W[at]), t_grad[at], t_hess[at], shift)
+            part = (G, Gt, W, t_grad, t_hess) if len(at) == count else (G[at], Gt[at], W[at], t_grad[at], t_hess[at])
+            K, slope, negative = _riccati(part[:3], *part[3:], shift)
             ok = negative == 0
             gains[at[ok]], slopes[at[ok]], probe[at[ok]] = K[ok], slope[ok], False
             fail(at[~ok], negative[~ok])

@@ -13,8 +13,11 @@ answer: it is reported as not converged).
   from several starts at once: v = 0, and one start per way past the discs that lie across
   the straight line from the start to the goal (each passed on its left or its right), whose
   first stage also pulls the position towards a piecewise-linear guide path through that gap.
-  It returns the lowest-cost collision-free start that passed the test; every start's final
-  cost is kept (:attr:`Reference.start_costs`).
+  A stage before the last stops at 1e-3 or 1/``LEAD_SHARE`` of the budget: it only leads. In
+  the last, a start whose cost is ``BEHIND`` (25 %) above the best collision-free one's after
+  a few iterations stops, and so does every start above the cost of one that has converged
+  (a descent only lowers the cost). It returns the lowest-cost collision-free start that
+  passed the test; every start's final cost is kept (:attr:`Reference.start_costs`).
 """
 from __future__ import annotations
 
@@ -34,8 +37,8 @@ from .newton import newton_solve
 
 SOLVERS = ("lbfgs", "newton")
 GUIDE_WEIGHT = 100.0     # the guide's pull in the first stage, per m² and second
-LEAD_SHARE = 8           # a stage before the last stops at 1e-3 or an eighth of the budget: it only leads there
-BEHIND = 0.25           # in the last stage, a start whose cost is this far above the best collision-free one stops
+LEAD_SHARE = 8           # a stage before the last stops at 1e-3 or an eighth of the budget
+BEHIND = 0.25            # last stage: a start this far above the best collision-free one's cost stops
 MAX_GUIDED_DISCS = 4     # at most 2^4 guided starts: beyond, only the discs nearest the line
 
 
