@@ -8,6 +8,7 @@ rounding (1e-9 relative in float64) on another, where the CPU's vector units may
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import sys
@@ -21,16 +22,23 @@ FILE = Path(__file__).resolve().parent / "data" / "bitwise_arrays.npz"
 
 
 def signature() -> str:
-    """The CPU model and torch's version and build: what decides the rounding of the arrays."""
-    model = platform.processor() or platform.machine()
+    """The CPU (model name, family, model number and a digest of its feature flags: one
+    "AMD EPYC" name covers generations whose vector units round differently) and the torch and
+    NumPy versions: what decides the rounding of the arrays."""
+    keys = {"model name": "cpu", "cpu family": "family", "model": "model", "flags": "flags"}
+    cpu: dict[str, str] = {}
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.partition(":")[2].strip()
-                break
+        block = Path("/proc/cpuinfo").read_text().split("\n\n")[0]   # the first processor's
+        for line in block.splitlines():
+            key, _, value = (part.strip() for part in line.partition(":"))
+            cpu.setdefault(keys.get(key, ""), value)
+        cpu.pop("", None)
     except OSError:
         pass
-    return json.dumps({"cpu": model, "torch": torch.__version__, "numpy": np.__version__})
+    cpu.setdefault("cpu", platform.processor() or platform.machine())
+    if "flags" in cpu:
+        cpu["flags"] = hashlib.sha256(" ".join(sorted(cpu["flags"].split())).encode()).hexdigest()[:16]
+    return json.dumps({**cpu, "torch": torch.__version__, "numpy": np.__version__})
 
 
 def _policies(system, feedforward, states):
