@@ -16,7 +16,7 @@ defaults:
 # The deterministic reference solve (σ = 0, λ = 0) that gives v_ref and x_ref:
 # L-BFGS per continuation stage on the obstacle weight (obstacles off first).
 reference:
-  solver: lbfgs  # lbfgs | newton (stagewise Newton from several starts; docs/method.md §5)
+  solver: newton  # newton (stagewise Newton from several starts, to a first-order test) | lbfgs (capped per stage); docs/method.md §5
   iterations: 100
   continuation: [0.0, 0.1, 1.0]
   cache: true    # reuse the solve of the same system and settings (risk_control/io/reference_cache.py:

@@ -42,7 +42,9 @@ CONF, TRAIN, EVALUATE = ROOT / "conf", ROOT / "scripts" / "train.py", ROOT / "sc
 # steps=20: a reference solve of about a second; N=64 paths; one thread, as the trainer's default.
 TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=0", "logging.checkpoint_every=1",
         "logging.interval=2", "logging.n_trajectories=10", "logging.progress=false", "reference.iterations=30",
-        "scenarios.device=cpu", "logging.num_threads=1"]
+        "scenarios.device=cpu", "logging.num_threads=1",
+        # the numbers below (ρ(J(u_0)) = 42.65, the gradient's size) are those of the L-BFGS reference's open loop
+        "reference.solver=lbfgs", "algorithm.initial_gain=zero"]
 
 
 def _cfg(out, *overrides):
@@ -76,7 +78,7 @@ def _assert_same_state(a: dict, b: dict) -> None:
 @pytest.mark.parametrize("script,args,expected", [
     (TRAIN, ["algorithm.etaa=1"],
      "error: algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta, "
-     "eta_feedforward, eta_gain, gamma, iterations, method"),
+     "eta_feedforward, eta_gain, gamma, initial_gain, iterations, method"),
     (EVALUATE, ["checkpoint=x", "n_path=5"], "error: n_path=5 is not a config key; the config has checkpoint,"),
 ], ids=["train", "evaluate"])
 def test_misspelled_keys_exit_1_with_one_line(tmp_path, script, args, expected):

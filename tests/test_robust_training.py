@@ -218,7 +218,7 @@ def test_a_run_whose_steps_keep_overshooting_ends_at_its_best_iterate_not_as_div
     best iterate, writes final.pt, and its verdict says it did not converge and why."""
     result = train(_cfg(tmp_path, "algorithm.iterations=300", "algorithm.stopping.window=0",
                         "algorithm.safeguard.tolerance=1e-9", "algorithm.safeguard.max_recoveries=1",
-                        "algorithm.safeguard.regrow=0"))
+                        "algorithm.safeguard.regrow=0", "algorithm.initial_gain=zero"))   # the open loop: progress first
     assert result.iterations < 200 and result.recoveries >= 2
     assert not result.convergence.converged and "the safeguard gave up" in result.convergence.criterion
     record = load_checkpoint(result.checkpoint)
@@ -274,8 +274,9 @@ def test_an_allowed_step_change_on_resume_reaches_the_optimizer(tmp_path):
     """Resume with allow_config_change=true and a new algorithm.eta: the resumed iterations step
     with it (the optimizer's lr, logged as train/lr, is the new η × the constant schedule's 1) and
     the stored config says the same value."""
-    train(_cfg(tmp_path, "algorithm.iterations=2", "algorithm.schedule.name=constant"))
-    resumed = train(_cfg(tmp_path, "algorithm.iterations=4", "algorithm.schedule.name=constant",
+    zero = "algorithm.initial_gain=zero"   # from Λ = 0 no step of these 4 is undone (which would halve lr)
+    train(_cfg(tmp_path, "algorithm.iterations=2", "algorithm.schedule.name=constant", zero))
+    resumed = train(_cfg(tmp_path, "algorithm.iterations=4", "algorithm.schedule.name=constant", zero,
                          "algorithm.eta=0.005", "allow_config_change=true", f"resume={tmp_path}"))
     record = load_checkpoint(resumed.checkpoint)
     assert [g["lr"] for g in record["optimizer"]["param_groups"]] == [0.005, 0.005]
@@ -320,3 +321,21 @@ def test_a_run_ended_at_any_point_of_a_recovery_reports_the_iterate_it_returns(t
         assert record["convergence"]["returned_iteration"] == result.best_iteration <= k
         assert record["metrics"]["risk"] == pytest.approx(rho, rel=1e-9)
     assert len(recoveries) > 1  # the budgets did end the run at different points of the recoveries
+
+
+def test_the_stopping_rule_ends_a_run_whose_best_stopped_falling_however_its_iterates_bounce():
+    """A trace that bounces within the safeguard's band (regrown steps undone) never settles, but
+    once its best ρ has fallen by less than rtol over the window, which comes back to the best,
+    the run stops (selection best);
+    a best still falling by more, or selection last, keeps it going."""
+    bouncing = [10.0, 5.0, 4.0] + [4.0 + (1.5 if k % 7 == 0 else 0.01 * (k % 3)) for k in range(1, 12)]
+    t = Tracker(window=10, rtol=1e-3)
+    t.best_risk, t.trace = min(bouncing), list(bouncing)
+    assert not t._settled() and t.converged()
+    assert t.verdict(stopped_early=True).criterion.startswith("the best training ρ fell by less than 0.001")
+    falling = bouncing[:-1] + [3.99]                      # the best fell 0.25 % inside the window
+    t.best_risk, t.trace = min(falling), falling
+    assert not t.converged()
+    last = Tracker(window=10, rtol=1e-3, selection="last")
+    last.best_risk, last.trace = min(bouncing), list(bouncing)
+    assert not last.converged()

@@ -24,7 +24,9 @@ from risk_control.config.builders import build_risk, build_system
 from risk_control.training.safeguard import TrainingDiverged
 from risk_control.training.state import SCALARS
 from risk_control.training.loop import train
+from risk_control.feedback import LinearFeedback
 from risk_control.policy import Policy
+from risk_control.simulation.linearised import linearised_gain
 from risk_control.simulation import NoiseSource, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,13 +50,16 @@ def tiny_run(tmp_path_factory):
 
 
 def test_history_starts_at_the_reference_policy_on_the_seeded_scenarios(tiny_run):
-    """Iteration 0's ρ(J) and mean cost equal an independent rollout of (v_ref, Λ = 0) on the
-    scenarios NoiseSource(seed) draws for paths 0..N-1, and the checkpoint's reference is that start."""
+    """Iteration 0's ρ(J) and mean cost equal an independent rollout of (v_ref, Λ₀) on the
+    scenarios NoiseSource(seed) draws for paths 0..N-1, Λ₀ the linearised start gain of the
+    checkpoint's reference (the default algorithm.initial_gain), and x_ref is that reference."""
     cfg, result = tiny_run
     record = load_checkpoint(result.run_dir)
     system = build_system(cfg.system)
     ref = record["reference"]
-    policy = Policy(ref["feedforward"], ref["states"], system.horizon)
+    start = linearised_gain(system, ref["feedforward"], ref["states"], LinearFeedback(3, 1, system.horizon),
+                            system.gain_weight)
+    policy = Policy(ref["feedforward"], ref["states"], system.horizon, start.state["gain"])
     noise = NoiseSource.for_system(system, int(cfg.scenarios.seed)).increments(0, 64)
     with torch.no_grad():
         costs = simulate(system, policy, noise).costs
@@ -134,7 +139,8 @@ def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
     """Ctrl-C in iteration 2 (0-based) ends cleanly: last.pt holds the 2 finished iterations, marked
     interrupted, and the event file is complete enough for TensorBoard to read."""
     interrupt_on_call(training_problem, "weighted_gradient", 3)
-    result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0"))
+    # from Λ = 0 no step of this tiny run is undone, so the third gradient is iteration 2's
+    result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0", "algorithm.initial_gain=zero"))
     assert result.interrupted and result.iterations == 2
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert record["interrupted"] is True and record["iteration"] == 2 and len(record["history"]["risk"]) == 2
@@ -146,8 +152,9 @@ def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
 
 
 def test_zero_iterations_saves_the_reference_policy(tmp_path):
-    """algorithm.iterations=0 still writes final.pt: the open-loop reference policy, for evaluation."""
-    result = train(_cfg(tmp_path, "algorithm.iterations=0"))
+    """algorithm.iterations=0 still writes final.pt: the open-loop reference policy (with
+    algorithm.initial_gain=zero), for evaluation."""
+    result = train(_cfg(tmp_path, "algorithm.iterations=0", "algorithm.initial_gain=zero"))
     record = load_checkpoint(result.checkpoint)
     assert record["iteration"] == 0 and torch.equal(record["policy"]["feedforward"],
                                                     record["reference"]["feedforward"])

@@ -10,6 +10,7 @@ eta_gain: null        # the step of the gain λ alone; null: eta
 beta: 0.1             # β, ascent step on ζ (in beta_scale's units); >= 0
 beta_scale: spread    # absolute: ζ + β J (the paper's rule) | spread: ζ + β J / sd(J_n), β in units of the costs' spread
 gamma: 0.0            # γ; >= 0
+initial_gain: linearised   # the gain Λ₀ at the start: linearised | zero (the minimiser of the expected cost of the problem linearised along the reference; docs/method.md §5)
 iterations: 3000      # the iteration budget: the stopping rule ends a settled run sooner (unicycle: ~350)
 engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once

@@ -14,7 +14,10 @@ defaults:
 
 risk:
   alpha: 0.05
+reference:
+  solver: lbfgs         # the study's reference (docs/results.md), until the study reruns on the defaults
 algorithm:
+  initial_gain: zero    # the study started from the open loop
   step_scale: absolute   # the gain's step in its own units, as tuned (0.1 per entry)
   eta: 0.1
   eta_feedforward: 0.0

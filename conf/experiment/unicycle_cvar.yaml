@@ -12,7 +12,10 @@ defaults:
 
 risk:
   alpha: 0.05
+reference:
+  solver: lbfgs         # the study's reference (docs/results.md), until the study reruns on the defaults
 algorithm:
+  initial_gain: zero    # the study started from the open loop
   eta: 0.05
   stopping: {window: 50}
   schedule: {name: tail, fraction: 0.2}   # the study's decay (the default is now cosine)

@@ -129,9 +129,18 @@ class Tracker:
             self.lr_scale, self.streak = min(1.0, self.lr_scale / self.shrink), 0
 
     def converged(self) -> bool:
-        """The stopping rule: over the last ``window`` iterations the training ρ varied by less than
-        rtol·|ρ| (max − min), and it settled at the best ρ seen (its minimum there is within
-        rtol of the best), so a transient plateau above the best is not taken for convergence."""
+        """The stopping rule, either of:
+
+        - settled: over the last ``window`` iterations the training ρ varied by less than
+          rtol·|ρ| (max − min), and it settled at the best ρ seen (its minimum there is within
+          rtol of the best), so a transient plateau above the best is not taken for convergence;
+        - circling its best (``selection`` best, which returns the best iterate): the best ρ fell
+          by less than rtol·|ρ| over the last ``window`` iterations and the run came back to it
+          there (the window's minimum is within rtol of it), however the iterates between moved:
+          steps that grow back and are undone keep a run from settling, not from ending."""
+        return self._settled() or self._no_progress()
+
+    def _settled(self) -> bool:
         w = self.window
         if w <= 0 or len(self.trace) <= w:
             return False
@@ -142,13 +151,24 @@ class Tracker:
         scale = max(abs(low), 1e-300)
         return high - low <= self.rtol * scale and low - self.best_risk <= self.rtol * scale
 
+    def _no_progress(self) -> bool:
+        w = self.window
+        if self.selection != "best" or w <= 0 or len(self.trace) <= w or not math.isfinite(self.best_risk):
+            return False
+        before, low = min(self.trace[:-w]), min(self.trace[-w:])
+        scale = self.rtol * max(abs(self.best_risk), 1e-300)
+        return math.isfinite(before) and before - self.best_risk <= scale and low - self.best_risk <= scale
+
     def verdict(self, stopped_early: bool, stalled: str | None = None) -> Verdict:
         w = self.window
         if stalled:
             return Verdict(False, f"the safeguard gave up: {stalled}")
-        if stopped_early:
+        if stopped_early and self._settled():
             return Verdict(True, f"the training ρ varied by less than {self.rtol:g} (relative) over the last "
                                  f"{w} iterations, at its best")
+        if stopped_early:
+            return Verdict(True, f"the best training ρ fell by less than {self.rtol:g} (relative) over the last "
+                                 f"{w} iterations, which came back to it")
         if w <= 0:
             return Verdict(False, "no stopping rule (algorithm.stopping.window=0)")
         if len(self.trace) <= w:

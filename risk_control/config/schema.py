@@ -11,6 +11,7 @@ from ..engines import ENGINES
 from ..feedback import INTERPOLATIONS
 from ..io.export import FORMATS as EXPORT_FORMATS
 from ..simulation import SCHEMES
+from ..simulation.linearised import INITIAL_GAINS
 from ..simulation.reference import SOLVERS
 from .builders import DEVICES, DTYPES
 from .fields import (
@@ -121,6 +122,7 @@ TRAIN_SCHEMA = Node({
                        "eta_feedforward": Real(**STEP, nullable=True),
                        "eta_gain": Real(**STEP, nullable=True), "beta": Real(**STEP),
                        "beta_scale": Choice(BETA_SCALES), "step_scale": Choice(STEP_SCALES),
+                       "initial_gain": Choice(INITIAL_GAINS, required=False),
                        "gamma": Real(**NON_NEGATIVE),
                        "iterations": Int(0), "engine": Choice(ENGINES), "chunk_size": Int(1, nullable=True),
                        "schedule": Node({"name": Choice(SCHEDULES), "fraction": Real(0.0, 1.0)}),

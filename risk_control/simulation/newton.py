@@ -45,7 +45,7 @@ from torch import Tensor
 from ..systems.base import System
 from .sweep import fast_method
 
-__all__ = ["NewtonResult", "newton_solve"]
+__all__ = ["NewtonResult", "newton_solve", "drift_jacobian"]
 
 # ℓ_x and φ see R copies of each input (derivatives are taken on copies); ``rows`` (b,) are the
 # indices of the problems the b leading entries belong to:
@@ -137,7 +137,7 @@ def _per_point(system: System, x: Tensor, v: Tensor, copies: int, scalar: Callab
     return join(grads).detach(), None if seconds is None else join(seconds)
 
 
-def _jacobian(system: System, x: Tensor, v: Tensor) -> Tensor:
+def drift_jacobian(system: System, x: Tensor, v: Tensor) -> Tensor:
     """∂b/∂(x, u) (B, S, n, q) at x_k (B, S, n), v_k (B, S, m): copy i picks output b_i."""
     eye = torch.eye(x.shape[-1], dtype=v.dtype, device=v.device)
     return _per_point(system, x, v, x.shape[-1], lambda b, k: (b * eye).sum(), second=False)[0]
@@ -153,7 +153,7 @@ def _derivatives(system: System, v: Tensor, states: Tensor, costs: _Costs, rows:
     """At v (b, S, m) with its states (b, S+1, n), as float64 NumPy arrays: ∂b/∂z (b, S, n, q)
     with q = n + m, ∇ℓ (b, S, q), ∇²ℓ (b, S, q, q), ∇φ (b, n), ∇²φ (b, n, n)."""
     n, m = system.state_dim, system.control_dim
-    jac = _jacobian(system, states[:, :-1], v)
+    jac = drift_jacobian(system, states[:, :-1], v)
     with torch.enable_grad():
         xs, zt = _rows(states[:, :-1], n), _rows(states[:, -1], n)                           # (b, S, n, n), (b, n, n)
         (x_grad,), (x_hess,) = _second_derivatives(costs.state(xs, rows).sum(), [xs])

@@ -68,6 +68,9 @@ def default_n_paths() -> int:
     return int(compose_train(["output_dir=unused"]).scenarios.n_paths)
 
 
+RECIPES = ("old", "new", "linearised")   # linearised: the defaults with algorithm.initial_gain=linearised
+
+
 def overrides(system: str, recipe: str, seed: int, extra: list[str], default_n: int) -> list[str]:
     """The training overrides of one run; ``default_n``: the default N (:func:`default_n_paths`),
     which the old recipe sets over its preset's."""
@@ -75,6 +78,8 @@ def overrides(system: str, recipe: str, seed: int, extra: list[str], default_n: 
     if recipe == "old":  # the preset's system, optimizer and risk; its own steps; the default N
         return [f"experiment={PRESETS[system]}", *base, f"scenarios.n_paths={default_n}", *OLD["common"], *OLD[system],
                 *extra]
+    if recipe == "linearised":
+        return [*base, "algorithm.initial_gain=linearised", *extra]
     return [*base, *extra]
 
 
@@ -125,7 +130,7 @@ def table(runs: list[dict], tolerance: float) -> tuple[str, list[dict]]:
         candidates = [x for x in r["risk"] if math.isfinite(x)] + ([r["final"]] if r.get("final") is not None else [])
         best[key] = min([best.get(key, math.inf), *candidates])
     for system in dict.fromkeys(r["system"] for r in runs):
-        for recipe in ("old", "new"):
+        for recipe in RECIPES:
             mine = [r for r in runs if r["system"] == system and r["recipe"] == recipe]
             if not mine:
                 continue
@@ -154,10 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--systems", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
-    parser.add_argument("--recipes", nargs="+", default=["old", "new"], choices=["old", "new"],
+    parser.add_argument("--recipes", nargs="+", default=["old", "new"], choices=RECIPES,
                         help="which recipes to run (the best known ρ is the lowest of the runs made)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (one torch thread each)")
     parser.add_argument("--tolerance", type=float, default=0.01, help="relative distance to the best known ρ")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="training overrides for every run and the reference solve (e.g. reference.solver=newton)")
     parser.add_argument("--quick", action="store_true", help="N = 256, 60 iterations, one seed: a smoke run")
     parser.add_argument("--out", default=None, help="write the runs and the table as JSON here")
     parser.add_argument("--work-dir", default="outputs/convergence", help="the training runs' folders")
@@ -168,11 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.eval_paths < 20:
         parser.error(f"--eval-paths={args.eval_paths} must be at least 20")
     seeds = args.seeds[:1] if args.quick else args.seeds
-    extra = ["algorithm.iterations=60", "scenarios.n_paths=256"] if args.quick else []
+    extra = [*args.set, *(["algorithm.iterations=60", "scenarios.n_paths=256"] if args.quick else [])]
     eval_paths = min(args.eval_paths, 20000) if args.quick else args.eval_paths
     jobs, default_n = [], default_n_paths()
     for system in args.systems:
-        cfg = compose_train([f"system={system}", "output_dir=unused"])  # both recipes use this system and reference
+        # every recipe uses this system and reference
+        cfg = compose_train([f"system={system}", *args.set, "output_dir=unused"])
         ref = solve_config_reference(cfg)
         print(f"{system}: {ref.summary()}", file=sys.stderr, flush=True)
         record = reference_record(ref)

@@ -183,6 +183,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         problem = TrainingProblem(cfg, parts, Reference.from_record(reference), comm)
         writer.start(problem.reference, reference, None if resume is None else resume.iteration)
         state, base_lrs = _initial_state(problem, resume, warm)
+        if problem.start_gain is not None and comm.is_main:   # algorithm.initial_gain=linearised
+            (_say(bool(cfg.logging.progress)) if problem.start_gain.converged else _warn)(problem.start_gain.summary())
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
         stopped, checkpoint = _iterate(problem, state, writer, base_lrs, stop)
         if stopped:  # every rank agreed to stop after this iteration

@@ -8,6 +8,8 @@ paths (:meth:`training_figures`), the starting policy and the step sizes of each
 """
 from __future__ import annotations
 
+import copy
+
 import math
 
 import torch
@@ -19,6 +21,7 @@ from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
 from ..io.record import Checkpoint
 from ..policy import Policy
+from ..simulation.linearised import LinearisedGain, linearised_gain
 from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
 from ..simulation.reference import Reference
@@ -38,14 +41,23 @@ class TrainingProblem:
         self.system = parts.train_system
         self.scheme = str(cfg.scenarios.scheme)
         self.noise: Tensor | None = None
+        self.start_gain: LinearisedGain | None = None   # the linearised start, where the config asks for it
+        self.start_policy: Policy | None = None         # (v_ref, Λ₀), set by initial_policy
 
     def initial_policy(self, start: Checkpoint | None, resumed: bool) -> Policy:
-        """(v_ref, Λ = 0) with the config's feedback; ``start`` a checkpoint whose policy it
-        takes (a resume goes on from the last iterate, a warm start from the returned policy)."""
+        """(v_ref, Λ₀) with the config's feedback, Λ₀ = 0 or (``algorithm.initial_gain=linearised``,
+        a feedback linear in δ) the linearised problem's optimal gain; ``start`` a checkpoint whose
+        policy it takes (a resume goes on from the last iterate, a warm start from the returned policy)."""
         dtype, device = self.parts.dtype, self.parts.device
         policy = Policy(self.reference.feedforward.to(dtype=dtype, device=device),
                         self.reference.states.to(dtype=dtype, device=device), self.system.horizon,
                         feedback=build_feedback(self.cfg.get("policy"), self.system))
+        if str(self.cfg.algorithm.get("initial_gain", "zero")) == "linearised" \
+                and callable(getattr(policy.feedback, "gain_schedule", None)):   # an MLP starts from zero
+            self.start_gain = linearised_gain(self.system, self.reference.feedforward, self.reference.states,
+                                              policy.feedback, self.system.gain_weight)
+            policy.feedback.load_state_dict(self.start_gain.state)
+        self.start_policy = copy.deepcopy(policy)   # the step sizes' scales are this policy's, on resume too
         if start is not None:
             state = start.last_policy if resumed and start.last_policy is not None else start.policy
             policy.load_state_dict({k: v.to(dtype=dtype, device=device) for k, v in state.items()})
@@ -110,18 +122,22 @@ class TrainingProblem:
                          for p in feedback]
 
     def _problem_scales(self, n: int, per_state: bool) -> tuple[Tensor, Tensor]:
-        """:func:`~risk_control.algorithms.schedule.problem_scales` of the open loop (v_ref, Λ = 0) on training
-        paths 0..n-1: the same on every rank and on resume, whatever the policy is now."""
+        """:func:`~risk_control.algorithms.schedule.problem_scales` of the start policy (v_ref, Λ₀) on
+        training paths 0..n-1: its controls' and deviations' sizes, the same on every rank and on
+        resume, whatever the policy is now."""
         dtype, device = self.parts.dtype, self.parts.device
-        v_ref = self.reference.feedforward.to(dtype=dtype, device=device)
-        x_ref = self.reference.states.to(dtype=dtype, device=device)
+        policy = self.start_policy
         noise = NoiseSource.for_system(self.system, int(self.cfg.scenarios.seed)).increments(0, n, dtype=dtype,
                                                                                                device=device)
         with torch.no_grad():
-            states = simulate(self.system, Policy(v_ref, x_ref, self.system.horizon), noise, scheme=self.scheme,
-                              keep_states=True).states
-        deviations = torch.nan_to_num(states - x_ref[:, None, :], nan=0.0, posinf=0.0, neginf=0.0)
-        return problem_scales(v_ref, deviations, per_state)
+            states = simulate(self.system, policy, noise, scheme=self.scheme, keep_states=True).states
+            deviations = torch.nan_to_num(states - policy.reference[:, None, :], nan=0.0, posinf=0.0, neginf=0.0)
+            if self.start_gain is None:   # Λ₀ = 0: the controls are v_ref on every path
+                sizes = policy.feedforward.detach()
+            else:
+                controls = torch.stack([policy(k, states[k]) for k in range(policy.steps)])    # (S, n, m)
+                sizes = torch.nan_to_num(controls, nan=0.0, posinf=0.0, neginf=0.0).square().mean(1).sqrt()
+        return problem_scales(sizes, deviations, per_state)
 
     def schedule_factor(self, iteration: int) -> float:
         """The step-size schedule's factor at ``iteration`` of the configured budget."""

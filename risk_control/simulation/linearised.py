@@ -1,0 +1,155 @@
+"""The stochastic problem linearised along the reference, and the feedback gain that minimises
+its expected cost there: the trainer's start for a gain (``algorithm.initial_gain=linearised``).
+
+Along the reference (v_ref, x_ref), the policy u = v_ref + K_k δ with δ = x − x_ref(t_k) and
+K_k = Λ(t_k) (a feedback linear in δ: its ``gain_schedule``) gives, to first order in δ,
+
+    δ_{k+1} = (A_k + B_k K_k) δ_k + σ_k ΔW_k,   A_k = I + Δt ∂_x b,  B_k = Δt ∂_u b  at (t_k, x_ref_k, v_ref_k),
+
+with δ_0 = 0. So δ_k stays centred, with covariance P_{k+1} = C_k P_k C_kᵀ + Δt σ_k σ_kᵀ,
+C_k = A_k + B_k K_k, and to second order in δ the expected cost is that of the reference plus
+
+    L(λ) = Σ_{k<S} Δt tr(M_k(K_k) P_k) + tr(M_S P_S) + c_λ · penalty_scale · |λ|²,
+    M_k(K) = ½ [I; K]ᵀ ∇²_{(x,u)} f(t_k, x_ref_k, v_ref_k) [I; K],   M_S = ½ ∇²g(x_ref_S),
+
+each Hessian projected onto the PSD cone (so L ≥ 0 and L is coercive in λ: a minimiser exists).
+:func:`linearised_gain` minimises L over the feedback's own parameters by L-BFGS in float64 and
+tests stationarity: ‖∇L‖ ≤ ``rtol`` × ‖∇L‖ at λ = 0. It is the risk-neutral optimum of the
+linearised problem (for CVaR, α = 1); the descent–ascent then moves it towards the tail. The
+derivatives come from the system's own torch functions (no second copy of the dynamics).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..systems.base import System
+from .newton import drift_jacobian
+
+__all__ = ["INITIAL_GAINS", "LinearisedGain", "linearised_gain"]
+
+INITIAL_GAINS = ("zero", "linearised")   # the trainer's start for the gain: Λ = 0, or the minimiser of L
+
+
+@dataclass(frozen=True)
+class LinearisedGain:
+    """The minimiser's parameters (the feedback's state dict), L at λ = 0 and at the minimiser,
+    ‖∇L‖ at both, the L-BFGS iterations and whether the stationarity test passed."""
+
+    state: dict[str, Tensor]
+    cost_zero: float
+    cost: float
+    initial_gradient_norm: float
+    gradient_norm: float
+    iterations: int
+    converged: bool
+
+    def summary(self) -> str:
+        verdict = "stationary" if self.converged else "NOT stationary"
+        return (f"linearised start gain: expected extra cost {self.cost:.4g} (Λ = 0: {self.cost_zero:.4g}), "
+                f"|grad| {self.gradient_norm:.2e} ({verdict}, {self.iterations} L-BFGS iterations)")
+
+
+def _psd(h: Tensor) -> Tensor:
+    """The nearest PSD matrices (..., q, q) of symmetric ones."""
+    w, q = torch.linalg.eigh(0.5 * (h + h.transpose(-1, -2)))
+    return (q * w.clamp(min=0.0).unsqueeze(-2)) @ q.transpose(-1, -2)
+
+
+def _noise_covariances(system: System, x_ref: Tensor) -> Tensor:
+    """Δt σ_k σ_kᵀ (S, n, n) at the reference states."""
+    rows = []
+    for k in range(system.steps):
+        sigma = system.diffusion(k * system.dt, x_ref[k:k + 1])
+        if system.noise_type == "diagonal":
+            sigma = torch.diag_embed(sigma[0])
+        elif system.noise_type == "general":
+            sigma = sigma[0]
+        rows.append(sigma @ sigma.T)
+    return system.dt * torch.stack(rows)
+
+
+def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[Tensor, Tensor]:
+    """½ ∇²_{(x,u)} f at each reference point (S, q, q) and ½ ∇²g at x_ref_S (n, n), PSD-projected."""
+    n = system.state_dim
+    blocks = []
+    for k in range(system.steps):
+        def f(z: Tensor, k: int = k) -> Tensor:
+            return system.running_cost(k * system.dt, z[None, :n], z[None, n:], x_ref[k])[0]
+        blocks.append(torch.autograd.functional.hessian(f, torch.cat([x_ref[k], v_ref[k]])))
+    terminal = torch.autograd.functional.hessian(lambda x: system.terminal_cost(x[None], x_ref[-1])[0], x_ref[-1])
+    return _psd(0.5 * torch.stack(blocks)), _psd(0.5 * terminal)
+
+
+def _expected_extra_cost(gains: Tensor, transitions: tuple[Tensor, Tensor], noise: Tensor,
+                         weights: tuple[Tensor, Tensor], dt: float) -> Tensor:
+    """Σ_k Δt tr(M_k P_k) + tr(M_S P_S) for gains K_k (S, m, n) or one (m, n)."""
+    a, b = transitions
+    running, terminal = weights
+    steps, n = a.shape[0], a.shape[-1]
+    gains = gains.expand(steps, *gains.shape[-2:])
+    lifted = torch.cat([torch.eye(n, dtype=a.dtype).expand(steps, n, n), gains], dim=1)   # [I; K_k] (S, q, n)
+    m_k = lifted.transpose(1, 2) @ running @ lifted                                       # (S, n, n)
+    closed = a + b @ gains                                                                # C_k (S, n, n)
+    p = torch.zeros(n, n, dtype=a.dtype)
+    total = a.new_zeros(())
+    for k in range(steps):
+        total = total + dt * (m_k[k] * p).sum()
+        p = closed[k] @ p @ closed[k].T + noise[k]
+    return total + (terminal * p).sum()
+
+
+def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.Module, gain_weight: float, *,
+                    rtol: float = 1e-8, max_iterations: int = 500) -> LinearisedGain:
+    """Minimise L(λ) (module docstring) over a copy of ``feedback`` (any module with
+    ``gain_schedule``), from λ = 0, for the system at the reference (v_ref (S, m), x_ref (S+1, n))."""
+    if not callable(getattr(feedback, "gain_schedule", None)):
+        raise ValueError(f"initial_gain=linearised needs a feedback linear in δ (with gain_schedule); "
+                         f"{type(feedback).__name__} has none: use initial_gain=zero")
+    model = copy.deepcopy(system).to(device="cpu", dtype=torch.float64)
+    v_ref = v_ref.detach().to(device="cpu", dtype=torch.float64)
+    x_ref = x_ref.detach().to(device="cpu", dtype=torch.float64)
+    n = system.state_dim
+    jac = drift_jacobian(model, x_ref[None, :-1], v_ref[None])[0]                  # (S, n, n + m)
+    eye = torch.eye(n, dtype=torch.float64)
+    transitions = (eye + model.dt * jac[..., :n], model.dt * jac[..., n:])
+    noise = _noise_covariances(model, x_ref)
+    weights = _cost_hessians(model, v_ref, x_ref)
+    module = copy.deepcopy(feedback).to(device="cpu", dtype=torch.float64)
+    params = [p for p in module.parameters()]
+    with torch.no_grad():
+        for p in params:
+            p.zero_()
+    times = [k * model.dt for k in range(model.steps)]
+    scale = float(getattr(module, "penalty_scale", 1.0))
+
+    def objective() -> Tensor:
+        penalty = sum(p.square().sum() for p in params)
+        return _expected_extra_cost(module.gain_schedule(times), transitions, noise, weights, model.dt) \
+            + gain_weight * scale * penalty
+
+    def value_and_grad() -> tuple[float, float]:
+        value = objective()
+        grads = torch.autograd.grad(value, params)
+        return value.item(), torch.sqrt(sum(g.square().sum() for g in grads)).item()
+
+    with torch.enable_grad():
+        cost_zero, g0 = value_and_grad()
+        optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iterations, tolerance_grad=0.1 * rtol * g0,
+                                      tolerance_change=1e-300, history_size=20, line_search_fn="strong_wolfe")
+
+        def closure() -> Tensor:
+            optimizer.zero_grad()
+            value = objective()
+            value.backward()
+            return value
+
+        optimizer.step(closure)
+        cost, g = value_and_grad()
+    iterations = int(optimizer.state[optimizer._params[0]].get("n_iter", 0))
+    state = {k: t.detach().to(dtype=p.dtype, device=p.device)
+             for (k, t), p in zip(module.state_dict().items(), feedback.state_dict().values())}
+    return LinearisedGain(state, cost_zero, cost, g0, g, iterations, g <= rtol * g0)
