@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from scipy.optimize import minimize_scalar
@@ -50,9 +51,15 @@ def _closed_form(k: float, q: float, sigma: float, c: float, steps: int, dt: flo
 def _inputs(system: System, v_ref, x_ref):
     from risk_control.simulation.linearised import _cost_hessians, _noise_covariances
     n = system.state_dim
-    jac = drift_jacobian(system, x_ref[None, :-1], v_ref[None])[0]
-    transitions = (torch.eye(n, dtype=F64) + system.dt * jac[..., :n], system.dt * jac[..., n:])
-    return transitions, _noise_covariances(system, x_ref), _cost_hessians(system, v_ref, x_ref)
+    jac = drift_jacobian(system, x_ref[None, :-1], v_ref[None])[0].numpy()
+    transitions = (np.eye(n) + system.dt * jac[..., :n], system.dt * jac[..., n:])
+    weights = tuple(w.numpy() for w in _cost_hessians(system, v_ref, x_ref))
+    return transitions, _noise_covariances(system, x_ref).numpy(), weights
+
+
+def _cost(gain, system, inputs) -> float:
+    gains = np.broadcast_to(np.asarray(gain, dtype=float), (system.steps, *np.shape(gain)[-2:])).copy()
+    return _expected_extra_cost(gains, *inputs, system.dt)[0]
 
 
 def test_the_expected_cost_is_the_closed_form_of_the_scalar_lyapunov_recursion():
@@ -60,10 +67,10 @@ def test_the_expected_cost_is_the_closed_form_of_the_scalar_lyapunov_recursion()
     q, sigma, c = 3.0, 0.7, 0.5
     system = _Integrator(q, sigma, c)
     v_ref, x_ref = torch.zeros(system.steps, 1, dtype=F64), torch.zeros(system.steps + 1, 1, dtype=F64)
-    transitions, noise, weights = _inputs(system, v_ref, x_ref)
+    inputs = _inputs(system, v_ref, x_ref)
     for k in (-4.0, -1.0, 0.0, 0.3):
-        got = _expected_extra_cost(torch.tensor([[k]], dtype=F64), transitions, noise, weights, system.dt)
-        assert float(got) + c * k * k == pytest.approx(_closed_form(k, q, sigma, c, system.steps, system.dt), rel=1e-12)
+        got = _cost([[k]], system, inputs)
+        assert got + c * k * k == pytest.approx(_closed_form(k, q, sigma, c, system.steps, system.dt), rel=1e-12)
 
 
 def test_the_minimiser_is_the_scalar_optimum_and_passes_the_first_order_test():
@@ -88,13 +95,32 @@ def test_the_expected_cost_matches_the_simulator_on_a_linear_quadratic_problem()
     v_ref = torch.zeros(system.steps, 2, dtype=F64)
     x_ref = x0.expand(system.steps + 1, 4).clone()          # at rest: v = 0 keeps it there
     gain = torch.tensor([[-1.0, 0.2, -1.5, 0.0], [0.1, -0.8, 0.0, -1.2]], dtype=F64)
-    transitions, noise, weights = _inputs(system, v_ref, x_ref)
-    expected = float(_expected_extra_cost(gain, transitions, noise, weights, system.dt)) \
+    expected = _cost(gain.numpy(), system, _inputs(system, v_ref, x_ref)) \
         + system.gain_weight * float(gain.square().sum())
     fresh = evaluate_policy(system, Policy(v_ref, x_ref, system.horizon, gain), n_paths=200_000, seed=5,
                             risk=CVaR(0.05), keep_costs=True)
     costs = fresh.costs
     assert abs(float(costs.mean()) - expected) <= 4 * float(costs.std()) / math.sqrt(costs.numel())
+
+
+def test_the_adjoint_gradient_matches_central_differences_in_float64():
+    """∂L/∂K_k from the adjoint recursion against central differences of L, for time-varying
+    gains on a system with obstacles (indefinite cost Hessians, projected) and a nonlinear drift."""
+    from problems import PlanarQuadrotor
+    from risk_control.simulation.reference import solve_reference
+    system = PlanarQuadrotor(steps=12, horizon=1.2)
+    ref = solve_reference(system, solver="newton", iterations=30)
+    inputs = _inputs(system, ref.feedforward, ref.states)
+    rng = np.random.default_rng(0)
+    gains = 0.3 * rng.standard_normal((system.steps, 2, 6))
+    _, grad = _expected_extra_cost(gains, *inputs, system.dt)
+    h = 1e-6
+    for k, i, j in [(0, 0, 0), (3, 1, 2), (7, 0, 5), (11, 1, 4), (5, 0, 1)]:
+        up, down = gains.copy(), gains.copy()
+        up[k, i, j] += h
+        down[k, i, j] -= h
+        fd = (_cost(up, system, inputs) - _cost(down, system, inputs)) / (2 * h)
+        assert grad[k, i, j] == pytest.approx(fd, rel=1e-6, abs=1e-10 * np.abs(grad).max())
 
 
 @pytest.mark.parametrize("segments", [None, 4])

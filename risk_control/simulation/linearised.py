@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -84,22 +85,29 @@ def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[Tensor
     return _psd(0.5 * torch.stack(blocks)), _psd(0.5 * terminal)
 
 
-def _expected_extra_cost(gains: Tensor, transitions: tuple[Tensor, Tensor], noise: Tensor,
-                         weights: tuple[Tensor, Tensor], dt: float) -> Tensor:
-    """Σ_k Δt tr(M_k P_k) + tr(M_S P_S) for gains K_k (S, m, n) or one (m, n)."""
+def _expected_extra_cost(gains: np.ndarray, transitions: tuple[np.ndarray, np.ndarray], noise: np.ndarray,
+                         weights: tuple[np.ndarray, np.ndarray], dt: float) -> tuple[float, np.ndarray]:
+    """Σ_k Δt tr(M_k P_k) + tr(M_S P_S) for gains K_k (S, m, n), and its gradient in the K_k.
+
+    The adjoint of the Lyapunov recursion: Y_S = M_S, Y_k = Δt M_k + C_kᵀ Y_{k+1} C_k (Y_k = ∂L/∂P_k),
+    so ∂L/∂K_k = 2 B_kᵀ Y_{k+1} C_k P_k + 2 Δt (H_ux + H_uu K_k) P_k (H = ½ ∇²f here). NumPy
+    float64 on (n, n) matrices: no per-operation overhead of autograd."""
     a, b = transitions
     running, terminal = weights
     steps, n = a.shape[0], a.shape[-1]
-    gains = gains.expand(steps, *gains.shape[-2:])
-    lifted = torch.cat([torch.eye(n, dtype=a.dtype).expand(steps, n, n), gains], dim=1)   # [I; K_k] (S, q, n)
-    m_k = lifted.transpose(1, 2) @ running @ lifted                                       # (S, n, n)
-    closed = a + b @ gains                                                                # C_k (S, n, n)
-    p = torch.zeros(n, n, dtype=a.dtype)
-    total = a.new_zeros(())
+    closed = a + b @ gains                                                                  # C_k (S, n, n)
+    lifted = np.concatenate([np.broadcast_to(np.eye(n), (steps, n, n)), gains], axis=1)    # [I; K_k] (S, q, n)
+    m_k = lifted.transpose(0, 2, 1) @ running @ lifted                                      # M_k (S, n, n)
+    p = np.zeros((steps + 1, n, n))
     for k in range(steps):
-        total = total + dt * (m_k[k] * p).sum()
-        p = closed[k] @ p @ closed[k].T + noise[k]
-    return total + (terminal * p).sum()
+        p[k + 1] = closed[k] @ p[k] @ closed[k].T + noise[k]
+    total = dt * float(np.einsum("kij,kij->", m_k, p[:-1])) + float(np.sum(terminal * p[-1]))
+    grad = np.empty_like(gains)
+    y = terminal
+    for k in range(steps - 1, -1, -1):
+        grad[k] = 2.0 * (b[k].T @ y @ closed[k] + dt * (running[k, n:, :] @ lifted[k])) @ p[k]
+        y = dt * m_k[k] + closed[k].T @ y @ closed[k]
+    return total, grad
 
 
 def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.Module, gain_weight: float, *,
@@ -113,11 +121,10 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
     v_ref = v_ref.detach().to(device="cpu", dtype=torch.float64)
     x_ref = x_ref.detach().to(device="cpu", dtype=torch.float64)
     n = system.state_dim
-    jac = drift_jacobian(model, x_ref[None, :-1], v_ref[None])[0]                  # (S, n, n + m)
-    eye = torch.eye(n, dtype=torch.float64)
-    transitions = (eye + model.dt * jac[..., :n], model.dt * jac[..., n:])
-    noise = _noise_covariances(model, x_ref)
-    weights = _cost_hessians(model, v_ref, x_ref)
+    jac = drift_jacobian(model, x_ref[None, :-1], v_ref[None])[0].numpy()                  # (S, n, n + m)
+    transitions = (np.eye(n) + model.dt * jac[..., :n], model.dt * jac[..., n:])
+    noise = _noise_covariances(model, x_ref).numpy()
+    weights = tuple(w.numpy() for w in _cost_hessians(model, v_ref, x_ref))
     module = copy.deepcopy(feedback).to(device="cpu", dtype=torch.float64)
     params = [p for p in module.parameters()]
     with torch.no_grad():
@@ -126,29 +133,29 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
     times = [k * model.dt for k in range(model.steps)]
     scale = float(getattr(module, "penalty_scale", 1.0))
 
-    def objective() -> Tensor:
-        penalty = sum(p.square().sum() for p in params)
-        return _expected_extra_cost(module.gain_schedule(times), transitions, noise, weights, model.dt) \
-            + gain_weight * scale * penalty
+    def closure() -> Tensor:
+        """L at the module's parameters, with its gradient in their .grad."""
+        for p in params:
+            p.grad = None
+        with torch.enable_grad():
+            gains = module.gain_schedule(times)
+            full = gains.detach().expand(model.steps, *gains.shape[-2:]).numpy()
+            value, grad = _expected_extra_cost(full, transitions, noise, weights, model.dt)
+            grad_t = torch.from_numpy(grad)
+            penalty = gain_weight * scale * sum(p.square().sum() for p in params)
+            (gains * (grad_t if gains.dim() == 3 else grad_t.sum(0))).sum().add(penalty).backward()
+        return torch.tensor(value + penalty.item(), dtype=torch.float64)
 
-    def value_and_grad() -> tuple[float, float]:
-        value = objective()
-        grads = torch.autograd.grad(value, params)
-        return value.item(), torch.sqrt(sum(g.square().sum() for g in grads)).item()
+    def gradient_norm() -> float:
+        return float(torch.sqrt(sum(p.grad.square().sum() for p in params)))
 
-    with torch.enable_grad():
-        cost_zero, g0 = value_and_grad()
-        optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iterations, tolerance_grad=0.1 * rtol * g0,
-                                      tolerance_change=1e-300, history_size=20, line_search_fn="strong_wolfe")
-
-        def closure() -> Tensor:
-            optimizer.zero_grad()
-            value = objective()
-            value.backward()
-            return value
-
-        optimizer.step(closure)
-        cost, g = value_and_grad()
+    cost_zero = float(closure())
+    g0 = gradient_norm()
+    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iterations, tolerance_grad=0.1 * rtol * g0,
+                                  tolerance_change=1e-300, history_size=20, line_search_fn="strong_wolfe")
+    optimizer.step(closure)
+    cost = float(closure())
+    g = gradient_norm()
     iterations = int(optimizer.state[optimizer._params[0]].get("n_iter", 0))
     state = {k: t.detach().to(dtype=p.dtype, device=p.device)
              for (k, t), p in zip(module.state_dict().items(), feedback.state_dict().values())}
