@@ -45,6 +45,6 @@ def test_snippet_runs_verbatim(tmp_path, index):
     if "result.summary()" in code:  # the trainer: its summary line, and the run's files where it says
         (line,) = [ln for ln in out.stdout.splitlines() if "Final policy on the training paths" in ln]
         end, start = map(float, re.findall(r"ρ\(J\) = ([\d.]+)", line)[:2])
-        assert end < 0.1 * start, line  # the first iterate is the reference control: CVaR ≈ 40 → ≈ 1.6
+        assert end < 0.5 * start, line  # the first iterate is (v_ref, Λ₀), the linearised start: ρ ≈ 2.6 → ≈ 0.5
         assert "not converged" in line.lower(), line  # as the README says: the budget ends first
         assert (tmp_path / "outputs" / "python_quickstart" / "checkpoints" / "final.pt").is_file()
