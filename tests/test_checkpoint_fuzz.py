@@ -208,10 +208,21 @@ def mutations(record: dict):
         yield f"iteration={iteration}", {**record, "iteration": iteration}, COMMANDS
 
 
-@pytest.fixture(scope="module")
-def fuzzed(tmp_path_factory):
-    """Every hostile variant of one tiny run (2 iterations, 64 paths, 20 steps), run by every
-    command in one subprocess."""
+# every key's variants, nested keys included: the default suite runs every other one (and all
+# that some test names), the slow suite all of them; each kept variant goes to the next command
+COVERED_KEYS = ("policy.feedback.gain", "zeta", "optimizer.state.0.exp_avg", "reference.states", "rng.torch",
+                "trainer.best_state.method.zeta", "history.grad_norm.0", "config")
+
+
+def _kept(number: int, name: str, stride: int) -> bool:
+    return (number % stride == 0 or name == "control" or name in EVERY_COMMAND
+            or any(name.endswith(":" + key) for key in COVERED_KEYS))
+
+
+@pytest.fixture(scope="module", params=[2, pytest.param(1, marks=pytest.mark.slow)], ids=["half", "all"])
+def fuzzed(tmp_path_factory, request):
+    """The hostile variants of one tiny run (2 iterations, 64 paths, 20 steps), every other one
+    (``half``) or all (``all``, slow), run by the commands in one subprocess."""
     from risk_control.training.loop import train
 
     root = tmp_path_factory.mktemp("fuzz")
@@ -223,11 +234,12 @@ def fuzzed(tmp_path_factory):
         record.pop(key)
     cases, expected = [], {}
     variants = [("control", record, COMMANDS)] + list(mutations(record))
-    for number, (name, changed, refusing) in enumerate(variants):
+    kept = [(number, *variant) for number, variant in enumerate(variants) if _kept(number, variant[0], request.param)]
+    for index, (number, name, changed, refusing) in enumerate(kept):
         run = root / "runs" / str(number)
         _save(run / "checkpoints" / "final.pt", changed)
         if name not in EVERY_COMMAND and name != "control":
-            refusing = (refusing[number % len(refusing)],)
+            refusing = (refusing[index % len(refusing)],)
         for command in refusing:
             case_id = f"{command} {name}"
             hydra = override("hydra.run.dir", root / "hydra" / command)
@@ -296,6 +308,5 @@ def test_the_fuzz_covers_every_key_and_kind(fuzzed):
         key = name.partition(":")[2]
         commands = [c for c in COMMANDS if key in NEEDS[c]] if name.startswith("drop:") and "." not in key else COMMANDS
         assert all(f"{command} {name}" in expected for command in commands), name
-    for key in ("policy.feedback.gain", "zeta", "optimizer.state.0.exp_avg", "reference.states", "rng.torch",
-                "trainer.best_state.method.zeta", "history.grad_norm.0", "config"):
+    for key in COVERED_KEYS:
         assert any(n.endswith(":" + key) for n in names), key
