@@ -218,7 +218,8 @@ def test_a_run_whose_steps_keep_overshooting_ends_at_its_best_iterate_not_as_div
     best iterate, writes final.pt, and its verdict says it did not converge and why."""
     result = train(_cfg(tmp_path, "algorithm.iterations=300", "algorithm.stopping.window=0",
                         "algorithm.safeguard.tolerance=1e-9", "algorithm.safeguard.max_recoveries=1",
-                        "algorithm.safeguard.regrow=0", "algorithm.initial_gain=zero"))   # the open loop: progress first
+                        "algorithm.safeguard.regrow=0",
+                        "algorithm.initial_gain=zero"))   # from the open loop: progress first
     assert result.iterations < 200 and result.recoveries >= 2
     assert not result.convergence.converged and "the safeguard gave up" in result.convergence.criterion
     record = load_checkpoint(result.checkpoint)

@@ -140,7 +140,8 @@ def test_keyboard_interrupt_writes_last_and_closes(tmp_path, interrupt_on_call):
     interrupted, and the event file is complete enough for TensorBoard to read."""
     interrupt_on_call(training_problem, "weighted_gradient", 3)
     # from Λ = 0 no step of this tiny run is undone, so the third gradient is iteration 2's
-    result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0", "algorithm.initial_gain=zero"))
+    result = train(_cfg(tmp_path, "algorithm.iterations=5", "logging.checkpoint_every=0",
+                        "algorithm.initial_gain=zero"))
     assert result.interrupted and result.iterations == 2
     record = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert record["interrupted"] is True and record["iteration"] == 2 and len(record["history"]["risk"]) == 2
