@@ -232,7 +232,7 @@ def _last_figures(state: TrainingState) -> dict[str, float]:
 
 def _initial_state(problem: TrainingProblem, resume: Checkpoint | None,
                    warm: Checkpoint | None) -> tuple[TrainingState, list[float]]:
-    """The state at the run's first iteration (fresh at (v_ref, Λ = 0), resumed, or warm-started)
+    """The state at the run's first iteration (fresh at (v_ref, Λ₀), resumed, or warm-started)
     and the configured step of each scheduled group, which the schedule and the safeguard scale."""
     cfg, comm, a = problem.cfg, problem.comm, problem.cfg.algorithm
     policy = problem.initial_policy(resume if resume is not None else warm, resumed=resume is not None)
