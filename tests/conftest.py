@@ -39,15 +39,3 @@ def interrupt_on_call(monkeypatch):
         monkeypatch.setattr(module, name, flaky)
         return real
     return install
-
-
-# The files that take a minute or more (the test-size study, the checkpoint fuzz, torchrun) go
-# first: --dist loadfile hands files to the workers in collection order, so a long file
-# collected last would run alone at the end while the other workers sit idle.
-LONG_FILES = ("test_reproduce.py", "test_checkpoint_fuzz.py", "test_distributed.py", "test_size_bounds.py",
-              "test_commands.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(LONG_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))
