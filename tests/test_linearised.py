@@ -53,8 +53,7 @@ def _inputs(system: System, v_ref, x_ref):
     n = system.state_dim
     jac = drift_jacobian(system, x_ref[None, :-1], v_ref[None])[0].numpy()
     transitions = (np.eye(n) + system.dt * jac[..., :n], system.dt * jac[..., n:])
-    weights = tuple(w.numpy() for w in _cost_hessians(system, v_ref, x_ref))
-    return transitions, _noise_covariances(system, x_ref).numpy(), weights
+    return transitions, _noise_covariances(system, x_ref).numpy(), _cost_hessians(system, v_ref, x_ref)
 
 
 def _cost(gain, system, inputs) -> float:

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ..systems.base import System
-from .newton import drift_jacobian
+from .newton import drift_jacobian, psd_part
 
 __all__ = ["INITIAL_GAINS", "LinearisedGain", "linearised_gain"]
 
@@ -54,12 +54,6 @@ class LinearisedGain:
                 f"|grad| {self.gradient_norm:.2e} ({verdict}, {self.iterations} L-BFGS iterations)")
 
 
-def _psd(h: Tensor) -> Tensor:
-    """The nearest PSD matrices (..., q, q) of symmetric ones."""
-    w, q = torch.linalg.eigh(0.5 * (h + h.transpose(-1, -2)))
-    return (q * w.clamp(min=0.0).unsqueeze(-2)) @ q.transpose(-1, -2)
-
-
 def _noise_covariances(system: System, x_ref: Tensor) -> Tensor:
     """Δt σ_k σ_kᵀ (S, n, n) at the reference states."""
     rows = []
@@ -73,7 +67,7 @@ def _noise_covariances(system: System, x_ref: Tensor) -> Tensor:
     return system.dt * torch.stack(rows)
 
 
-def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[Tensor, Tensor]:
+def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[np.ndarray, np.ndarray]:
     """½ ∇²_{(x,u)} f at each reference point (S, q, q) and ½ ∇²g at x_ref_S (n, n), PSD-projected."""
     n = system.state_dim
     blocks = []
@@ -82,7 +76,8 @@ def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[Tensor
             return system.running_cost(k * system.dt, z[None, :n], z[None, n:], x_ref[k])[0]
         blocks.append(torch.autograd.functional.hessian(f, torch.cat([x_ref[k], v_ref[k]])))
     terminal = torch.autograd.functional.hessian(lambda x: system.terminal_cost(x[None], x_ref[-1])[0], x_ref[-1])
-    return _psd(0.5 * torch.stack(blocks)), _psd(0.5 * terminal)
+    halves = (0.5 * torch.stack(blocks), 0.5 * terminal)
+    return tuple(psd_part(0.5 * (h + h.transpose(-1, -2)).numpy()) for h in halves)
 
 
 def _expected_extra_cost(gains: np.ndarray, transitions: tuple[np.ndarray, np.ndarray], noise: np.ndarray,
@@ -124,7 +119,7 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
     jac = drift_jacobian(model, x_ref[None, :-1], v_ref[None])[0].numpy()                  # (S, n, n + m)
     transitions = (np.eye(n) + model.dt * jac[..., :n], model.dt * jac[..., n:])
     noise = _noise_covariances(model, x_ref).numpy()
-    weights = tuple(w.numpy() for w in _cost_hessians(model, v_ref, x_ref))
+    weights = _cost_hessians(model, v_ref, x_ref)
     module = copy.deepcopy(feedback).to(device="cpu", dtype=torch.float64)
     params = [p for p in module.parameters()]
     with torch.no_grad():

@@ -45,7 +45,7 @@ from torch import Tensor
 from ..systems.base import System
 from .sweep import fast_method
 
-__all__ = ["NewtonResult", "newton_solve", "drift_jacobian"]
+__all__ = ["NewtonResult", "newton_solve", "drift_jacobian", "psd_part"]
 
 # ℓ_x and φ see R copies of each input (derivatives are taken on copies); ``rows`` (b,) are the
 # indices of the problems the b leading entries belong to:
@@ -177,7 +177,7 @@ def _rollout(system: System, v: Tensor) -> Tensor:
     return torch.stack(states, dim=1)
 
 
-def _psd(blocks: np.ndarray) -> np.ndarray:
+def psd_part(blocks: np.ndarray) -> np.ndarray:
     """The nearest positive semidefinite matrices (negative eigenvalues set to 0) of (..., q, q)."""
     values, vectors = np.linalg.eigh(blocks)
     return (vectors * np.maximum(values, 0.0)[..., None, :]) @ np.swapaxes(vectors, -1, -2)
@@ -302,7 +302,7 @@ def _iterate(system: System, v: Tensor, states: Tensor, cost: np.ndarray, costs:
         switch = local[exact & ((mu[rows[local]] > MU_SWITCH) | (negative > MANY_NEGATIVE))]
         mu[rows[switch]], gauss_newton[switch] = MU_SWITCH, True
         if len(switch):
-            W[switch] = _lq_model(dt, n, jac[switch], _psd(l_hess[switch]), l_grad[switch])[2]
+            W[switch] = _lq_model(dt, n, jac[switch], psd_part(l_hess[switch]), l_grad[switch])[2]
         stuck = local[gn & (mu_gn[rows[local]] > MU_MAX)]
         active[rows[stuck]] = searching[stuck] = False
 

@@ -14,6 +14,7 @@ Both recipes train through risk_control.training.loop.train on the same scenario
   sizes that were tuned per system (unicycle: η = 0.02, β = 0.1; Astrobee: v frozen, gain
   step 0.1, β = 0.03).
 - ``new``: the library's defaults: only ``system=<name>`` (and the seed) on the command line.
+- ``zero``: the defaults, but from the open loop (``algorithm.initial_gain=zero``).
 
 Every returned policy is also evaluated on ``--eval-paths`` fresh paths (evaluation seed
 1000003, as the study's): its out-of-sample CVaR_0.05 and collision rate.
@@ -68,7 +69,7 @@ def default_n_paths() -> int:
     return int(compose_train(["output_dir=unused"]).scenarios.n_paths)
 
 
-RECIPES = ("old", "new", "linearised")   # linearised: the defaults with algorithm.initial_gain=linearised
+RECIPES = ("old", "new", "zero")   # zero: the defaults from the open loop (algorithm.initial_gain=zero)
 
 
 def overrides(system: str, recipe: str, seed: int, extra: list[str], default_n: int) -> list[str]:
@@ -78,8 +79,8 @@ def overrides(system: str, recipe: str, seed: int, extra: list[str], default_n: 
     if recipe == "old":  # the preset's system, optimizer and risk; its own steps; the default N
         return [f"experiment={PRESETS[system]}", *base, f"scenarios.n_paths={default_n}", *OLD["common"], *OLD[system],
                 *extra]
-    if recipe == "linearised":
-        return [*base, "algorithm.initial_gain=linearised", *extra]
+    if recipe == "zero":
+        return [*base, "algorithm.initial_gain=zero", *extra]
     return [*base, *extra]
 
 

@@ -9,7 +9,6 @@ paths (:meth:`training_figures`), the starting policy and the step sizes of each
 from __future__ import annotations
 
 import copy
-
 import math
 
 import torch
@@ -21,9 +20,9 @@ from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
 from ..io.record import Checkpoint
 from ..policy import Policy
-from ..simulation.linearised import LinearisedGain, linearised_gain
 from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
+from ..simulation.linearised import LinearisedGain, linearised_gain
 from ..simulation.reference import Reference
 
 __all__ = ["TrainingProblem", "CVAR_05"]
