@@ -30,7 +30,11 @@ def test_the_stopping_status_says_where_the_rule_stands():
     tracker.trace = [3.0, 2.0]
     assert stopping_status(tracker) == "stop: window 2/4 it"
     tracker.trace = [3.0, 1.1, 1.05, 1.0, 1.0, 1.0]
-    assert stopping_status(tracker) == "stop: Δρ 10% over 4 it (stops < 0.1%)"  # the last 5: (1.1 - 1.0) / 1.0
+    # the last 5: (1.1 - 1.0) / 1.0; the best before them, 1.1, fell to 1.0
+    assert stopping_status(tracker) == "stop: Δρ 10%, best −10% over 4 it (stops < 0.1%)"
+    last = Tracker(window=4, rtol=1e-3, selection="last")   # no second criterion: no best shown
+    last.trace = list(tracker.trace)
+    assert stopping_status(last) == "stop: Δρ 10% over 4 it (stops < 0.1%)"
     tracker.trace.append(math.nan)
     assert "not finite" in stopping_status(tracker)
 

@@ -142,7 +142,8 @@ class Safeguard:
 
 def stopping_status(tracker) -> str:
     """Where the stopping rule stands, for the progress bar: filling its window, or how much the
-    training ρ moved over the window against the bound that stops the run."""
+    training ρ moved over the window and (selection best) how much its best fell there, against
+    the bound that stops the run (:meth:`~risk_control.algorithms.schedule.Tracker.converged`)."""
     window, seen = int(tracker.window), len(tracker.trace)
     if window <= 0:
         return "stop: budget only (window 0)"
@@ -153,4 +154,8 @@ def stopping_status(tracker) -> str:
         return "stop: ρ not finite in the window"
     low, high = min(recent), max(recent)
     change = (high - low) / max(abs(low), 1e-300)
-    return f"stop: Δρ {100 * change:.3g}% over {window} it (stops < {100 * tracker.rtol:g}%)"
+    fall = ""
+    if tracker.selection == "best":
+        best = min(tracker.trace)
+        fall = f", best −{100 * (min(tracker.trace[:-window]) - best) / max(abs(best), 1e-300):.3g}%"
+    return f"stop: Δρ {100 * change:.3g}%{fall} over {window} it (stops < {100 * tracker.rtol:g}%)"
