@@ -136,7 +136,10 @@ def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     feedback_params = policy.feedback_params()
     if schedule is not None:  # ∂/∂Λ (constant) or ∂/∂Λ(t_k), then to λ (for the constant gain, the identity)
         shape = "mn" if schedule.dim() == 2 else "kmn"
-        grads = grads_or_zeros(schedule, feedback_params, torch.einsum(f"i,kim,kin->{shape}", weights, g, deviation))
+        # two operands, in this order: a three-operand einsum's contraction order (so its rounding)
+        # depends on whether the optional opt_einsum package is installed
+        weighted = weights[None, :, None] * g
+        grads = grads_or_zeros(schedule, feedback_params, torch.einsum(f"kim,kin->{shape}", weighted, deviation))
     else:
         grads = _feedback_parameter_grads(policy, deviation, weights[None, :, None] * g)
     factor = total * 2.0 * system.gain_weight * penalty_scale(policy.feedback)
