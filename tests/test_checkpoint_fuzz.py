@@ -33,7 +33,7 @@ from risk_control.config.resume import override
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
-        "logging.figure_every=0", "reference.iterations=10", "scenarios.device=cpu"]
+        "logging.figure_every=null", "reference.iterations=10", "scenarios.device=cpu"]
 EVAL = ["n_paths=100", "inflation_n_paths=100", "inflations=[]", "n_trajectories=0", "progress=false", "device=cpu"]
 COMMANDS = ("evaluate", "export", "resume", "warm_start")
 SKIP = {"path", "format_version", "kind"}  # the loader's and save_checkpoint's own keys

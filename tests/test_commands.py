@@ -18,7 +18,7 @@ from risk_control.config.compose import CONF_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=3", "logging.progress=false",
-        "logging.figure_every=0", "logging.n_trajectories=0", "reference.iterations=20", "scenarios.device=cpu"]
+        "logging.figure_every=null", "logging.n_trajectories=0", "reference.iterations=20", "scenarios.device=cpu"]
 
 
 def _run(args, cwd, env=None, timeout=300):

@@ -358,7 +358,7 @@ def test_torchrun_evaluation_counts_equal_one_process(trained):
 
 # ------------------------------------------------------------- a signal to a 2-rank training
 # A budget no test waits for, a checkpoint every iteration: the signal always lands mid-run.
-ENDLESS = [*TINY, "algorithm.iterations=1000000", "algorithm.stopping.window=0", "logging.figure_every=0",
+ENDLESS = [*TINY, "algorithm.iterations=1000000", "algorithm.stopping.window=0", "logging.figure_every=null",
            "logging.checkpoint_every=1"]
 
 

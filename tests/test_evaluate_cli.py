@@ -25,7 +25,7 @@ from risk_control.simulation import NoiseSource, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF, SCRIPT = ROOT / "conf", ROOT / "scripts" / "evaluate.py"
-TINY_TRAIN = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.figure_every=0",
+TINY_TRAIN = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.figure_every=null",
               "logging.progress=false", "reference.iterations=30", "scenarios.device=cpu"]
 # 400 fresh paths: enough for the ρ interval's 20 sections; 200 per inflation level.
 TINY_EVAL = ["n_paths=400", "inflation_n_paths=200", "inflations=[0,0.1,0.2]", "n_trajectories=10",

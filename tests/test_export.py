@@ -18,7 +18,7 @@ from risk_control.policy import Policy
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "export.py"
 TINY = ["system=astrobee", "system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=3",
-        "logging.figure_every=0", "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false",
+        "logging.figure_every=null", "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false",
         "reference.iterations=20", "scenarios.device=cpu"]
 
 

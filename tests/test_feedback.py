@@ -224,7 +224,7 @@ def test_the_cli_trains_saves_reloads_and_exports_each_feedback(tmp_path, choice
 
     cfg = compose_train([f"policy={choice}", "policy.hidden=4" if choice == "mlp" else "policy.segments=3",
                          "system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=3", "logging.progress=false",
-                         "logging.figure_every=0", "reference.iterations=20", "reference.cache=false",
+                         "logging.figure_every=null", "reference.iterations=20", "reference.cache=false",
                          f"output_dir={tmp_path / 'run'}"])
     result = train(cfg)
     record = load_checkpoint(result.checkpoint)

@@ -41,7 +41,7 @@ from risk_control.config.resume import override, quote
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
-        "logging.figure_every=0", "reference.iterations=10", "scenarios.device=cpu"]
+        "logging.figure_every=null", "reference.iterations=10", "scenarios.device=cpu"]
 EVAL = ["n_paths=100", "inflation_n_paths=100", "inflations=[]", "n_trajectories=0", "progress=false", "device=cpu"]
 SECRET_ENV, SECRET = "RC_FILE_CONFIG_SECRET", "rc-secret-4c1f"
 ZEN = "Beautiful is better than ugly"

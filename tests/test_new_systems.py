@@ -21,7 +21,7 @@ from risk_control.simulation.reference import solve_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = ["scenarios.n_paths=512", "algorithm.iterations=150", "scenarios.device=cpu", "logging.progress=false",
-         "logging.figure_every=0", "logging.checkpoint_every=0"]
+         "logging.figure_every=null", "logging.checkpoint_every=0"]
 # The system nodes, as a conf/system/<name>.yaml would hold them: the class and its arguments.
 SYSTEM_NODES = {
     "double_integrator": {"_target_": "problems.DoubleIntegrator", "noise": 0.015, "horizon": 5.0, "steps": 50},

@@ -35,7 +35,7 @@ from risk_control.io.reference_cache import CACHE_ENV
 from risk_control.training.loop import train
 from risk_control.cli.commands import export as export_command
 
-TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=0",
+TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=null",
         "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=20",
         "scenarios.device=cpu"]
 TINY_EVAL = ["n_paths=40", "inflation_n_paths=20", "inflations=[]", "n_trajectories=0", "progress=false", "device=cpu"]

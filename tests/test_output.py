@@ -41,7 +41,7 @@ def test_the_stopping_status_says_where_the_rule_stands():
 
 def test_the_progress_bar_shows_the_budget_as_a_bound(tmp_path, capsys):
     overrides = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=3", "logging.progress=true",
-                 "logging.figure_every=0", "logging.checkpoint_every=0", "logging.n_trajectories=0",
+                 "logging.figure_every=null", "logging.checkpoint_every=0", "logging.n_trajectories=0",
                  "reference.iterations=20", "scenarios.device=cpu", f"output_dir={tmp_path}"]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", overrides=overrides)

@@ -30,7 +30,7 @@ from risk_control.io.checkpoint import load_checkpoint
 ROOT = Path(__file__).resolve().parents[1]
 # the system's own steps (50, from its config) stay: a resume restates nothing
 TINY = ["scenarios.n_paths=64", "algorithm.iterations=3", "reference.iterations=20", "logging.progress=false",
-        "logging.figure_every=0", "logging.n_trajectories=0", "scenarios.device=cpu"]
+        "logging.figure_every=null", "logging.n_trajectories=0", "scenarios.device=cpu"]
 EVALUATE_TINY = ["n_paths=2000", "inflations=[0.1]", "inflation_n_paths=400", "n_trajectories=0", "progress=false"]
 CLI = ["risk-control"] if shutil.which("risk-control") else [sys.executable, "-m", "risk_control"]
 

@@ -20,8 +20,8 @@ from risk_control.training.loop import train
 from risk_control.training.start import reference_record, solve_config_reference
 
 TINY = ["system.steps=20", "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
-        "logging.figure_every=0", "logging.n_trajectories=0", "logging.checkpoint_every=0", "reference.iterations=20",
-        "scenarios.device=cpu"]
+        "logging.figure_every=null", "logging.n_trajectories=0", "logging.checkpoint_every=0",
+        "reference.iterations=20", "scenarios.device=cpu"]
 
 
 @pytest.fixture

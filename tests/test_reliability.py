@@ -40,7 +40,7 @@ from risk_control.training.loop import train
 ROOT = Path(__file__).resolve().parents[1]
 CONF, TRAIN, EVALUATE = ROOT / "conf", ROOT / "scripts" / "train.py", ROOT / "scripts" / "evaluate.py"
 # steps=20: a reference solve of about a second; N=64 paths; one thread, as the trainer's default.
-TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=0", "logging.checkpoint_every=1",
+TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=null", "logging.checkpoint_every=1",
         "logging.interval=2", "logging.n_trajectories=10", "logging.progress=false", "reference.iterations=30",
         "scenarios.device=cpu", "logging.num_threads=1",
         # the numbers below (ρ(J(u_0)) = 42.65, the gradient's size) are those of the L-BFGS reference's open loop

@@ -25,7 +25,7 @@ from risk_control.policy import Policy
 from risk_control.risk import CVaR
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=0", "logging.checkpoint_every=0",
+TINY = ["system.steps=20", "scenarios.n_paths=64", "logging.figure_every=null", "logging.checkpoint_every=0",
         "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=30", "scenarios.device=cpu",
         "scenarios.dtype=float64"]
 

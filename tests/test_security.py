@@ -326,7 +326,7 @@ def test_the_log_file_holds_the_runs_lines(tmp_path):
     """train.log (Hydra's job log) holds the closing summary the console shows."""
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "system.steps=20",
                            "scenarios.n_paths=64", "algorithm.iterations=2", "logging.progress=false",
-                           "reference.iterations=10", "logging.figure_every=0"],
+                           "reference.iterations=10", "logging.figure_every=null"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     (log,) = (tmp_path / "outputs" / "train").glob("*/*/train.log")

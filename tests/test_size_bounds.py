@@ -25,7 +25,7 @@ from risk_control.config.compose import CONF_DIR
 from risk_control.io.run_folder import LOCK_NAME
 from risk_control.training.loop import train
 
-TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=0",
+TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=null",
         "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=20",
         "scenarios.device=cpu"]
 TINY_EVAL = ["n_paths=40", "inflation_n_paths=20", "inflations=[]", "progress=false", "device=cpu"]

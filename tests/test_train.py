@@ -115,6 +115,20 @@ def test_tensorboard_has_every_tag_and_finite_values(tiny_run):
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(acc.PluginTagToContent("hparams"))
 
 
+def test_figure_every_null_draws_no_figure_and_changes_no_number(tiny_run, tmp_path):
+    """logging.figure_every=null (what the study's runs use): TensorBoard gets the scalars and
+    histograms but no image, and the run's history and policy are those of the run with figures."""
+    _, with_figures = tiny_run
+    result = train(_cfg(tmp_path, "logging.figure_every=null"))
+    acc = EventAccumulator(str(result.run_dir / "tb"), size_guidance={k: 0 for k in STORE_EVERYTHING_SIZE_GUIDANCE})
+    acc.Reload()
+    tags = acc.Tags()
+    assert tags["images"] == [] and "train/costs" in tags["histograms"] and "final/risk" in tags["scalars"]
+    assert result.history == with_figures.history
+    mine, theirs = load_checkpoint(result.run_dir)["policy"], load_checkpoint(with_figures.run_dir)["policy"]
+    assert all(torch.equal(mine[key], theirs[key]) for key in theirs)
+
+
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
     """2 iterations, then resume to 4, gives the same history and weights as 4 iterations at once
     (noise keyed by (seed, path), Adam moments and ζ restored from the checkpoint)."""
@@ -216,7 +230,7 @@ def test_unknown_group_option_exits_nonzero_naming_the_options(tmp_path):
 
 def test_sigint_writes_last_checkpoint_and_exits_130(tmp_path):
     """SIGINT during training: exit code 130 and an interrupted last.pt that loads."""
-    proc = _script(tmp_path, "algorithm.iterations=100000", "logging.figure_every=0")
+    proc = _script(tmp_path, "algorithm.iterations=100000", "logging.figure_every=null")
     deadline = time.time() + 90
     while time.time() < deadline and not list(tmp_path.glob("outputs/train/*/*/checkpoints/last.pt")):
         time.sleep(0.2)

@@ -134,7 +134,7 @@ TRAIN_SCHEMA = Node({
                        "ru_threshold_lr": Real(0.0, MAX_STEP, lo_open=True)}),
     "scenarios": Node({"n_paths": Int(1), "seed": Int(0, MAX_SEED, hi_name="2^63 - 1"), "scheme": Choice(SCHEMES),
                        "dtype": Choice(tuple(DTYPES)), "device": _DEVICE}),
-    "logging": Node({"interval": Int(1), "figure_every": Int(0), "checkpoint_every": Int(0),
+    "logging": Node({"interval": Int(1), "figure_every": Int(0, nullable=True), "checkpoint_every": Int(0),
                      "n_trajectories": Int(0), "progress": Bool(), "num_threads": Int(1, nullable=True)}),
     "reference": Node({"solver": Choice(SOLVERS, required=False), "iterations": Int(1),
                        "continuation": Reals(lo=0.0, last=1.0),

@@ -84,7 +84,7 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
             atomic_write_text(done, json.dumps(record, indent=1))
         return record
     overrides = [f"experiment={system}_cvar", f"policy={feedback}", f"scenarios.seed={seed}",
-                 "logging.progress=false", "logging.figure_every=0", f"output_dir={run_dir / 'run'}",
+                 "logging.progress=false", "logging.figure_every=null", f"output_dir={run_dir / 'run'}",
                  *BUDGET[system], *SETTINGS.get((system, feedback), [])]
     print(f"{system} {feedback} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
     start = time.perf_counter()

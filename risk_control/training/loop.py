@@ -195,7 +195,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
             final = _select(problem, state)
             state.verdict = state.safeguard.tracker.verdict(state.stopped_early, stalled=state.stalled)
             state.metrics = dict(final)
-            writer.log.figures(state.policy, problem.noise, state.final_costs, state.iteration)
+            if cfg.logging.figure_every is not None:  # null: no figures
+                writer.log.figures(state.policy, problem.noise, state.final_costs, state.iteration)
             # the last collective: rank 0's remaining writes keep no one waiting
             checkpoint = writer.save(state, "final.pt")
             writer.log.final(final, state.iteration, state.verdict, state.returned_iteration,

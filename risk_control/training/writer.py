@@ -8,7 +8,8 @@ Per iteration: every :class:`~risk_control.algorithms.gda.GDAStep` scalar, the b
 size; histograms of the costs and of ζ every ``logging.interval`` iterations. Every
 ``logging.figure_every`` iterations and at the end: the trajectories (a light sample with the
 costliest of the 5 % tail on top), the cost density and tail, v(t) with the gain, and the gain over time. At the
-end: the final figures, the convergence verdict, the gradient norm and the HParams summary.
+end: the final figures, the convergence verdict, the gradient norm and the HParams summary. With
+``logging.figure_every`` null, no figure at all (drawing them costs about a second per run).
 
 Every rank makes the same calls: the histograms and figures gather every rank's shard first (a
 collective), and on ranks other than 0 (``writer`` None) nothing is written.
@@ -144,7 +145,7 @@ class TensorBoardLog:
             writer.add_text("convergence", f"{'converged' if verdict.converged else 'not converged'}: "
                                            f"{verdict.criterion}; returned iterate {returned_iteration}; "
                                            f"{recoveries} recoveries", iteration)
-        if grad_norms:
+        if grad_norms and self.cfg.logging.figure_every is not None:
             from .. import figures as plots
 
             writer.add_figure("figures/gradient_norm", plots.gradient_norm_figure(
