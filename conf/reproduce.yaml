@@ -42,7 +42,7 @@ run_dir: ${hydra:runtime.output_dir}
 
 # ---- per-system blocks ----
 unicycle:
-  experiment: unicycle_cvar  # conf/experiment/unicycle_cvar.yaml holds every training knob
+  experiment: unicycle_cvar  # conf/experiment/unicycle_cvar.yaml: the system, risk, α and N; the rest is the trainer's defaults
   train: []                  # further conf/train.yaml overrides for every policy of this system
   retrain: [algorithm.iterations=30]   # the warm-started retraining on each inflated system (Table 2)
   gammas: [0.0, eps, 2.0e-2] # at gamma_alpha; eps: the dtype's machine epsilon; γ ≤ α/2 keeps 1 − 2γζ ≥ 0

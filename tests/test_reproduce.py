@@ -29,6 +29,8 @@ from risk_control.study.results_page import environment
 from risk_control.study.tables import settling
 from risk_control.study.reproduce import _validate
 from risk_control.study.stages import gamma_values, key_of
+import study_stage
+from bitwise_arrays import signature
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ("unicycle", "astrobee")
@@ -250,6 +252,22 @@ def test_table_numbers_are_the_stage_files_numbers(study):
         stored = json.loads((folder / "evaluations" / f"{row['key']}.json").read_text())
         assert row["collisions"] == stored["collisions"]
         assert row["collision_pct"] == pytest.approx(100 * stored["collision_rate"]["estimate"], rel=1e-12)
+
+
+def test_one_stage_reproduces_its_stored_result(study):
+    """Astrobee's α = 0.05 stage at seed 12 (tests/study_stage.py) equals the one stored in
+    tests/data/study_stage.json: bit for bit (its training history and its fresh-path counts) on
+    a machine of the stored signature; on another, each fresh-path estimate lies inside the
+    stored 95 % interval and the stored one inside this run's."""
+    run_dir, _, _ = study
+    mine, stored = study_stage.record(run_dir), study_stage.stored()
+    assert mine["stage"] == stored["stage"] and mine["evaluation"]["n_paths"] == stored["evaluation"]["n_paths"]
+    if stored["signature"] == signature():
+        assert mine == {k: v for k, v in stored.items() if k != "signature"}
+        return
+    for key in study_stage.ESTIMATES:
+        a, b = mine["evaluation"][key], stored["evaluation"][key]
+        assert a["low"] <= b["estimate"] <= a["high"] and b["low"] <= a["estimate"] <= b["high"], (key, a, b)
 
 
 def test_publish_copies_results_and_figures(study):

@@ -55,13 +55,13 @@ OLD = {
     "common": ["algorithm.schedule.name=constant", "algorithm.beta_scale=absolute", "algorithm.step_scale=absolute",
                "algorithm.selection=last", "algorithm.stopping.window=0", "algorithm.safeguard.max_recoveries=0",
                "algorithm.safeguard.tolerance=1e300",
-               "algorithm.iterations=800"],
+               "algorithm.iterations=800", "reference.solver=lbfgs", "algorithm.initial_gain=zero"],
     "unicycle": ["algorithm.eta=0.02", "algorithm.eta_feedforward=null", "algorithm.eta_gain=null",
                  "algorithm.beta=0.1"],
     "astrobee": ["algorithm.eta=0.1", "algorithm.eta_feedforward=0", "algorithm.eta_gain=0.1", "algorithm.beta=0.03"],
 }
-QUIET = ["logging.progress=false", "logging.figure_every=0", "logging.checkpoint_every=0", "logging.n_trajectories=0",
-         "logging.num_threads=1"]
+QUIET = ["logging.progress=false", "logging.figure_every=null", "logging.checkpoint_every=0",
+         "logging.n_trajectories=0", "logging.num_threads=1"]
 
 
 def default_n_paths() -> int:

@@ -87,7 +87,8 @@ def settings_lines(cfg, outcomes: dict[str, list[SystemOutcome]]) -> list[str]:
                      f"`algorithm.method=ru|exact`); the retraining adds `{' '.join(block.retrain)} "
                      f"system.inflation=<p> warm_start=<the α policy>`; {block.n_eval:,} fresh paths per policy, "
                      f"{block.inflation_n_eval:,} per inflation level. The experiment preset "
-                     f"(conf/experiment/{block.experiment}.yaml) holds every training knob.")
+                     f"(conf/experiment/{block.experiment}.yaml) sets the system, the risk, α and N; every "
+                     f"other knob is the trainer's default (conf/train.yaml).")
     return lines
 
 

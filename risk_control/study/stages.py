@@ -51,7 +51,7 @@ from ..systems.base import System
 
 METHODS = ("gda", "ru", "exact")
 # Logging keys of every study run: no number depends on them (quiet, no periodic files).
-QUIET = ("logging.progress=false", "logging.figure_every=0", "logging.checkpoint_every=0",
+QUIET = ("logging.progress=false", "logging.figure_every=null", "logging.checkpoint_every=0",
          "logging.n_trajectories=0", "logging.num_threads=null")
 
 
@@ -81,7 +81,7 @@ class Settings:
     """One system's block of conf/reproduce.yaml, as plain values."""
 
     name: str
-    experiment: str           # conf/experiment/<experiment>.yaml: every training knob
+    experiment: str           # conf/experiment/<experiment>.yaml: the system, risk, α and N
     train: list[str]          # further conf/train.yaml overrides for every policy of the system
     retrain: list[str]        # overrides of the warm-started retraining on inflated obstacles
     gammas: list[Any]         # at gamma_alpha; "eps": the dtype's machine epsilon
