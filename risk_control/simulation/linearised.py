@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ..systems.base import System
-from .newton import drift_jacobian, psd_part
+from .newton import derivative_rows, drift_jacobian, psd_part, second_derivatives
 
 __all__ = ["INITIAL_GAINS", "LinearisedGain", "linearised_gain"]
 
@@ -68,14 +68,19 @@ def _noise_covariances(system: System, x_ref: Tensor) -> Tensor:
 
 
 def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """½ ∇²_{(x,u)} f at each reference point (S, q, q) and ½ ∇²g at x_ref_S (n, n), PSD-projected."""
+    """½ ∇²_{(x,u)} f at each reference point (S, q, q) and ½ ∇²g at x_ref_S (n, n), PSD-projected.
+
+    All of them from two backward passes: each point's q copies, one per Hessian row
+    (:func:`~.newton.second_derivatives`), not one autograd Hessian per step."""
     n = system.state_dim
-    blocks = []
-    for k in range(system.steps):
-        def f(z: Tensor, k: int = k) -> Tensor:
-            return system.running_cost(k * system.dt, z[None, :n], z[None, n:], x_ref[k])[0]
-        blocks.append(torch.autograd.functional.hessian(f, torch.cat([x_ref[k], v_ref[k]])))
-    terminal = torch.autograd.functional.hessian(lambda x: system.terminal_cost(x[None], x_ref[-1])[0], x_ref[-1])
+    with torch.enable_grad():
+        points = [derivative_rows(torch.cat([x_ref[k], v_ref[k]]), n + system.control_dim)
+                  for k in range(system.steps)]
+        running = sum(system.running_cost(k * system.dt, z[:, :n], z[:, n:], x_ref[k]).sum()
+                      for k, z in enumerate(points))
+        _, blocks = second_derivatives(running, points)
+        end = derivative_rows(x_ref[-1], n)
+        _, (terminal,) = second_derivatives(system.terminal_cost(end, x_ref[-1]).sum(), [end])
     halves = (0.5 * torch.stack(blocks), 0.5 * terminal)
     return tuple(psd_part(0.5 * (h + h.transpose(-1, -2)).numpy()) for h in halves)
 

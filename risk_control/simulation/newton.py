@@ -45,7 +45,7 @@ from torch import Tensor
 from ..systems.base import System
 from .sweep import fast_method
 
-__all__ = ["NewtonResult", "newton_solve", "drift_jacobian", "psd_part"]
+__all__ = ["NewtonResult", "newton_solve", "derivative_rows", "drift_jacobian", "psd_part", "second_derivatives"]
 
 # ℓ_x and φ see R copies of each input (derivatives are taken on copies); ``rows`` (b,) are the
 # indices of the problems the b leading entries belong to:
@@ -90,12 +90,12 @@ def _total_cost(states: Tensor, v: Tensor, costs: _Costs, rows: Tensor) -> Tenso
     return running + costs.terminal(states[:, -1, None])[:, 0]
 
 
-def _rows(z: Tensor, copies: int) -> Tensor:
+def derivative_rows(z: Tensor, copies: int) -> Tensor:
     """A leaf (..., copies, len) holding ``copies`` copies of z (..., len): one per derivative row."""
     return z.detach().unsqueeze(-2).expand(*z.shape[:-1], copies, z.shape[-1]).clone().requires_grad_(True)
 
 
-def _second_derivatives(total: Tensor, leaves: list[Tensor], second: bool = True):
+def second_derivatives(total: Tensor, leaves: list[Tensor], second: bool = True):
     """The gradients G of ``total`` w.r.t. each leaf (..., R, q) and, when ``second``, the
     gradients of Σ_r G[..., r, r] (row r of each Hessian); zeros where a leaf is unused."""
     if not total.requires_grad:   # a constant (e.g. no obstacles)
@@ -118,21 +118,22 @@ def _drift_fn(system: System) -> Callable[[float, Tensor, Tensor], Tensor]:
 
 def _per_point(system: System, x: Tensor, v: Tensor, copies: int, scalar: Callable[[Tensor, slice | int], Tensor],
                second: bool) -> tuple[Tensor, Tensor | None]:
-    """:func:`_second_derivatives` of ``scalar`` over ``copies`` copies of each z_k = (x_k, v_k)
+    """:func:`second_derivatives` of ``scalar`` over ``copies`` copies of each z_k = (x_k, v_k)
     (B, S, q): (B, S, copies, q) each. ``scalar(b, k)`` gets the drift b (B, S, copies, n) at all
     times (k a slice) for an autonomous system (``system.autonomous``: b ignores t), else
     b (B, copies, n) at step k, one call per step at its own t_k."""
     drift, n, m = _drift_fn(system), x.shape[-1], v.shape[-1]
     with torch.enable_grad():
         if getattr(system, "autonomous", False):
-            z = [_rows(torch.cat([x, v], dim=-1), copies)]                                   # (B, S, R, q)
+            z = [derivative_rows(torch.cat([x, v], dim=-1), copies)]                          # (B, S, R, q)
             total = scalar(drift(0.0, z[0][..., :n].reshape(-1, n), z[0][..., n:].reshape(-1, m)).reshape(
                 z[0].shape[:-1] + (n,)), slice(None))
         else:
-            z = [_rows(torch.cat([x[:, k], v[:, k]], dim=-1), copies) for k in range(x.shape[1])]   # (B, R, q)
+            z = [derivative_rows(torch.cat([x[:, k], v[:, k]], dim=-1), copies)             # (B, R, q)
+                 for k in range(x.shape[1])]
             total = sum(scalar(drift(k * system.dt, zk[..., :n].reshape(-1, n), zk[..., n:].reshape(-1, m)).reshape(
                 zk.shape[:-1] + (n,)), k) for k, zk in enumerate(z))
-        grads, seconds = _second_derivatives(total, z, second)
+        grads, seconds = second_derivatives(total, z, second)
     join = (lambda t: t[0]) if len(z) == 1 else (lambda t: torch.stack(t, dim=1))  # noqa: E731
     return join(grads).detach(), None if seconds is None else join(seconds)
 
@@ -155,9 +156,9 @@ def _derivatives(system: System, v: Tensor, states: Tensor, costs: _Costs, rows:
     n, m = system.state_dim, system.control_dim
     jac = drift_jacobian(system, states[:, :-1], v)
     with torch.enable_grad():
-        xs, zt = _rows(states[:, :-1], n), _rows(states[:, -1], n)                           # (b, S, n, n), (b, n, n)
-        (x_grad,), (x_hess,) = _second_derivatives(costs.state(xs, rows).sum(), [xs])
-        (t_grad,), (t_hess,) = _second_derivatives(costs.terminal(zt).sum(), [zt])
+        xs, zt = derivative_rows(states[:, :-1], n), derivative_rows(states[:, -1], n)   # (b, S, n, n), (b, n, n)
+        (x_grad,), (x_hess,) = second_derivatives(costs.state(xs, rows).sum(), [xs])
+        (t_grad,), (t_hess,) = second_derivatives(costs.terminal(zt).sum(), [zt])
     as_np = lambda t: t.detach().cpu().numpy()  # noqa: E731
     l_grad = np.concatenate([as_np(x_grad[..., 0, :]), 2.0 * costs.weight * as_np(v)], axis=-1)
     l_hess = np.zeros(l_grad.shape + (n + m,))
