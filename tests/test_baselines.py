@@ -23,7 +23,7 @@ ALPHA = 0.2
 def problem():
     """A tiny unicycle (20 steps, float64) with its reference: small enough for hundreds of steps."""
     system = Unicycle(steps=20)
-    ref = solve_reference(system, iterations=30)
+    ref = solve_reference(system, iterations=30, solver="lbfgs")   # the reference its steps were set on
     noise = NoiseSource.for_system(system, 7).increments(0, N)
     return system, ref, noise
 

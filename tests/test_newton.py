@@ -179,7 +179,7 @@ def test_the_newton_solve_passes_the_first_order_test_the_same_way_every_time():
                                                 rel=1e-6, abs=1e-12)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ReferenceWarning)
-        lbfgs = solve_reference(system)
+        lbfgs = solve_reference(system, solver="lbfgs")
     assert first.cost <= lbfgs.cost + 1e-9
     assert len(first.start_costs) == len(first.start_names) == len(first.start_valid) > 1
     assert first.cost == min(c for c, ok in zip(first.start_costs, first.start_valid) if ok)
@@ -204,11 +204,11 @@ def test_a_system_not_declared_autonomous_gets_the_same_solve():
 
 
 def test_an_lbfgs_solve_stopped_by_its_cap_is_reported_as_not_converged():
-    """The default L-BFGS solve of a short Astrobee, capped at 20 iterations a stage, is an iterate:
+    """The L-BFGS solve of a short Astrobee, capped at 20 iterations a stage, is an iterate:
     the record says so (its ‖∇F‖ is autograd's at v_ref), and the solve warns in one line."""
     system = Astrobee(steps=40)
     with pytest.warns(ReferenceWarning, match="did not converge") as caught:
-        ref = solve_reference(system, iterations=20)
+        ref = solve_reference(system, iterations=20, solver="lbfgs")
     assert len(caught) == 1 and "\n" not in str(caught[0].message)
     assert not ref.converged and ref.solver == "L-BFGS" and ref.iterations > 0
     assert ref.gradient_norm == pytest.approx(float(_autograd_gradient(system, ref.feedforward).norm()), rel=1e-9)

@@ -8,8 +8,8 @@ off first, then raised), and both end with the first-order test ‖∇F‖ ≤ r
 start of the last stage, reported in the :class:`Reference` (an iteration cap is not an
 answer: it is reported as not converged).
 
-- ``solver="lbfgs"`` (the default): L-BFGS per stage from v = 0.
-- ``solver="newton"``: the stagewise Newton method of :mod:`risk_control.simulation.newton`,
+- ``solver="lbfgs"``: L-BFGS per stage from v = 0.
+- ``solver="newton"`` (the default): the stagewise Newton method of :mod:`risk_control.simulation.newton`,
   from several starts at once: v = 0, and one start per way past the discs that lie across
   the straight line from the start to the goal (each passed on its left or its right), whose
   first stage also pulls the position towards a piecewise-linear guide path through that gap.
@@ -284,7 +284,7 @@ def _newton(system: System, first: Tensor, continuation: Sequence[float], iterat
 
 def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1, 1.0),
                     iterations: int = 100, initial_feedforward: Tensor | None = None,
-                    tolerance: float = 1e-10, solver: str = "lbfgs", rtol: float = 1e-6,
+                    tolerance: float = 1e-10, solver: str = "newton", rtol: float = 1e-6,
                     guided: bool = True) -> Reference:
     """Solve the reference problem (module docstring); v_ref and x_ref come back in the system's
     dtype and device, with the first-order test: converged when ‖∇F‖ ≤ ``rtol`` × ‖∇F‖ at the
@@ -293,12 +293,13 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
     ``continuation``: the obstacle weight's scale at each stage, ending at 1. ``iterations``: the
     budget per stage. ``solver``:
 
-    - ``"lbfgs"`` (the default): L-BFGS from v = 0 (or ``initial_feedforward``) in the system's
-      dtype, ``tolerance`` its gradient tolerance. It often ends at the iteration cap (Astrobee:
+    - ``"newton"`` (the default, as in the trainer): stagewise Newton
+      (:mod:`risk_control.simulation.newton`) in float64 on the CPU, from v = 0 (or
+      ``initial_feedforward``) and (``guided``) one start per way past the discs; it stops at the
+      test and returns the lowest-cost collision-free start that passed it.
+    - ``"lbfgs"``: L-BFGS from v = 0 (or ``initial_feedforward``) in the system's dtype,
+      ``tolerance`` its gradient tolerance. It often ends at the iteration cap (Astrobee:
       docs/method.md §5); the test then reports it as not converged.
-    - ``"newton"``: stagewise Newton (:mod:`risk_control.simulation.newton`) in float64 on the CPU,
-      from v = 0 and (``guided``) one start per way past the discs; it stops at the test and
-      returns the lowest-cost collision-free start that passed it.
 
     A solve that does not pass the test warns (:class:`ReferenceWarning`)."""
     continuation = [float(c) for c in continuation]
