@@ -137,6 +137,33 @@ def test_a_gain_schedule_of_either_kind_is_optimised_and_lowers_the_expected_cos
     assert all(float(t.abs().sum()) == 0.0 for t in feedback.state_dict().values())   # the module is not changed
 
 
+def test_a_process_minimises_each_linearised_problem_once(monkeypatch):
+    """A second call on the same problem returns the first minimiser without a new L-BFGS (in
+    the feedback's own dtype); another gain weight, another segment count or another
+    interpolation of the same shapes is another problem, solved anew, with another minimiser."""
+    import risk_control.simulation.linearised as linearised
+    system = DoubleIntegrator()
+    from risk_control.simulation.reference import solve_reference
+    ref = solve_reference(system, solver="newton")
+    calls = []
+    real = linearised._minimise
+    monkeypatch.setattr(linearised, "_minimise", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(linearised, "_SOLVED", {})
+
+    def solve(feedback, weight=system.gain_weight):
+        return linearised_gain(system, ref.feedforward, ref.states, feedback, weight)
+
+    first = solve(LinearFeedback(4, 2, system.horizon))
+    again = solve(LinearFeedback(4, 2, system.horizon, dtype=torch.float32))
+    assert len(calls) == 1 and again.cost == first.cost
+    assert again.state["gain"].dtype == torch.float32 and torch.equal(again.state["gain"], first.state["gain"].float())
+    heavier = solve(LinearFeedback(4, 2, system.horizon), 10 * system.gain_weight)
+    assert len(calls) == 2 and heavier.cost != first.cost
+    step = solve(TimeVaryingFeedback(4, 2, system.horizon, segments=4))
+    ramp = solve(TimeVaryingFeedback(4, 2, system.horizon, segments=4, interpolation="linear"))
+    assert len(calls) == 4 and ramp.cost != step.cost
+
+
 def test_a_feedback_without_a_gain_schedule_is_refused_in_one_line():
     system = DoubleIntegrator()
     v_ref = torch.zeros(system.steps, 2, dtype=F64)

@@ -17,10 +17,16 @@ each Hessian projected onto the PSD cone (so L ≥ 0 and L is coercive in λ: a 
 tests stationarity: ‖∇L‖ ≤ ``rtol`` × ‖∇L‖ at λ = 0. It is the risk-neutral optimum of the
 linearised problem (for CVaR, α = 1); the descent–ascent then moves it towards the tail. The
 derivatives come from the system's own torch functions (no second copy of the dynamics).
+
+A process minimises each linearised problem once: :func:`linearised_gain` keeps the last 16
+minimisers by a digest of the problem's arrays, the penalty, the solver's settings and the
+feedback's structure, so the runs of a sweep or a study on one system share the solve.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +39,8 @@ from .newton import derivative_rows, drift_jacobian, psd_part, second_derivative
 __all__ = ["INITIAL_GAINS", "LinearisedGain", "linearised_gain"]
 
 INITIAL_GAINS = ("zero", "linearised")   # the trainer's start for the gain: Λ = 0, or the minimiser of L
+_SOLVED: dict[str, "LinearisedGain"] = {}   # this process's minimisers, by _problem_key (most recent last)
+_KEEP = 16
 
 
 @dataclass(frozen=True)
@@ -125,6 +133,36 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
     transitions = (np.eye(n) + model.dt * jac[..., :n], model.dt * jac[..., n:])
     noise = _noise_covariances(model, x_ref).numpy()
     weights = _cost_hessians(model, v_ref, x_ref)
+    key = _problem_key(feedback, (*transitions, noise, *weights), model.dt, gain_weight, rtol, max_iterations)
+    if key not in _SOLVED:
+        _SOLVED[key] = _minimise(model, feedback, transitions, noise, weights, gain_weight, rtol, max_iterations)
+        while len(_SOLVED) > _KEEP:
+            del _SOLVED[next(iter(_SOLVED))]
+    solved = _SOLVED[key]   # float64 on the CPU: in the feedback's own dtypes and devices
+    state = {k: t.to(dtype=p.dtype, device=p.device) for (k, t), p in zip(solved.state.items(),
+                                                                         feedback.state_dict().values())}
+    return dataclasses.replace(solved, state=state)
+
+
+def _problem_key(feedback: nn.Module, arrays: tuple[np.ndarray, ...], *numbers: float) -> str:
+    """A digest of everything L and its minimisation depend on: the linearised problem's arrays,
+    the step, the penalty and the solver's settings, and the feedback's class, plain attributes
+    (segments, interpolation, scales, ...), parameter shapes and buffers."""
+    digest = hashlib.sha256(repr(numbers).encode())
+    for array in arrays:
+        digest.update(np.ascontiguousarray(array).tobytes())
+    plain = sorted((k, v) for k, v in vars(feedback).items() if isinstance(v, (bool, int, float, str, tuple)))
+    digest.update(repr((type(feedback).__module__, type(feedback).__qualname__, plain,
+                        [(k, tuple(p.shape)) for k, p in feedback.named_parameters()])).encode())
+    for name, buffer in feedback.named_buffers():
+        digest.update(name.encode() + buffer.detach().cpu().double().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _minimise(model: System, feedback: nn.Module, transitions: tuple[np.ndarray, np.ndarray], noise: np.ndarray,
+              weights: tuple[np.ndarray, np.ndarray], gain_weight: float, rtol: float,
+              max_iterations: int) -> LinearisedGain:
+    """L-BFGS on L over a float64 copy of ``feedback``'s parameters, from λ = 0."""
     module = copy.deepcopy(feedback).to(device="cpu", dtype=torch.float64)
     params = [p for p in module.parameters()]
     with torch.no_grad():
@@ -157,6 +195,5 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
     cost = float(closure())
     g = gradient_norm()
     iterations = int(optimizer.state[optimizer._params[0]].get("n_iter", 0))
-    state = {k: t.detach().to(dtype=p.dtype, device=p.device)
-             for (k, t), p in zip(module.state_dict().items(), feedback.state_dict().values())}
+    state = {k: t.detach().clone() for k, t in module.state_dict().items()}
     return LinearisedGain(state, cost_zero, cost, g0, g, iterations, g <= rtol * g0)
