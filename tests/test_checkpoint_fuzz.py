@@ -12,12 +12,7 @@ suite pays for one interpreter start; the unchanged file passes every command (t
 from __future__ import annotations
 
 import io
-import json
 import math
-import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -29,6 +24,8 @@ from risk_control.io.checkpoint import FORMAT_VERSION, KIND, load_checkpoint, se
 from risk_control.io.atomic import atomic_write
 from risk_control.io.checkpoint_schema import NEEDS
 from risk_control.config.resume import override
+
+from cli_driver import run_cases
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -50,25 +47,6 @@ REQUIRED = {"policy.feedforward", "policy.reference", "policy.feedback.gain", "r
 # lists of a fixed length: one entry fewer is a reshape
 FIXED_LENGTH = {"rng.python.1", "rng.numpy.key", "optimizer.param_groups",
                 "trainer.best_state.method.optimizer.param_groups"}
-
-DRIVER = textwrap.dedent("""
-    import contextlib, io, json, os, sys
-    cases_file, results_file = sys.argv[1:3]
-    from risk_control.cli.commands import main
-    results = {}
-    for case in json.load(open(cases_file)):
-        out, err = io.StringIO(), io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                code = main(case["args"])
-            except SystemExit as stop:
-                code = stop.code
-            except BaseException as error:
-                code = f"raised {type(error).__name__}: {error}"
-        results[case["id"]] = {"code": code, "stderr": err.getvalue()}
-    json.dump(results, open(results_file, "w"))
-""")
-
 
 def _matches(path: str, pattern: str) -> bool:
     parts, wanted = path.split("."), pattern.split(".")
@@ -208,7 +186,7 @@ def mutations(record: dict):
         yield f"iteration={iteration}", {**record, "iteration": iteration}, COMMANDS
 
 
-# every key's variants, nested keys included: the default suite runs every other one (and all
+# every key's variants, nested keys included: the default suite runs every third one (and all
 # that some test names), the slow suite all of them; each kept variant goes to the next command
 COVERED_KEYS = ("policy.feedback.gain", "zeta", "optimizer.state.0.exp_avg", "reference.states", "rng.torch",
                 "trainer.best_state.method.zeta", "history.grad_norm.0", "config")
@@ -219,10 +197,10 @@ def _kept(number: int, name: str, stride: int) -> bool:
             or any(name.endswith(":" + key) for key in COVERED_KEYS))
 
 
-@pytest.fixture(scope="module", params=[2, pytest.param(1, marks=pytest.mark.slow)], ids=["half", "all"])
+@pytest.fixture(scope="module", params=[3, pytest.param(1, marks=pytest.mark.slow)], ids=["third", "all"])
 def fuzzed(tmp_path_factory, request):
-    """The hostile variants of one tiny run (2 iterations, 64 paths, 20 steps), every other one
-    (``half``) or all (``all``, slow), run by the commands in one subprocess."""
+    """The hostile variants of one tiny run (2 iterations, 64 paths, 20 steps), every third one
+    (``third``) or all (``all``, slow), run by the commands in one subprocess."""
     from risk_control.training.loop import train
 
     root = tmp_path_factory.mktemp("fuzz")
@@ -253,13 +231,7 @@ def fuzzed(tmp_path_factory, request):
                                    override("output_dir", root / "warm" / str(number)), hydra]}[command]
             cases.append({"id": case_id, "args": args})
             expected[case_id] = (name, str(run))
-    cases_file, results_file = root / "cases.json", root / "results.json"
-    cases_file.write_text(json.dumps(cases))
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.run([sys.executable, "-c", DRIVER, str(cases_file), str(results_file)], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return expected, json.loads(results_file.read_text())
+    return expected, run_cases(cases, root)
 
 
 def _key_named(line: str, name: str) -> bool:

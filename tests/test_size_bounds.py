@@ -2,14 +2,13 @@
 
 * A feedback, a figure sample or a physical key too large for this machine (or for the physics)
   is one line through the CLI, exit 1, no traceback, and it comes before any reference solve or
-  allocation: each refusal takes only the interpreter's start (the same values inside a
-  checkpoint's config are one line on resume too).
+  allocation: each refusal takes only the config's composition and check (the same values
+  inside a checkpoint's config are one line on resume too).
 * A run folder is locked while a process trains in it: a second ``train resume=`` of it is one
   line naming the folder while the first runs; a lock left by a killed process blocks nothing.
 """
 from __future__ import annotations
 
-import concurrent.futures
 import signal
 import subprocess
 import sys
@@ -25,12 +24,15 @@ from risk_control.config.compose import CONF_DIR
 from risk_control.io.run_folder import LOCK_NAME
 from risk_control.training.loop import train
 
+from cli_driver import run_cases
+
 TINY = ["system.steps=20", "scenarios.n_paths=32", "algorithm.iterations=2", "logging.figure_every=null",
         "logging.checkpoint_every=0", "logging.n_trajectories=0", "logging.progress=false", "reference.iterations=20",
         "scenarios.device=cpu"]
 TINY_EVAL = ["n_paths=40", "inflation_n_paths=20", "inflations=[]", "progress=false", "device=cpu"]
-# The interpreter's and torch's start is most of it; a reference solve or a 16 GB allocation is not in it.
-FAST_S = 25.0
+# One refusal inside a started interpreter (tests/cli_driver.py): composing the config and checking
+# it; a reference solve or a 16 GB allocation is not in it.
+FAST_S = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +49,9 @@ def _cli(cwd: Path, *args: str) -> tuple[subprocess.CompletedProcess, float]:
     return proc, time.perf_counter() - began
 
 
-def _one_line(proc: subprocess.CompletedProcess) -> str:
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 1 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+def _one_line(code, stderr: str) -> str:
+    lines = stderr.strip().splitlines()
+    assert code == 1 and len(lines) == 1 and "Traceback" not in stderr, stderr
     return lines[0]
 
 
@@ -79,15 +81,15 @@ def test_bad_sizes_are_one_line_before_any_work(tmp_path, run):
         ("train", f"resume={horizon}"): ("system.horizon=1e+308", "(0, 1e+06]"),
         ("train", f"resume={eta}"): ("algorithm.eta=1e+308", "[0, 1e+30]"),
     }
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        done = dict(zip(cases, pool.map(lambda args: _cli(tmp_path, *args), cases)))
-    for args, (proc, wall) in done.items():
-        line = _one_line(proc)
+    results = run_cases([{"id": str(i), "args": list(args)} for i, args in enumerate(cases)], tmp_path)
+    for i, args in enumerate(cases):
+        result = results[str(i)]
+        line = _one_line(result["code"], result["stderr"])
         assert all(word in line for word in cases[args]), (args, line)
         if args[0] == "train" and not args[1].startswith("resume="):
             assert "needs about" in line or "must be" in line, line
             assert "more than the" in line or "must be" in line, line  # the estimate and the limit
-        assert wall < FAST_S, (args, wall)
+        assert result["wall_s"] < FAST_S, (args, result["wall_s"])
     assert not list(tmp_path.rglob("tb")), list(tmp_path.rglob("tb"))  # nothing was started
     assert not (tmp_path / "ev" / "results.json").exists()
 
@@ -108,7 +110,7 @@ def test_a_second_resume_of_a_running_run_is_one_line(tmp_path, run):
     try:
         _wait_for(lock, first)
         second, wall = _cli(tmp_path, "train", f"resume={run}", "algorithm.iterations=3")
-        line = _one_line(second)
+        line = _one_line(second.returncode, second.stderr)
         assert str(run) in line and "in use by another training process" in line and f"pid {first.pid}" in line, line
         assert first.poll() is None  # the first was still training when the second was refused
     finally:

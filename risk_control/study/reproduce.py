@@ -52,7 +52,7 @@ from .figures import figures
 from .outcome import SystemOutcome, alpha_label
 from .results_page import carry_sections, environment, results_markdown, settings_lines
 from .tables import baseline_table, csv_text, table1, table2
-from .stages import Common, Settings, Stages, SystemRun, key_of, solve_system_reference
+from .stages import Common, Settings, Stages, SystemRun, key_of
 
 # The results.md sections that another command writes, which publishing the study carries over.
 CARRIED_SECTIONS = (FEEDBACK_HEADING,)
@@ -244,23 +244,23 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
 
 
 def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool, began: float) -> None:
-    """One system's reference (``seed`` None) or its stages at one seed, in a worker process
-    (``jobs`` > 1); everything it makes goes to disk."""
+    """One system's reference and its open loop's evaluation (``seed`` None), or its stages at
+    one seed, in a worker process (``jobs`` > 1); everything it makes goes to disk."""
     cfg = OmegaConf.create(config_yaml)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     common = _common(cfg)
     common.progress = False  # the workers' bars would overwrite each other; the one-line logs remain
     stages = Stages(Path(root), resumed, began)
-    if seed is None:
-        solve_system_reference(_settings(cfg, name), stages)
+    if seed is None:  # before the seeds' wave, so that no two workers evaluate the shared open loop
+        SystemRun(_settings(cfg, name), common, stages, common.training_seeds[0]).evaluate_open_loop()
     else:
         study_system(SystemRun(_settings(cfg, name), common, stages, seed))
 
 
 def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, settings: list[Settings],
                     seeds: list[int]) -> None:
-    """Every system's reference, then every (system, seed), in ``cfg.jobs`` spawned workers; their
+    """Every system's reference and open loop, then every (system, seed), in ``cfg.jobs`` spawned workers; their
     stages go to disk. On an error or a signal (KeyboardInterrupt) the workers are stopped at once
     (:func:`_stop_workers`) and the exception goes on."""
     config_yaml = OmegaConf.to_yaml(cfg, resolve=True)

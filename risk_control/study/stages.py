@@ -249,8 +249,12 @@ class SystemRun:
         return result
 
     def evaluate_open_loop(self) -> EvaluationResult:
-        """The open loop has no training seed: one evaluation per system, shared by every seed."""
-        return self.evaluate("open_loop", self.open_loop(), None, rel=f"{self.s.name}/evaluations/open_loop.json")
+        """The open loop has no training seed: one evaluation per system, made once (by the first
+        seed, or by the workers' reference wave) and read back at every other seed."""
+        rel = f"{self.s.name}/evaluations/open_loop.json"
+        if (self.stages.root / rel).is_file():  # written whole (atomically) by this run or the resumed one
+            return EvaluationResult.from_dict(self.stages.read_json(rel))
+        return self.evaluate("open_loop", self.open_loop(), None, rel=rel)
 
     def sweep(self, key: str, policy: Policy, alpha: float) -> list[EvaluationResult]:
         """The fixed policy against every inflation (common random numbers), or its stage file."""
