@@ -138,8 +138,8 @@ def linearised_gain(system: System, v_ref: Tensor, x_ref: Tensor, feedback: nn.M
         _SOLVED[key] = _minimise(model, feedback, transitions, noise, weights, gain_weight, rtol, max_iterations)
         while len(_SOLVED) > _KEEP:
             del _SOLVED[next(iter(_SOLVED))]
-    solved = _SOLVED[key]   # float64 on the CPU: in the feedback's own dtypes and devices
-    state = {k: t.to(dtype=p.dtype, device=p.device) for (k, t), p in zip(solved.state.items(),
+    solved = _SOLVED[key]   # float64 on the CPU: copied into the feedback's own dtypes and devices (never aliased)
+    state = {k: t.to(dtype=p.dtype, device=p.device, copy=True) for (k, t), p in zip(solved.state.items(),
                                                                          feedback.state_dict().values())}
     return dataclasses.replace(solved, state=state)
 
