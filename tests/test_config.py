@@ -272,7 +272,7 @@ def test_every_evaluation_key_is_type_checked_naming_the_full_key():
 UNKNOWN = [
     (["+algorithm.etaa=1"],
      "algorithm.etaa=1 is not a config key; algorithm has beta, beta_scale, chunk_size, engine, eta,"),
-    (["+system.foo.bar=2"], "system.foo.bar=2 is not a config key; system (Unicycle) has discs,"),
+    (["+system.foo.bar=2"], "system.foo.bar=2 is not a config key; system (Unicycle) has control_limits, discs,"),
     (["+logging.intervall=3"], "logging.intervall=3 is not a config key; logging has checkpoint_every,"),
     (["risk=expectation", "+risk.alpha=0.1"], "risk.alpha=0.1 is not a config key; risk (Expectation) has no keys"),
     (["+seed=3"], "seed=3 is not a config key; the config has algorithm,"),

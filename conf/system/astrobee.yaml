@@ -24,3 +24,4 @@ goal_metric: [1.0, 1.0, 1.0, 100.0, 100.0, 10.0]     # G, diagonal
 tracking_weight: [1.0, 1.0, 0.1, 10.0, 10.0, 1.0]    # Q, diagonal
 feedforward_weight: 30.0    # c_v
 gain_weight: 10.0           # c_λ: the paper starts at 1e-3; at 10 feedback is dear enough that the risk-neutral policy keeps a tail of collisions (docs/results.md)
+control_limits: null        # [[lower, upper]] per control (null: unbounded side); u is clipped into them

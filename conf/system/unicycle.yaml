@@ -23,3 +23,4 @@ goal_metric: [1.0, 1.0, 0.0]      # G, diagonal
 tracking_weight: 1.0        # Q, diagonal (a number means Q = q I)
 feedforward_weight: 1.0     # c_v
 gain_weight: 1.0            # c_λ
+control_limits: null        # [[lower, upper]] per control (null: unbounded side); u is clipped into them

@@ -170,7 +170,21 @@ def checkpoint_parts(record: dict | Checkpoint, *, dtype: torch.dtype | None = N
         seed, scheme = int(config.scenarios.seed), str(config.scenarios.scheme)
     if system.name != checkpoint.system:
         raise ConfigError(f"{where}: its config builds {system.name!r} but it records system {checkpoint.system!r}")
+    _check_limits(system, checkpoint.control_limits, where)
     return CheckpointParts(config, system, plot_system, policy, risk, seed, scheme, checkpoint)
+
+
+def _check_limits(system: System, recorded: list | None, where: str) -> None:
+    """The rebuilt system's control limits are the ones the checkpoint records (to float32
+    rounding: the record holds the training dtype's numbers)."""
+    if recorded is None:
+        return
+    built = system.control_limits
+    same = built is not None and torch.allclose(built.double().cpu(), torch.tensor(recorded, dtype=torch.float64),
+                                                rtol=1e-6, atol=0.0)
+    if not same:
+        shown = None if built is None else built.double().cpu().tolist()
+        raise ConfigError(f"{where}: its config builds control_limits={shown} but it records {recorded}")
 
 
 def checkpoint_policy(record: dict | Checkpoint) -> Policy:

@@ -244,6 +244,25 @@ class Discs(Field):
         return "a list of discs [c_x, c_y, r] with r > 0"
 
 
+class ControlLimits(Field):
+    """Box limits on the control: ``length`` pairs ``[lower, upper]``, one per control, each end a
+    finite number or None (unbounded), lower < upper (:mod:`risk_control.systems.limits`)."""
+
+    def __init__(self, length: int, **kw):
+        super().__init__(**kw)
+        self.length = length
+
+    def accepts(self, value):
+        def pair(p):
+            return (_is_list(p) and len(p) == 2 and all(v is None or is_real(v) for v in p)
+                    and (p[0] is None or p[1] is None or p[0] < p[1]))
+        return _is_list(value) and len(value) == self.length and all(pair(p) for p in value)
+
+    def bound(self):
+        return (f"a list of {self.length} pair{'s' if self.length != 1 else ''} [lower, upper], one per control, "
+                "each a number or null (unbounded) with lower < upper")
+
+
 class Texts(Field):
     """A list of strings (paths); ``names`` also admits numbers (a label such as 0.05)."""
 

@@ -18,6 +18,7 @@ from .fields import (
     Bool,
     Choice,
     Choices,
+    ControlLimits,
     Discs,
     Int,
     Node,
@@ -67,23 +68,25 @@ def _obstacle_fields() -> dict:
             "inflation": Real(-1.0, lo_open=True)}
 
 
-def _system_fields(state_dim: int) -> dict:
-    """The keyword arguments every preset System passes on to the base class (state dimension n)."""
+def _system_fields(state_dim: int, control_dim: int) -> dict:
+    """The keyword arguments every preset System passes on to the base class (state dimension n,
+    control dimension m)."""
     return {"horizon": Real(**HORIZON), "steps": Int(1), "x0": RealOrReals(state_dim),
             "goal": Reals(min_length=1, max_length=state_dim), **_obstacle_fields(),
             "obstacle_weight": Real(**NON_NEGATIVE), "goal_weight": Real(**NON_NEGATIVE),
             "goal_metric": RealOrReals(state_dim, **NON_NEGATIVE),
             "tracking_weight": RealOrReals(state_dim, **NON_NEGATIVE),
-            "feedforward_weight": Real(**NON_NEGATIVE), "gain_weight": Real(**NON_NEGATIVE)}
+            "feedforward_weight": Real(**NON_NEGATIVE), "gain_weight": Real(**NON_NEGATIVE),
+            "control_limits": ControlLimits(control_dim, nullable=True, required=False)}
 
 
 SYSTEM_SCHEMA = Variants({
     "risk_control.systems.Unicycle": Node({
         "speed": Real(**POSITIVE), "max_turn_rate": Real(**POSITIVE), "noise_scale": Reals(3, **NON_NEGATIVE),
-        **_system_fields(3)}),
+        **_system_fields(3, 1)}),
     "risk_control.systems.Astrobee": Node({
         "mass": Real(**POSITIVE), "inertia": Real(**POSITIVE), "velocity_noise": Real(**NON_NEGATIVE),
-        "rate_noise": Real(**NON_NEGATIVE), **_system_fields(6)}),
+        "rate_noise": Real(**NON_NEGATIVE), **_system_fields(6, 3)}),
 })
 POLICY_SCHEMA = Variants({
     "risk_control.feedback.LinearFeedback": Node({}),

@@ -21,7 +21,10 @@ recursion of L = Σ_i w_i J_i by hand (p_k = ∂L/∂x_k per path, a row vector)
 For a feedback linear in δ with a gain schedule (:mod:`risk_control.feedback`), ∂_δ K_k = Λ_k
 and ∂L/∂Λ_k = Σ_paths q_k ⊗ (x_k − x_ref_k), mapped to λ by one autograd call at the end (for
 the constant Λ, the identity); any other feedback gets both terms from one autograd call per
-step. This is what autograd does through the Euler scheme, without its tape. Speed comes from the
+step. A system with ``control_limits`` applies sat(u_k), the
+clip into its box (:mod:`risk_control.systems.limits`): b and f are then differentiated at
+sat(u_k), and q_k is multiplied by the clip's derivative (1 inside, 0 outside) before it reaches
+v_k and λ. This is what autograd does through the Euler scheme, without its tape. Speed comes from the
 system's optional fast methods (``drift_vjp``, ``running_cost_grad``, ``terminal_cost_grad``
 and the obstacles' ``potential_grad``: see systems/base.py), used only where
 :func:`~risk_control.simulation.sweep.fast_method` finds them valid. Whatever a system lacks is
@@ -182,7 +185,9 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
                 a_x.append((g_x.T, 1.0))
             if g_u is not None:
                 q.append((g_u.T, 1.0))
-        q_k = _combine(q, (system.control_dim, n_paths), noise)
+        q_k = _combine(q, (system.control_dim, n_paths), noise)  # a fresh tensor
+        if sweep.masks is not None:  # ∂L/∂u_k of the policy's output: through the saturation
+            q_k.mul_(sweep.masks[k])
         grad_v[k] = q_k.sum(1)
         torch.sub(states[k], x_ref[:, None], out=deviation)
         if gains is not None:

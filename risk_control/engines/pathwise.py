@@ -33,6 +33,10 @@ and ∂_λ from one autograd call over all steps.
 The paper's Riesz gradient in U is ``∂J/∂v_k / Δt``; this module returns the
 Euclidean derivatives, like autograd, and :meth:`Policy.riesz` converts.
 
+With the system's ``control_limits`` the control is sat(u_k) (:mod:`risk_control.systems.limits`):
+∂_u b_k and ∂_u f_k are taken at sat(u_k) and multiplied by the clip's derivative D_k (1 inside
+the box, 0 outside), which is the same formula with u_k's own columns zeroed where clipped.
+
 The Jacobians ∂_x b, ∂_u b, ∂_x f, ∂_u f, ∂_x g, ∂_x σ come from ``torch.func``
 (``vmap`` over paths of ``jacrev``) applied to the system's own functions: a new
 system needs no hand-derived derivative. Reverse mode, because no Jacobian has
@@ -109,6 +113,10 @@ def pathwise_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     b_u_all, f_u_all, integrand = [], [], []
     for k in range(steps):
         b_x, b_u, f_x, f_u, sigma_x = _step_jacobians(system, policy, k, states[k], controls[k], noise[k])
+        if system.control_limits is not None:  # u_k = sat(policy output): ∂_u through the saturation's mask
+            with torch.no_grad():
+                mask = system.saturation_mask(policy(k, states[k]))  # (N, m)
+            b_u, f_u = b_u * mask[:, None, :], f_u * mask
         closed = _state_jacobian(policy, schedule, k, deviation[k])  # K'_k: (m, n), or (N, m, n) per path
         a_k = eye + (b_x + b_u @ closed) * dt
         if sigma_x is not None:

@@ -35,6 +35,8 @@ The record — keys:
 ``system``          str, the system's name (``"unicycle"``, ``"astrobee"``)
 ``horizon``         float, the system's T (s): with ``policy``, all an export
                     needs (absent from files written before it: the config's)
+``control_limits``  list of m pairs [lower, upper] (floats, ±inf where unbounded): the
+                    system's box on u (systems/limits.py); present only for a system with limits
 ``iteration``       int, GDA iterations done: the policy is u_n, n = iteration
 ``policy``          ``Policy.state_dict()``: ``feedforward`` v (S, m),
                     ``reference`` x_ref (S+1, n) and the feedback's state

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..errors import CheckpointError
 from ..policy import upgrade_state
 from ..simulation.scheme import SCHEMES
+from ..systems.limits import check_control_limits
 from .record import Checkpoint
 from .payload import Bad, integer, number, numbers, of_type, shape_text, tensor_value
 
@@ -282,6 +283,11 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
         raise Bad("config.scenarios.scheme", f"is {scheme!r}; expected one of {', '.join(SCHEMES)}")
     if "horizon" in record:
         number(record["horizon"], "horizon", positive=True)
+    if "control_limits" in record:
+        try:
+            check_control_limits(record["control_limits"], int(record["policy"]["feedforward"].shape[1]))
+        except (ValueError, TypeError, KeyError, AttributeError, IndexError) as error:
+            raise Bad("control_limits", str(error).removeprefix("control_limits ")) from None
     _policy(record["policy"], "policy", sizes)
     if sizes.steps is None:
         sizes.steps = int(record["policy"]["feedforward"].shape[0])

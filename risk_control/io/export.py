@@ -20,11 +20,17 @@ without risk_control.
   ``system``          the system's name (a string: ``str(d["system"])``), e.g. ``"unicycle"``
   ``formula``         how the arrays make u, as a string: ``u(t, x) = feedforward[k] + gain @
                       (x - reference[k]), k = clip(floor(t / (horizon / S)), 0, S - 1)``
+  ``control_limits``  only for a system with limits: (m, 2) float64, [lower, upper] per control
+                      (±inf where unbounded); the formula then clips u into them
   ==================  ==========================================================================
 
   u(t, x) = v[k] + Λ (x − x_ref[k]) with k = ⌊t / Δt⌋ clamped to 0..S−1; with ``gains``,
   u = v[k] + Λ_k (x − x_ref[k]). A feedback that is not linear in the state (the MLP) has no
   such arrays: export it as pt2.
+
+A system with ``control_limits`` (:mod:`risk_control.systems.limits`) saturates the policy's
+output in training and evaluation; both files apply the same limits, so the exported u is the
+control the actuator was trained to receive: ``clip(u, lower, upper)`` per control.
 
 Nothing half-written is left: a policy with a NaN or an infinity is refused (naming the key),
 every file is made in memory, and the files reach the folder together, through a temporary
@@ -52,6 +58,7 @@ from torch import Tensor, nn
 
 from ..errors import WriteError
 from ..policy import Policy
+from ..systems.limits import check_control_limits
 from .atomic import fsync_directory, process_runs
 from .checkpoint import non_finite_entries
 
@@ -62,9 +69,9 @@ _ROUNDING = 1e-6  # of a step: t = k·Δt in floating point lands on step k, not
 class FeedbackLaw(nn.Module):
     """u(t, x) for a batch: buffers only (a gain, or the gains Λ(t_k)), so that its exported
     program carries the numbers; a feedback without a gain schedule is carried as a copy of the
-    module, called with each path's grid time."""
+    module, called with each path's grid time; ``limits`` (m, 2), the system's control limits, clip u."""
 
-    def __init__(self, policy: Policy):
+    def __init__(self, policy: Policy, limits: Tensor | None = None):
         super().__init__()
         self.register_buffer("feedforward", policy.feedforward.detach().clone())
         self.register_buffer("reference", policy.reference.detach().clone())
@@ -79,8 +86,19 @@ class FeedbackLaw(nn.Module):
         self.last = int(policy.steps) - 1
         # the steps 1..S-1 (integers, exact in any float dtype): k = #{j <= ⌊t / Δt + margin⌋}
         self.register_buffer("step_numbers", torch.arange(1, self.last + 1, dtype=torch.float64))
+        self.limited = limits is not None
+        if self.limited:  # in the policy's dtype, met like the gains (zeros of the input's dtype)
+            self.register_buffer("lower", limits[:, 0].to(policy.feedforward.dtype).clone())
+            self.register_buffer("upper", limits[:, 1].to(policy.feedforward.dtype).clone())
 
     def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        u = self._unsaturated(t, x)
+        if not self.limited:
+            return u
+        zero = torch.zeros_like(u).sum(0, keepdim=True)  # (1, m) of the input's dtype
+        return torch.minimum(torch.maximum(u, self.lower + zero), self.upper + zero)
+
+    def _unsaturated(self, t: Tensor, x: Tensor) -> Tensor:
         # No dtype conversion is traced (an exported .to() asserts its input's dtype, so float64
         # inputs would be refused): the step index is ⌊t / Δt + margin⌋ clamped to 0..S-1, counted
         # by bucketize, and the gains meet the deviation in its dtype by adding zeros of that
@@ -97,8 +115,11 @@ class FeedbackLaw(nn.Module):
 
 
 def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, system: str = "",
-                  say: Callable[[str], None] = lambda line: None) -> list[Path]:
+                  control_limits=None, say: Callable[[str], None] = lambda line: None) -> list[Path]:
     """Write ``policy`` as ``policy.<format>`` files in ``directory``; returns their paths.
+
+    ``control_limits``: the system's (``system.control_limits``, or the pairs of a checkpoint's
+    ``control_limits``); both files then clip u into them, as the simulators did.
 
     Nothing is written unless every file can be: the policy must be finite (a NaN or an
     infinity in any of its tensors is refused, naming the key), each file is made in memory,
@@ -112,8 +133,9 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
     if bad:
         raise ValueError(f"export: {bad[0]} holds NaN or inf{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}: "
                          "an exported controller must be finite; nothing written")
+    limits = check_control_limits(control_limits, int(policy.feedforward.shape[1]), "export: control_limits")
     directory = Path(os.path.abspath(directory))
-    law = FeedbackLaw(policy).cpu().eval()  # its own copies: the caller's policy stays where it is
+    law = FeedbackLaw(policy, limits).cpu().eval()  # its own copies: the caller's policy stays where it is
     if "npz" in formats and law.kind == "module":
         raise ValueError(f"export: formats={list(formats)}; npz holds gain matrices and the feedback "
                          f"{type(policy.feedback).__name__} is not linear in the state: export it with formats=[pt2]")
@@ -140,6 +162,11 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
                   "horizon": np.float64(law.dt * steps), "system": np.str_(system),
                   "formula": np.str_(f"u(t, x) = feedforward[k] + {gain} @ (x - reference[k]), "
                                      "k = clip(floor(t / (horizon / S)), 0, S - 1)")}
+        if limits is not None:
+            arrays["control_limits"] = limits.numpy()
+            arrays["formula"] = np.str_(f"u(t, x) = clip(feedforward[k] + {gain} @ (x - reference[k]), "
+                                        "control_limits[:, 0], control_limits[:, 1]), "
+                                        "k = clip(floor(t / (horizon / S)), 0, S - 1)")
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         blobs["policy.npz"] = buffer.getvalue()

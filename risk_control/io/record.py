@@ -28,6 +28,7 @@ class Checkpoint:
     iteration: int                  # GDA iterations done: the policy is u_n, n = iteration
     policy: dict[str, Tensor]       # Policy.state_dict() of the returned policy
     horizon: float | None = None
+    control_limits: list | None = None  # the system's [lower, upper] per control (±inf: unbounded)
     optimizer: dict | None = None
     zeta: Tensor | None = None      # ζ_n (N,), every path's
     world_size: int | None = None

@@ -89,7 +89,7 @@ def simulate(system: System, policy: Policy, noise: Tensor, *, scheme: str = "eu
     controls = [] if keep_states else None
     for k in range(steps):
         t = k * dt
-        u = policy(k, x)
+        u = system.saturate(policy(k, x))  # what the actuator applies (u itself without control_limits)
         running = running + system.running_cost(t, x, u, policy.reference[k])
         drift = system.drift(t, x, u)
         x = euler_step(x, drift, dt, shocks[k] if additive else diffusion_term(system, t, x, noise[k], scheme, dt))

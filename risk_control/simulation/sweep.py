@@ -105,13 +105,16 @@ class Methods:
 @dataclass
 class Sweep:
     """What the forward sweep leaves: states (S+1, n, N), or only x_S as (1, n, N);
-    controls (S, m, N) and ∂_x f (S of (n, N)) when kept; Σ_k f_k (N,); collisions at t_0..t_{S−1} (N,)."""
+    controls (S, m, N) (the saturated ones) and ∂_x f (S of (n, N)) when kept; Σ_k f_k (N,);
+    collisions at t_0..t_{S−1} (N,); with control limits and ``keep``, the saturation's
+    derivative at each control (S, m, N), 1 inside the box and 0 outside."""
 
     states: Tensor
     controls: Tensor | None
     cost_grads: list[Tensor] | None
     running: Tensor
     collided: Tensor
+    masks: Tensor | None = None
 
 
 class _Views:
@@ -140,6 +143,10 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
     # ping-pong buffers when nothing is kept: memory O(N)
     states = noise.new_empty(steps + 1 if keep else 2, n, n_paths)
     controls = noise.new_empty(steps if keep else 1, system.control_dim, n_paths)
+    # the actuator's box as (m, 1) columns, and ∂sat/∂u per kept control for the adjoint sweep
+    limits = system.control_limits
+    lower, upper = (None, None) if limits is None else (limits[:, :1].to(noise), limits[:, 1:].to(noise))
+    masks = noise.new_empty(steps, system.control_dim, n_paths) if keep and limits is not None else None
     # ∂_x f comes almost free with f (shared distances), so the adjoint sweep reads it back
     cost_grads = [] if keep and methods.cost_terms is not None else None
     states[0] = system.x0[:, None]
@@ -162,6 +169,10 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
             torch.add(feedforward[k], policy.feedback(t, deviation_t).T, out=u)
         else:
             torch.addmm(feedforward[k], gains if gains.dim() == 2 else gains[k], deviation, out=u)
+        if lower is not None:  # the actuator applies sat(u) (systems/limits.py)
+            if masks is not None:
+                torch.logical_and(u >= lower, u <= upper, out=masks[k])
+            torch.clamp(u, lower, upper, out=u)
         if methods.cost_terms is not None:
             cost, hit, grad_x, _ = methods.cost_terms(t, x.paths, u_t, policy.reference[k], cost_grads is not None,
                                                       deviation=deviation_t)
@@ -184,7 +195,7 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
             nxt.rows += diffusion_term(system, t, x.paths, noise[k], scheme, dt).T
         x = nxt
     return Sweep(states if keep else states[steps % 2][None], controls if keep else None,
-                  cost_grads, running, collided)
+                  cost_grads, running, collided, masks)
 
 
 def finish(system: System, policy: Policy, sweep: Sweep) -> Rollout:

@@ -51,12 +51,13 @@ class Astrobee(ControlAffineSystem):
         tracking_weight: Sequence[float] = (1.0, 1.0, 0.1, 10.0, 10.0, 1.0),
         feedforward_weight: float = 30.0,
         gain_weight: float = 10.0,  # c_λ: the paper starts at 1e-3; see conf/system/astrobee.yaml
+        control_limits: Sequence[Sequence[float | None]] | None = None,
     ):
         obstacles = Obstacles(discs, y_max, margin, wall_weight, wall_offset, inflation)
         super().__init__(horizon=horizon, steps=steps, x0=x0, goal=goal, obstacles=obstacles,
                          obstacle_weight=obstacle_weight, goal_weight=goal_weight, goal_metric=goal_metric,
                          tracking_weight=tracking_weight, feedforward_weight=feedforward_weight,
-                         gain_weight=gain_weight)
+                         gain_weight=gain_weight, control_limits=control_limits)
         if not (mass > 0 and inertia > 0):
             raise ValueError(f"mass={mass} and inertia={inertia} must be > 0")
         if not (velocity_noise >= 0 and rate_noise >= 0):

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from ..checks import is_int
+from .limits import check_control_limits, saturate, saturation_mask
 from .obstacles import Obstacles
 
 NOISE_TYPES = ("additive", "diagonal", "general")
@@ -75,6 +76,7 @@ class System(nn.Module, ABC):
         tracking_weight: Sequence[float] | float = 1.0,
         feedforward_weight: float = 1.0,
         gain_weight: float = 1.0,
+        control_limits: Sequence[Sequence[float | None]] | None = None,
     ):
         super().__init__()
         if self.noise_type not in NOISE_TYPES:
@@ -105,6 +107,8 @@ class System(nn.Module, ABC):
         self.goal_weight = float(goal_weight)
         self.feedforward_weight = float(feedforward_weight)
         self.gain_weight = float(gain_weight)
+        # the actuator's box (m, 2) [lower, upper], ±inf where unbounded; None: no limits (systems/limits.py)
+        self.register_buffer("control_limits", check_control_limits(control_limits, self.control_dim))
 
     # ----- grid -------------------------------------------------------------
     @property
@@ -127,6 +131,18 @@ class System(nn.Module, ABC):
     @abstractmethod
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         """σ(t, x): (n, d) if additive, (N, n) if diagonal, (N, n, d) if general."""
+
+    # ----- the actuator -----------------------------------------------------
+    def saturate(self, u: Tensor) -> Tensor:
+        """The control the actuator applies for the policy's output u (N, m): u projected onto
+        ``control_limits`` (u itself without limits). The simulators call it; a subclass need not."""
+        return saturate(u, self.control_limits)
+
+    def saturation_mask(self, u: Tensor) -> Tensor:
+        """∂ saturate(u) / ∂u entry by entry, for the policy's output u (..., m): 1 inside the box, 0 outside."""
+        if self.control_limits is None:
+            return torch.ones_like(u)
+        return saturation_mask(u, self.control_limits)
 
     # ----- geometry ---------------------------------------------------------
     def position(self, x: Tensor) -> Tensor:

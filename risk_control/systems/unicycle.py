@@ -46,12 +46,13 @@ class Unicycle(System):
         tracking_weight: Sequence[float] | float = 1.0,
         feedforward_weight: float = 1.0,
         gain_weight: float = 1.0,
+        control_limits: Sequence[Sequence[float | None]] | None = None,
     ):
         obstacles = Obstacles(discs, y_max, margin, wall_weight, wall_offset, inflation)
         super().__init__(horizon=horizon, steps=steps, x0=x0, goal=goal, obstacles=obstacles,
                          obstacle_weight=obstacle_weight, goal_weight=goal_weight, goal_metric=goal_metric,
                          tracking_weight=tracking_weight, feedforward_weight=feedforward_weight,
-                         gain_weight=gain_weight)
+                         gain_weight=gain_weight, control_limits=control_limits)
         if not max_turn_rate > 0:
             raise ValueError(f"max_turn_rate={max_turn_rate} must be > 0")
         self.speed = float(speed)

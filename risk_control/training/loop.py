@@ -82,6 +82,7 @@ from .safeguard import Rejected, Safeguard, check_state, stopping_status
 from .signals import GracefulStop, stop_requested
 from .start import (
     check_resume,
+    limits_line,
     reference_record,
     reference_verdict,
     resumed_config,
@@ -183,6 +184,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         problem = TrainingProblem(cfg, parts, Reference.from_record(reference), comm)
         writer.start(problem.reference, reference, None if resume is None else resume.iteration)
         state, base_lrs = _initial_state(problem, resume, warm)
+        if (limits := limits_line(problem.system, problem.reference.feedforward)) is not None and comm.is_main:
+            (_warn if limits[1] else _say(bool(cfg.logging.progress)))(limits[0])
         if problem.start_gain is not None and comm.is_main:   # algorithm.initial_gain=linearised
             (_say(bool(cfg.logging.progress)) if problem.start_gain.converged else _warn)(problem.start_gain.summary())
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run

@@ -21,9 +21,10 @@ from ..io.checkpoint import load_checkpoint
 from ..io.checkpoint_schema import check_record
 from ..io.record import Checkpoint
 from ..simulation.reference import Reference, ReferenceWarning, solve_reference
+from ..systems.limits import limits_text
 
 __all__ = ["resumed_config", "check_resume", "warm_start", "solve_config_reference", "reference_record",
-           "reference_verdict"]
+           "reference_verdict", "limits_line"]
 
 
 def resumed_config(cfg: DictConfig) -> tuple[DictConfig, Checkpoint | None]:
@@ -95,6 +96,24 @@ def solve_config_reference(cfg: DictConfig, system=None) -> Reference:
 def reference_record(reference: Reference) -> dict:
     """The reference solve as checkpoints, the cache and the study's stage files store it."""
     return reference.record()
+
+
+def limits_line(system, feedforward) -> tuple[str, bool] | None:
+    """(one line, whether it is a warning) on the system's control limits: which they are, and
+    whether v_ref (S, m), which the reference solve chose without them, leaves them (training then
+    starts from it saturated); None for a system without limits."""
+    limits = system.control_limits
+    if limits is None:
+        return None
+    box = limits.double().cpu()
+    v = feedforward.detach().double().cpu()
+    outside = (v < box[:, 0]) | (v > box[:, 1])
+    text = f"control limits: {limits_text(box, system.control_names)} (the simulators apply u clipped into them)"
+    if not bool(outside.any()):
+        return text, False
+    steps = int(outside.any(1).sum())
+    return (f"{text}; v_ref, solved without them, leaves them at {steps} of {v.shape[0]} steps: "
+            "training starts from it saturated", True)
 
 
 def reference_verdict(record: dict) -> str | None:

@@ -179,6 +179,8 @@ def checkpoint_payload(state: TrainingState, cfg_yaml: str, parts: Parts, refere
     the global ζ, the reference, RNG states, the history, the safeguard's state and the verdict."""
     return {
         "config": cfg_yaml, "system": parts.system.name, "horizon": float(parts.system.horizon),
+        **({"control_limits": parts.system.control_limits.double().tolist()}
+           if parts.system.control_limits is not None else {}),
         "iteration": method_state["iteration"],
         "policy": {k: v.detach().cpu() for k, v in state.policy.state_dict().items()},
         "optimizer": method_state["optimizer"], "zeta": zeta.cpu(), "world_size": world_size,
