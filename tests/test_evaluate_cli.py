@@ -105,6 +105,32 @@ def test_inflations_empty_skips_the_sweep(tmp_path, runs):
     assert not list(tmp_path.glob("trajectories_*.png"))
 
 
+def test_a_requirement_is_certified_in_results_json_and_md(tmp_path, runs, capsys):
+    """requirement=ε: each policy's results.json entry holds its collisions, rate, exact one-sided
+    95 % upper bound and verdict (met exactly when the bound is <= ε), results.md has the section
+    and stderr one line per policy; ε outside (0, 1) is refused in one line before any simulation."""
+    from risk_control.evaluation import collision_upper_bound
+    from risk_control.config.compose import validate_evaluation
+
+    cfg = _compose("evaluate", [*TINY_EVAL, "inflations=[]", "n_trajectories=0", "requirement=0.9",
+                                f"checkpoints=[{runs['cvar']},{runs['expectation']}]", "labels=[tail,neutral]",
+                                f"output_dir={tmp_path}"])
+    results = evaluation_run.evaluate(cfg)["results"]
+    for label, entry in results.items():
+        hits, n = entry["evaluation"]["collisions"], entry["evaluation"]["n_paths"]
+        certificate = entry["requirement"]
+        assert certificate["upper_bound"] == collision_upper_bound(hits, n) and certificate["probability"] == 0.9
+        assert certificate["met"] == (certificate["upper_bound"] <= 0.9) and certificate["rate"] == hits / n
+    assert json.loads((tmp_path / "results.json").read_text())["results"]["tail"]["requirement"] == \
+        results["tail"]["requirement"]
+    assert "## Requirement: P(collision) <= 0.9" in (tmp_path / "results.md").read_text()
+    lines = [line for line in capsys.readouterr().err.splitlines() if "requirement P(collision) <= 0.9" in line]
+    assert [line.split(":")[0] for line in lines] == ["tail", "neutral"]
+    for bad in ("0", "1", "-0.5", "1e-30x"):
+        with pytest.raises(ConfigError, match="requirement="):
+            validate_evaluation(_compose("evaluate", [*TINY_EVAL, f"checkpoint={runs['cvar']}", f"requirement={bad}"]))
+
+
 def test_system_mismatch_exits_1_with_one_line(tmp_path, runs):
     """system=astrobee with a unicycle checkpoint: exit 1, one line naming both systems, no traceback."""
     proc = _run(tmp_path, f"checkpoint={runs['cvar']}", "system=astrobee")

@@ -3,7 +3,9 @@
 :func:`evaluate` loads each checkpoint (every check before any simulation), simulates
 ``n_paths`` fresh paths per policy (and ``inflation_n_paths`` per obstacle inflation), and
 writes under ``output_dir``: results.json, results.md (one column per checkpoint, like the
-paper's Tables 1-2), cost_density.png and trajectories_<label>.png. Every file is written
+paper's Tables 1-2), cost_density.png and trajectories_<label>.png. With ``requirement=ε`` each
+policy is also certified against "P(collision) <= ε": the exact one-sided Clopper–Pearson upper
+bound on its collision probability, and whether it is at most ε (met) at 95 %. Every file is written
 atomically at the end, so a stopped evaluation leaves none half-written; run again (the fresh
 paths are keyed by seed and path index) it gives the same result.
 
@@ -39,10 +41,12 @@ from ..errors import ConfigError
 from ..evaluation import (
     SEED_OFFSET,
     TAIL_ALPHA,
+    certify,
     evaluate_policy,
     format_collision,
     inflation_table,
     markdown_table,
+    requirement_table,
     sample_trajectories,
     summary_fields,
     tail_trajectories,
@@ -212,7 +216,7 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
     if comm.is_main:
         make_run_dir(out, "output_dir")
     entries = _load(cfg, progress=bool(cfg.progress) and comm.is_main)
-    results, sweeps, report, slugs = {}, {}, {}, set()
+    results, sweeps, report, slugs, certificates = {}, {}, {}, set(), {}
     for label, parts in entries:
         record = parts.checkpoint
         seed = int(cfg.seed) if cfg.seed is not None else parts.training_seed + SEED_OFFSET
@@ -232,6 +236,14 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
         report[label] = {"checkpoint": record.path, "system": record.system,
                          "training_iterations": record.iteration, "training_seed": parts.training_seed,
                          "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
+        if cfg.get("requirement") is not None:
+            certificate = certify(result.collisions, result.n_paths, float(cfg.requirement),
+                                  result.collision_rate.confidence)
+            certificates[label] = certificate
+            report[label]["requirement"] = certificate.to_dict()
+            if comm.is_main:
+                print(f"{label}: {certificate.line()}", file=sys.stderr)
+                file_log(f"{label}: {certificate.line()}")
         if int(cfg.n_trajectories) > 0 and comm.is_main:
             _save_figure(out / f"trajectories_{_slug(label, slugs)}.png",
                          _trajectories(parts, result, label, record.system, int(cfg.n_trajectories), seed, scheme))
@@ -262,6 +274,8 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
                  "intervals" if n_inflation < int(cfg.n_paths) else "")
         markdown += (f"\n## Collision rate as the obstacles grow\n\nOn {n_inflation:,} fresh paths per policy and "
                      f"inflation (the same paths at every inflation{fewer}).\n\n{inflation_table(sweeps)}")
+    if certificates:
+        markdown += "\n" + requirement_table(certificates)
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2) + "\n")
     atomic_write_text(out / "results.md", markdown)
     print(markdown)

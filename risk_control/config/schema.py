@@ -171,6 +171,7 @@ EVALUATE_SCHEMA = Node({
     "inflations": Reals(**NON_NEGATIVE),
     "inflation_n_paths": Int(MIN_EVALUATION_PATHS),
     "n_trajectories": Int(0),
+    "requirement": Real(0.0, 1.0, lo_open=True, hi_open=True, nullable=True, required=False),
     "output_dir": Text(),
     "distributed": _TIMEOUT,  # as for training
 })

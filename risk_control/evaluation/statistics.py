@@ -1,9 +1,10 @@
 """Statistics of an out-of-sample evaluation (docs/method.md §6): confidence intervals and quantiles.
 
-The collision rate's binomial interval (Wilson; Clopper–Pearson at 0 or N hits), the mean's
-normal interval, ρ(J)'s interval by sectioning, and the cost quantiles, all from scipy's
-distributions. Pure functions of the path costs and counts: nothing is simulated here. May
-import the risk measures and the foundations.
+The collision rate's binomial interval (Wilson; Clopper–Pearson at 0 or N hits) and its exact
+one-sided upper bound (a safety requirement's certificate), the mean's normal interval, ρ(J)'s
+interval by sectioning, and the cost quantiles, all from scipy's distributions. Pure functions
+of the path costs and counts: nothing is simulated here. May import the risk measures and the
+foundations.
 """
 from __future__ import annotations
 
@@ -11,16 +12,22 @@ import math
 from dataclasses import dataclass
 
 import torch
-from scipy import stats
 from torch import Tensor
 
 from ..checks import is_int, is_real, non_finite
 from ..risk import CVaR, RiskMeasure
 
-__all__ = ["QUANTILES", "Interval", "as_count", "student_t_quantile", "collision_interval", "mean_interval",
-           "risk_interval", "quantiles", "summary_fields"]
+__all__ = ["QUANTILES", "Interval", "Certificate", "as_count", "student_t_quantile", "collision_interval",
+           "collision_upper_bound", "certify", "mean_interval", "risk_interval", "quantiles", "summary_fields"]
 
 QUANTILES = {"q50": 0.50, "q90": 0.90, "q95": 0.95, "q99": 0.99, "q999": 0.999}
+
+
+def _stats():
+    """scipy.stats, imported at first use: the import takes about a second, and a training run,
+    which imports this layer for its tail figures, never computes an interval."""
+    from scipy import stats
+    return stats
 
 
 @dataclass
@@ -67,7 +74,7 @@ def _samples(values: object, what: str, at_least: int) -> Tensor:
 
 # --------------------------------------------------------------------- statistics
 def _normal_quantile(p: float) -> float:
-    return float(stats.norm.ppf(p))
+    return float(_stats().norm.ppf(p))
 
 
 def student_t_quantile(p: float, df: int) -> float:
@@ -75,7 +82,7 @@ def student_t_quantile(p: float, df: int) -> float:
     df = as_count("df", df)
     if df < 1 or not 0 < p < 1:
         raise ValueError(f"student_t_quantile: need 0 < p < 1 and df >= 1, got p={p}, df={df}")
-    return float(stats.t.ppf(p, df))
+    return float(_stats().t.ppf(p, df))
 
 
 def collision_interval(hits: int, n: int, confidence: float = 0.95) -> Interval:
@@ -94,8 +101,57 @@ def collision_interval(hits: int, n: int, confidence: float = 0.95) -> Interval:
     if n <= 0 or not 0 <= hits <= n:
         raise ValueError(f"collision_interval: need n > 0 and 0 <= hits <= n, got hits={hits}, n={n}")
     method = "exact" if hits in (0, n) else "wilson"
-    ci = stats.binomtest(hits, n).proportion_ci(confidence_level=confidence, method=method)
+    ci = _stats().binomtest(hits, n).proportion_ci(confidence_level=confidence, method=method)
     return Interval(hits / n, max(float(ci.low), 0.0), min(float(ci.high), 1.0), confidence)
+
+
+def collision_upper_bound(hits: int, n: int, confidence: float = 0.95) -> float:
+    """The exact one-sided Clopper–Pearson upper confidence bound on the collision probability p
+    from ``hits`` collisions on ``n`` independent paths: the p at which P(Bin(n, p) <= hits) =
+    1 − confidence, i.e. the ``confidence`` quantile of Beta(hits + 1, n − hits) (1 when hits = n).
+    The true p lies below it with probability at least ``confidence``, whatever p is; at 0 hits it
+    is 1 − (1 − confidence)^{1/n}, about 3/n at 95 % (the rule of three)."""
+    hits, n = as_count("hits", hits), as_count("n", n)
+    confidence = _confidence(confidence)
+    if n <= 0 or not 0 <= hits <= n:
+        raise ValueError(f"collision_upper_bound: need n > 0 and 0 <= hits <= n, got hits={hits}, n={n}")
+    if hits == n:
+        return 1.0
+    return float(_stats().beta.ppf(confidence, hits + 1, n - hits))
+
+
+@dataclass
+class Certificate:
+    """Whether fresh paths certify "P(collision) <= probability" at ``confidence``: ``met`` when
+    the exact one-sided upper bound on the collision probability is at most ``probability``."""
+
+    probability: float
+    collisions: int
+    n_paths: int
+    upper_bound: float
+    confidence: float
+    met: bool
+
+    def to_dict(self) -> dict:
+        return {"probability": self.probability, "collisions": self.collisions, "n_paths": self.n_paths,
+                "rate": self.collisions / self.n_paths, "upper_bound": self.upper_bound,
+                "confidence": self.confidence, "met": self.met}
+
+    def line(self) -> str:
+        """One line: the requirement, the verdict, the rate and its bound (percentages)."""
+        verdict = "met" if self.met else "not met"
+        return (f"requirement P(collision) <= {self.probability:g}: {verdict} at {100 * self.confidence:g} % "
+                f"({self.collisions:,} of {self.n_paths:,} paths, rate {100 * self.collisions / self.n_paths:.4g} %, "
+                f"one-sided upper bound {100 * self.upper_bound:.4g} %)")
+
+
+def certify(hits: int, n: int, probability: float, confidence: float = 0.95) -> Certificate:
+    """The :class:`Certificate` of a collision requirement ``probability`` in (0, 1) from ``hits`` of ``n`` paths."""
+    if not (is_real(probability) and 0 < probability < 1):
+        raise ValueError(f"certify: probability={probability!r}; expected a number in (0, 1)")
+    bound = collision_upper_bound(hits, n, confidence)
+    return Certificate(float(probability), int(hits), int(n), bound, _confidence(confidence),
+                       bound <= float(probability))
 
 
 def mean_interval(values: Tensor, confidence: float = 0.95) -> Interval:

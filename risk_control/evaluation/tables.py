@@ -8,9 +8,10 @@ import math
 from typing import Sequence
 
 from .paths import EvaluationResult
-from .statistics import Interval
+from .statistics import Certificate, Interval
 
-__all__ = ["format_collision", "format_interval", "markdown", "TABLE_ROWS", "markdown_table", "inflation_table"]
+__all__ = ["format_collision", "format_interval", "markdown", "TABLE_ROWS", "markdown_table", "inflation_table",
+           "requirement_table"]
 
 
 def _decimals(x: float, digits: int) -> int:
@@ -82,3 +83,20 @@ def inflation_table(sweeps: dict[str, list[EvaluationResult]]) -> str:
     rows = [[_pct(p), *(format_collision(t[p].collision_rate) if p in t else "–" for t in by_label.values())]
             for p in inflations]
     return markdown(["obstacles", *sweeps], rows)
+
+
+def requirement_table(certificates: dict[str, Certificate]) -> str:
+    """A section of results.md: per label, the collisions, the rate, its exact one-sided upper bound
+    and whether "P(collision) <= ε" is met at that confidence."""
+    if not certificates:
+        raise ValueError("requirement_table: certificates is empty; expected at least one label")
+    first = next(iter(certificates.values()))
+    level = f"{100 * first.confidence:g} %"
+    rows = [[label, f"{c.collisions:,} of {c.n_paths:,}", f"{_sig(100 * c.collisions / c.n_paths)} %",
+             f"{_sig(100 * c.upper_bound)} %", f"{c.probability:g}", "met" if c.met else "not met"]
+            for label, c in certificates.items()]
+    header = ["", "collisions", "rate", f"upper bound ({level}, one-sided)", "requirement ε",
+              f"P(collision) <= ε at {level}"]
+    return (f"## Requirement: P(collision) <= {first.probability:g}\n\nMet when the exact one-sided "
+            f"Clopper–Pearson upper bound on the collision probability is at most ε: the true probability "
+            f"lies below that bound with probability at least {level}.\n\n" + markdown(header, rows))
