@@ -186,7 +186,7 @@ def mutations(record: dict):
         yield f"iteration={iteration}", {**record, "iteration": iteration}, COMMANDS
 
 
-# every key's variants, nested keys included: the default suite runs every third one (and all
+# every key's variants, nested keys included: the default suite runs every sixth one (and all
 # that some test names), the slow suite all of them; each kept variant goes to the next command
 COVERED_KEYS = ("policy.feedback.gain", "zeta", "optimizer.state.0.exp_avg", "reference.states", "rng.torch",
                 "trainer.best_state.method.zeta", "history.grad_norm.0", "config")
@@ -197,10 +197,10 @@ def _kept(number: int, name: str, stride: int) -> bool:
             or any(name.endswith(":" + key) for key in COVERED_KEYS))
 
 
-@pytest.fixture(scope="module", params=[3, pytest.param(1, marks=pytest.mark.slow)], ids=["third", "all"])
+@pytest.fixture(scope="module", params=[6, pytest.param(1, marks=pytest.mark.slow)], ids=["sixth", "all"])
 def fuzzed(tmp_path_factory, request):
-    """The hostile variants of one tiny run (2 iterations, 64 paths, 20 steps), every third one
-    (``third``) or all (``all``, slow), run by the commands in one subprocess."""
+    """The hostile variants of one tiny run (2 iterations, 64 paths, 20 steps), every sixth one
+    (``sixth``) or all (``all``, slow), run by the commands in one subprocess."""
     from risk_control.training.loop import train
 
     root = tmp_path_factory.mktemp("fuzz")

@@ -241,7 +241,9 @@ def test_sharded_evaluation_counts_equal_one_process(two_ranks):
 TORCHRUN_GRACE_S = 30.0
 
 
-@pytest.mark.parametrize("mode", ["raise", "hang", pytest.param("stop", marks=pytest.mark.slow)])  # stop: 45 s
+# the default suite injects the raise; hang and stop (SIGSTOP, 45 s) end through the same watchdog, under -m slow
+@pytest.mark.parametrize("mode", ["raise", pytest.param("hang", marks=pytest.mark.slow),
+                                  pytest.param("stop", marks=pytest.mark.slow)])
 def test_one_failed_rank_ends_the_job(tmp_path, mode):
     """Rank 1 raises, hangs, or is stopped (SIGSTOP) at iteration 2 while rank 0 waits in a
     collective: the launcher exits non-zero instead of hanging, within the README's bound of the
@@ -317,6 +319,7 @@ def test_torchrun_training_equals_one_process(trained):
     assert len(list((trained["two"] / "tb").glob("events.out.tfevents.*"))) == 1
 
 
+@pytest.mark.slow  # the same run as test_torchrun_training_equals_one_process, through the installed entry point
 def test_torchrun_module_entry_point_equals_one_process(trained):
     """``torchrun --nproc_per_node=2 -m risk_control train``, as the README gives it for an
     installed package, from a folder outside the checkout: the same run as one process."""
@@ -374,7 +377,9 @@ def _train_args(run_dir: Path) -> list[str]:
     return [str(ROOT / "scripts" / "train.py"), *ENDLESS, f"output_dir={run_dir}", f"hydra.run.dir={run_dir}"]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
+# slow: the default suite stops a 2-rank job through the launcher (the next test), which forwards the signal
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_every_rank_stopped_by_a_signal_exits_with_the_shells_status(tmp_path, signum):
     """Both ranks of a 2-process training (started as torchrun starts them: RANK, WORLD_SIZE and
     the master's address in the environment) get the signal torchrun forwards. Each finishes its

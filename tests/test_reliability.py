@@ -283,7 +283,10 @@ def test_sigkill_at_random_moments_then_resume_ends_like_a_straight_run(tmp_path
 
 
 # ----------------------------------------------------------------------- 4. clean stops
-@pytest.mark.parametrize("signum,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+# one handler serves both signals: SIGTERM runs under -m slow
+@pytest.mark.parametrize("signum,code", [(signal.SIGINT, 130),
+                                         pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)],
+                         ids=["SIGINT", "SIGTERM"])
 def test_signal_finishes_the_iteration_checkpoints_and_exits(tmp_path, signum, code):
     """SIGINT / SIGTERM during training: exit 130 / 143 within 30 s; last.pt marks the stop and
     holds k whole iterations; TensorBoard, flushed, has steps 0..k-1. Resuming to k + 1 (for

@@ -144,6 +144,7 @@ def _stage_files(run_dir: Path) -> set[Path]:
             for p in run_dir.glob(pattern)}
 
 
+@pytest.mark.slow   # the default suite stops the study by a signal (the next test), which ends its workers too
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
 def test_killing_the_study_leaves_no_worker_behind(tmp_path):
     """A second ``resume=`` of the running study is one line naming the folder. Then SIGKILL the
