@@ -152,3 +152,12 @@ def test_the_checker_finds_a_planted_violation(tmp_path, planted, expected):
     (root / "policy.py").write_text(source + f"\n\ndef _lazy():\n    {planted}\n")
     (found,) = violations(root / "policy.py", root)
     assert expected in found
+
+
+MAX_LINES = 400  # a module a newcomer reads in one sitting; a longer one is split by concern
+
+
+def test_no_module_is_longer_than_400_lines():
+    """Every module of the package has at most MAX_LINES lines (the offenders are named)."""
+    long = {_module_name(p) or "__init__": n for p in MODULES if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"modules over {MAX_LINES} lines: {long}; split them by concern"

@@ -268,8 +268,7 @@ def export(cfg: DictConfig) -> list[Path]:
                              f"dtype; its numbers are the run's {dtype}" if "pt2" in cfg.formats else "")
     try:
         return export_policy(policy, target, list(cfg.formats), system=checkpoint.system,
-                             control_limits=checkpoint.control_limits,
-                             say=lambda line: print(line, file=sys.stderr))
+                             control_limits=checkpoint.control_limits, say=lambda line: print(line, file=sys.stderr))
     except ValueError as error:  # a feedback that npz or torch.export cannot hold
         raise ConfigError(str(error)) from None
 
