@@ -30,7 +30,7 @@ evaluation:
   chunk_size: 32768
   n_trajectories: 100        # Fig. 2
 
-num_threads: 1               # torch CPU threads per worker (1 is fastest on this 2-core machine); null: torch's default
+num_threads: 1               # torch CPU threads per worker: jobs workers then keep jobs cores busy; null: torch's default
 jobs: 2                      # worker processes, one (system, seed) at a time each; 1: all in this process
 progress: true               # tqdm bars per evaluation (in this process only)
 resume: false                # false | true (latest run of the same size) | a run directory
