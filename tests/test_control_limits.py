@@ -218,7 +218,7 @@ def test_export_applies_and_states_the_limits(tmp_path):
 # ----- the command line ------------------------------------------------------
 def test_train_evaluate_export_with_limits_on_the_command_line(tmp_path):
     """`train system.control_limits=...` records the limits in its checkpoint and log, `evaluate`
-    rebuilds the limited system from the checkpoint, `export` writes them; a bad pair, or a count
+    rebuilds the limited system from the checkpoint, `export` writes and states them; a bad pair, or a count
     that is not the system's m, is refused in one line naming the key."""
     from cli_driver import run_cases
 
@@ -244,6 +244,7 @@ def test_train_evaluate_export_with_limits_on_the_command_line(tmp_path):
     assert any("control limits: ω in [-0.3, 0.3]" in text for text in logs)
     arrays = np.load(tmp_path / "export" / "policy.npz")
     np.testing.assert_allclose(arrays["control_limits"], [[-0.3, 0.3]], rtol=1e-7)
+    assert "clipped into the control limits (u0 in [-0.3, 0.3])" in results["export"]["stderr"]
     for name, key in (("bad", "system.control_limits=[[0.3, -0.3]]"), ("count", "system.control_limits=[[-1, 1]]")):
         lines = results[name]["stderr"].strip().splitlines()
         assert results[name]["code"] == 1 and len(lines) == 1, results[name]["stderr"]

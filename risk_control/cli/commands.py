@@ -247,7 +247,7 @@ def export(cfg: DictConfig) -> list[Path]:
     from ``policy=`` (``--config-dir``), as for evaluation."""
     from ..config import registry
     from ..config.builders import checkpoint_policy
-    from ..io.export import export_policy
+    from ..io.export import export_note, export_policy
 
     check(cfg, EXPORT_SCHEMA)
     if cfg.checkpoint is None:
@@ -262,10 +262,7 @@ def export(cfg: DictConfig) -> list[Path]:
     run_dir = run_directory(checkpoint.path)
     target = Path(cfg.output_dir) if cfg.output_dir else (run_dir or Path(checkpoint.path).parent) / "export"
     make_run_dir(target.parent, "output_dir")  # the folder itself is made only whole, by export_policy
-    dtype = str(policy.feedforward.dtype).removeprefix("torch.")
-    _state["export_note"] = (f"note: policy.pt2 takes t (N,) and x (N, {policy.reference.shape[1]}) in float32 or "
-                             f"float64 and returns u = program(t, x) (N, {policy.feedforward.shape[1]}) in their "
-                             f"dtype; its numbers are the run's {dtype}" if "pt2" in cfg.formats else "")
+    _state["export_note"] = export_note(policy, list(cfg.formats), checkpoint.control_limits)
     try:
         return export_policy(policy, target, list(cfg.formats), system=checkpoint.system,
                              control_limits=checkpoint.control_limits, say=lambda line: print(line, file=sys.stderr))

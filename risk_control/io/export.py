@@ -58,7 +58,7 @@ from torch import Tensor, nn
 
 from ..errors import WriteError
 from ..policy import Policy
-from ..systems.limits import check_control_limits
+from ..systems.limits import check_control_limits, limits_text
 from .atomic import fsync_directory, process_runs
 from .checkpoint import non_finite_entries
 
@@ -172,6 +172,19 @@ def export_policy(policy: Policy, directory: str | Path, formats=FORMATS, *, sys
         blobs["policy.npz"] = buffer.getvalue()
     _replace_folder(directory, blobs, say)
     return [directory / name for name in blobs]
+
+
+def export_note(policy: Policy, formats, control_limits=None) -> str:
+    """The line the export command prints after the files: how to call policy.pt2 (shapes and
+    dtypes) and, for a system with limits, that u comes clipped into them; empty without pt2."""
+    if "pt2" not in formats:
+        return ""
+    n, m = policy.reference.shape[1], policy.feedforward.shape[1]
+    dtype = str(policy.feedforward.dtype).removeprefix("torch.")
+    limits = check_control_limits(control_limits, m, "export: control_limits")
+    clipped = "" if limits is None else f", clipped into the control limits ({limits_text(limits)})"
+    return (f"note: policy.pt2 takes t (N,) and x (N, {n}) in float32 or float64 and returns u = program(t, x) "
+            f"(N, {m}) in their dtype{clipped}; its numbers are the run's {dtype}")
 
 
 def _is_export_file(path: Path) -> bool:
