@@ -42,6 +42,7 @@ from ..evaluation import (
     SEED_OFFSET,
     TAIL_ALPHA,
     certify,
+    closest_quantiles,
     evaluate_policy,
     format_collision,
     inflation_table,
@@ -171,8 +172,11 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
     collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
     costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
     wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
+    nearest = None if local.closest_values is None else \
+        comm.all_gather(local.closest_values.to(comm.device)).to("cpu", torch.float64)
     return dataclasses.replace(
         local, n_paths=n_paths, start=0, wall_time_s=wall, costs=costs.float() if keep_costs else None,
+        closest=None if nearest is None else closest_quantiles(nearest), closest_values=nearest,
         **summary_fields(costs, collisions, common["risk"], local.collision_rate.confidence))
 
 

@@ -29,7 +29,7 @@ from ..policy import Policy
 from ..risk import Expectation, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
 from ..systems.base import System
-from .statistics import Interval, as_count, summary_fields
+from .statistics import Interval, as_count, closest_quantiles, summary_fields
 
 __all__ = ["SEED_OFFSET", "EvaluationResult", "simulation_threads", "default_workers", "chunk_rollouts",
            "evaluate_policy", "inflation_sweep", "sample_trajectories", "TAIL_ALPHA", "TAIL_LIMIT", "tail_indices",
@@ -58,6 +58,8 @@ class EvaluationResult:
     wall_time_s: float
     start: int = 0
     scheme: str = "euler"
+    closest: dict[str, float] | None = None  # CLOSEST_QUANTILES of the paths' closest approach to a disc, in radii
+    closest_values: Tensor | None = None     # (n_paths,) those closest approaches, float64 on CPU, when keep_costs
 
     def to_dict(self) -> dict:
         """JSON-ready (plain floats, ints, strings), without the costs."""
@@ -67,6 +69,7 @@ class EvaluationResult:
             "collision_rate": self.collision_rate.to_dict(), "mean_cost": self.mean_cost.to_dict(),
             "risk_name": self.risk_name, "risk": self.risk.to_dict(), "cvar_05": self.cvar_05.to_dict(),
             "quantiles": dict(self.quantiles), "wall_time_s": self.wall_time_s,
+            **({"closest": dict(self.closest)} if self.closest is not None else {}),
         }
 
     @classmethod
@@ -77,7 +80,8 @@ class EvaluationResult:
                    collisions=data["collisions"], collision_rate=interval("collision_rate"),
                    mean_cost=interval("mean_cost"), risk_name=data["risk_name"], risk=interval("risk"),
                    cvar_05=interval("cvar_05"), quantiles=dict(data["quantiles"]), costs=None,
-                   wall_time_s=data["wall_time_s"], start=data.get("start", 0), scheme=data.get("scheme", "euler"))
+                   wall_time_s=data["wall_time_s"], start=data.get("start", 0), scheme=data.get("scheme", "euler"),
+                   closest=dict(data["closest"]) if data.get("closest") is not None else None)
 
 
 @contextmanager
@@ -110,7 +114,8 @@ def default_workers(device: torch.device | str) -> int:
 
 
 def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, chunk_size: int, start: int = 0,
-                   scheme: str = "euler", workers: int | None = None) -> Iterator[tuple[int, int, Rollout]]:
+                   scheme: str = "euler", workers: int | None = None,
+                   closest: bool = False) -> Iterator[tuple[int, int, Rollout]]:
     """Yield (lo, hi, the rollout of noise paths start+lo .. start+hi of stream ``seed``) over
     [0, n_paths), chunk by chunk and in order, under ``torch.no_grad``.
 
@@ -121,6 +126,7 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
     shorter last chunk. Elsewhere (CUDA, whose caching allocator reuses the memory anyway), one
     worker thread draws the next chunk while the device simulates. A path's costs depend on (seed, its index) only,
     never on the workers or the chunking. An early exit (break, an error, Ctrl-C) cancels the chunks not yet begun.
+    ``closest``: each rollout also holds the paths' closest approach to a disc (:func:`fast_rollout`).
     """
     workers = default_workers(system.device) if workers is None else workers
     if not is_int(workers) or workers < 1:
@@ -132,7 +138,7 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
     if torch.device(system.device).type != "cpu":
         with torch.no_grad():
             for lo, hi, dw in source.chunks(n_paths, chunk_size, offset=start, prefetch=True, **draw):
-                yield lo, hi, fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo)
+                yield lo, hi, fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo, closest=closest)
         return
     free: list[Tensor] = []  # the buffers no worker holds; list.pop and append are atomic
 
@@ -146,7 +152,7 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
         else:
             source.increments(start + lo, start + hi, **draw, out=dw)
         with torch.no_grad():
-            rollout = fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo)
+            rollout = fast_rollout(system, policy, dw, scheme=scheme, chunk_size=hi - lo, closest=closest)
         free.append(dw)
         return rollout
 
@@ -175,7 +181,8 @@ def chunk_rollouts(system: System, policy: Policy, *, n_paths: int, seed: int, c
 def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000, seed: int,
                     chunk_size: int = 65536, risk: RiskMeasure | None = None, scheme: str = "euler",
                     keep_costs: bool = True, progress: bool = False, start: int = 0,
-                    confidence: float = 0.95, batches: int = 20, workers: int | None = None) -> EvaluationResult:
+                    confidence: float = 0.95, batches: int = 20, workers: int | None = None,
+                    closest: bool = True) -> EvaluationResult:
     """Simulate paths ``start .. start + n_paths`` of noise stream ``seed`` and summarise them.
 
     Runs under ``torch.no_grad`` in chunks of ``chunk_size`` paths, so the working
@@ -183,7 +190,10 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
     The noise of a path depends on (seed, path index) only, so the result does not
     depend on ``chunk_size`` or on ``workers`` (the simulating threads of
     :func:`chunk_rollouts`). ``risk`` defaults to the expectation; ``cvar_05`` is
-    reported whatever it is. ``progress`` shows a tqdm bar that disappears when done.
+    reported whatever it is. ``progress`` shows a tqdm bar that disappears when done. ``closest``
+    (a system with discs) also summarises each path's closest approach to a disc, in radii: the
+    lower quantiles of :data:`~risk_control.evaluation.statistics.CLOSEST_QUANTILES`, the tail of
+    the runs that come nearest to an obstacle, which exists even where no path collides.
     """
     n_paths, chunk_size = as_count("n_paths", n_paths), as_count("chunk_size", chunk_size)
     start = as_count("start", start)
@@ -192,21 +202,27 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
                          f"got n_paths={n_paths}, chunk_size={chunk_size}, start={start}")
     risk = Expectation() if risk is None else risk
     costs = torch.empty(n_paths, dtype=torch.float64)
+    closest = closest and system.obstacles is not None and system.obstacles.radii.numel() > 0
+    nearest = torch.empty(n_paths, dtype=torch.float64) if closest else None
     collisions = 0
     began = time.perf_counter()
     bar = tqdm(total=n_paths, unit="path", unit_scale=True, leave=False, disable=not progress, desc="evaluate")
     with bar:
         for lo, hi, rollout in chunk_rollouts(system, policy, n_paths=n_paths, seed=seed, chunk_size=chunk_size,
-                                              start=start, scheme=scheme, workers=workers):
+                                              start=start, scheme=scheme, workers=workers, closest=closest):
             costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
+            if nearest is not None:
+                nearest[lo:hi] = rollout.closest.to("cpu", torch.float64)
             collisions += int(rollout.collided.sum())
             bar.update(hi - lo)
     wall = time.perf_counter() - began
     return EvaluationResult(
-        n_paths=n_paths, seed=seed, inflation=system.obstacles.inflation,
+        n_paths=n_paths, seed=seed, inflation=system.obstacles.inflation if system.obstacles is not None else 0.0,
         **summary_fields(costs, collisions, risk, confidence, batches),
         costs=costs.to(torch.float32) if keep_costs else None,
         wall_time_s=wall, start=start, scheme=scheme,
+        closest=closest_quantiles(nearest) if nearest is not None else None,
+        closest_values=nearest if keep_costs else None,
     )
 
 

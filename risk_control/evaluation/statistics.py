@@ -18,7 +18,8 @@ from ..checks import is_int, is_real, non_finite
 from ..risk import CVaR, RiskMeasure
 
 __all__ = ["QUANTILES", "Interval", "Certificate", "as_count", "student_t_quantile", "collision_interval",
-           "collision_upper_bound", "certify", "mean_interval", "risk_interval", "quantiles", "summary_fields"]
+           "collision_upper_bound", "certify", "mean_interval", "risk_interval", "quantiles", "summary_fields",
+           "CLOSEST_QUANTILES", "closest_quantiles"]
 
 QUANTILES = {"q50": 0.50, "q90": 0.90, "q95": 0.95, "q99": 0.99, "q999": 0.999}
 
@@ -196,15 +197,27 @@ def risk_interval(costs: Tensor, risk: RiskMeasure, confidence: float = 0.95, ba
     return Interval(estimate, estimate - half, estimate + half, confidence)
 
 
-def quantiles(sorted_costs: Tensor) -> dict[str, float]:
-    """Linear-interpolation quantiles (numpy's default) of a sorted vector; no size limit."""
+def quantiles(sorted_costs: Tensor, levels: dict[str, float] = QUANTILES) -> dict[str, float]:
+    """Linear-interpolation quantiles (numpy's default) of a sorted vector at ``levels`` (name ->
+    probability); no size limit."""
     n, out = sorted_costs.numel(), {}
-    for key, q in QUANTILES.items():
+    for key, q in levels.items():
         pos = q * (n - 1)
         i = min(int(math.floor(pos)), n - 1)
         j = min(i + 1, n - 1)
         out[key] = float(sorted_costs[i] + (pos - i) * (sorted_costs[j] - sorted_costs[i]))
     return out
+
+
+# The lower tail of the paths' closest approach to a disc (in radii): its minimum over all paths,
+# then the 0.01 %, 0.1 %, 1 %, 5 % and 50 % quantiles: the runs that come closest to an obstacle.
+CLOSEST_QUANTILES = {"min": 0.0, "q0.01%": 1e-4, "q0.1%": 1e-3, "q1%": 0.01, "q5%": 0.05, "q50%": 0.5}
+
+
+def closest_quantiles(closest: Tensor) -> dict[str, float]:
+    """The quantiles of :data:`CLOSEST_QUANTILES` of the paths' closest approaches (N,) (numpy's
+    linear interpolation): a path whose value is below 1 entered a disc."""
+    return quantiles(torch.sort(_samples(closest, "closest_quantiles: closest", 1)).values, CLOSEST_QUANTILES)
 
 
 def summary_fields(costs: Tensor, collisions: int, risk: RiskMeasure, confidence: float = 0.95,

@@ -46,8 +46,16 @@ def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-TABLE_ROWS = ("paths", "seed", "obstacles", "collisions", "collision % [95% CI]", "mean cost [CI]",
+TABLE_ROWS = ("paths", "seed", "obstacles", "collisions", "collision % [95% CI]",
+              "closest to a disc, r: min / q0.1% / q5%", "mean cost [CI]",
               "risk measure", "ρ(J) [CI]", "CVaR_0.05 [CI]", "q50", "q90", "q95", "q99", "q99.9", "wall time (s)")
+
+
+def format_closest(closest: dict[str, float] | None) -> str:
+    """The paths' closest approach to a disc (radii; < 1 entered it): "0.912 / 1.08 / 1.21", or "–"."""
+    if closest is None:
+        return "–"
+    return " / ".join(f"{closest[key]:.3g}" for key in ("min", "q0.1%", "q5%"))
 
 
 def _pct(inflation: float) -> str:
@@ -65,7 +73,8 @@ def markdown_table(results: dict[str, EvaluationResult]) -> str:
     for res in results.values():
         q = res.quantiles
         values = [f"{res.n_paths:,}", str(res.seed), _pct(res.inflation), f"{res.collisions:,}",
-                  format_collision(res.collision_rate), format_interval(res.mean_cost), res.risk_name,
+                  format_collision(res.collision_rate), format_closest(res.closest), format_interval(res.mean_cost),
+                  res.risk_name,
                   format_interval(res.risk), format_interval(res.cvar_05),
                   *(f"{q[k]:.4g}" for k in ("q50", "q90", "q95", "q99", "q999")), f"{res.wall_time_s:.1f}"]
         for name, value in zip(names, values):

@@ -26,6 +26,8 @@ class Rollout:
     costs: (N,) J per path, including the policy penalty c_v∫|v|² + c_λ|λ|².
     running: (N,) ∫ f dt; terminal: (N,) g(X_T); collided: (N,) bool, any grid time.
     states: (S+1, N, n) and controls: (S, N, m) when ``keep_states``.
+    closest: (N,) each path's closest approach to a disc over the grid times t_0..t_S, in radii
+    (min over k of ``obstacles.clearance``: < 1 inside a disc), when the fast rollout is asked for it.
     """
 
     costs: Tensor
@@ -34,6 +36,7 @@ class Rollout:
     collided: Tensor
     states: Tensor | None = None
     controls: Tensor | None = None
+    closest: Tensor | None = None
 
     def detach(self) -> "Rollout":
         d = lambda t: None if t is None else t.detach()  # noqa: E731
@@ -45,8 +48,9 @@ class Rollout:
         """One rollout of the paths of ``parts`` (path blocks or chunks), in order; states are not kept."""
         if len(parts) == 1:
             return parts[0]
+        closest = None if parts[0].closest is None else torch.cat([r.closest for r in parts])
         return Rollout(*(torch.cat([getattr(r, name) for r in parts])
-                         for name in ("costs", "running", "terminal", "collided")))
+                         for name in ("costs", "running", "terminal", "collided")), closest=closest)
 
 
 def check_inputs(system: System, policy: Policy, noise: Tensor, scheme: str) -> None:

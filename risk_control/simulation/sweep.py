@@ -24,6 +24,7 @@ from torch import Tensor
 from ..checks import is_int
 from ..policy import Policy
 from ..systems.base import System
+from ..systems.obstacles import ClosestApproach
 from .noise import chunk_bounds
 from .scheme import additive_diffusions, diffusion_term, euler_step
 from .sde import Rollout, check_inputs
@@ -107,7 +108,8 @@ class Sweep:
     """What the forward sweep leaves: states (S+1, n, N), or only x_S as (1, n, N);
     controls (S, m, N) (the saturated ones) and ∂_x f (S of (n, N)) when kept; Σ_k f_k (N,);
     collisions at t_0..t_{S−1} (N,); with control limits and ``keep``, the saturation's
-    derivative at each control (S, m, N), 1 inside the box and 0 outside."""
+    derivative at each control (S, m, N), 1 inside the box and 0 outside; with ``closest``, the
+    tracker of each path's closest approach to a disc at t_0..t_{S−1} (finish adds t_S)."""
 
     states: Tensor
     controls: Tensor | None
@@ -115,6 +117,7 @@ class Sweep:
     running: Tensor
     collided: Tensor
     masks: Tensor | None = None
+    closest: "ClosestApproach | None" = None
 
 
 class _Views:
@@ -128,8 +131,9 @@ class _Views:
 
 
 def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, methods: Methods,
-                  keep: bool, gains: Tensor | None) -> Sweep:
-    """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs.
+                  keep: bool, gains: Tensor | None, closest: bool = False) -> Sweep:
+    """The Euler/Milstein sweep under no_grad; ``keep`` stores what the adjoint sweep needs;
+    ``closest`` tracks each path's smallest disc clearance (a system with obstacles only).
 
     ``gains``: ``policy.gain_schedule()`` (detached: Λ (m, n) or Λ(t_k) (S, m, n)), applied by one
     fused matrix product per step; None calls the policy's feedback module at every step.
@@ -156,6 +160,9 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
     running, scratch = noise.new_zeros(n_paths), noise.new_empty(n_paths)
     deviation = noise.new_empty(n, n_paths)  # reused: a fresh (n, N) tensor per step costs its page faults
     collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
+    with_discs = system.obstacles is not None and system.obstacles.radii.numel() > 0
+    nearest = system.obstacles.closest_approach(n_paths, noise) if closest and with_discs else None
+    coordinates = _coordinates(system)
     # each buffer's views are taken once (the ping-pong pair up front), not op by op at every step
     pair = None if keep else (_Views(states[0]), _Views(states[1]))
     views = (lambda k: pair[k % 2]) if pair else (lambda k: _Views(states[k]))
@@ -182,6 +189,8 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
             cost, hit = system.running_cost(t, x.paths, u_t, policy.reference[k]), system.collides(x.paths)
         running += cost
         collided |= hit
+        if nearest is not None:
+            nearest.update(*coordinates(x))
         nxt = views(k + 1)
         # the scheme's step: b Δt, then + x (a fused alpha-add would round once, not twice), then the noise
         if methods.drift_columns is not None:  # per component: no (n, N) temporaries
@@ -195,7 +204,20 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
             nxt.rows += diffusion_term(system, t, x.paths, noise[k], scheme, dt).T
         x = nxt
     return Sweep(states if keep else states[steps % 2][None], controls if keep else None,
-                  cost_grads, running, collided, masks)
+                  cost_grads, running, collided, masks, nearest)
+
+
+def _coordinates(system: System) -> Callable[[_Views], tuple[Tensor, Tensor]]:
+    """The position (p_x, p_y) of a state buffer's paths as two vectors (N,): the buffer's own rows
+    where the system keeps the default :meth:`~risk_control.systems.base.System.position`."""
+    if type(system).position is System.position:
+        i, j = system.position_indices
+        return lambda views: (views.components[i], views.components[j])
+
+    def columns(views: _Views) -> tuple[Tensor, Tensor]:
+        position = system.position(views.paths)
+        return position[..., 0], position[..., 1]
+    return columns
 
 
 def finish(system: System, policy: Policy, sweep: Sweep) -> Rollout:
@@ -205,7 +227,12 @@ def finish(system: System, policy: Policy, sweep: Sweep) -> Rollout:
     running = sweep.running * system.dt
     terminal = system.terminal_cost(x_final, policy.reference[-1])
     penalty = policy.regularization(system.feedforward_weight, system.gain_weight).detach()
-    return Rollout(costs=running + terminal + penalty, running=running, terminal=terminal, collided=collided)
+    closest = None
+    if sweep.closest is not None:  # the last state too, as the collision flags count it
+        sweep.closest.update(*_coordinates(system)(_Views(sweep.states[-1])))
+        closest = sweep.closest.value()
+    return Rollout(costs=running + terminal + penalty, running=running, terminal=terminal, collided=collided,
+                   closest=closest)
 
 
 def path_blocks(system: System, n_paths: int, chunk_size: int | None) -> list[slice]:
@@ -218,17 +245,20 @@ def path_blocks(system: System, n_paths: int, chunk_size: int | None) -> list[sl
 
 
 def fast_rollout(system: System, policy: Policy, noise: Tensor, scheme: str = "euler", *,
-                 chunk_size: int | None = None) -> Rollout:
+                 chunk_size: int | None = None, closest: bool = False) -> Rollout:
     """Forward-only simulation of the paths whose increments are ``noise`` (S, N, d).
 
     The same costs (N,) and collision flags (N,) as :func:`simulate` (up to float
     rounding), without autograd and in O(chunk) memory; states are not kept.
-    ``chunk_size`` paths go through at once (default: a cache-sized block).
+    ``chunk_size`` paths go through at once (default: a cache-sized block). ``closest``
+    (a system with obstacles) also returns each path's closest approach to a disc
+    (``Rollout.closest``, in radii, over every grid time).
     """
     check_inputs(system, policy, noise, scheme)
     methods = Methods.of(system)
     with torch.no_grad():
         gains = policy.gain_schedule()
         return Rollout.concatenate([finish(system, policy, forward_sweep(system, policy, noise[:, block], scheme,
-                                                                         methods, keep=False, gains=gains))
+                                                                         methods, keep=False, gains=gains,
+                                                                         closest=closest))
                                     for block in path_blocks(system, noise.shape[1], chunk_size)])

@@ -154,9 +154,44 @@ class Obstacles(nn.Module):
         """Smallest ``distance / radius`` over the discs, shape (...,): > 1 is collision-free."""
         return self._normalised_sq_distance(position).min(-1).values.sqrt()
 
+    def closest_approach(self, n_paths: int, like: Tensor) -> "ClosestApproach":
+        """A tracker of each of ``n_paths`` paths' closest approach to a disc (see :class:`ClosestApproach`)."""
+        return ClosestApproach(self, n_paths, like)
+
     def wall_gap(self, position: Tensor) -> Tensor:
         """``y_max − |p_y|`` of shape (...,): > 0 is inside the corridor."""
         return self.y_max - position[..., 1].abs()
 
     def extra_repr(self) -> str:
         return f"n_discs={self.radii.numel()}, y_max={self.y_max}, margin={self.margin}, inflation={self.inflation}"
+
+
+class ClosestApproach:
+    """Each path's smallest ``|p − c_j| / r_j`` over the positions it is shown, for every disc j.
+
+    :meth:`update` takes the positions of all paths as two coordinate vectors (N,) and keeps, per
+    disc, the running minimum of ``(p_x − c_x)² + (p_y − c_y)²`` (five in-place vector operations
+    a disc, no (N, J, 2) temporaries); :meth:`value` divides by r_j² once and takes the square root
+    of the smallest. Dividing by a positive constant and taking the minimum commute, so the value
+    is the minimum over the positions of :meth:`Obstacles.clearance`, formed as
+    :meth:`Obstacles.coordinate_terms` forms its d² (below 1 exactly where a position is inside).
+    """
+
+    def __init__(self, obstacles: Obstacles, n_paths: int, like: Tensor):
+        self.discs = list(zip(obstacles.centers[:, 0].tolist(), obstacles.centers[:, 1].tolist(),
+                              (obstacles.effective_radii**2).tolist()))
+        self.nearest = like.new_full((len(self.discs), n_paths), float("inf"))
+        self.dx, self.dy = like.new_empty(n_paths), like.new_empty(n_paths)
+
+    def update(self, px: Tensor, py: Tensor) -> None:
+        for j, (cx, cy, _) in enumerate(self.discs):
+            dx, dy = torch.sub(px, cx, out=self.dx), torch.sub(py, cy, out=self.dy)
+            dx.mul_(dx).addcmul_(dy, dy)
+            torch.minimum(self.nearest[j], dx, out=self.nearest[j])
+
+    def value(self) -> Tensor:
+        """(N,): min over the discs and the positions shown of |p − c_j| / r_j (inf without discs)."""
+        if not self.discs:
+            return self.nearest.new_full(self.nearest.shape[1:], float("inf"))
+        r2 = self.nearest.new_tensor([r2 for *_, r2 in self.discs])
+        return (self.nearest / r2[:, None]).min(0).values.sqrt()
