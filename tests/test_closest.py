@@ -45,9 +45,10 @@ def test_quantiles_are_numpys_and_do_not_depend_on_the_chunking():
     """evaluate_policy's closest quantiles equal numpy's linear quantiles of the per-path values,
     whatever the chunk size and the number of worker threads; the table shows min / q0.1% / q5%."""
     system, policy = _problem()
-    results = [evaluate_policy(system, policy, n_paths=3000, seed=5, chunk_size=c, workers=w)
+    results = [evaluate_policy(system, policy, n_paths=3000, seed=5, chunk_size=c, workers=w, closest=True)
                for c, w in ((3000, 1), (700, 2))]
     assert results[0].closest == results[1].closest
+    assert evaluate_policy(system, policy, n_paths=300, seed=5).closest is None  # only when asked
     values = results[0].closest_values.numpy()
     for key, q in CLOSEST_QUANTILES.items():
         assert results[0].closest[key] == pytest.approx(float(np.quantile(values, q)), rel=1e-12, abs=0.0), key
@@ -62,6 +63,6 @@ def test_quantiles_are_numpys_and_do_not_depend_on_the_chunking():
 def test_a_system_without_discs_has_no_closest_approach():
     system, policy = _problem()
     free = system.with_obstacles(None)
-    result = evaluate_policy(free, policy, n_paths=200, seed=5, chunk_size=200)
+    result = evaluate_policy(free, policy, n_paths=200, seed=5, chunk_size=200, closest=True)
     assert result.closest is None and result.closest_values is None and "closest" not in result.to_dict()
     assert "| closest to a disc, r: min / q0.1% / q5% | – |" in markdown_table({"a": result})

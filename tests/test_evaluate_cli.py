@@ -121,6 +121,9 @@ def test_a_requirement_is_certified_in_results_json_and_md(tmp_path, runs, capsy
         certificate = entry["requirement"]
         assert certificate["upper_bound"] == collision_upper_bound(hits, n) and certificate["probability"] == 0.9
         assert certificate["met"] == (certificate["upper_bound"] <= 0.9) and certificate["rate"] == hits / n
+        closest = entry["evaluation"]["closest"]  # on by default in the command: the approach's lower tail
+        assert list(closest) == ["min", "q0.01%", "q0.1%", "q1%", "q5%", "q50%"]
+        assert (closest["min"] >= 1.0 or hits > 0) and sorted(closest.values()) == list(closest.values())
     assert json.loads((tmp_path / "results.json").read_text())["results"]["tail"]["requirement"] == \
         results["tail"]["requirement"]
     assert "## Requirement: P(collision) <= 0.9" in (tmp_path / "results.md").read_text()

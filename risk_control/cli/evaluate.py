@@ -157,7 +157,8 @@ def unique_labels(labels: list[str], files: list[str]) -> list[str]:
     return out
 
 
-def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_costs: bool = True, **common):
+def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_costs: bool = True,
+                    closest: bool = False, **common):
     """``evaluate_policy`` over paths 0..n_paths-1; under torchrun each rank simulates its shard.
 
     The collision count is all-reduced and the costs gathered, so every statistic is over all
@@ -165,10 +166,11 @@ def _evaluate_paths(comm: Communicator, system, policy, *, n_paths: int, keep_co
     rounded to float32 (the statistics to ~1e-7 relative) for a float64 one.
     """
     if not comm.distributed:
-        return evaluate_policy(system, policy, n_paths=n_paths, keep_costs=keep_costs, **common)
+        return evaluate_policy(system, policy, n_paths=n_paths, keep_costs=keep_costs, closest=closest, **common)
     start, stop = comm.shard(n_paths)
     # the ranks share the machine's cores already: each simulates on one worker of its own
-    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, workers=1, **common)
+    local = evaluate_policy(system, policy, n_paths=stop - start, start=start, keep_costs=True, workers=1,
+                            closest=closest, **common)
     collisions = int(comm.all_reduce_sum_(torch.tensor([local.collisions], device=comm.device))[0])
     costs = comm.all_gather(local.costs.to(comm.device)).to("cpu", torch.float64)
     wall = float(comm.all_reduce_max(torch.tensor([local.wall_time_s], dtype=torch.float64, device=comm.device))[0])
@@ -231,7 +233,8 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
             line = f"evaluating {label} ({record.path}) on {int(cfg.n_paths):,} fresh paths, seed {seed}"
             print(line, file=sys.stderr)
             file_log(line)
-        result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths), **common)
+        result = _evaluate_paths(comm, parts.system, parts.policy, n_paths=int(cfg.n_paths),
+                                 closest=bool(cfg.get("closest", True)), **common)
         # as inflation_sweep, shard by shard: the same noise at every inflation
         sweep = [_evaluate_paths(comm, parts.system.inflated(p),
                                  parts.policy, n_paths=int(cfg.inflation_n_paths), keep_costs=False, **common)

@@ -172,6 +172,7 @@ EVALUATE_SCHEMA = Node({
     "inflation_n_paths": Int(MIN_EVALUATION_PATHS),
     "n_trajectories": Int(0),
     "requirement": Real(0.0, 1.0, lo_open=True, hi_open=True, nullable=True, required=False),
+    "closest": Bool(required=False),
     "output_dir": Text(),
     "distributed": _TIMEOUT,  # as for training
 })

@@ -182,7 +182,7 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
                     chunk_size: int = 65536, risk: RiskMeasure | None = None, scheme: str = "euler",
                     keep_costs: bool = True, progress: bool = False, start: int = 0,
                     confidence: float = 0.95, batches: int = 20, workers: int | None = None,
-                    closest: bool = True) -> EvaluationResult:
+                    closest: bool = False) -> EvaluationResult:
     """Simulate paths ``start .. start + n_paths`` of noise stream ``seed`` and summarise them.
 
     Runs under ``torch.no_grad`` in chunks of ``chunk_size`` paths, so the working
@@ -193,7 +193,8 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
     reported whatever it is. ``progress`` shows a tqdm bar that disappears when done. ``closest``
     (a system with discs) also summarises each path's closest approach to a disc, in radii: the
     lower quantiles of :data:`~risk_control.evaluation.statistics.CLOSEST_QUANTILES`, the tail of
-    the runs that come nearest to an obstacle, which exists even where no path collides.
+    the runs that come nearest to an obstacle, which exists even where no path collides. It
+    costs a running minimum per disc at every step (the sweep takes up to ~1.8× as long).
     """
     n_paths, chunk_size = as_count("n_paths", n_paths), as_count("chunk_size", chunk_size)
     start = as_count("start", start)
