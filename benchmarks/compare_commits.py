@@ -10,7 +10,8 @@ rate ratio (> 1: this checkout is faster). The probe uses only the top-level pub
 so it runs against any commit that has them:
 
 - ``gradient N``: one adjoint gradient (``weighted_gradient``) of Astrobee, float32, S = 200;
-- ``evaluation``: ``evaluate_policy`` on 2¹⁸ fresh paths;
+- ``evaluation``: ``evaluate_policy`` on 2¹⁸ fresh paths, after a first call on 1024 (whose
+  imports and allocations are not the simulation's rate);
 - ``trainer``: the seconds per GDA iteration of ``train`` on the unicycle at N = 512 (what
   the training loop itself costs around the gradient), from the run's own iteration times.
 """
@@ -51,6 +52,7 @@ for n_paths in (4096, 32768):
         best = min(best, time.perf_counter() - began)
     out[f"gradient {n_paths}"] = n_paths * steps / best / 1e6
     del noise
+evaluate_policy(system, policy, n_paths=1024, seed=1, keep_costs=False)  # first-call costs (imports) out of the timing
 began = time.perf_counter()
 evaluate_policy(system, policy, n_paths=2**18, seed=1, keep_costs=False)
 out["evaluation"] = 2**18 * steps / (time.perf_counter() - began) / 1e6
