@@ -203,8 +203,7 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
                          f"got n_paths={n_paths}, chunk_size={chunk_size}, start={start}")
     risk = Expectation() if risk is None else risk
     costs = torch.empty(n_paths, dtype=torch.float64)
-    closest = closest and system.obstacles is not None and system.obstacles.radii.numel() > 0
-    nearest = torch.empty(n_paths, dtype=torch.float64) if closest else None
+    nearest = None  # the closest approaches, once the sweep gives them (it does where there are discs)
     collisions = 0
     began = time.perf_counter()
     bar = tqdm(total=n_paths, unit="path", unit_scale=True, leave=False, disable=not progress, desc="evaluate")
@@ -212,7 +211,8 @@ def evaluate_policy(system: System, policy: Policy, *, n_paths: int = 1_000_000,
         for lo, hi, rollout in chunk_rollouts(system, policy, n_paths=n_paths, seed=seed, chunk_size=chunk_size,
                                               start=start, scheme=scheme, workers=workers, closest=closest):
             costs[lo:hi] = rollout.costs.to("cpu", torch.float64)
-            if nearest is not None:
+            if rollout.closest is not None:
+                nearest = torch.empty(n_paths, dtype=torch.float64) if nearest is None else nearest
                 nearest[lo:hi] = rollout.closest.to("cpu", torch.float64)
             collisions += int(rollout.collided.sum())
             bar.update(hi - lo)

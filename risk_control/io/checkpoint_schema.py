@@ -283,12 +283,12 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
         raise Bad("config.scenarios.scheme", f"is {scheme!r}; expected one of {', '.join(SCHEMES)}")
     if "horizon" in record:
         number(record["horizon"], "horizon", positive=True)
-    if "control_limits" in record:
+    _policy(record["policy"], "policy", sizes)
+    if "control_limits" in record:  # one pair per control of the policy just checked
         try:
             check_control_limits(record["control_limits"], int(record["policy"]["feedforward"].shape[1]))
-        except (ValueError, TypeError, KeyError, AttributeError, IndexError) as error:
+        except ValueError as error:
             raise Bad("control_limits", str(error).removeprefix("control_limits ")) from None
-    _policy(record["policy"], "policy", sizes)
     if sizes.steps is None:
         sizes.steps = int(record["policy"]["feedforward"].shape[0])
     if "last_policy" in record:

@@ -162,7 +162,7 @@ def forward_sweep(system: System, policy: Policy, noise: Tensor, scheme: str, me
     collided = torch.zeros(n_paths, dtype=torch.bool, device=noise.device)
     with_discs = system.obstacles is not None and system.obstacles.radii.numel() > 0
     nearest = system.obstacles.closest_approach(n_paths, noise) if closest and with_discs else None
-    coordinates = _coordinates(system)
+    coordinates = _coordinates(system) if nearest is not None else None
     # each buffer's views are taken once (the ping-pong pair up front), not op by op at every step
     pair = None if keep else (_Views(states[0]), _Views(states[1]))
     views = (lambda k: pair[k % 2]) if pair else (lambda k: _Views(states[k]))
