@@ -21,7 +21,7 @@ progress: true           # tqdm progress bars
 inflations: [0.0, 0.05, 0.10, 0.15, 0.20]   # obstacle inflation sweep (docs/method.md §6); [] skips it
 inflation_n_paths: 100000                   # fresh paths per inflation level
 n_trajectories: 100      # sample trajectories drawn per checkpoint
-requirement: null        # ε in (0, 1): certify P(collision) <= ε at 95 % (exact one-sided Clopper–Pearson bound)
+requirement: null        # ε in (0, 1): certify P(collision) <= ε at 95 % (exact one-sided Clopper–Pearson bound); null: a checkpoint trained under constraint=collision is certified against its own constraint.probability
 closest: true            # each path's closest approach to a disc (its tail, in radii); false: ~1.8x faster simulation
 
 output_dir: ${hydra:runtime.output_dir}

@@ -1,5 +1,5 @@
 # Training: python scripts/train.py [group=option ...] [key=value ...]
-#   groups: system, policy, risk, optimizer, algorithm, scenarios, logging, experiment
+#   groups: system, policy, risk, optimizer, algorithm, scenarios, logging, constraint, experiment
 #   e.g.   python scripts/train.py system=astrobee risk=cvar risk.alpha=0.05 algorithm.gamma=1e-8
 #          python scripts/train.py -m risk.alpha=1,0.2,0.05
 defaults:
@@ -11,6 +11,7 @@ defaults:
   - algorithm: gda
   - scenarios: default
   - logging: default
+  - constraint: null     # collision: at most constraint.probability of paths may collide (conf/constraint/)
   - experiment: null     # a preset from conf/experiment/, applied last
 
 # The deterministic reference solve (σ = 0, λ = 0) that gives v_ref and x_ref:
@@ -56,7 +57,7 @@ hydra:
       == Configuration groups ==
       Compose your configuration from those groups (group=option)
 
-      ${config_groups:system,policy,risk,optimizer,algorithm,scenarios,logging,experiment}
+      ${config_groups:system,policy,risk,optimizer,algorithm,scenarios,logging,constraint,experiment}
 
       == Config ==
       Override anything in the config (foo.bar=value)

@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from problems import grazing_unicycle
 from risk_control.algorithms.gda import GDA
@@ -339,6 +340,32 @@ def test_torchrun_resume_continues_the_same_run(trained):
     iteration-4 checkpoint as one uninterrupted process: the checkpoint holds all the state."""
     assert load_checkpoint(trained["two"] / "checkpoints" / "last.pt")["iteration"] == 3
     _assert_same_run(load_checkpoint(trained["resumed"]), load_checkpoint(trained["one"]))
+
+
+CONSTRAINED = ["constraint=collision", "constraint.probability=0.1"]   # about 6 of the 63 paths in its tail
+
+
+def test_torchrun_training_under_the_chance_constraint_equals_one_process(tmp_path):
+    """Under constraint=collision the 2-process run ends where one process does: (v, Λ), ζ and the
+    gathered ξ (N,) to 1e-6 relative, μ and the penalty scale c, every iteration's scalars and
+    the constraint's TensorBoard series; the constraint acted (μ > 0 at some iteration)."""
+    single = train(_compose("train", [*TINY, *CONSTRAINED, f"output_dir={tmp_path / 'one'}"]))
+    two = load_checkpoint(_train_2(tmp_path, "two", *CONSTRAINED))
+    one = load_checkpoint(single.run_dir)
+    assert two["world_size"] == 2 and two["constraint"]["xi"].shape == (63,)
+    _assert_same_run(two, one)
+    assert _close(two["constraint"]["xi"], one["constraint"]["xi"])
+    for key in ("mu", "scale"):
+        assert two["constraint"][key] == pytest.approx(one["constraint"][key], rel=RTOL, abs=1e-12), key
+    series = {}
+    for name in ("one", "two"):
+        acc = EventAccumulator(str(tmp_path / name / "tb"))
+        acc.Reload()
+        series[name] = {tag: [e.value for e in acc.Scalars(f"train/{tag}")]
+                        for tag in ("constraint_mu", "constraint_cvar", "constraint_margin_rate")}
+    for tag, values in series["one"].items():
+        assert series["two"][tag] == pytest.approx(values, rel=RTOL, abs=1e-12), tag
+    assert max(series["one"]["constraint_mu"]) > 0
 
 
 def test_torchrun_evaluation_counts_equal_one_process(trained):

@@ -15,7 +15,7 @@ so every rank takes the same step as one process over all N paths would.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
@@ -72,11 +72,12 @@ class GDAStep:
     zeta_at_upper: int        # how many ζ_n sit at the dual set's upper bound
     costs: Tensor             # J_n (N,), detached; sharded: this rank's (n_r,)
     zeta: Tensor              # ζ_n (N,); sharded: this rank's (n_r,)
+    constraint: dict[str, float] = field(default_factory=dict)  # μ̂_n, CVaR_ε(G_n), ...: with a constraint
 
     def scalars(self) -> dict[str, float]:
         keys = ("grad_norm", "step_norm", "risk", "objective", "mean_cost", "collision_rate",
                 "zeta_max", "zeta_at_upper")
-        return {k: float(getattr(self, k)) for k in keys}
+        return {**{k: float(getattr(self, k)) for k in keys}, **self.constraint}
 
 
 def _check_rate(name: str, value: float) -> float:
@@ -138,8 +139,14 @@ class GDA(TrainingMethod):
         rollout, grad_norm, step_norm = descend(policy, self.optimizer, weights, gradient_oracle, reduce=reduce)
         costs = rollout.costs.detach()
         self.zeta = self.risk.project(zeta + self.ascent_step(costs) * (1.0 - 2.0 * gamma * zeta) * costs)
+        constraint = {}
+        if self.constraint is not None:  # the oracle read G_n (ChanceConstraint.assess): ξ and μ ascend
+            constraint = self.constraint.scalars()
+            self.constraint.ascend(rollout.margins)
         if self.communicator is not None:
-            return self._global_record(grad_norm, step_norm, weights, costs, rollout.collided, zeta)
+            record = self._global_record(grad_norm, step_norm, weights, costs, rollout.collided, zeta)
+            record.constraint = constraint
+            return record
         record = GDAStep(
             iteration=self.iteration,
             grad_norm=float(grad_norm),
@@ -152,6 +159,7 @@ class GDA(TrainingMethod):
             zeta_at_upper=int(self.risk.count_at_upper(zeta)),
             costs=costs,
             zeta=zeta,
+            constraint=constraint,
         )
         self.iteration += 1
         return record

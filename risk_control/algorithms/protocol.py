@@ -12,7 +12,9 @@ training paths, and provides
   iteration, the optimizer's state, and what a method adds: Rockafellar–Uryasev's threshold t);
 * ``step_groups`` -- how many of the optimizer's groups follow the step-size schedule (the first
   ones; t's own group is set relative to |t| each step instead);
-* ``risk``, ``iteration``, ``n_total`` (N over every process).
+* ``risk``, ``iteration``, ``n_total`` (N over every process);
+* ``constraint`` -- the chance constraint's players (ξ, μ; :mod:`.constraint`), or None: GDA
+  takes one, and its state is part of the method's.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from ..risk import Communicator, RiskMeasure
 from ..simulation import Rollout
 
 if TYPE_CHECKING:
+    from .constraint import ChanceConstraint
     from .gda import GDAStep
 
 __all__ = ["TrainingMethod", "GradientOracle", "CostOracle", "single_process"]
@@ -47,6 +50,7 @@ class TrainingMethod(abc.ABC):
     zeta: Tensor
     step_groups: int
     n_total: int  # N: the training paths over every process
+    constraint: "ChanceConstraint | None" = None
 
     @classmethod
     @abc.abstractmethod
@@ -62,14 +66,19 @@ class TrainingMethod(abc.ABC):
         """One iteration from the current iterate; returns the quantities at it."""
 
     def state_dict(self) -> dict:
-        return {"zeta": self.zeta.detach().clone(), "iteration": self.iteration,
-                "optimizer": self.optimizer.state_dict()}
+        state = {"zeta": self.zeta.detach().clone(), "iteration": self.iteration,
+                 "optimizer": self.optimizer.state_dict()}
+        if self.constraint is not None:
+            state["constraint"] = self.constraint.state_dict()
+        return state
 
     def load_state_dict(self, state: dict, *, iteration: int | None = None) -> None:
         """Restore :meth:`state_dict`'s; ``iteration`` overrides the saved count (a warm start begins at 0)."""
         self.zeta = state["zeta"].to(self.zeta).clone()
         self.iteration = int(state["iteration"] if iteration is None else iteration)
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.constraint is not None and "constraint" in state:
+            self.constraint.load_state_dict(state["constraint"])
 
 
 def single_process(name: str, communicator: Communicator | None) -> None:

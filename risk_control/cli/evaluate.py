@@ -3,8 +3,9 @@
 :func:`evaluate` loads each checkpoint (every check before any simulation), simulates
 ``n_paths`` fresh paths per policy (and ``inflation_n_paths`` per obstacle inflation), and
 writes under ``output_dir``: results.json, results.md (one column per checkpoint, like the
-paper's Tables 1-2), cost_density.png and trajectories_<label>.png. With ``requirement=ε`` each
-policy is also certified against "P(collision) <= ε": the exact one-sided Clopper–Pearson upper
+paper's Tables 1-2), cost_density.png and trajectories_<label>.png. With ``requirement=ε`` (by
+default, for a checkpoint trained under ``constraint=collision``, its own ε) each policy is also
+certified against "P(collision) <= ε": the exact one-sided Clopper–Pearson upper
 bound on its collision probability, and whether it is at most ε (met) at 95 %. Every file is written
 atomically at the end, so a stopped evaluation leaves none half-written; run again (the fresh
 paths are keyed by seed and path index) it gives the same result.
@@ -201,6 +202,15 @@ def _by_system(entries: list[tuple[str, CheckpointParts]]) -> dict[str, dict[str
     return groups
 
 
+def _requirement(cfg: DictConfig, record) -> float | None:
+    """The ε to certify: ``requirement=`` if given, else the checkpoint's own chance constraint's
+    (``constraint.probability`` of a run trained under one), else none."""
+    if cfg.get("requirement") is not None:
+        return float(cfg.requirement)
+    trained = OmegaConf.select(record.settings, "constraint.probability", default=None)
+    return None if trained is None else float(trained)
+
+
 def evaluate(cfg: DictConfig) -> dict:
     """Evaluate every checkpoint the config names; write (rank 0) and return the results."""
     validate_evaluation(cfg)
@@ -243,9 +253,9 @@ def _evaluate_all(cfg: DictConfig, comm: Communicator) -> dict:
         report[label] = {"checkpoint": record.path, "system": record.system,
                          "training_iterations": record.iteration, "training_seed": parts.training_seed,
                          "evaluation": result.to_dict(), "inflation": [r.to_dict() for r in sweep]}
-        if cfg.get("requirement") is not None:
-            certificate = certify(result.collisions, result.n_paths, float(cfg.requirement),
-                                  result.collision_rate.confidence)
+        requirement = _requirement(cfg, record)
+        if requirement is not None:
+            certificate = certify(result.collisions, result.n_paths, requirement, result.collision_rate.confidence)
             certificates[label] = certificate
             report[label]["requirement"] = certificate.to_dict()
             if comm.is_main:

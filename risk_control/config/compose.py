@@ -14,6 +14,7 @@ The builders (:mod:`risk_control.config.builders`), the schemas and the resume p
 from __future__ import annotations
 
 import functools
+import math
 import importlib.util
 import os
 import uuid
@@ -152,6 +153,26 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"algorithm.method={method} runs in one process; launch it without torchrun")
     if cfg.get("warm_start") and cfg.get("resume"):
         raise ConfigError("warm_start and resume are both set; a resume goes on from its own checkpoint")
+    if cfg.get("constraint") is not None:
+        _check_constraint(cfg, method)
+
+
+def _check_constraint(cfg: DictConfig, method: str) -> None:
+    """A chance constraint needs GDA, a system with obstacles and a temperature its dtype can sum."""
+    from ..systems.margin import check_temperature
+
+    if method != "gda":
+        raise ConfigError(f"constraint=collision trains with algorithm.method=gda; got algorithm.method={method}")
+    system = build_system(cfg.system, dtype=torch.float64)
+    try:
+        check_temperature(system, float(cfg.constraint.temperature), DTYPES[cfg.scenarios.dtype])
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+    tail = float(cfg.constraint.probability) * int(cfg.scenarios.n_paths)
+    if tail < 1:
+        raise ConfigError(f"constraint.probability={float(cfg.constraint.probability):g} with scenarios.n_paths="
+                          f"{int(cfg.scenarios.n_paths)} puts {tail:.3g} paths in the constraint's tail; expected "
+                          f"n_paths >= {math.ceil(1 / float(cfg.constraint.probability))}")
 
 
 def _check_training_memory(cfg: DictConfig) -> None:

@@ -44,6 +44,8 @@ The record — keys:
                     format 2: ``gain``), run dtype
 ``optimizer``       the torch optimizer's ``state_dict()`` (Adam moments, ...)
 ``zeta``            ζ_n, (N,): the ascent player's weights for the next step
+``constraint``      dict, only for a run under a chance constraint: ``xi`` ξ_n (N,),
+                    ``mu`` μ_n (float >= 0), ``scale`` the penalty's c (float > 0)
 ``reference``       dict: ``feedforward`` v_ref (S, m) and ``states`` x_ref
                     (S+1, n) in float64, ``cost``, ``miss_distance`` (m),
                     ``min_clearance`` (radii), ``min_wall_gap`` (m),

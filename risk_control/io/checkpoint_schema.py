@@ -265,8 +265,26 @@ def _trainer(trainer: Any, key: str, sizes: _Sizes, record: dict, iteration: int
     tensor_value(method["zeta"], f"{where}.method.zeta", (sizes.paths,) if sizes.paths else None, nonnegative=True,
             why=sizes.why_paths)
     integer(method["iteration"], f"{where}.method.iteration", 0, iteration)
+    if "constraint" in method:
+        _constraint(method["constraint"], f"{where}.method.constraint", sizes)
     _optimizer(method["optimizer"], f"{where}.method.optimizer", sizes.shapes,
                tuple(record["policy"]["feedforward"].shape), "threshold" in record)
+
+
+def _constraint(state: Any, key: str, sizes: _Sizes) -> None:
+    """A chance constraint's state: ξ (N,) >= 0, μ >= 0 and the penalty scale c > 0 (None before
+    the first iterate)."""
+    of_type(state, key, dict)
+    for name in ("xi", "mu", "scale"):
+        if name not in state:
+            raise Bad(f"{key}.{name}", "is missing")
+    tensor_value(state["xi"], f"{key}.xi", (sizes.paths,) if sizes.paths else None, nonnegative=True,
+                 why=sizes.why_paths)
+    if state["xi"].dim() != 1:
+        raise Bad(f"{key}.xi", f"shape {shape_text(state['xi'].shape)}, expected a vector")
+    number(state["mu"], f"{key}.mu", nonnegative=True)
+    if state["scale"] is not None:
+        number(state["scale"], f"{key}.scale", positive=True)
 
 
 def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedback: torch.nn.Module | None) -> None:
@@ -301,6 +319,10 @@ def _check(record: dict, config: DictConfig, needs: tuple, sizes: _Sizes, feedba
                 why=sizes.why_paths)
         if record["zeta"].dim() != 1:
             raise Bad("zeta", f"shape {shape_text(record['zeta'].shape)}, expected a vector")
+    if "constraint" in record:
+        _constraint(record["constraint"], "constraint", sizes)
+    elif "optimizer" in needs and OmegaConf.select(config, "constraint", default=None) is not None:
+        raise Bad("constraint", "is missing (the config trains under a chance constraint)")
     if "threshold" in record:
         value = record["threshold"]
         tensor_value(value, "threshold", ()) if isinstance(value, torch.Tensor) else number(value, "threshold")

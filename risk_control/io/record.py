@@ -42,6 +42,7 @@ class Checkpoint:
     convergence: dict | None = None
     last_policy: dict[str, Tensor] | None = None  # the last iterate, when ``policy`` is an earlier one
     threshold: Any = None           # Rockafellar–Uryasev's t
+    constraint: dict | None = None  # a chance constraint's ξ (N,), μ and penalty scale c
     format_version: int | None = None
 
     @classmethod
@@ -64,4 +65,6 @@ class Checkpoint:
         state = {"optimizer": self.optimizer, "zeta": self.zeta[start:stop], "iteration": self.iteration}
         if self.threshold is not None:
             state["threshold"] = self.threshold
+        if self.constraint is not None:
+            state["constraint"] = {**self.constraint, "xi": self.constraint["xi"][start:stop]}
         return state

@@ -37,6 +37,7 @@ class Rollout:
     states: Tensor | None = None
     controls: Tensor | None = None
     closest: Tensor | None = None
+    margins: Tensor | None = None   # G (N,): each path's collision margin, where a chance constraint asks for it
 
     def detach(self) -> "Rollout":
         d = lambda t: None if t is None else t.detach()  # noqa: E731

@@ -65,6 +65,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from ..algorithms.constraint import ChanceConstraint
 from ..algorithms.methods import make_method
 from ..algorithms.schedule import scale_steps
 from ..config.builders import Parts, build_parts
@@ -78,7 +79,7 @@ from ..risk import DEFAULT_TIMEOUT_S, Communicator
 from ..simulation.reference import Reference, starts_line
 from .problem import TrainingProblem
 from .result import TrainResult, train_result
-from .safeguard import Rejected, Safeguard, check_state, stopping_status
+from .safeguard import Rejected, Safeguard, check_costs, check_state, stopping_status
 from .signals import GracefulStop, stop_requested
 from .start import (
     check_resume,
@@ -170,7 +171,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
     run_dir = Path(cfg.output_dir)
     labels = {"system": parts.system.name, "risk": repr(parts.risk), "n_paths": int(cfg.scenarios.n_paths),
               "dtype": cfg.scenarios.dtype, "device": str(parts.device), "rank": comm.rank,
-              "world_size": comm.world_size, "method": str(cfg.algorithm.method)}
+              "world_size": comm.world_size, "method": str(cfg.algorithm.method),
+              **({"constraint": float(cfg.constraint.probability)} if cfg.get("constraint") is not None else {})}
     writer = RunWriter(run_dir, cfg, parts, comm, resume)
     previous_hook = threading.excepthook
     threading.excepthook = quiet_writer_thread(previous_hook)
@@ -246,6 +248,12 @@ def _initial_state(problem: TrainingProblem, resume: Checkpoint | None,
     method = make_method(str(a.method), policy, problem.parts.optimizer, groups, problem.parts.risk, stop - start,
                          beta=float(a.beta), gamma=float(a.gamma), beta_scale=str(a.beta_scale), communicator=comm,
                          cost_oracle=lambda: problem.costs(policy), threshold_lr=float(a.ru_threshold_lr))
+    if cfg.get("constraint") is not None:  # ξ and μ: the chance constraint's players
+        c = cfg.constraint
+        beta = None if c.get("beta") is None else float(c.beta)
+        method.constraint = ChanceConstraint(float(c.probability), stop - start, beta=beta,
+                                             penalty=float(c.penalty), like=policy.feedforward, communicator=comm,
+                                             integral=float(c.integral))
     v_scale, gain_scale = problem.step_scales(policy)
     if v_scale is not None or gain_scale is not None:
         params = list(policy.params())
@@ -282,10 +290,18 @@ def _oracles(problem: TrainingProblem, state: TrainingState):
     safeguard (:class:`Rejected`) and observed by its tracker before the step may use it."""
     def gradient(weights: Tensor):
         rollout = problem.gradient(state.policy, weights)
-        n_total = state.method.n_total
-        risk = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total)
-        start = state.safeguard.start_figures(rollout, risk, n_total)  # the first iterate: unless resumed or warm
-        state.safeguard.tracker.observe(state.iteration, risk, state.snapshot, start)
+        n_total, constraint, term = state.method.n_total, state.method.constraint, None
+        if constraint is not None:  # G_n, its gradient with the weights μ̂_n ξ_n, and the merit's term
+            check_costs(rollout.costs, problem.comm, n_total)
+            margin_costs = problem.margin_costs(state.policy)
+            check_costs(margin_costs, problem.comm, n_total, "collision margins")
+            rollout.margins = problem.margins(margin_costs)
+            term = constraint.assess(rollout.margins, float(state.method.risk.value(rollout.costs)))
+            problem.margin_gradient(state.policy, constraint.descent_weights(), margin_costs)
+        merit = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total, term)
+        # the first iterate's figures (unless resumed or warm): its ρ, without the constraint's term
+        start = state.safeguard.start_figures(rollout, merit - (term or 0.0), n_total)
+        state.safeguard.tracker.observe(state.iteration, merit, state.snapshot, start)
         state.mid_step = True
         return rollout
 
@@ -338,7 +354,8 @@ def _iterate(problem: TrainingProblem, state: TrainingState, writer: RunWriter, 
             iteration = state.iteration
             try:
                 step = state.method.step(gradient, costs)
-                check_state(state.method.zeta, state.policy, step.scalars(), SCALARS)  # ζ, u and scalars finite
+                check_state(state.method.zeta, state.policy, step.scalars(), SCALARS,  # ζ, (ξ,) u and scalars finite
+                            state.method.constraint)
                 state.mid_step = False
             except Rejected as rejected:
                 _recover(problem, state, writer, str(rejected), iteration, finite=rejected.finite)
@@ -365,15 +382,16 @@ def _select(problem: TrainingProblem, state: TrainingState) -> dict[str, float]:
     """The returned policy: the final iterate, or (selection ``best``) the iterate of lowest
     training ρ, u_0 included; returns its figures on the training paths."""
     risk, n_total, tracker = state.method.risk, state.method.n_total, state.safeguard.tracker
-    final, state.final_costs = problem.training_figures(state.policy, risk, n_total)
+    constraint = state.method.constraint
+    final, state.final_costs = problem.training_figures(state.policy, risk, n_total, constraint)
     state.returned_iteration = state.iteration
     # the tracker itself stays as the iterations left it, so that a resume goes on exactly
     blown = not math.isfinite(final["risk"])  # the last step was never checked: the safeguard's job too
-    better = tracker.selection == "best" and tracker.best_risk < final["risk"]
+    better = tracker.selection == "best" and tracker.best_risk < final.get("merit", final["risk"])
     if tracker.best_state is not None and (blown or better):
         state.returned_iteration = tracker.best_iteration
         # a resume goes on from the last iterate (policy, optimizer, ζ), not from the selected one
         state.last_policy = {k: v.detach().clone() for k, v in state.policy.state_dict().items()}
         state.policy.load_state_dict(tracker.best_state["policy"])
-        final, state.final_costs = problem.training_figures(state.policy, risk, n_total)
+        final, state.final_costs = problem.training_figures(state.policy, risk, n_total, constraint)
     return final

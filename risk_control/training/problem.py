@@ -15,6 +15,7 @@ import torch
 from omegaconf import DictConfig
 from torch import Tensor
 
+from ..algorithms.constraint import ChanceConstraint
 from ..algorithms.schedule import lr_factor, problem_scales
 from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
@@ -24,6 +25,7 @@ from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
 from ..simulation.linearised import LinearisedGain, linearised_gain
 from ..simulation.reference import Reference
+from ..systems.margin import check_temperature, margin_system, margins
 
 __all__ = ["TrainingProblem", "CVAR_05"]
 
@@ -42,6 +44,10 @@ class TrainingProblem:
         self.noise: Tensor | None = None
         self.start_gain: LinearisedGain | None = None   # the linearised start, where the config asks for it
         self.start_policy: Policy | None = None         # (v_ref, Λ₀), set by initial_policy
+        c = cfg.get("constraint")
+        # a chance constraint's margin system (systems/margin.py): the dynamics with Δt e^{G/τ} as the cost
+        self.margin_system = None if c is None else margin_system(
+            self.system, check_temperature(self.system, float(c.temperature), parts.dtype))
 
     def initial_policy(self, start: Checkpoint | None, resumed: bool) -> Policy:
         """(v_ref, Λ₀) with the config's feedback, Λ₀ = 0 or (``algorithm.initial_gain=linearised``,
@@ -80,9 +86,28 @@ class TrainingProblem:
         return weighted_gradient(self.system, policy, self.noise, weights, scheme=self.scheme,
                                  chunk_size=a.chunk_size, engine=a.engine)
 
-    def training_figures(self, policy: Policy, risk: RiskMeasure, n_total: int) -> tuple[dict[str, float], Tensor]:
+    def margin_costs(self, policy: Policy) -> Tensor:
+        """Δt e^{G/τ} (n_r,) of ``policy`` on this rank's training paths, without a gradient."""
+        with torch.no_grad():
+            return fast_rollout(self.margin_system, policy, self.noise, self.scheme).costs
+
+    def margins(self, margin_costs: Tensor) -> Tensor:
+        """The collision margins G (n_r,) from :meth:`margin_costs`."""
+        return margins(margin_costs, self.margin_system)
+
+    def margin_gradient(self, policy: Policy, weights: Tensor, margin_costs: Tensor) -> None:
+        """∂/∂(v, λ) of mean(weights · G) accumulated into ``policy``'s ``.grad``: ∂G = τ ∂J_G / J_G
+        of the margin system's cost J_G = Δt e^{G/τ}, one more engine pass."""
+        a = self.cfg.algorithm
+        tau = self.margin_system.margin_temperature
+        weighted_gradient(self.margin_system, policy, self.noise, weights * tau / margin_costs, scheme=self.scheme,
+                          chunk_size=a.chunk_size, engine=a.engine)
+
+    def training_figures(self, policy: Policy, risk: RiskMeasure, n_total: int,
+                         constraint: ChanceConstraint | None = None) -> tuple[dict[str, float], Tensor]:
         """ρ, mean cost, collision rate and CVaR₀.₀₅ of ``policy`` on the N training paths, and its
-        costs on this rank's. A path with a non-finite cost (an iterate the safeguard would undo)
+        costs on this rank's; with a ``constraint``, also CVaR_ε(G), P(G > 0), the last μ and the
+        merit. A path with a non-finite cost (an iterate the safeguard would undo)
         makes ρ, the mean and the CVaR infinite."""
         chunk = self.cfg.algorithm.chunk_size or self.noise.shape[1]
         costs, hits = [], []
@@ -97,9 +122,13 @@ class TrainingProblem:
         if float(sums[2]) > 0:
             return ({"risk": math.inf, "mean_cost": math.inf, "collision_rate": float(sums[1]) / n_total,
                      "cvar_05": math.inf}, final_costs)
-        return ({"risk": float(risk.value(final_costs)), "mean_cost": float(sums[0]) / n_total,
-                 "collision_rate": float(sums[1]) / n_total, "cvar_05": float(CVAR_05.value(final_costs, self.comm))},
-                final_costs)
+        figures = {"risk": float(risk.value(final_costs)), "mean_cost": float(sums[0]) / n_total,
+                   "collision_rate": float(sums[1]) / n_total, "cvar_05": float(CVAR_05.value(final_costs, self.comm))}
+        if constraint is not None:   # the constraint's CVaR and G > 0 rate, and the merit the selection compares
+            g = constraint.figures(self.margins(self.margin_costs(policy)))
+            figures.update(constraint_cvar=g["cvar"], constraint_margin_rate=g["margin_rate"],
+                           constraint_mu=constraint.mu, merit=figures["risk"] + constraint.merit(g["cvar"]))
+        return figures, final_costs
 
     # -------------------------------------------------------------- step sizes
     def step_scales(self, policy: Policy) -> tuple[Tensor | None, list[Tensor] | None]:

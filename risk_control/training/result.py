@@ -48,6 +48,21 @@ class TrainResult:
                        f"more than the policy it started from ({100 * before:.3g} %)")
         return out
 
+    def _constraint_text(self) -> str:
+        probability = self.labels.get("constraint")
+        return "" if probability is None else f" s.t. P(collision) <= {probability:g} (CVaR constraint)"
+
+    def constraint_summary(self) -> str:
+        """Where a chance constraint trained the policy: its CVaR_ε(G) on the training paths, met
+        or not, P(G > 0) and the last multiplier μ, active (μ > 0) or not; '' without one."""
+        f = self.final
+        if "constraint_cvar" not in f:
+            return ""
+        met = "met" if f["constraint_cvar"] <= 0 else "NOT met"
+        active = "active" if f["constraint_mu"] > 0 else "inactive"
+        return (f" Constraint CVaR_ε(G) = {f['constraint_cvar']:.3g} on the training paths ({met}), P(G > 0) = "
+                f"{100 * f['constraint_margin_rate']:.3g} %, multiplier μ = {f['constraint_mu']:.3g} ({active}).")
+
     def summary(self) -> str:
         """One paragraph: what ran, the final figures and where the outputs went."""
         if self.labels.get("rank", 0) != 0:
@@ -65,11 +80,13 @@ class TrainResult:
             f"returned iterate {self.best_iteration}"
             + (f", after {self.recoveries} {'recovery' if self.recoveries == 1 else 'recoveries'} from "
                "too-large steps" if self.recoveries else "") + ".")
-        return (f"{head} {lab.get('system')} under {lab.get('risk')} for {self.iterations} GDA iterations "
+        return (f"{head} {lab.get('system')} under {lab.get('risk')}{self._constraint_text()} for {self.iterations} "
+                f"GDA iterations "
                 f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
                 f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
                 f"{self.wall_time_s:.1f} s. Final policy on the training paths: ρ(J) = {f['risk']:.4g}, "
-                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %{first}.{verdict} "
+                f"mean cost {f['mean_cost']:.4g}, collision rate {100 * f['collision_rate']:.3g} %{first}."
+                f"{self.constraint_summary()}{verdict} "
                 f"Reference: terminal miss {r['miss_distance']:.3g} m, min clearance {r['min_clearance']:.3f} r"
                 f"{'' if r['collision_free'] else ' (COLLIDES)'}. Outputs in {self.run_dir}: TensorBoard logs "
                 f"in tb/ (tensorboard --logdir {self.run_dir / 'tb'}), checkpoint "

@@ -23,7 +23,7 @@ from ..risk import Communicator, RiskMeasure
 from ..simulation import Rollout
 
 __all__ = ["Rejected", "TrainingDiverged", "Safeguard", "check_costs", "check_gradient", "check_state",
-           "stopping_status"]
+           "shard_method_state", "stopping_status"]
 
 
 class TrainingDiverged(RuntimeError):
@@ -49,11 +49,12 @@ def _named_parameters(policy: Policy) -> tuple[tuple[str, Tensor], ...]:
               for name, param in policy.feedback.named_parameters()))
 
 
-def check_costs(costs: Tensor, comm: Communicator, n_total: int) -> None:
-    """Every rank's path costs are finite (one all-reduce: every rank rejects together)."""
+def check_costs(costs: Tensor, comm: Communicator, n_total: int, what: str = "path costs") -> None:
+    """Every rank's path costs (or another per-path ``what``) are finite (one all-reduce: every
+    rank rejects together)."""
     bad = comm.all_reduce_sum_(costs.new_tensor([non_finite(costs)], dtype=torch.float64))
     if int(bad[0]):
-        raise Rejected(f"{int(bad[0])} of {n_total} path costs are not finite")
+        raise Rejected(f"{int(bad[0])} of {n_total} {what} are not finite")
 
 
 def check_gradient(policy: Policy) -> None:
@@ -64,11 +65,16 @@ def check_gradient(policy: Policy) -> None:
             raise Rejected(f"the gradient of the {name} has {bad} of {param.numel()} entries not finite")
 
 
-def check_state(zeta: Tensor, policy: Policy, scalars: dict[str, float], names: tuple[str, ...]) -> None:
-    """After a step: ζ_{n+1}, u_{n+1} and the reported scalars under ``names`` are finite."""
+def check_state(zeta: Tensor, policy: Policy, scalars: dict[str, float], names: tuple[str, ...],
+                constraint=None) -> None:
+    """After a step: ζ_{n+1}, u_{n+1}, the reported scalars under ``names`` and (with a chance
+    ``constraint``) ξ_{n+1} and μ_{n+1} are finite."""
     bad = non_finite(zeta)
     if bad:
         raise Rejected(f"ζ (the ascent weights) has {bad} of {zeta.numel()} entries not finite")
+    if constraint is not None and (non_finite(constraint.xi) or not math.isfinite(constraint.mu)):
+        raise Rejected(f"the constraint's ξ has {non_finite(constraint.xi)} of {constraint.xi.numel()} entries "
+                       f"not finite, or its μ = {constraint.mu} is")
     for name, param in _named_parameters(policy):
         bad = non_finite(param)
         if bad:
@@ -92,16 +98,21 @@ class Safeguard:
                                max_recoveries=int(a.safeguard.max_recoveries), regrow=int(a.safeguard.regrow))
         self.comm, self.shard = comm, shard
 
-    def check_iterate(self, rollout: Rollout, policy: Policy, risk: RiskMeasure, n_total: int) -> float:
+    def check_iterate(self, rollout: Rollout, policy: Policy, risk: RiskMeasure, n_total: int,
+                      constraint_term: float | None = None) -> float:
         """The training risk ρ(J) of the iterate about to be stepped from, once its costs and
-        gradient are finite and ρ is not far above the best; else :class:`Rejected`."""
+        gradient are finite and ρ is not far above the best; else :class:`Rejected`. With a chance
+        constraint, returns the merit ρ(J) + ``constraint_term`` (c · max(0, CVaR_ε(G))), which the
+        tracker keeps, selects and stops on; the step test stays on ρ (against the best merit,
+        which is >= ρ there), so that a violation alone does not undo a step."""
         check_costs(rollout.costs, self.comm, n_total)
         check_gradient(policy)
         value = float(risk.value(rollout.costs))
         if not self.tracker.acceptable(value):
+            best = "merit" if constraint_term is not None else "training risk"
             raise Rejected(f"the training risk ρ(J) = {value:.4g} is more than {self.tracker.tolerance:g} "
-                           f"(relative) above the best, {self.tracker.best_risk:.4g}", finite=True)
-        return value
+                           f"(relative) above the best {best}, {self.tracker.best_risk:.4g}", finite=True)
+        return value if constraint_term is None else value + constraint_term
 
     def start_figures(self, rollout: Rollout, risk: float, n_total: int) -> dict | None:
         """ρ, mean cost and collision rate of the run's first iterate (None once it is known:
@@ -120,12 +131,11 @@ class Safeguard:
                                 f"algorithm.eta (now {eta}); {kept}")
 
     def state_dict(self) -> dict:
-        """The tracker's state with the best iterate's ζ gathered (N,): resumable with any K."""
+        """The tracker's state with the best iterate's ζ (and ξ) gathered (N,): resumable with any K."""
         state = self.tracker.state_dict()
         best = state["best_state"]
         if best is not None and self.comm.distributed:
-            state["best_state"] = {**best, "method": {**best["method"],
-                                                      "zeta": self.comm.all_gather(best["method"]["zeta"])}}
+            state["best_state"] = {**best, "method": shard_method_state(best["method"], self.comm.all_gather)}
         return state
 
     def load_state_dict(self, state: dict, like: Tensor) -> None:
@@ -135,9 +145,18 @@ class Safeguard:
             start, stop = self.shard
             move = {"dtype": like.dtype, "device": like.device}
             best = {"policy": {k: v.to(**move) for k, v in best["policy"].items()},
-                    "method": {**best["method"], "zeta": best["method"]["zeta"][start:stop].to(**move)}}
+                    "method": shard_method_state(best["method"], lambda t: t[start:stop].to(**move))}
             state = {**state, "best_state": best}
         self.tracker.load_state_dict(state)
+
+
+def shard_method_state(method: dict, per_path) -> dict:
+    """A method state with ``per_path`` applied to its per-path vectors: ζ, and a constraint's ξ
+    (gathered to all N paths, or cut to a rank's shard)."""
+    out = {**method, "zeta": per_path(method["zeta"])}
+    if method.get("constraint") is not None:
+        out["constraint"] = {**method["constraint"], "xi": per_path(method["constraint"]["xi"])}
+    return out
 
 
 def stopping_status(tracker) -> str:

@@ -38,6 +38,7 @@ from ..policy import Policy
 from ..risk import Communicator
 from ..simulation import simulate
 from ..simulation.reference import Reference
+from .safeguard import shard_method_state
 from .state import TrainingState
 
 __all__ = ["RunWriter", "TensorBoardLog", "hparam_dict", "checkpoint_payload", "quiet_writer_thread"]
@@ -190,6 +191,8 @@ def checkpoint_payload(state: TrainingState, cfg_yaml: str, parts: Parts, refere
         **({"last_policy": {k: v.cpu() for k, v in state.last_policy.items()}} if state.last_policy is not None
            else {}),
         **({"threshold": method_state["threshold"]} if "threshold" in method_state else {}),
+        **({"constraint": {**method_state["constraint"], "xi": method_state["constraint"]["xi"].cpu()}}
+           if "constraint" in method_state else {}),
         **({"convergence": {**state.verdict.to_dict(), "returned_iteration": state.returned_iteration}}
            if state.verdict is not None else {}),
     }
@@ -232,11 +235,13 @@ class RunWriter:
         Flushing first means that after a crash the event files hold every step the newest
         checkpoint has (the resume purges the later ones). A state with a NaN or inf is never saved.
         """
-        method_state = state.method.state_dict()
-        zeta = self.comm.all_gather(method_state["zeta"].detach())  # the global ζ (N,): resumable with any K
+        # the global ζ (and ξ) (N,): resumable with any K
+        method_state = shard_method_state(state.method.state_dict(), lambda t: self.comm.all_gather(t.detach()))
+        zeta = method_state["zeta"]
         path = self.run_dir / "checkpoints" / name
         bad = non_finite_entries({"policy": dict(state.policy.state_dict()), "zeta": zeta,
-                                  "optimizer": method_state["optimizer"]["state"]})
+                                  "optimizer": method_state["optimizer"]["state"],
+                                  **({"xi": method_state["constraint"]["xi"]} if "constraint" in method_state else {})})
         if bad:
             raise state.safeguard.divergence(f"the state to save holds non-finite values in {', '.join(bad[:3])}",
                                              state.iteration, self.cfg.algorithm.eta, self.saved_iteration)
