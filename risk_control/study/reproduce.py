@@ -16,7 +16,8 @@ after a warm-started retraining. Then write, under the run directory::
     results.md                     all of it, with machine, versions, commit and command
 
 ``publish=true`` copies results.md, the tables (every seed's values) and the figures to ``docs_dir``; the published
-results.md keeps the sections another command writes there (CARRIED_SECTIONS: the feedback comparison).
+results.md keeps the sections another command writes there (CARRIED_SECTIONS: the feedback and constraint
+comparisons).
 ``resume=true`` (the latest run of the same size) or ``resume=<run dir>`` loads every finished stage.
 """
 from __future__ import annotations
@@ -47,6 +48,7 @@ from ..config.check import check
 from ..config.fields import Bool, Field, Int, Ints, Node, Real, Reals, Text, Texts
 from ..evaluation import sample_trajectories, tail_trajectories
 from .claims import Check, seed_checks
+from .constrained import CONSTRAINT_HEADING
 from .feedback_comparison import FEEDBACK_HEADING
 from .figures import figures
 from .outcome import SystemOutcome, alpha_label
@@ -55,7 +57,7 @@ from .tables import baseline_table, csv_text, table1, table2
 from .stages import Common, Settings, Stages, SystemRun, key_of
 
 # The results.md sections that another command writes, which publishing the study carries over.
-CARRIED_SECTIONS = (FEEDBACK_HEADING,)
+CARRIED_SECTIONS = (FEEDBACK_HEADING, CONSTRAINT_HEADING)
 # Keys that may differ between a run and its resumption: they change no number.
 FREE_ON_RESUME = ("resume", "publish", "docs_dir", "progress", "num_threads", "jobs", "strict", "run_dir", "command")
 

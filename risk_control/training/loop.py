@@ -297,7 +297,8 @@ def _oracles(problem: TrainingProblem, state: TrainingState):
             check_costs(margin_costs, problem.comm, n_total, "collision margins")
             rollout.margins = problem.margins(margin_costs)
             term = constraint.assess(rollout.margins, float(state.method.risk.value(rollout.costs)))
-            problem.margin_gradient(state.policy, constraint.descent_weights(), margin_costs)
+            if constraint.pending["mu"] > 0:  # μ̂_n = 0: the constraint's term adds nothing to the step
+                problem.margin_gradient(state.policy, constraint.descent_weights(), margin_costs)
         merit = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total, term)
         # the first iterate's figures (unless resumed or warm): its ρ, without the constraint's term
         start = state.safeguard.start_figures(rollout, merit - (term or 0.0), n_total)
