@@ -249,3 +249,44 @@ def test_train_evaluate_export_with_limits_on_the_command_line(tmp_path):
         lines = results[name]["stderr"].strip().splitlines()
         assert results[name]["code"] == 1 and len(lines) == 1, results[name]["stderr"]
         assert key in lines[0] and "pair" in lines[0], lines[0]
+
+
+# ----- the reference solve in the box ---------------------------------------------
+@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+def test_the_reference_solve_stays_in_a_binding_box_at_a_kkt_point(name):
+    """With limits at 70 % of the unconstrained reference's peak |u| (Astrobee: its two forces), the
+    Newton solve converges by its first-order test inside the box, with controls at the bounds;
+    autograd's ∇F there satisfies the KKT conditions to the solve's tolerance (1e-6 of the last
+    stage's initial gradient: ≈ 0 on the free controls, ≤ 0 at an upper bound, ≥ 0 at a lower one,
+    with multipliers far from 0), and no feasible perturbation lowers F: a local minimum in the box."""
+    from risk_control.simulation.reference import reference_cost, solve_reference
+
+    make = (lambda **kw: Unicycle(steps=40, **kw)) if name == "unicycle" else (lambda **kw: Astrobee(steps=40, **kw))
+    free = solve_reference(make())
+    peak = free.feedforward.abs().max(0).values
+    bounded = range(1) if name == "unicycle" else range(2)
+    limits = [[-0.7 * float(peak[i]), 0.7 * float(peak[i])] if i in bounded else [None, None]
+              for i in range(peak.numel())]
+    system = make(control_limits=limits)
+    solved = solve_reference(system)
+    assert solved.converged and solved.gradient_norm <= 1e-6 * solved.initial_gradient_norm
+    v = solved.feedforward
+    lo, hi = system.control_limits[:, 0], system.control_limits[:, 1]
+    assert bool(((v >= lo) & (v <= hi)).all())
+    at_low, at_high = (v - lo).abs() <= 1e-10, (v - hi).abs() <= 1e-10
+    assert int((at_low | at_high).sum()) > 0, "the box binds"
+    w = v.detach().clone().requires_grad_(True)
+    cost = reference_cost(system, w)[0]
+    grad = torch.autograd.grad(cost, w)[0]
+    tol = 1e-6 * solved.initial_gradient_norm   # the solve's own first-order test, here from autograd
+    free_entries = ~(at_low | at_high)
+    assert float(grad[free_entries].norm()) <= tol
+    assert bool((grad[at_high] <= tol).all()) and bool((grad[at_low] >= -tol).all())
+    assert float(grad[at_low | at_high].abs().max()) > tol   # multipliers beyond the tolerance: the box acts
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(5):
+            step = 1e-3 * peak * torch.randn(v.shape, generator=g, dtype=v.dtype)
+            trial = torch.maximum(torch.minimum(v + step, hi), lo)
+            assert float(reference_cost(system, trial)[0]) >= float(cost) - 1e-12 * abs(float(cost))
+    assert float(cost) >= float(reference_cost(make(), free.feedforward)[0])   # the box costs something

@@ -16,7 +16,7 @@ from risk_control.feedback import LinearFeedback, MLPFeedback, TimeVaryingFeedba
 from risk_control.policy import Policy
 from risk_control.risk import CVaR
 from risk_control.simulation.linearised import _expected_extra_cost, linearised_gain
-from risk_control.simulation.newton import drift_jacobian
+from risk_control.simulation.derivatives import drift_jacobian
 from risk_control.systems import System
 
 from problems import DoubleIntegrator

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from risk_control.simulation import newton
+from risk_control.simulation.derivatives import dynamics_hessian
 from risk_control.simulation.reference import ReferenceWarning, reference_cost, solve_reference, starts_line
 from risk_control.systems import Astrobee, Unicycle
 from risk_control.systems.base import System
@@ -40,7 +41,7 @@ def _model(system, v):
     jac, l_grad, l_hess, t_grad, t_hess = newton._derivatives(system, v[None], states, _costs(system),
                                                              torch.arange(1))
     p, grad = newton._costates(system.dt, system.state_dim, jac, l_grad, t_grad)
-    lag = l_hess + system.dt * newton._dynamics_hessian(system, states[:, :-1], v[None],
+    lag = l_hess + system.dt * dynamics_hessian(system, states[:, :-1], v[None],
                                                         torch.as_tensor(p[:, 1:])).numpy()
     return jac, l_grad, lag, t_grad, t_hess, grad
 

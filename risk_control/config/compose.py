@@ -155,6 +155,9 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError("warm_start and resume are both set; a resume goes on from its own checkpoint")
     if cfg.get("constraint") is not None:
         _check_constraint(cfg, method)
+    if OmegaConf.select(cfg, "system.control_limits") is not None and cfg.reference.get("solver") == "lbfgs":
+        raise ConfigError("reference.solver=lbfgs does not see system.control_limits; reference.solver=newton "
+                          "(the default) solves the reference in their box")
 
 
 def _check_constraint(cfg: DictConfig, method: str) -> None:

@@ -275,13 +275,10 @@ def _constraint(state: Any, key: str, sizes: _Sizes) -> None:
     """A chance constraint's state: ξ (N,) >= 0, μ >= 0 and the penalty scale c > 0 (None before
     the first iterate)."""
     of_type(state, key, dict)
-    for name in ("xi", "mu", "scale"):
-        if name not in state:
-            raise Bad(f"{key}.{name}", "is missing")
+    for name in (n for n in ("xi", "mu", "scale") if n not in state):
+        raise Bad(f"{key}.{name}", "is missing")
     tensor_value(state["xi"], f"{key}.xi", (sizes.paths,) if sizes.paths else None, nonnegative=True,
                  why=sizes.why_paths)
-    if state["xi"].dim() != 1:
-        raise Bad(f"{key}.xi", f"shape {shape_text(state['xi'].shape)}, expected a vector")
     number(state["mu"], f"{key}.mu", nonnegative=True)
     if state["scale"] is not None:
         number(state["scale"], f"{key}.scale", positive=True)

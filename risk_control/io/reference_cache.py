@@ -6,8 +6,9 @@ and sweep job on one system. :func:`reference_for` returns the cached solve when
 for the digest of
 
 - the system's config node and the ``reference`` group (resolved values),
-- the source of the code the solve runs: reference.py, the systems package and the system
-  class's own module (a user's edited system is solved again),
+- the source of the code the solve runs: the simulation package (reference.py, the Newton
+  solve and its parts), the systems package and the system class's own module (a user's edited
+  system is solved again),
 - the versions of risk_control, torch and Python.
 
 So a second run, or every job of a ``-m`` sweep after the first, reuses it, and the run's log
@@ -65,7 +66,8 @@ def cache_dir() -> Path | None:
 def _sources(system: System) -> list[Path]:
     solver = Path(_reference_module.__file__).resolve()
     package = solver.parents[1]  # risk_control/simulation/reference.py -> risk_control
-    files = {solver, *sorted((package / "systems").glob("*.py"))}
+    # the solve's own modules (reference.py, the Newton solve, its box step and derivatives) and the systems
+    files = {*sorted(solver.parent.glob("*.py")), *sorted((package / "systems").glob("*.py"))}
     try:
         files.add(Path(inspect.getsourcefile(type(system))).resolve())
     except (TypeError, OSError):  # a class defined in an interactive session: its name stands for it

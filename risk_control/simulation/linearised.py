@@ -34,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from ..systems.base import System
-from .newton import derivative_rows, drift_jacobian, psd_part, second_derivatives
+from .derivatives import derivative_rows, drift_jacobian, psd_part, second_derivatives
 
 __all__ = ["INITIAL_GAINS", "LinearisedGain", "linearised_gain"]
 
@@ -79,7 +79,7 @@ def _cost_hessians(system: System, v_ref: Tensor, x_ref: Tensor) -> tuple[np.nda
     """½ ∇²_{(x,u)} f at each reference point (S, q, q) and ½ ∇²g at x_ref_S (n, n), PSD-projected.
 
     All of them from two backward passes: each point's q copies, one per Hessian row
-    (:func:`~.newton.second_derivatives`), not one autograd Hessian per step."""
+    (:func:`~.derivatives.second_derivatives`), not one autograd Hessian per step."""
     n = system.state_dim
     with torch.enable_grad():
         points = [derivative_rows(torch.cat([x_ref[k], v_ref[k]]), n + system.control_dim)

@@ -28,6 +28,11 @@ a Riccati recursion instead of a dense (S·m)² Hessian:
    minimum the steps are unshifted Newton steps and converge quadratically. The accepted
    rollout gives the next iteration's states and F.
 
+A system with ``control_limits`` is solved in its box (control-limited DDP, :mod:`.box`): the
+starts are clipped into it, each stage's step minimises the model over the box with the feedback
+on the free controls only, the line search clips its controls, and the first-order test reads the
+projected gradient (zero where a control at a bound is pushed outward).
+
 A problem stops when ‖∇F‖ ≤ ``rtol`` × its value at the start of the solve (the first-order
 test); one that ends its iteration budget first is reported as not converged. The recursion
 and the line search's choice run in NumPy float64 on small matrices (no thread pool), so the
@@ -43,9 +48,10 @@ import torch
 from torch import Tensor
 
 from ..systems.base import System
-from .sweep import fast_method
+from .box import box_riccati, projected_gradient, step_bounds
+from .derivatives import derivative_rows, drift_fn, drift_jacobian, dynamics_hessian, psd_part, second_derivatives
 
-__all__ = ["NewtonResult", "newton_solve", "derivative_rows", "drift_jacobian", "psd_part", "second_derivatives"]
+__all__ = ["NewtonResult", "newton_solve"]
 
 # ℓ_x and φ see R copies of each input (derivatives are taken on copies); ``rows`` (b,) are the
 # indices of the problems the b leading entries belong to:
@@ -90,66 +96,6 @@ def _total_cost(states: Tensor, v: Tensor, costs: _Costs, rows: Tensor) -> Tenso
     return running + costs.terminal(states[:, -1, None])[:, 0]
 
 
-def derivative_rows(z: Tensor, copies: int) -> Tensor:
-    """A leaf (..., copies, len) holding ``copies`` copies of z (..., len): one per derivative row."""
-    return z.detach().unsqueeze(-2).expand(*z.shape[:-1], copies, z.shape[-1]).clone().requires_grad_(True)
-
-
-def second_derivatives(total: Tensor, leaves: list[Tensor], second: bool = True):
-    """The gradients G of ``total`` w.r.t. each leaf (..., R, q) and, when ``second``, the
-    gradients of Σ_r G[..., r, r] (row r of each Hessian); zeros where a leaf is unused."""
-    if not total.requires_grad:   # a constant (e.g. no obstacles)
-        return [torch.zeros_like(z) for z in leaves], [torch.zeros_like(z) for z in leaves] if second else None
-    grads = torch.autograd.grad(total, leaves, create_graph=second, allow_unused=True)
-    grads = [torch.zeros_like(z) if g is None else g for g, z in zip(grads, leaves)]
-    if not second:
-        return grads, None
-    picked = sum(g.diagonal(dim1=-2, dim2=-1).sum() for g in grads)
-    seconds = (torch.autograd.grad(picked, leaves, allow_unused=True) if picked.requires_grad
-               else [None] * len(leaves))          # every second derivative is zero (a linear function)
-    return [g.detach() for g in grads], [torch.zeros_like(z) if h is None else h for h, z in zip(seconds, leaves)]
-
-
-def _drift_fn(system: System) -> Callable[[float, Tensor, Tensor], Tensor]:
-    """b(t, x, u) (N, n): the system's ``drift_columns`` fast path where it is valid, else drift."""
-    columns = fast_method(system, "drift_columns")
-    return system.drift if columns is None else lambda t, x, u: torch.stack(columns(t, x, u), dim=-1)
-
-
-def _per_point(system: System, x: Tensor, v: Tensor, copies: int, scalar: Callable[[Tensor, slice | int], Tensor],
-               second: bool) -> tuple[Tensor, Tensor | None]:
-    """:func:`second_derivatives` of ``scalar`` over ``copies`` copies of each z_k = (x_k, v_k)
-    (B, S, q): (B, S, copies, q) each. ``scalar(b, k)`` gets the drift b (B, S, copies, n) at all
-    times (k a slice) for an autonomous system (``system.autonomous``: b ignores t), else
-    b (B, copies, n) at step k, one call per step at its own t_k."""
-    drift, n, m = _drift_fn(system), x.shape[-1], v.shape[-1]
-    with torch.enable_grad():
-        if getattr(system, "autonomous", False):
-            z = [derivative_rows(torch.cat([x, v], dim=-1), copies)]                          # (B, S, R, q)
-            total = scalar(drift(0.0, z[0][..., :n].reshape(-1, n), z[0][..., n:].reshape(-1, m)).reshape(
-                z[0].shape[:-1] + (n,)), slice(None))
-        else:
-            z = [derivative_rows(torch.cat([x[:, k], v[:, k]], dim=-1), copies)             # (B, R, q)
-                 for k in range(x.shape[1])]
-            total = sum(scalar(drift(k * system.dt, zk[..., :n].reshape(-1, n), zk[..., n:].reshape(-1, m)).reshape(
-                zk.shape[:-1] + (n,)), k) for k, zk in enumerate(z))
-        grads, seconds = second_derivatives(total, z, second)
-    join = (lambda t: t[0]) if len(z) == 1 else (lambda t: torch.stack(t, dim=1))  # noqa: E731
-    return join(grads).detach(), None if seconds is None else join(seconds)
-
-
-def drift_jacobian(system: System, x: Tensor, v: Tensor) -> Tensor:
-    """∂b/∂(x, u) (B, S, n, q) at x_k (B, S, n), v_k (B, S, m): copy i picks output b_i."""
-    eye = torch.eye(x.shape[-1], dtype=v.dtype, device=v.device)
-    return _per_point(system, x, v, x.shape[-1], lambda b, k: (b * eye).sum(), second=False)[0]
-
-
-def _dynamics_hessian(system: System, x: Tensor, v: Tensor, p_next: Tensor) -> Tensor:
-    """∇²_z (p_{k+1} · b(t_k, z)) (B, S, q, q) at z_k = (x_k, v_k), for costates p_{k+1} (B, S, n)."""
-    scalar = lambda b, k: (b * p_next[:, k].unsqueeze(-2)).sum()  # noqa: E731
-    return _per_point(system, x, v, x.shape[-1] + v.shape[-1], scalar, second=True)[1]
-
-
 def _derivatives(system: System, v: Tensor, states: Tensor, costs: _Costs, rows: Tensor):
     """At v (b, S, m) with its states (b, S+1, n), as float64 NumPy arrays: ∂b/∂z (b, S, n, q)
     with q = n + m, ∇ℓ (b, S, q), ∇²ℓ (b, S, q, q), ∇φ (b, n), ∇²φ (b, n, n)."""
@@ -170,18 +116,12 @@ def _derivatives(system: System, v: Tensor, states: Tensor, costs: _Costs, rows:
 @torch.inference_mode()
 def _rollout(system: System, v: Tensor) -> Tensor:
     """States (B, S+1, n) of x_{k+1} = x_k + Δt b(t_k, x_k, v_k) from x_0 for controls v (B, S, m)."""
-    dt, x, drift = system.dt, system.x0.expand(v.shape[0], -1), _drift_fn(system)
+    dt, x, drift = system.dt, system.x0.expand(v.shape[0], -1), drift_fn(system)
     states = [x]
     for k in range(system.steps):
         x = x + dt * drift(k * dt, x, v[:, k])
         states.append(x)
     return torch.stack(states, dim=1)
-
-
-def psd_part(blocks: np.ndarray) -> np.ndarray:
-    """The nearest positive semidefinite matrices (negative eigenvalues set to 0) of (..., q, q)."""
-    values, vectors = np.linalg.eigh(blocks)
-    return (vectors * np.maximum(values, 0.0)[..., None, :]) @ np.swapaxes(vectors, -1, -2)
 
 
 def _costates(dt: float, n: int, jac, l_grad, t_grad):
@@ -219,11 +159,14 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.concatenate([_solve(a[i:i + 1], b[i:i + 1]) for i in range(len(a))])
 
 
-def _riccati(model: tuple, t_grad, t_hess, shift):
+def _riccati(model: tuple, t_grad, t_hess, shift, box=None):
     """The step of the LQ model ``model`` = (G̃, G̃ᵀ, W̃) with the shift σ (b,) on the controls, for
     b problems: K̃ = [K, d] (b, S, m, n+1), the slope ∇Fᵀd (b,) and the number of eigenvalues
     ≤ 0 of ∇²F + σI (b,), S·m where the recursion broke down. The recursion goes on through an
-    indefinite Q_uu (the step is then discarded); the pivots' eigenvalues are taken at the end."""
+    indefinite Q_uu (the step is then discarded); the pivots' eigenvalues are taken at the end.
+    ``box`` (d's bounds (b, S, m) each, under control limits): :func:`_box_riccati`'s instead."""
+    if box is not None:
+        return box_riccati(model, t_grad, t_hess, shift, box)
     G, Gt, W = model
     batch, steps, n, q = G.shape[0], G.shape[1], G.shape[2] - 1, G.shape[3] - 1
     m = q - n
@@ -257,10 +200,13 @@ def _line_search(system: System, v: Tensor, x: Tensor, K: np.ndarray, costs: _Co
     feedback = gains[..., :n]                                                   # (b, S, m, n)
     offset = v - (feedback @ x[:, :-1, :, None])[..., 0]                         # u = offset + α d + K x̂
     offset = (offset[:, None] + alphas[:, None, None] * gains[:, None, :, :, n]).reshape(-1, steps, m, 1)
-    xh, drift = system.x0.expand(batch * count, -1), _drift_fn(system)
+    xh, drift = system.x0.expand(batch * count, -1), drift_fn(system)
     states, controls = [xh], []
+    limits = system.control_limits
     for k, (c, gain) in enumerate(zip(offset.unbind(1), feedback.repeat_interleave(count, dim=0).unbind(1))):
         controls.append(torch.baddbmm(c, gain, xh[..., None])[..., 0])
+        if limits is not None:   # the actuator's box: the step's controls are clipped into it
+            controls[-1] = torch.clamp(controls[-1], limits[:, 0].to(v), limits[:, 1].to(v))
         xh = xh + dt * drift(k * dt, xh, controls[-1])
         states.append(xh)
     states_t = torch.stack(states, dim=1).reshape(batch, count, steps + 1, n)
@@ -275,7 +221,10 @@ def _step(system, v, states, cost, K, slope, costs, rows):
     controls (b, S, m), states (b, S+1, n) and F (b,) of the largest that did."""
     values, controls, paths = _line_search(system, v, states, K, costs, rows)
     alphas = np.asarray(ALPHAS)
-    expected = slope[:, None] * alphas[None] * (1.0 - 0.5 * alphas[None])       # < 0: a decrease
+    if slope.ndim == 1:
+        expected = slope[:, None] * alphas[None] * (1.0 - 0.5 * alphas[None])    # < 0: a decrease
+    else:   # under control limits: α Σ dᵀq_u + α²/2 Σ dᵀQ_uu d
+        expected = slope[:, :1] * alphas[None] + 0.5 * slope[:, 1:] * alphas[None] ** 2
     good = (expected < 0) & np.isfinite(values) & ((values - cost[:, None]) <= ACCEPT * expected)
     first = good.argmax(axis=1)
     pick, first_t = torch.arange(len(first)), torch.as_tensor(first)
@@ -292,7 +241,9 @@ def _iterate(system: System, v: Tensor, states: Tensor, cost: np.ndarray, costs:
     dt, n, count = system.dt, system.state_dim, len(rows)
     G, Gt, W = _lq_model(dt, n, jac, hess, l_grad)
     gauss_newton, searching, failures = np.zeros(count, bool), np.ones(count, bool), np.zeros(count, int)
-    gains, slopes = np.empty(jac.shape[:2] + (jac.shape[-1] - n, n + 1)), np.empty(count)
+    box = step_bounds(system.control_limits, v[torch.as_tensor(rows)])   # d's bounds under limits, else None
+    gains = np.empty(jac.shape[:2] + (jac.shape[-1] - n, n + 1))
+    slopes = np.empty(count) if box is None else np.empty((count, 2))
 
     def fail(local, negative):
         factor = MU_UP ** (1 + failures[local])
@@ -313,7 +264,7 @@ def _iterate(system: System, v: Tensor, states: Tensor, cost: np.ndarray, costs:
             at = np.flatnonzero(probe)
             shift = np.where(gauss_newton[at], mu_gn[rows[at]], mu[rows[at]]) * 2.0 * costs.weight
             part = (G, Gt, W, t_grad, t_hess) if len(at) == count else (G[at], Gt[at], W[at], t_grad[at], t_hess[at])
-            K, slope, negative = _riccati(part[:3], *part[3:], shift)
+            K, slope, negative = _riccati(part[:3], *part[3:], shift, None if box is None else (box[0][at], box[1][at]))
             ok = negative == 0
             gains[at[ok]], slopes[at[ok]], probe[at[ok]] = K[ok], slope[ok], False
             fail(at[~ok], negative[~ok])
@@ -354,6 +305,10 @@ def newton_solve(system: System, v0: Tensor, stage: StateCost, terminal: Termina
     costs = _Costs(stage, terminal, float(control_weight))
     batch, n, dt = v0.shape[0], system.state_dim, system.dt
     v = v0.detach().clone().to(system.x0)
+    limits = system.control_limits
+    if limits is not None:   # the starts inside the actuator's box; every step stays in it
+        v = torch.clamp(v, limits[:, 0].to(v), limits[:, 1].to(v))
+        bounds = limits.detach().double().cpu().numpy()
     states = _rollout(system, v).clone()   # a normal tensor: updated in place
     with torch.no_grad():
         cost = _total_cost(states, v, costs, torch.arange(batch)).cpu().numpy()
@@ -365,6 +320,8 @@ def newton_solve(system: System, v0: Tensor, stage: StateCost, terminal: Termina
         idx = torch.as_tensor(rows)
         jac, l_grad, l_hess, t_grad, t_hess = _derivatives(system, v[idx], states[idx], costs, idx)
         p, grad = _costates(dt, n, jac, l_grad, t_grad)
+        if limits is not None:   # the first-order test of the box-constrained problem
+            grad = projected_gradient(grad, v[idx].double().cpu().numpy(), bounds[:, 0], bounds[:, 1])
         gnorm[rows] = np.sqrt((grad ** 2).sum(axis=(1, 2)))
         g0 = gnorm.copy() if g0 is None else g0
         newly = active & (gnorm <= rtol * g0)
@@ -382,6 +339,6 @@ def newton_solve(system: System, v0: Tensor, stage: StateCost, terminal: Termina
         rows, idx = rows[keep], idx[torch.as_tensor(keep)]
         iterations[rows] += 1
         p_next = torch.as_tensor(p[keep, 1:], dtype=v.dtype, device=v.device)
-        hess = l_hess[keep] + dt * _dynamics_hessian(system, states[idx, :-1], v[idx], p_next).cpu().numpy()
+        hess = l_hess[keep] + dt * dynamics_hessian(system, states[idx, :-1], v[idx], p_next).cpu().numpy()
         model = (jac[keep], hess, l_hess[keep], l_grad[keep], t_grad[keep], t_hess[keep])
         _iterate(system, v, states, cost, costs, rows, model, mu, mu_gn, active)

@@ -296,7 +296,8 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
     - ``"newton"`` (the default, as in the trainer): stagewise Newton
       (:mod:`risk_control.simulation.newton`) in float64 on the CPU, from v = 0 (or
       ``initial_feedforward``) and (``guided``) one start per way past the discs; it stops at the
-      test and returns the lowest-cost collision-free start that passed it.
+      test and returns the lowest-cost collision-free start that passed it. A system with
+      ``control_limits`` is solved in its box, the test on the projected gradient.
     - ``"lbfgs"``: L-BFGS from v = 0 (or ``initial_feedforward``) in the system's dtype,
       ``tolerance`` its gradient tolerance. It often ends at the iteration cap (Astrobee:
       docs/method.md §5); the test then reports it as not converged.
@@ -311,6 +312,8 @@ def solve_reference(system: System, *, continuation: Sequence[float] = (0.0, 0.1
         raise ValueError(f"rtol={rtol} must be in (0, 1)")
     if solver not in SOLVERS:
         raise ValueError(f"solver={solver!r}; expected one of {SOLVERS}")
+    if solver == "lbfgs" and system.control_limits is not None:
+        raise ValueError("solver='lbfgs' does not see control_limits; solver='newton' solves in their box")
     shape = (system.steps, system.control_dim)
     if initial_feedforward is not None and tuple(initial_feedforward.shape) != shape:
         raise ValueError(f"initial_feedforward has shape {tuple(initial_feedforward.shape)}; expected {shape}")

@@ -4,7 +4,8 @@ beside the study's α-sweep policies, on the study's fresh paths.
 Each constrained policy is ``risk-control train experiment=<system>_cvar risk.alpha=1
 constraint=collision constraint.probability=<ε> scenarios.seed=<seed>``: the study's α = 1
 (risk-neutral) policy of that training seed with the constraint added, trained by the same trainer
-as the CLI. Each is evaluated on the study's fresh paths (seed 1000003, 10^6 paths by default):
+as the CLI, on the study's N paths or, where ε N < 10, on 10/ε (its first N keep their noise).
+Each is evaluated on the study's fresh paths (seed 1000003, 10^6 paths by default):
 collisions with 95 % intervals, the exact one-sided 95 % Clopper–Pearson bound against ε, the mean
 cost and the out-of-sample CVaR_0.05. The α-sweep rows are the study's own
 (``docs/tables/table1.json``), evaluated on the same paths, so every comparison is paired. Every
@@ -45,6 +46,9 @@ SYSTEMS = ("unicycle", "astrobee")
 PROBABILITIES = (1e-2, 1e-3)
 SEEDS = (11, 12, 13)
 ALPHAS = {"gda_a1": "α = 1", "gda_a0.2": "α = 0.2", "gda_a0.05": "α = 0.05"}   # the study's table-1 keys
+# training paths in the constraint's tail, at least: ε N < 10 met ε on the training paths but not on
+# fresh ones (the unicycle, ε = 1e-3, N = 2000: 0.198 % at seed 13); N is raised to 10/ε where needed
+TAIL_PATHS = 10
 
 
 def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -> dict:
@@ -56,6 +60,9 @@ def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -
     overrides = [f"experiment={system}_cvar", "risk.alpha=1", "constraint=collision",
                  f"constraint.probability={probability:g}", f"scenarios.seed={seed}", "logging.progress=false",
                  "logging.figure_every=null", f"output_dir={run_dir / 'run'}"]
+    preset = int(compose_train(overrides).scenarios.n_paths)
+    if preset * probability < TAIL_PATHS:   # the study's N, or enough paths for the constraint's tail
+        overrides.append(f"scenarios.n_paths={math.ceil(TAIL_PATHS / probability)}")
     print(f"{system} ε={probability:g} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
     start = time.perf_counter()
     result = train(compose_train(overrides))

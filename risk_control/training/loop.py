@@ -83,6 +83,7 @@ from .safeguard import Rejected, Safeguard, check_costs, check_state, stopping_s
 from .signals import GracefulStop, stop_requested
 from .start import (
     check_resume,
+    constraint_line,
     limits_line,
     reference_record,
     reference_verdict,
@@ -188,6 +189,8 @@ def _train(cfg: DictConfig, comm: Communicator, stop: GracefulStop, reference: d
         state, base_lrs = _initial_state(problem, resume, warm)
         if (limits := limits_line(problem.system, problem.reference.feedforward)) is not None and comm.is_main:
             (_warn if limits[1] else _say(bool(cfg.logging.progress)))(limits[0])
+        if (tail := constraint_line(cfg)) is not None and comm.is_main:
+            _warn(tail)
         if problem.start_gain is not None and comm.is_main:   # algorithm.initial_gain=linearised
             (_say(bool(cfg.logging.progress)) if problem.start_gain.converged else _warn)(problem.start_gain.summary())
         stop.deferring = True  # from here a signal ends the iteration in progress, then the run
@@ -293,12 +296,7 @@ def _oracles(problem: TrainingProblem, state: TrainingState):
         n_total, constraint, term = state.method.n_total, state.method.constraint, None
         if constraint is not None:  # G_n, its gradient with the weights μ̂_n ξ_n, and the merit's term
             check_costs(rollout.costs, problem.comm, n_total)
-            margin_costs = problem.margin_costs(state.policy)
-            check_costs(margin_costs, problem.comm, n_total, "collision margins")
-            rollout.margins = problem.margins(margin_costs)
-            term = constraint.assess(rollout.margins, float(state.method.risk.value(rollout.costs)))
-            if constraint.pending["mu"] > 0:  # μ̂_n = 0: the constraint's term adds nothing to the step
-                problem.margin_gradient(state.policy, constraint.descent_weights(), margin_costs)
+            term = problem.constraint_gradient(state.policy, rollout, constraint, state.method.risk, n_total)
         merit = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total, term)
         # the first iterate's figures (unless resumed or warm): its ρ, without the constraint's term
         start = state.safeguard.start_figures(rollout, merit - (term or 0.0), n_total)

@@ -26,6 +26,7 @@ from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simul
 from ..simulation.linearised import LinearisedGain, linearised_gain
 from ..simulation.reference import Reference
 from ..systems.margin import check_temperature, margin_system, margins
+from .safeguard import check_costs
 
 __all__ = ["TrainingProblem", "CVAR_05"]
 
@@ -102,6 +103,19 @@ class TrainingProblem:
         tau = self.margin_system.margin_temperature
         weighted_gradient(self.margin_system, policy, self.noise, weights * tau / margin_costs, scheme=self.scheme,
                           chunk_size=a.chunk_size, engine=a.engine)
+
+    def constraint_gradient(self, policy: Policy, rollout: Rollout, constraint: ChanceConstraint,
+                            risk: RiskMeasure, n_total: int) -> float:
+        """Iterate n under a chance constraint, after its J pass (``rollout``, finite costs): G_n into
+        ``rollout.margins``, the constraint's players read it, and μ̂_n E[ξ_n ∂G] joins ``policy``'s
+        ``.grad`` (skipped where μ̂_n = 0: it adds nothing). Returns the merit's constraint term."""
+        margin_costs = self.margin_costs(policy)
+        check_costs(margin_costs, self.comm, n_total, "collision margins")
+        rollout.margins = self.margins(margin_costs)
+        term = constraint.assess(rollout.margins, float(risk.value(rollout.costs)))
+        if constraint.pending["mu"] > 0:
+            self.margin_gradient(policy, constraint.descent_weights(), margin_costs)
+        return term
 
     def training_figures(self, policy: Policy, risk: RiskMeasure, n_total: int,
                          constraint: ChanceConstraint | None = None) -> tuple[dict[str, float], Tensor]:

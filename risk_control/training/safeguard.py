@@ -109,9 +109,9 @@ class Safeguard:
         check_gradient(policy)
         value = float(risk.value(rollout.costs))
         if not self.tracker.acceptable(value):
-            best = "merit" if constraint_term is not None else "training risk"
+            best = " merit" if constraint_term is not None else ""
             raise Rejected(f"the training risk ρ(J) = {value:.4g} is more than {self.tracker.tolerance:g} "
-                           f"(relative) above the best {best}, {self.tracker.best_risk:.4g}", finite=True)
+                           f"(relative) above the best{best}, {self.tracker.best_risk:.4g}", finite=True)
         return value if constraint_term is None else value + constraint_term
 
     def start_figures(self, rollout: Rollout, risk: float, n_total: int) -> dict | None:

@@ -9,6 +9,8 @@ warning when it did not converge.
 """
 from __future__ import annotations
 
+import math
+
 import warnings
 
 from omegaconf import DictConfig, OmegaConf
@@ -100,8 +102,8 @@ def reference_record(reference: Reference) -> dict:
 
 def limits_line(system, feedforward) -> tuple[str, bool] | None:
     """(one line, whether it is a warning) on the system's control limits: which they are, and
-    whether v_ref (S, m), which the reference solve chose without them, leaves them (training then
-    starts from it saturated); None for a system without limits."""
+    whether v_ref (S, m) leaves them (a reference solved without them, e.g. a warm start's: training
+    then starts from it saturated); None for a system without limits."""
     limits = system.control_limits
     if limits is None:
         return None
@@ -112,8 +114,20 @@ def limits_line(system, feedforward) -> tuple[str, bool] | None:
     if not bool(outside.any()):
         return text, False
     steps = int(outside.any(1).sum())
-    return (f"{text}; v_ref, solved without them, leaves them at {steps} of {v.shape[0]} steps: "
+    return (f"{text}; v_ref leaves them at {steps} of {v.shape[0]} steps (solved without them): "
             "training starts from it saturated", True)
+
+
+def constraint_line(cfg) -> str | None:
+    """A warning when a chance constraint's tail holds fewer than 10 training paths (ε N < 10): the
+    constraint then holds on the training paths more often than on fresh ones (docs/method.md §7)."""
+    c = cfg.get("constraint")
+    if c is None or float(c.probability) * int(cfg.scenarios.n_paths) >= 10:
+        return None
+    tail = float(c.probability) * int(cfg.scenarios.n_paths)
+    return (f"constraint.probability={float(c.probability):g} puts {tail:.3g} of the {int(cfg.scenarios.n_paths)} "
+            f"training paths in the constraint's tail; on fresh paths the collision rate can exceed it: "
+            f"scenarios.n_paths >= {math.ceil(10 / float(c.probability))} gives it 10")
 
 
 def reference_verdict(record: dict) -> str | None:
