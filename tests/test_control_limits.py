@@ -253,12 +253,13 @@ def test_train_evaluate_export_with_limits_on_the_command_line(tmp_path):
 
 # ----- the reference solve in the box ---------------------------------------------
 @pytest.mark.parametrize("name", ["unicycle", "astrobee"])
-def test_the_reference_solve_stays_in_a_binding_box_at_a_kkt_point(name):
+def test_the_reference_solve_stays_in_a_binding_box_at_a_kkt_point(name, tmp_path):
     """With limits at 70 % of the unconstrained reference's peak |u| (Astrobee: its two forces), the
     Newton solve converges by its first-order test inside the box, with controls at the bounds;
     autograd's ∇F there satisfies the KKT conditions to the solve's tolerance (1e-6 of the last
     stage's initial gradient: ≈ 0 on the free controls, ≤ 0 at an upper bound, ≥ 0 at a lower one,
-    with multipliers far from 0), and no feasible perturbation lowers F: a local minimum in the box."""
+    with multipliers beyond it), and no feasible perturbation lowers F: a local minimum in the box.
+    A feedback around that reference, simulated and exported, never leaves the box either."""
     from risk_control.simulation.reference import reference_cost, solve_reference
 
     make = (lambda **kw: Unicycle(steps=40, **kw)) if name == "unicycle" else (lambda **kw: Astrobee(steps=40, **kw))
@@ -290,3 +291,15 @@ def test_the_reference_solve_stays_in_a_binding_box_at_a_kkt_point(name):
             trial = torch.maximum(torch.minimum(v + step, hi), lo)
             assert float(reference_cost(system, trial)[0]) >= float(cost) - 1e-12 * abs(float(cost))
     assert float(cost) >= float(reference_cost(make(), free.feedforward)[0])   # the box costs something
+    gain = 0.3 * torch.randn(v.shape[1], system.state_dim, generator=g, dtype=v.dtype) * peak[:, None]
+    policy = Policy(v, solved.states, system.horizon, gain=gain)
+    noise = NoiseSource.for_system(system, 0).increments(0, 64, dtype=F64)
+    with torch.no_grad():
+        controls = simulate(system, policy, noise, keep_states=True)
+    assert bool(((controls.controls >= lo) & (controls.controls <= hi)).all())
+    assert bool(((controls.controls == lo) | (controls.controls == hi)).any())
+    export_policy(policy, tmp_path, control_limits=system.control_limits, system=system.name)
+    exported = torch.export.load(str(tmp_path / "policy.pt2")).module()
+    for k in range(0, system.steps, 7):
+        u = exported(torch.full((64,), k * system.dt, dtype=F64), controls.states[k])
+        assert bool(((u >= lo) & (u <= hi)).all()), k
