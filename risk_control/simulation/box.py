@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_qp", "box_stage", "box_riccati", "projected_gradient", "step_bounds"]
+__all__ = ["box_qp", "box_stage", "box_riccati", "projected_gradient", "riccati_start", "step_bounds"]
 
 QP_ITERATIONS = 30   # projected Newton iterations of one stage's QP (m <= a few: it ends in 2-4)
 TOUCH = 1e-12        # a control within this (relative to its bound's scale) of a bound is at it
@@ -103,17 +103,25 @@ def projected_gradient(grad: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.n
     return np.where((low & (grad > 0)) | (high & (grad < 0)), 0.0, grad)
 
 
-def box_riccati(model: tuple, t_grad, t_hess, shift, box):
-    """:func:`~risk_control.simulation.newton._riccati` under control limits (:func:`box_stage` per
-    stage): the step K̃, the model's linear and quadratic terms (Σ dᵀq_u, Σ dᵀQ_uu d) (b, 2) and the
-    number of eigenvalues ≤ 0 of the free controls' pivots (b,)."""
-    G, Gt, W = model
+def riccati_start(model: tuple, t_grad, t_hess, shift):
+    """The backward recursion's start for the LQ model (G̃, G̃ᵀ, W̃): its sizes (b, S, n, m), W̃ with
+    the shift σ (b,) on the controls' diagonal, and Ṽ_S = [[∇²φ, ∇φ], [∇φᵀ, 0]] (b, n+1, n+1)."""
+    G, _, W = model
     batch, steps, n, q = G.shape[0], G.shape[1], G.shape[2] - 1, G.shape[3] - 1
     m = q - n
     W = W.copy()
     W[:, :, range(m), range(m)] += shift[:, None, None]
     V = np.zeros((batch, n + 1, n + 1))
     V[:, :n, :n], V[:, :n, n], V[:, n, :n] = t_hess, t_grad, t_grad
+    return (batch, steps, n, m), W, V
+
+
+def box_riccati(model: tuple, t_grad, t_hess, shift, box):
+    """:func:`~risk_control.simulation.newton._riccati` under control limits (:func:`box_stage` per
+    stage): the step K̃, the model's linear and quadratic terms (Σ dᵀq_u, Σ dᵀQ_uu d) (b, 2) and the
+    number of eigenvalues ≤ 0 of the free controls' pivots (b,)."""
+    G, Gt, _ = model
+    (batch, steps, n, m), W, V = riccati_start(model, t_grad, t_hess, shift)
     gains, pivots, terms = np.empty((batch, steps, m, n + 1)), np.empty((batch, steps, m, m)), np.zeros((batch, 2))
     with np.errstate(all="ignore"):
         for k in range(steps - 1, -1, -1):

@@ -48,7 +48,7 @@ import torch
 from torch import Tensor
 
 from ..systems.base import System
-from .box import box_riccati, projected_gradient, step_bounds
+from .box import box_riccati, projected_gradient, riccati_start, step_bounds
 from .derivatives import derivative_rows, drift_fn, drift_jacobian, dynamics_hessian, psd_part, second_derivatives
 
 __all__ = ["NewtonResult", "newton_solve"]
@@ -164,17 +164,12 @@ def _riccati(model: tuple, t_grad, t_hess, shift, box=None):
     b problems: K̃ = [K, d] (b, S, m, n+1), the slope ∇Fᵀd (b,) and the number of eigenvalues
     ≤ 0 of ∇²F + σI (b,), S·m where the recursion broke down. The recursion goes on through an
     indefinite Q_uu (the step is then discarded); the pivots' eigenvalues are taken at the end.
-    ``box`` (d's bounds (b, S, m) each, under control limits): :func:`_box_riccati`'s instead."""
+    ``box`` (d's bounds (b, S, m) each, under control limits): :func:`~.box.box_riccati`'s instead."""
     if box is not None:
         return box_riccati(model, t_grad, t_hess, shift, box)
-    G, Gt, W = model
-    batch, steps, n, q = G.shape[0], G.shape[1], G.shape[2] - 1, G.shape[3] - 1
-    m = q - n
-    W = W.copy()
-    W[:, :, range(m), range(m)] += shift[:, None, None]
-    V = np.zeros((batch, n + 1, n + 1))
-    V[:, :n, :n], V[:, :n, n], V[:, n, :n] = t_hess, t_grad, t_grad
-    gains, Q = np.empty((batch, steps, m, n + 1)), np.empty((batch, steps, q + 1, q + 1))
+    G, Gt, _ = model
+    (batch, steps, n, m), W, V = riccati_start(model, t_grad, t_hess, shift)
+    gains, Q = np.empty((batch, steps, m, n + 1)), np.empty((batch, steps, n + m + 1, n + m + 1))
     with np.errstate(all="ignore"):
         for k in range(steps - 1, -1, -1):
             Qk = Q[:, k]

@@ -25,19 +25,14 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import torch
 
-from ..config.builders import checkpoint_parts
 from ..config.compose import compose_train
-from ..evaluation import certify, evaluate_policy
+from ..evaluation import certify
 from ..io.atomic import atomic_write_text
-from ..io.checkpoint import load_checkpoint
-from ..risk import CVaR
-from ..training.loop import train
-from .feedback_comparison import EVALUATION_SEED
+from .feedback_comparison import EVALUATION_SEED, train_and_evaluate
 from .results_page import with_section
 from .tables import spread
 
@@ -64,12 +59,7 @@ def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -
     if preset * probability < TAIL_PATHS:   # the study's N, or enough paths for the constraint's tail
         overrides.append(f"scenarios.n_paths={math.ceil(TAIL_PATHS / probability)}")
     print(f"{system} ε={probability:g} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
-    start = time.perf_counter()
-    result = train(compose_train(overrides))
-    train_s = time.perf_counter() - start
-    parts = checkpoint_parts(load_checkpoint(result.checkpoint))
-    evaluation = evaluate_policy(parts.system, parts.policy, n_paths=n_paths, seed=EVALUATION_SEED,
-                                 risk=CVaR(0.05), scheme=parts.scheme, keep_costs=False)
+    result, train_s, evaluation = train_and_evaluate(overrides, n_paths)
     certificate = certify(evaluation.collisions, evaluation.n_paths, probability, evaluation.collision_rate.confidence)
     record = {"system": system, "probability": probability, "seed": seed, "overrides": overrides,
               "train_wall_s": train_s, "iterations": result.iterations,

@@ -73,6 +73,18 @@ def _feedback_figures(checkpoint: Path) -> dict:
             "penalty_scale": penalty_scale(parts.policy.feedback)}
 
 
+def train_and_evaluate(overrides: list[str], n_paths: int):
+    """``risk-control train <overrides>``, then its policy on ``n_paths`` of the study's fresh paths:
+    the TrainResult, the training's wall seconds and the EvaluationResult (CVaR_0.05 as its ρ)."""
+    start = time.perf_counter()
+    result = train(compose_train(overrides))
+    train_s = time.perf_counter() - start
+    parts = checkpoint_parts(load_checkpoint(result.checkpoint))
+    evaluation = evaluate_policy(parts.system, parts.policy, n_paths=n_paths, seed=EVALUATION_SEED,
+                                 risk=CVaR(0.05), scheme=parts.scheme, keep_costs=False)
+    return result, train_s, evaluation
+
+
 def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dict:
     """Train and evaluate one (system, feedback, seed), or read its finished result."""
     run_dir = root / system / feedback / f"seed{seed}"
@@ -87,12 +99,7 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
                  "logging.progress=false", "logging.figure_every=null", f"output_dir={run_dir / 'run'}",
                  *BUDGET[system], *SETTINGS.get((system, feedback), [])]
     print(f"{system} {feedback} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
-    start = time.perf_counter()
-    result = train(compose_train(overrides))
-    train_s = time.perf_counter() - start
-    parts = checkpoint_parts(load_checkpoint(result.checkpoint))
-    evaluation = evaluate_policy(parts.system, parts.policy, n_paths=n_paths, seed=EVALUATION_SEED,
-                                 risk=CVaR(0.05), scheme=parts.scheme, keep_costs=False)
+    result, train_s, evaluation = train_and_evaluate(overrides, n_paths)
     record = {"system": system, "feedback": feedback, "seed": seed, "overrides": overrides,
               "train_wall_s": train_s, "iterations": len(result.history["risk"]),
               "evaluation": evaluation.to_dict(), **_feedback_figures(result.checkpoint)}
