@@ -65,6 +65,8 @@ def test_the_checkpoint_holds_xi_and_mu_and_tensorboard_shows_them(straight):
     assert "s.t. P(collision) <= 0.05 (CVaR constraint)" in summary
     assert "Constraint CVaR_ε(G) = " in summary and "multiplier μ = " in summary
     assert {"constraint_cvar", "constraint_mu", "constraint_margin_rate", "merit"} <= result.final.keys()
+    missed = [line for line in result.warnings() if "does not meet its collision constraint" in line]
+    assert bool(missed) == (result.final["constraint_cvar"] > 0)
 
 
 @pytest.mark.parametrize("k", [2, 4])

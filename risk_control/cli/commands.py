@@ -291,7 +291,8 @@ def _reproduce_schema() -> Node:
 
 
 # the config groups each command's --help lists (conf/ is shared by the commands)
-GROUPS = {"train": ("system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"),
+GROUPS = {"train": ("system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "constraint",
+                    "experiment"),
           "evaluate": ("system", "policy"), "reproduce": ("reproduce",), "export": ("system", "policy")}
 
 # name: (the Hydra app, its schema for one-line startup errors, what it does)

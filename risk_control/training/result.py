@@ -37,11 +37,16 @@ class TrainResult:
     evaluate_command: str = ""
 
     def warnings(self) -> list[str]:
-        """One line each: a run that did not converge, or whose policy collides more than it started."""
+        """One line each: a run that did not converge, whose policy misses its collision constraint on
+        the training paths, or collides more than it started."""
         out = []
         if self.convergence is not None and not self.convergence.converged:
             out.append(f"warning: not converged: {self.convergence.criterion}; raise algorithm.iterations "
                        "or resume= the run")
+        if self.final.get("constraint_cvar", 0.0) > 0:
+            out.append(f"warning: the policy does not meet its collision constraint on the training paths "
+                       f"(CVaR_ε(G) = {self.final['constraint_cvar']:.3g} > 0); raise algorithm.iterations or "
+                       "constraint.penalty")
         before, after = self.start.get("collision_rate"), self.final.get("collision_rate")
         if before is not None and after is not None and after > before:
             out.append(f"warning: the trained policy collides on {100 * after:.3g} % of the training paths, "
