@@ -53,6 +53,9 @@ def test_the_sweeps_cost_at_a_rate_is_log_linear_between_its_bracketing_policies
 
 
 def test_the_answer_names_the_cheaper_at_the_same_rate():
+    """Each constrained policy gets one bullet: the cheaper at its collision rate (interpolated, or
+    among the policies that never collide), or that its rate is outside the sweep's; and which
+    policies it dominates (no more collisions, lower mean cost) or is dominated by."""
     records = [_record("unicycle", 1e-3, 11, 1000, 0.35), _record("unicycle", 1e-2, 11, 20_000, 0.29),
                _record("astrobee", 1e-2, 11, 0, 4.9)]
     lines = constrained.answer(records, TABLE1)
@@ -60,6 +63,8 @@ def test_the_answer_names_the_cheaper_at_the_same_rate():
     assert "**the constraint** costs" in lines[0]            # 0.35 below the sweep's ≈ 0.366 at 0.1 %
     assert "outside the α sweep's collision rates" in lines[1]   # 2 % is above α = 1's 1.2 %
     assert "no collision either at α = 1, α = 0.2, α = 0.05" in lines[2] and "**the constraint** costs less" in lines[2]
+    assert "dominate" not in lines[0]   # fewer collisions than α = 0.2 but dearer; cheaper than α = 0.05 but more
+    assert "lower mean cost than α = 1, α = 0.2, α = 0.05: it dominates" in lines[2]
     table = constrained.table(records, TABLE1)
     assert "| α = 1, P(collision) ≤ 0.001 | 0.1 |" in table and "1 of 1 seeds" in table
     assert "open-loop" not in table and "| α = 0.05 |" in table

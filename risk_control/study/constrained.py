@@ -186,8 +186,24 @@ def answer(records: list[dict], table1: list[dict]) -> list[str]:
                 text += (f"; outside the α sweep's collision rates, {100 * low['rate'][0]:.3g} % ({low['label']}, "
                          f"mean cost {low['mean'][0]:.4g}) to {100 * high['rate'][0]:.3g} % ({high['label']}, "
                          f"mean cost {high['mean'][0]:.4g})")
+            text += _dominance(ours, alphas)
             lines.append(text + ".")
     return lines
+
+
+def _dominance(ours: dict, alphas: list[dict]) -> str:
+    """'; it has fewer collisions and a lower mean cost than α = ...' (or the α policies that have
+    both against it), from the point estimates; '' where neither holds."""
+    def below(a, b):   # a no worse than b on both, better on one
+        return (a["collisions"] <= b["collisions"] and a["mean"][0] <= b["mean"][0]
+                and (a["collisions"] < b["collisions"] or a["mean"][0] < b["mean"][0]))
+    beaten = [x["label"] for x in alphas if below(ours, x)]
+    beating = [x["label"] for x in alphas if below(x, ours)]
+    if beaten:
+        return f"; it has no more collisions and a lower mean cost than {', '.join(beaten)}: it dominates"
+    if beating:
+        return f"; {', '.join(beating)} has no more collisions and a lower mean cost: the α knob dominates"
+    return ""
 
 
 def results_section(records: list[dict], table1: list[dict], command: str) -> str:
