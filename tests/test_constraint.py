@@ -1,7 +1,7 @@
 """The chance constraint CVaR_ε(G) ≤ 0 (docs/method.md §7): the margin G against its defining
 formula and its bounds (G ≥ the worst margin, so every colliding path has G > 0), every engine's
 gradient of E[w G] against float64 finite differences to 1e-8 for a constant gain and a gain
-schedule, the players' update rules (the exact ξ is CVaR's maximiser, μ the method of multipliers'
+schedule (on both presets and a user's System), the players' update rules (the exact ξ is CVaR's maximiser, μ the method of multipliers'
 step), and the config's one-line errors.
 """
 import math
@@ -18,6 +18,8 @@ from risk_control.simulation import NoiseSource, fast_rollout, simulate
 from risk_control.systems import Astrobee, Obstacles, Unicycle
 from risk_control.systems.margin import FLOOR, check_temperature, margin_system, margins
 
+from problems import DoubleIntegrator
+
 F64 = torch.float64
 STEPS, N_PATHS, TAU = 30, 24, 0.05
 
@@ -29,6 +31,10 @@ def _problem(name: str, feedback: str = "linear", seed: int = 0):
         system = Unicycle(steps=STEPS, noise_scale=(0.02, 0.02, 0.04)).to(F64)
         v_scale, radius, gap = 0.02, 0.4, 0.06
         gain = torch.tensor([[0.0, -0.5, -1.0]], dtype=F64)
+    elif name == "user":   # a user's System (tests/problems.py): the margin system subclasses its class
+        system = DoubleIntegrator(steps=STEPS, noise=0.05).to(F64)
+        v_scale, radius, gap = 0.05, 0.3, 0.04
+        gain = -torch.tensor([[1.0, 0, 1.5, 0], [0, 1.0, 0, 1.5]], dtype=F64)
     else:
         system = Astrobee(steps=STEPS).to(F64)
         v_scale, radius, gap = torch.tensor([0.01, 0.01, 1e-4], dtype=F64), 0.15, 0.05
@@ -36,9 +42,10 @@ def _problem(name: str, feedback: str = "linear", seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     m, n = system.control_dim, system.state_dim
     v = v_scale * torch.randn(STEPS, m, generator=g, dtype=F64)
-    if name == "astrobee":   # along the corridor
-        v[: STEPS // 2, 0] += 0.064
-        v[STEPS // 2:, 0] -= 0.064
+    if name != "unicycle":   # along the corridor: accelerate, then brake
+        push = 0.064 if name == "astrobee" else 0.5
+        v[: STEPS // 2, 0] += push
+        v[STEPS // 2:, 0] -= push
     free = Policy(v, torch.zeros(STEPS + 1, n, dtype=F64), system.horizon)
     with torch.no_grad():
         reference = simulate(system, free, torch.zeros(STEPS, 1, system.noise_dim, dtype=F64),
@@ -87,7 +94,7 @@ def _with_params(policy, params):
     return module
 
 
-@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+@pytest.mark.parametrize("name", ["unicycle", "astrobee", "user"])
 def test_margin_is_its_formula_and_bounds_the_worst_margin(name):
     """The margin system's G equals τ log(Σ_k Σ_j e^{g/τ} + e^{−1/τ}) computed from the states to
     1e-12; max(max g, −1) ≤ G ≤ that + τ log(terms); every path that collides has G > 0; and the
@@ -111,7 +118,7 @@ def test_margin_is_its_formula_and_bounds_the_worst_margin(name):
 
 
 @pytest.mark.parametrize("feedback", ["linear", "time_varying"])
-@pytest.mark.parametrize("name", ["unicycle", "astrobee"])
+@pytest.mark.parametrize("name", ["unicycle", "astrobee", "user"])
 def test_every_engine_gives_the_margins_gradient(name, feedback):
     """∂ E[w G] / ∂(v, λ) by the adjoint, reverse and pathwise engines on the margin system with the
     weights w τ / J_G agree to 1e-8 relative with one another and with a fourth-order central
