@@ -1,8 +1,8 @@
 """The chance constraint CVaR_ε(G) ≤ 0 (docs/method.md §7): the margin G against its defining
 formula and its bounds (G ≥ the worst margin, so every colliding path has G > 0), every engine's
 gradient of E[w G] against float64 finite differences to 1e-8 for a constant gain and a gain
-schedule (on both presets and a user's System), the players' update rules (the exact ξ is CVaR's maximiser, μ the method of multipliers'
-step), and the config's one-line errors.
+schedule, on both presets and a user's System; the players' update rules (the exact ξ is CVaR's
+maximiser, μ's step); and the settings' one-line errors.
 """
 import math
 
