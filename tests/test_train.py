@@ -262,7 +262,8 @@ def test_thread_setting_does_not_leak(tmp_path):
 
 
 @pytest.mark.parametrize("script,groups", [
-    ("train", ["system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "experiment"]),
+    ("train", ["system", "policy", "risk", "optimizer", "algorithm", "scenarios", "logging", "constraint",
+               "experiment"]),
     ("evaluate", ["system", "policy"]),
     ("reproduce", ["reproduce"]),
 ])

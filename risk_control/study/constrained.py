@@ -51,7 +51,11 @@ def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -
     run_dir = root / system / f"eps{probability:g}" / f"seed{seed}"
     done = run_dir / "result.json"
     if done.exists():
-        return json.loads(done.read_text())
+        record = json.loads(done.read_text())
+        if "active_iterations" not in record:   # written before the activity was recorded
+            record.update(_activity(run_dir / "run"))
+            atomic_write_text(done, json.dumps(record, indent=1))
+        return record
     overrides = [f"experiment={system}_cvar", "risk.alpha=1", "constraint=collision",
                  f"constraint.probability={probability:g}", f"scenarios.seed={seed}", "logging.progress=false",
                  "logging.figure_every=null", f"output_dir={run_dir / 'run'}"]
@@ -61,7 +65,8 @@ def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -
     print(f"{system} ε={probability:g} seed {seed}: risk-control train {' '.join(overrides)}", flush=True)
     result, train_s, evaluation = train_and_evaluate(overrides, n_paths)
     certificate = certify(evaluation.collisions, evaluation.n_paths, probability, evaluation.collision_rate.confidence)
-    record = {"system": system, "probability": probability, "seed": seed, "overrides": overrides,
+    record = {**_activity(run_dir / "run"), "system": system, "probability": probability, "seed": seed,
+              "overrides": overrides,
               "train_wall_s": train_s, "iterations": result.iterations,
               "converged": bool(result.convergence and result.convergence.converged),
               "training": {k: result.final[k] for k in ("risk", "constraint_cvar", "constraint_margin_rate",
@@ -70,6 +75,17 @@ def _run(system: str, probability: float, seed: int, root: Path, n_paths: int) -
     atomic_write_text(done, json.dumps(record, indent=1))
     print(f"  trained in {train_s:.0f} s ({result.iterations} iterations); {certificate.line()}", flush=True)
     return record
+
+
+def _activity(run_dir: Path) -> dict:
+    """How often the constraint acted in a run: its iterations, those with μ̂_n > 0, and μ̂ at the end
+    (from its TensorBoard series train/constraint_mu)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0})
+    events.Reload()
+    mu = [e.value for e in events.Scalars("train/constraint_mu")]
+    return {"iterations_logged": len(mu), "active_iterations": sum(m > 0 for m in mu)}
 
 
 def _row(label: str, seed: int, collisions: int, n_paths: int, rate: tuple, mean: tuple, cvar: tuple) -> dict:
@@ -115,7 +131,7 @@ def table(records: list[dict], table1: list[dict]) -> str:
         sizes = " or ".join(f"{n:,}" for n in sorted({r["n_paths"] for r in mine}))
         lines += [f"### {system}: training seeds {', '.join(map(str, seeds))}, {sizes} fresh paths each",
                   "", "| policy | collision % | mean cost | CVaR₀.₀₅ (out of sample) | requirement met at 95 % | "
-                  "μ at the end, per seed |", "|---|---|---|---|---|---|"]
+                  "μ at the end, per seed | iterations with μ̂ > 0, per seed |", "|---|---|---|---|---|---|---|"]
         for label in _labels(mine):
             sel = [r for r in mine if r["label"] == label]
             constrained = [r for r in records if r["system"] == system
@@ -123,9 +139,11 @@ def table(records: list[dict], table1: list[dict]) -> str:
             met = (f"{sum(r['requirement']['met'] for r in constrained)} of {len(constrained)} seeds"
                    if constrained else "—")
             mu = " / ".join(f"{r['training']['constraint_mu']:.3g}" for r in constrained) if constrained else "—"
+            acted = (" / ".join(f"{r['active_iterations']} of {r['iterations_logged']}" for r in constrained)
+                     if constrained and all("active_iterations" in r for r in constrained) else "—")
             lines.append(f"| {label} | {spread([100 * r['rate'][0] for r in sel])} | "
                          f"{spread([r['mean'][0] for r in sel], 4)} | {spread([r['cvar'][0] for r in sel], 4)} | "
-                         f"{met} | {mu} |")
+                         f"{met} | {mu} | {acted} |")
         lines += ["", "Per seed: collision % [95 % interval] and mean cost [95 % interval]:", "",
                   "| policy | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
         for label in _labels(mine):
@@ -161,6 +179,11 @@ def answer(records: list[dict], table1: list[dict]) -> list[str]:
     lines = []
     for system in SYSTEMS:
         mine = rows(records, table1, system)
+        for probability in sorted({r["probability"] for r in records if r["system"] == system}, reverse=True):
+            group = [r for r in records if r["system"] == system and r["probability"] == probability]
+            if group and all(r.get("active_iterations") == 0 for r in group):
+                lines.append(f"- {system}, ε = {probability:g}: the constraint never acted (μ̂ = 0 at every "
+                             "iteration of every seed): these are unconstrained α = 1 policies.")
         for r in records:
             if r["system"] != system:
                 continue
@@ -174,9 +197,13 @@ def answer(records: list[dict], table1: list[dict]) -> list[str]:
             same = [x for x in alphas if x["collisions"] == 0] if ours["collisions"] == 0 else []
             if same:
                 cheapest = min(same, key=lambda x: x["mean"][0])
-                verdict = "the constraint" if ours["mean"][0] < cheapest["mean"][0] else cheapest["label"]
                 text += (f"; no collision either at {', '.join(x['label'] for x in same)}, the cheapest of which "
-                         f"({cheapest['label']}) has mean cost {cheapest['mean'][0]:.4g}: **{verdict}** costs less")
+                         f"({cheapest['label']}) has mean cost {cheapest['mean'][0]:.4g}")
+                if ours["mean"][0] == cheapest["mean"][0]:
+                    text += ": **the same** mean cost"
+                else:
+                    cheaper = "the constraint" if ours["mean"][0] < cheapest["mean"][0] else cheapest["label"]
+                    text += f": **{cheaper}** costs less"
             elif (cost := _sweep_cost_at(alphas, ours["rate"][0])) is not None:
                 cheaper = "the constraint" if ours["mean"][0] < cost else "the α knob"
                 text += (f"; the α sweep at that rate (log-linear between its policies): mean cost {cost:.4g}, so "
@@ -202,8 +229,19 @@ def _dominance(ours: dict, alphas: list[dict]) -> str:
     if beaten:
         return f"; it has no more collisions and a lower mean cost than {', '.join(beaten)}: it dominates"
     if beating:
-        return f"; {', '.join(beating)} has no more collisions and a lower mean cost: the α knob dominates"
+        return (f"; {', '.join(beating)} {'has' if len(beating) == 1 else 'have'} no more collisions and a lower "
+                "mean cost: the α knob dominates")
     return ""
+
+
+def _more_paths(records: list[dict]) -> str:
+    """' Where ε N < 10 on the study's N, ...': which (system, ε) trained on more paths than the α policies."""
+    raised = sorted({(r["system"], r["probability"], o.split("=", 1)[1]) for r in records for o in r["overrides"]
+                     if o.startswith("scenarios.n_paths=")})
+    if not raised:
+        return ""
+    return (" Where ε N < 10 on the study's N the constrained policy trained on 10/ε paths, more than the α "
+            "policies it is compared with: " + "; ".join(f"{s}, ε = {p:g}: {int(n):,}" for s, p, n in raised) + ".")
 
 
 def results_section(records: list[dict], table1: list[dict], command: str) -> str:
@@ -214,7 +252,7 @@ def results_section(records: list[dict], table1: list[dict], command: str) -> st
         "constrained policy is the study's α = 1 (risk-neutral) policy of its system and training seed with "
         "`constraint=collision constraint.probability=ε` added (docs/method.md §7); the α rows are the study's own, "
         f"on the same fresh paths (seed {EVALUATION_SEED}). \"Requirement met\" is the exact one-sided 95 % "
-        "Clopper–Pearson bound on the collision probability at most ε.", "",
+        f"Clopper–Pearson bound on the collision probability at most ε.{_more_paths(records)}", "",
         "**For the same collision rate, which costs less on average?**", "", *answer(records, table1), "",
         table(records, table1)]).rstrip() + "\n"
 
