@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from ..risk import CVaR, Communicator, DistributedRisk
+from .gda import mean_and_spread
 
 __all__ = ["ChanceConstraint"]
 
@@ -64,17 +65,24 @@ class ChanceConstraint:
     # ---------------------------------------------------------------- the iterate
     def figures(self, margins: Tensor) -> dict[str, float]:
         """Of margins G (this rank's, (n_r,)), over all paths: CVaR_ε(G), P(G > 0) and E[ξ G]."""
-        return {"cvar": float(self.measure.value(margins)),
-                "margin_rate": self._mean((margins > 0).to(margins.dtype)), "estimate": self._mean(self.xi * margins)}
+        local = torch.stack([(margins > 0).to(margins.dtype).sum().double(), (self.xi * margins).sum().double(),
+                             margins.new_tensor(float(margins.numel()), dtype=torch.float64)])
+        if self.communicator is not None:
+            self.communicator.all_reduce_sum_(local)
+        positive, weighted, count = local.tolist()
+        return {"cvar": float(self.measure.value(margins)), "margin_rate": positive / count,
+                "estimate": weighted / count}
 
     def merit(self, cvar: float) -> float:
         """The merit's constraint term c · max(0, CVaR_ε(G))."""
         return self.scale * max(0.0, cvar)
 
-    def assess(self, margins: Tensor, risk: float) -> float:
+    def assess(self, margins: Tensor, risk: float | None = None) -> float:
         """Read iterate n's margins G_n; returns the merit's constraint term. ``risk`` is ρ(J_n),
-        which fixes c at the first iterate."""
+        which fixes c at the first iterate (needed only while c is unset: :attr:`scale` None)."""
         if self.scale is None:
+            if risk is None:
+                raise ValueError("the first iterate's assess needs its risk ρ(J_0), which fixes the penalty scale c")
             self.scale = self.penalty * max(abs(risk), 1e-12)
         if self.beta is None:  # the exact inner maximisation: ξ_n = the tail weights of G_n
             self.xi = self.measure.argmax(margins)
@@ -108,20 +116,6 @@ class ChanceConstraint:
         self.mu = float(state["mu"])
         self.scale = None if state["scale"] is None else float(state["scale"])
 
-    # ---------------------------------------------------------------- global means
-    def _sums(self, *values: Tensor) -> list[float]:
-        local = torch.stack([v.double() for v in values])
-        if self.communicator is not None:
-            self.communicator.all_reduce_sum_(local)
-        return local.tolist()
-
-    def _mean(self, values: Tensor) -> float:
-        total, count = self._sums(values.sum(), values.new_tensor(float(values.numel())))
-        return total / count
-
     def _spread(self, margins: Tensor) -> float:
-        m = margins.double()
-        total, squares, count = self._sums(m.sum(), m.square().sum(), m.new_tensor(float(m.numel())))
-        mean = total / count
-        spread = math.sqrt(max(squares / count - mean * mean, 0.0))
+        spread = mean_and_spread(margins, self.communicator)[1]
         return spread if spread > 1e-12 else 1.0

@@ -80,6 +80,21 @@ class GDAStep:
         return {**{k: float(getattr(self, k)) for k in keys}, **self.constraint}
 
 
+def mean_and_spread(values: Tensor, communicator: Communicator | None = None,
+                    count: int | None = None) -> tuple[float, float]:
+    """The mean and the (population) standard deviation of ``values`` (this rank's shard) over every
+    process, in float64, by one all-reduce; ``count`` is the number of values over every process
+    (counted in the same all-reduce when not given)."""
+    v = values.double()
+    local = torch.stack([v.sum(), v.square().sum(), *([] if count is not None else [v.new_tensor(float(v.numel()))])])
+    if communicator is not None:
+        communicator.all_reduce_sum_(local)
+    total, squares, *counted = local.tolist()
+    n = count if count is not None else counted[0]
+    mean = total / n
+    return mean, math.sqrt(max(squares / n - mean * mean, 0.0))
+
+
 def _check_rate(name: str, value: float) -> float:
     if not is_real(value) or value < 0:
         raise ValueError(f"{name}={value!r} must be a finite number >= 0")
@@ -169,13 +184,7 @@ class GDA(TrainingMethod):
         the step in units of the costs' spread (over all N paths) whatever their scale."""
         if self.beta_scale == "absolute":
             return self.beta
-        c = costs.double()
-        local = torch.stack([c.sum(), c.square().sum()])
-        if self.communicator is not None:
-            self.communicator.all_reduce_sum_(local)
-        mean = float(local[0]) / self.n_total
-        var = max(float(local[1]) / self.n_total - mean * mean, 0.0)
-        spread = math.sqrt(var)
+        mean, spread = mean_and_spread(costs, self.communicator, self.n_total)
         return self.beta / spread if spread > 1e-12 * max(abs(mean), 1e-300) else self.beta
 
     def _reduce_gradients(self, params: tuple[Tensor, ...]) -> None:

@@ -79,7 +79,7 @@ from ..risk import DEFAULT_TIMEOUT_S, Communicator
 from ..simulation.reference import Reference, starts_line
 from .problem import TrainingProblem
 from .result import TrainResult, train_result
-from .safeguard import Rejected, Safeguard, check_costs, check_state, stopping_status
+from .safeguard import Rejected, Safeguard, check_state, stopping_status
 from .signals import GracefulStop, stop_requested
 from .start import (
     check_resume,
@@ -295,12 +295,11 @@ def _oracles(problem: TrainingProblem, state: TrainingState):
         rollout = problem.gradient(state.policy, weights)
         n_total, constraint, term = state.method.n_total, state.method.constraint, None
         if constraint is not None:  # G_n, its gradient with the weights μ̂_n ξ_n, and the merit's term
-            check_costs(rollout.costs, problem.comm, n_total)
             term = problem.constraint_gradient(state.policy, rollout, constraint, state.method.risk, n_total)
-        merit = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total, term)
-        # the first iterate's figures (unless resumed or warm): its ρ, without the constraint's term
-        start = state.safeguard.start_figures(rollout, merit - (term or 0.0), n_total)
-        state.safeguard.tracker.observe(state.iteration, merit, state.snapshot, start)
+        risk = state.safeguard.check_iterate(rollout, state.policy, state.method.risk, n_total, term)
+        start = state.safeguard.start_figures(rollout, risk, n_total)  # the first iterate: unless resumed or warm
+        # the tracker keeps, selects and stops on ρ, or with a constraint on the merit ρ + c·max(0, CVaR_ε(G))
+        state.safeguard.tracker.observe(state.iteration, risk if term is None else risk + term, state.snapshot, start)
         state.mid_step = True
         return rollout
 

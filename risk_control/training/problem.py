@@ -106,13 +106,18 @@ class TrainingProblem:
 
     def constraint_gradient(self, policy: Policy, rollout: Rollout, constraint: ChanceConstraint,
                             risk: RiskMeasure, n_total: int) -> float:
-        """Iterate n under a chance constraint, after its J pass (``rollout``, finite costs): G_n into
+        """Iterate n under a chance constraint, after its J pass (``rollout``): G_n into
         ``rollout.margins``, the constraint's players read it, and μ̂_n E[ξ_n ∂G] joins ``policy``'s
-        ``.grad`` (skipped where μ̂_n = 0: it adds nothing). Returns the merit's constraint term."""
+        ``.grad`` (skipped where μ̂_n = 0: it adds nothing). Returns the merit's constraint term.
+        The first iterate's ρ(J_0) fixes the penalty scale: it is read (its costs checked first) only then."""
+        start_risk = None
+        if constraint.scale is None:
+            check_costs(rollout.costs, self.comm, n_total)
+            start_risk = float(risk.value(rollout.costs))
         margin_costs = self.margin_costs(policy)
         check_costs(margin_costs, self.comm, n_total, "collision margins")
         rollout.margins = self.margins(margin_costs)
-        term = constraint.assess(rollout.margins, float(risk.value(rollout.costs)))
+        term = constraint.assess(rollout.margins, start_risk)
         if constraint.pending["mu"] > 0:
             self.margin_gradient(policy, constraint.descent_weights(), margin_costs)
         return term

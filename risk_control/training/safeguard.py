@@ -102,9 +102,9 @@ class Safeguard:
                       constraint_term: float | None = None) -> float:
         """The training risk ρ(J) of the iterate about to be stepped from, once its costs and
         gradient are finite and ρ is not far above the best; else :class:`Rejected`. With a chance
-        constraint, returns the merit ρ(J) + ``constraint_term`` (c · max(0, CVaR_ε(G))), which the
-        tracker keeps, selects and stops on; the step test stays on ρ (against the best merit,
-        which is >= ρ there), so that a violation alone does not undo a step."""
+        constraint (``constraint_term`` c · max(0, CVaR_ε(G)) given) the tracker's best is the merit
+        ρ + that term; the step test stays on ρ against it (the merit is >= ρ), so that a violation
+        alone does not undo a step."""
         check_costs(rollout.costs, self.comm, n_total)
         check_gradient(policy)
         value = float(risk.value(rollout.costs))
@@ -112,7 +112,7 @@ class Safeguard:
             best = " merit" if constraint_term is not None else ""
             raise Rejected(f"the training risk ρ(J) = {value:.4g} is more than {self.tracker.tolerance:g} "
                            f"(relative) above the best{best}, {self.tracker.best_risk:.4g}", finite=True)
-        return value if constraint_term is None else value + constraint_term
+        return value
 
     def start_figures(self, rollout: Rollout, risk: float, n_total: int) -> dict | None:
         """ρ, mean cost and collision rate of the run's first iterate (None once it is known:
