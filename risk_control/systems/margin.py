@@ -71,7 +71,7 @@ class _Margin:
             grad_y = torch.where(py.abs() < obstacles.y_max * math.sqrt(1.0 + WALL_CAP),
                                  wall * py * (2.0 / (obstacles.y_max ** 2 * tau)), torch.zeros_like(py))
         total = wall
-        for cx, cy, r2 in (self._near_discs(px, py) if fast else self._discs()):
+        for cx, cy, r2 in (self._near_discs(px, py) if fast else obstacles.discs()):
             dx, dy = px - cx, py - cy
             if not fast:
                 term = torch.exp((1.0 - (dx * dx + dy * dy) / r2) / tau)
@@ -87,22 +87,13 @@ class _Margin:
                 grad_y.addcmul_(term, dy, value=-2.0 / (r2 * tau))
         return total, inside, grad_x, grad_y
 
-    def _discs(self) -> list[tuple[float, float, float]]:
-        obstacles = self.obstacles
-        return list(zip(obstacles.centers[:, 0].tolist(), obstacles.centers[:, 1].tolist(),
-                        (obstacles.effective_radii ** 2).tolist()))
-
     def _near_discs(self, px: Tensor, py: Tensor) -> list[tuple[float, float, float]]:
         """The discs (c_x, c_y, r²) with a term above eps² · exp(−1/τ) at some point (d² < 2 + 2τ ln(1/eps))."""
-        discs = self._discs()
-        if px.numel() == 0:
+        discs, box = self.obstacles.discs(), self.obstacles.bounding_box(px, py)
+        if box is None:
             return discs
-        x_lo, x_hi, y_lo, y_hi = torch.stack([*torch.aminmax(px), *torch.aminmax(py)]).tolist()
-        if not all(map(math.isfinite, (x_lo, x_hi, y_lo, y_hi))):
-            return discs
-        reach = 2.0 - 2.0 * self.margin_temperature * math.log(torch.finfo(px.dtype).eps)
-        return [(cx, cy, r2) for cx, cy, r2 in discs
-                if max(x_lo - cx, 0.0, cx - x_hi) ** 2 + max(y_lo - cy, 0.0, cy - y_hi) ** 2 < reach * r2]
+        return self.obstacles.near_box(discs, box, 2.0 - 2.0 * self.margin_temperature * math.log(
+            torch.finfo(px.dtype).eps))
 
     def _margin_and_grad(self, x: Tensor, with_grad: bool, fast: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         position = self.position(x)

@@ -82,22 +82,37 @@ class Obstacles(nn.Module):
     # margin circle misses the bounding box of all the points, or a wall that no
     # point nears, adds exactly 0 and is skipped: a bundle of paths is near one
     # disc at a time.
+    def discs(self) -> list[tuple[float, float, float]]:
+        """Every disc as (c_x, c_y, r²), with the inflated radii: the Python numbers the per-disc loops use."""
+        return list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(), (self.effective_radii**2).tolist()))
+
+    @staticmethod
+    def bounding_box(px: Tensor, py: Tensor) -> tuple[float, float, float, float] | None:
+        """(x_lo, x_hi, y_lo, y_hi) of the points, or None where there are none or one is not finite."""
+        if px.numel() == 0:
+            return None
+        box = torch.stack([*torch.aminmax(px), *torch.aminmax(py)]).tolist()
+        return tuple(box) if all(map(math.isfinite, box)) else None
+
+    @staticmethod
+    def near_box(discs: list[tuple[float, float, float]], box: tuple[float, float, float, float], reach: float,
+                 slack: float = 1.0) -> list[tuple[float, float, float]]:
+        """The discs (c_x, c_y, r²) some point of ``box`` is within d² < reach · r² · slack of."""
+        x_lo, x_hi, y_lo, y_hi = box
+        return [(cx, cy, r2) for cx, cy, r2 in discs
+                if max(x_lo - cx, 0.0, cx - x_hi) ** 2 + max(y_lo - cy, 0.0, cy - y_hi) ** 2 < reach * r2 * slack]
+
     def _culled(self, px: Tensor, py: Tensor) -> tuple[list[tuple[float, float, float]], bool, bool]:
         """The discs (c_x, c_y, r²) that may touch a point, and whether the wall penalty or the
         corridor test may be nonzero, from the points' bounding box."""
-        discs = list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(),
-                         (self.effective_radii**2).tolist()))
-        if px.numel() == 0:
-            return discs, True, True
-        x_lo, x_hi, y_lo, y_hi = torch.stack([*torch.aminmax(px), *torch.aminmax(py)]).tolist()
-        if not all(map(math.isfinite, (x_lo, x_hi, y_lo, y_hi))):
+        discs, box = self.discs(), self.bounding_box(px, py)
+        if box is None:
             return discs, True, True
         # slack for the rounding of the computed d² and of the thresholds cast to the
         # points' dtype: skip only what is provably zero
         eps = 1024 * torch.finfo(px.dtype).eps
-        near = [(cx, cy, r2) for cx, cy, r2 in discs
-                if max(x_lo - cx, 0.0, cx - x_hi) ** 2 + max(y_lo - cy, 0.0, cy - y_hi) ** 2
-                < self.margin * r2 * (1.0 + eps)]
+        near = self.near_box(discs, box, self.margin, 1.0 + eps)
+        _, _, y_lo, y_hi = box
         height, tol = max(-y_lo, y_hi), eps * max(1.0, abs(self.y_max), abs(self.wall_offset))
         return near, height > self.y_max - self.wall_offset - tol, height > self.y_max - tol
 
@@ -178,8 +193,7 @@ class ClosestApproach:
     """
 
     def __init__(self, obstacles: Obstacles, n_paths: int, like: Tensor):
-        self.discs = list(zip(obstacles.centers[:, 0].tolist(), obstacles.centers[:, 1].tolist(),
-                              (obstacles.effective_radii**2).tolist()))
+        self.discs = obstacles.discs()
         self.nearest = like.new_full((len(self.discs), n_paths), float("inf"))
         self.dx, self.dy = like.new_empty(n_paths), like.new_empty(n_paths)
 
