@@ -15,10 +15,34 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_qp", "box_stage", "box_riccati", "projected_gradient", "riccati_start", "step_bounds"]
+__all__ = ["box_qp", "box_stage", "box_riccati", "negative_pivots", "projected_gradient", "riccati_start",
+           "solve_each", "step_bounds"]
 
 QP_ITERATIONS = 30   # projected Newton iterations of one stage's QP (m <= a few: it ends in 2-4)
 TOUCH = 1e-12        # a control within this (relative to its bound's scale) of a bound is at it
+
+
+def solve_each(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a⁻¹ b for (b, m, m) and (b, m, r), problem by problem where one is singular (NaN for it)."""
+    if a.shape[-1] == 1:
+        return b / a
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        if len(a) == 1:
+            return np.full(b.shape, np.nan)
+        return np.concatenate([solve_each(a[i:i + 1], b[i:i + 1]) for i in range(len(a))])
+
+
+def negative_pivots(pivots: np.ndarray, gains: np.ndarray, tail_finite: np.ndarray) -> np.ndarray:
+    """The number of eigenvalues <= 0 of each problem's pivots (b, S, m, m) (b,): by Sylvester's law
+    those of the shifted Hessian; S·m where a pivot, a gain (b, S, m, ·) or the recursion's end
+    (``tail_finite`` (b,)) is not finite (the recursion broke down)."""
+    steps, m = pivots.shape[1], pivots.shape[-1]
+    finite = np.isfinite(pivots).all(axis=(2, 3)) & np.isfinite(gains).all(axis=(2, 3))
+    negative = (np.linalg.eigvalsh(np.where(finite[..., None, None], pivots, np.eye(m))) <= 0).sum(axis=(1, 2))
+    negative[~(finite.all(axis=1) & tail_finite)] = steps * m
+    return negative
 
 
 def _at_bounds(d: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -40,21 +64,14 @@ def box_qp(H: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[
     def value(d):
         return 0.5 * np.einsum("bi,bij,bj->b", d, H, d) + np.einsum("bi,bi->b", g, d)
 
-    try:
-        d = np.clip(-np.linalg.solve(H, g[..., None])[..., 0], a, b)
-    except np.linalg.LinAlgError:   # a singular model: the caller's inertia test rejects it
-        return np.full(g.shape, np.nan), np.zeros(g.shape, bool)
+    d = np.clip(-solve_each(H, g[..., None])[..., 0], a, b)   # NaN for a singular model: the inertia test rejects it
     clamped = np.zeros(d.shape, bool)
     for _ in range(QP_ITERATIONS):
         grad = np.einsum("bij,bj->bi", H, d) + g
         low, high = _at_bounds(d, a, b)
         clamped = (low & (grad > 0)) | (high & (grad < 0))
         free = ~clamped
-        try:
-            step = np.linalg.solve(_reduced(H, free), np.where(free, grad, 0.0)[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            return np.full(g.shape, np.nan), clamped
-        step = np.where(free, -step, 0.0)
+        step = np.where(free, -solve_each(_reduced(H, free), np.where(free, grad, 0.0)[..., None])[..., 0], 0.0)
         if np.all(np.abs(step) <= TOUCH * (1.0 + np.abs(d))):
             break
         now, t = value(d), np.ones(len(d))
@@ -74,10 +91,7 @@ def box_stage(Q: np.ndarray, m: int, a: np.ndarray, b: np.ndarray):
     (B, m, n+1), Ṽ (B, n+1, n+1), the reduced Q_uu whose inertia counts the free controls' (B, m, m),
     and the stage's model terms dᵀ q_u and dᵀ Q_uu d (B,)."""
     quu, qux, qu = Q[:, :m, :m], Q[:, :m, m:-1], Q[:, :m, -1]
-    try:
-        gains = -np.linalg.solve(quu, Q[:, :m, m:])   # the unconstrained step: where it stays in the box, the answer
-    except np.linalg.LinAlgError:
-        gains = np.full(Q[:, :m, m:].shape, np.nan)
+    gains = -solve_each(quu, Q[:, :m, m:])   # the unconstrained step: where it stays in the box, the answer
     reduced = quu
     outside = ~((gains[..., -1] >= a) & (gains[..., -1] <= b)).all(axis=1)
     if outside.any():
@@ -85,10 +99,7 @@ def box_stage(Q: np.ndarray, m: int, a: np.ndarray, b: np.ndarray):
         free = ~clamped
         reduced = quu.copy()
         reduced[outside] = _reduced(quu[outside], free)
-        try:
-            K = -np.linalg.solve(reduced[outside], np.where(free[..., None], qux[outside], 0.0))
-        except np.linalg.LinAlgError:
-            K = np.full(qux[outside].shape, np.nan)
+        K = -solve_each(reduced[outside], np.where(free[..., None], qux[outside], 0.0))
         gains[outside] = np.concatenate([K, d[..., None]], axis=-1)
     d = gains[..., -1]
     cross = Q[:, m:, :m] @ gains
@@ -128,9 +139,7 @@ def box_riccati(model: tuple, t_grad, t_hess, shift, box):
             Qk = Gt[:, k] @ V @ G[:, k] + W[:, k]
             gains[:, k], V, pivots[:, k], linear, quadratic = box_stage(Qk, m, box[0][:, k], box[1][:, k])
             terms += np.stack([linear, quadratic], axis=1)
-        finite = np.isfinite(pivots).all(axis=(2, 3)) & np.isfinite(gains).all(axis=(2, 3))
-        negative = (np.linalg.eigvalsh(np.where(finite[..., None, None], pivots, np.eye(m))) <= 0).sum(axis=(1, 2))
-    negative[~(finite.all(axis=1) & np.isfinite(terms).all(axis=1))] = steps * m
+        negative = negative_pivots(pivots, gains, np.isfinite(terms).all(axis=1))
     return gains, terms, negative
 
 

@@ -48,7 +48,7 @@ import torch
 from torch import Tensor
 
 from ..systems.base import System
-from .box import box_riccati, projected_gradient, riccati_start, step_bounds
+from .box import box_riccati, negative_pivots, projected_gradient, riccati_start, solve_each, step_bounds
 from .derivatives import derivative_rows, drift_fn, drift_jacobian, dynamics_hessian, psd_part, second_derivatives
 
 __all__ = ["NewtonResult", "newton_solve"]
@@ -147,18 +147,6 @@ def _lq_model(dt: float, n: int, jac, hess, l_grad):
     return G, np.ascontiguousarray(np.swapaxes(G, -1, -2)), W
 
 
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a⁻¹ b for (b, m, m) and (b, m, r); NaN for a singular a."""
-    if a.shape[-1] == 1:
-        return b / a
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        if len(a) == 1:
-            return np.full(b.shape, np.nan)
-        return np.concatenate([_solve(a[i:i + 1], b[i:i + 1]) for i in range(len(a))])
-
-
 def _riccati(model: tuple, t_grad, t_hess, shift, box=None):
     """The step of the LQ model ``model`` = (G̃, G̃ᵀ, W̃) with the shift σ (b,) on the controls, for
     b problems: K̃ = [K, d] (b, S, m, n+1), the slope ∇Fᵀd (b,) and the number of eigenvalues
@@ -175,12 +163,9 @@ def _riccati(model: tuple, t_grad, t_hess, shift, box=None):
             Qk = Q[:, k]
             np.matmul(Gt[:, k], V @ G[:, k], out=Qk)
             Qk += W[:, k]
-            gains[:, k] = _solve(Qk[:, :m, :m], Qk[:, :m, m:])
+            gains[:, k] = solve_each(Qk[:, :m, :m], Qk[:, :m, m:])
             V = Qk[:, m:, m:] - Qk[:, m:, :m] @ gains[:, k]
-        quu = Q[:, :, :m, :m]
-        finite = np.isfinite(quu).all(axis=(2, 3)) & np.isfinite(gains).all(axis=(2, 3))
-        negative = (np.linalg.eigvalsh(np.where(finite[..., None, None], quu, np.eye(m))) <= 0).sum(axis=(1, 2))
-    negative[~(finite.all(axis=1) & np.isfinite(V[:, n, n]))] = steps * m
+        negative = negative_pivots(Q[:, :, :m, :m], gains, np.isfinite(V[:, n, n]))
     return -gains, V[:, n, n], negative
 
 
