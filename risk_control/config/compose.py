@@ -14,8 +14,8 @@ The builders (:mod:`risk_control.config.builders`), the schemas and the resume p
 from __future__ import annotations
 
 import functools
-import math
 import importlib.util
+import math
 import os
 import uuid
 from pathlib import Path

@@ -88,6 +88,11 @@ def _activity(run_dir: Path) -> dict:
     return {"iterations_logged": len(mu), "active_iterations": sum(m > 0 for m in mu)}
 
 
+def constrained_label(probability: float) -> str:
+    """The row label of the policies trained under P(collision) <= ``probability``."""
+    return f"α = 1, P(collision) ≤ {probability:g}"
+
+
 def _row(label: str, seed: int, collisions: int, n_paths: int, rate: tuple, mean: tuple, cvar: tuple) -> dict:
     return {"label": label, "seed": seed, "collisions": collisions, "n_paths": n_paths, "rate": rate,
             "mean": mean, "cvar": cvar}
@@ -110,7 +115,7 @@ def rows(records: list[dict], table1: list[dict], system: str) -> list[dict]:
     for r in mine:
         e = r["evaluation"]
         triple = lambda key: (e[key]["estimate"], e[key]["low"], e[key]["high"])  # noqa: E731
-        out.append(_row(f"α = 1, P(collision) ≤ {r['probability']:g}", r["seed"], e["collisions"], e["n_paths"],
+        out.append(_row(constrained_label(r["probability"]), r["seed"], e["collisions"], e["n_paths"],
                         triple("collision_rate"), triple("mean_cost"), triple("cvar_05")))
     return out
 
@@ -134,8 +139,7 @@ def table(records: list[dict], table1: list[dict]) -> str:
                   "μ at the end, per seed | iterations with μ̂ > 0, per seed |", "|---|---|---|---|---|---|---|"]
         for label in _labels(mine):
             sel = [r for r in mine if r["label"] == label]
-            constrained = [r for r in records if r["system"] == system
-                           and label.endswith(f"≤ {r['probability']:g}")]
+            constrained = [r for r in records if r["system"] == system and label == constrained_label(r["probability"])]
             met = (f"{sum(r['requirement']['met'] for r in constrained)} of {len(constrained)} seeds"
                    if constrained else "—")
             mu = " / ".join(f"{r['training']['constraint_mu']:.3g}" for r in constrained) if constrained else "—"
@@ -187,7 +191,7 @@ def answer(records: list[dict], table1: list[dict]) -> list[str]:
         for r in records:
             if r["system"] != system:
                 continue
-            label = f"α = 1, P(collision) ≤ {r['probability']:g}"
+            label = constrained_label(r["probability"])
             ours = next(x for x in mine if x["label"] == label and x["seed"] == r["seed"])
             alphas = [x for x in mine if x["seed"] == r["seed"] and x["label"] in ALPHAS.values()]
             if not alphas:
