@@ -182,11 +182,9 @@ def _line_search(system: System, v: Tensor, x: Tensor, K: np.ndarray, costs: _Co
     offset = (offset[:, None] + alphas[:, None, None] * gains[:, None, :, :, n]).reshape(-1, steps, m, 1)
     xh, drift = system.x0.expand(batch * count, -1), drift_fn(system)
     states, controls = [xh], []
-    limits = system.control_limits
     for k, (c, gain) in enumerate(zip(offset.unbind(1), feedback.repeat_interleave(count, dim=0).unbind(1))):
-        controls.append(torch.baddbmm(c, gain, xh[..., None])[..., 0])
-        if limits is not None:   # the actuator's box: the step's controls are clipped into it
-            controls[-1] = torch.clamp(controls[-1], limits[:, 0].to(v), limits[:, 1].to(v))
+        # the actuator's box (control_limits): the step's controls are clipped into it
+        controls.append(system.saturate(torch.baddbmm(c, gain, xh[..., None])[..., 0]))
         xh = xh + dt * drift(k * dt, xh, controls[-1])
         states.append(xh)
     states_t = torch.stack(states, dim=1).reshape(batch, count, steps + 1, n)
@@ -287,7 +285,7 @@ def newton_solve(system: System, v0: Tensor, stage: StateCost, terminal: Termina
     v = v0.detach().clone().to(system.x0)
     limits = system.control_limits
     if limits is not None:   # the starts inside the actuator's box; every step stays in it
-        v = torch.clamp(v, limits[:, 0].to(v), limits[:, 1].to(v))
+        v = system.saturate(v)
         bounds = limits.detach().double().cpu().numpy()
     states = _rollout(system, v).clone()   # a normal tensor: updated in place
     with torch.no_grad():
