@@ -62,7 +62,7 @@ def _policies(system, feedforward, states):
 
 def compute() -> dict[str, np.ndarray]:
     from risk_control import CVaR, Expectation, MeanCVaR, MeanUpperSemideviation, WorstCase
-    from risk_control.engines import ENGINES, weighted_gradient
+    from risk_control.engines import EAGER_ENGINES, weighted_gradient
     from risk_control.evaluation import evaluate_policy
     from risk_control.simulation import NoiseSource, simulate
     from risk_control.systems import Astrobee, Unicycle
@@ -80,7 +80,7 @@ def compute() -> dict[str, np.ndarray]:
                 roll = simulate(system, policy, noise, scheme=scheme)
                 out[f"{name}/{kind}/{scheme}/costs"] = roll.costs.detach().numpy()
             weights = torch.linspace(0.5, 1.5, 32, dtype=torch.float64)
-            engines = ENGINES if kind == "linear" else ("adjoint",)
+            engines = EAGER_ENGINES if kind == "linear" else ("adjoint",)
             for engine in engines:
                 for p in policy.params():
                     p.grad = None

@@ -1,6 +1,8 @@
 """The tests' shared problems: small systems the library was never tuned on, and the small
 policies on the presets that several test files train, simulate or differentiate.
 
+:func:`preset_problem` is a preset on a short grid under a stabilising gain, grazing a disc;
+:class:`Pendulum` and its two variants are user systems with state-dependent noise.
 :func:`grazing_unicycle` is the unicycle with one disc grazing a straight nominal path, under a
 policy with a nonzero gain, so that a fraction of the noisy paths collide and every engine's
 feedback term is exercised; :func:`open_loop` is the policy u = v_ref of a solved reference.
@@ -22,8 +24,9 @@ import torch
 from torch import Tensor
 
 from risk_control.policy import Policy
+from risk_control.simulation import simulate
 from risk_control.simulation.reference import Reference
-from risk_control.systems import ControlAffineSystem, Obstacles, System, Unicycle
+from risk_control.systems import Astrobee, ControlAffineSystem, Obstacles, System, Unicycle
 
 F64 = torch.float64
 
@@ -164,3 +167,79 @@ class PlanarQuadrotor(ControlAffineSystem):
 
     def diffusion(self, t: float, x: Tensor) -> Tensor:
         return self.sigma
+
+
+# ----- presets on a short grid, and user systems with drift and diffusion only -----
+def preset_problem(name: str, dtype, seed: int = 0, steps: int = 40) -> tuple[System, Policy]:
+    """A preset on a short grid, and a policy whose reference (its noise-free path) grazes the
+    first disc, so that some noisy paths collide and some do not; the gain is a perturbed
+    stabilising one (nonzero in every entry). ``steps`` sets the grid (the horizon stays)."""
+    gen = torch.Generator().manual_seed(seed)
+    if name == "unicycle":
+        # 4 s at 1 m/s: up to the first disc (2.5, −0.15, r 0.5) only, 0.1 m above it
+        system = Unicycle(steps=steps, horizon=4.0, x0=(0.0, 0.45, 0.0), noise_scale=(0.05, 0.1, 0.1))
+        gain = torch.tensor([[0.0, -0.5, -1.0]], dtype=F64)  # steer back to y_ref, θ_ref
+        feedforward = 0.05 * torch.randn(steps, 1, generator=gen, dtype=F64)  # rad/s
+    else:
+        # 0.05 m/s for 60 s: past the first disc (1.5, 0.25, r 0.45), grazing its top
+        system = Astrobee(steps=steps, x0=(0.0, 0.735, 0.0, 0.05, 0.0, 0.0), velocity_noise=5e-4)
+        gain = torch.zeros(3, 6, dtype=F64)
+        gain[0, 0] = gain[1, 1] = -0.1  # N/m and N s/m: a damped 0.1 rad/s loop on 9.58 kg
+        gain[0, 3] = gain[1, 4] = -2.0
+        gain[2, 2], gain[2, 5] = -1.6e-3, -3.2e-2  # the same loop on 0.162 kg m²
+        feedforward = torch.randn(steps, 3, generator=gen, dtype=F64) * torch.tensor([2e-3, 2e-3, 1e-5],
+                                                                                     dtype=F64)  # N, N m
+    system = system.to(dtype)
+    gain = (gain + 0.01 * torch.randn(gain.shape, generator=gen, dtype=F64)).to(dtype)
+    feedforward = feedforward.to(dtype)
+    free = Policy(feedforward, torch.zeros(steps + 1, system.state_dim, dtype=dtype), system.horizon)
+    with torch.no_grad():
+        states = simulate(system, free, torch.zeros(steps, 1, system.noise_dim, dtype=dtype), keep_states=True).states
+    return system, Policy(feedforward, states[:, 0], system.horizon, gain=gain)
+
+
+class Pendulum(System):
+    """A user system with drift and diffusion only: a damped pendulum with a saturating torque,
+    a u-dependent running cost and a goal cost, so that every derivative comes from the fallback."""
+
+    state_dim, control_dim, noise_dim, noise_type = 2, 1, 2, "additive"
+
+    def __init__(self, steps: int = 40):
+        obstacles = Obstacles([(0.3, -0.5, 0.4)], y_max=3.0, margin=1.5)  # a disc on the swing of (θ, ω)
+        super().__init__(horizon=2.0, steps=steps, x0=(1.0, 0.0), goal=(0.0, 0.0), obstacles=obstacles,
+                         obstacle_weight=5.0, goal_weight=3.0, feedforward_weight=0.5, gain_weight=0.2)
+        self.register_buffer("sigma", 0.2 * torch.eye(2, dtype=torch.float64))
+
+    def drift(self, t, x, u):
+        return torch.stack([x[..., 1], -torch.sin(x[..., 0]) - 0.3 * x[..., 1] + torch.tanh(u[..., 0])], dim=-1)
+
+    def diffusion(self, t, x):
+        return self.sigma
+
+    def running_cost(self, t, x, u, x_ref):
+        return super().running_cost(t, x, u, x_ref) + 0.5 * (u * u).sum(-1)
+
+    def terminal_cost(self, x, x_ref):
+        return self.reference_terminal_cost(x)
+
+
+class DiagonalPendulum(Pendulum):
+    """σ(x) = 0.3 x elementwise: state-dependent diagonal noise; f and g stay the base ones."""
+
+    noise_type = "diagonal"
+    running_cost = System.running_cost
+    terminal_cost = System.terminal_cost
+
+    def diffusion(self, t, x):
+        return 0.3 * x
+
+
+class GeneralPendulum(Pendulum):
+    """σ(x) of shape (N, 2, 3), mixing both coordinates: general noise, d ≠ n."""
+
+    noise_dim, noise_type = 3, "general"
+
+    def diffusion(self, t, x):
+        a, b = x[..., 0], x[..., 1]
+        one = torch.ones_like(a)
+        return 0.1 * torch.stack([torch.stack([one, a, b * a], -1), torch.stack([b, one, torch.cos(a)], -1)], -2)

@@ -14,6 +14,8 @@ from risk_control.simulation import NoiseSource, simulate
 from risk_control.simulation.sweep import Methods, fast_method, fast_rollout
 from risk_control.systems import Astrobee, Obstacles, System, Unicycle
 
+from problems import DiagonalPendulum, GeneralPendulum, Pendulum, preset_problem
+
 F64 = torch.float64
 STEPS = 40  # short grid: the recursion is per step, so 40 steps exercise the code that 200 do
 N_PATHS = 128
@@ -28,34 +30,6 @@ FAST_RTOL = {torch.float32: 1e-4, torch.float64: 1e-10}
 
 
 # ----- problems ----------------------------------------------------------------
-def _preset_problem(name: str, dtype, seed: int = 0) -> tuple[System, Policy]:
-    """A preset on a short grid, and a policy whose reference (its noise-free path) grazes the
-    first disc, so that some noisy paths collide and some do not; the gain is a perturbed
-    stabilising one (nonzero in every entry)."""
-    gen = torch.Generator().manual_seed(seed)
-    if name == "unicycle":
-        # 4 s at 1 m/s: up to the first disc (2.5, −0.15, r 0.5) only, 0.1 m above it
-        system = Unicycle(steps=STEPS, horizon=4.0, x0=(0.0, 0.45, 0.0), noise_scale=(0.05, 0.1, 0.1))
-        gain = torch.tensor([[0.0, -0.5, -1.0]], dtype=F64)  # steer back to y_ref, θ_ref
-        feedforward = 0.05 * torch.randn(STEPS, 1, generator=gen, dtype=F64)  # rad/s
-    else:
-        # 0.05 m/s for 60 s: past the first disc (1.5, 0.25, r 0.45), grazing its top
-        system = Astrobee(steps=STEPS, x0=(0.0, 0.735, 0.0, 0.05, 0.0, 0.0), velocity_noise=5e-4)
-        gain = torch.zeros(3, 6, dtype=F64)
-        gain[0, 0] = gain[1, 1] = -0.1  # N/m and N s/m: a damped 0.1 rad/s loop on 9.58 kg
-        gain[0, 3] = gain[1, 4] = -2.0
-        gain[2, 2], gain[2, 5] = -1.6e-3, -3.2e-2  # the same loop on 0.162 kg m²
-        feedforward = torch.randn(STEPS, 3, generator=gen, dtype=F64) * torch.tensor([2e-3, 2e-3, 1e-5],
-                                                                                     dtype=F64)  # N, N m
-    system = system.to(dtype)
-    gain = (gain + 0.01 * torch.randn(gain.shape, generator=gen, dtype=F64)).to(dtype)
-    feedforward = feedforward.to(dtype)
-    free = Policy(feedforward, torch.zeros(STEPS + 1, system.state_dim, dtype=dtype), system.horizon)
-    with torch.no_grad():
-        states = simulate(system, free, torch.zeros(STEPS, 1, system.noise_dim, dtype=dtype), keep_states=True).states
-    return system, Policy(feedforward, states[:, 0], system.horizon, gain=gain)
-
-
 def _weights(n_paths: int, dtype) -> torch.Tensor:
     """Non-uniform weights in [0, 2): as ζ of a risk measure."""
     return 2.0 * torch.rand(n_paths, generator=torch.Generator().manual_seed(7), dtype=torch.float64).to(dtype)
@@ -91,7 +65,7 @@ def _assert_same(system, policy, noise, weights, scheme="euler"):
 @pytest.mark.parametrize("name", ["unicycle", "astrobee"])
 def test_adjoint_equals_autograd_on_presets(name, dtype):
     """Costs, collision flags and ∂/∂(v, Λ) of Σ w J equal simulate + autograd (1e-5 f32, 1e-10 f64)."""
-    system, policy = _preset_problem(name, dtype)
+    system, policy = preset_problem(name, dtype)
     assert policy.gain.abs().min() > 0
     methods = Methods.of(system)
     assert None not in (methods.cost_terms, methods.drift_vjp, methods.cost_grad, methods.terminal_grad)
@@ -104,7 +78,7 @@ def test_adjoint_equals_autograd_on_presets(name, dtype):
 @pytest.mark.parametrize("name", ["unicycle", "astrobee"])
 def test_fast_rollout_equals_simulate(name, dtype):
     """The forward-only path gives simulate's costs (1e-4 f32, 1e-10 f64) and the very same collision flags."""
-    system, policy = _preset_problem(name, dtype, seed=3)
+    system, policy = preset_problem(name, dtype, seed=3)
     noise = NoiseSource.for_system(system, 2).increments(0, 4 * N_PATHS, dtype=dtype)
     with torch.no_grad():
         expected = simulate(system, policy, noise)
@@ -120,7 +94,7 @@ def test_fast_rollout_equals_simulate(name, dtype):
 def test_cuda_engine_equals_the_cpu(name):
     """On a GPU in float64, the adjoint engine and the fast rollout give the CPU's costs, flags and
     gradients on the same increments (1e-10), with every tensor left on the GPU."""
-    system, policy = _preset_problem(name, F64)
+    system, policy = preset_problem(name, F64)
     noise = NoiseSource.for_system(system, 1).increments(0, N_PATHS, dtype=F64)
     weights = _weights(N_PATHS, F64)
     cpu, (cpu_v, cpu_gain) = adjoint_gradient(system, policy, noise, weights)
@@ -136,7 +110,7 @@ def test_cuda_engine_equals_the_cpu(name):
 
 def test_blocks_of_paths_add_up():
     """Blocks of 50 paths (the last one short) give the whole batch's costs and gradients (1e-12, float64)."""
-    system, policy = _preset_problem("astrobee", F64, seed=6)
+    system, policy = preset_problem("astrobee", F64, seed=6)
     noise = NoiseSource.for_system(system, 3).increments(0, N_PATHS, dtype=F64)
     weights = _weights(N_PATHS, F64)
     whole, (whole_v, whole_gain) = adjoint_gradient(system, policy, noise, weights)
@@ -150,7 +124,7 @@ def test_blocks_of_paths_add_up():
 
 def test_inflated_obstacles_are_seen():
     """A system facing inflated obstacles (with_obstacles) collides where simulate says, through the fast path."""
-    system, policy = _preset_problem("astrobee", F64, seed=4)
+    system, policy = preset_problem("astrobee", F64, seed=4)
     bigger = system.with_obstacles(system.obstacles.inflated(0.2))  # +20 %: a figure docs/method.md §6 asks for
     noise = NoiseSource.for_system(system, 5).increments(0, N_PATHS, dtype=F64)
     with torch.no_grad():
@@ -160,53 +134,6 @@ def test_inflated_obstacles_are_seen():
 
 
 # ----- user systems: the autograd fallback ----------------------------------------
-class Pendulum(System):
-    """A user system with drift and diffusion only: a damped pendulum with a saturating torque,
-    a u-dependent running cost and a goal cost, so that every derivative comes from the fallback."""
-
-    state_dim, control_dim, noise_dim, noise_type = 2, 1, 2, "additive"
-
-    def __init__(self, steps: int = STEPS):
-        obstacles = Obstacles([(0.3, -0.5, 0.4)], y_max=3.0, margin=1.5)  # a disc on the swing of (θ, ω)
-        super().__init__(horizon=2.0, steps=steps, x0=(1.0, 0.0), goal=(0.0, 0.0), obstacles=obstacles,
-                         obstacle_weight=5.0, goal_weight=3.0, feedforward_weight=0.5, gain_weight=0.2)
-        self.register_buffer("sigma", 0.2 * torch.eye(2, dtype=torch.float64))
-
-    def drift(self, t, x, u):
-        return torch.stack([x[..., 1], -torch.sin(x[..., 0]) - 0.3 * x[..., 1] + torch.tanh(u[..., 0])], dim=-1)
-
-    def diffusion(self, t, x):
-        return self.sigma
-
-    def running_cost(self, t, x, u, x_ref):
-        return super().running_cost(t, x, u, x_ref) + 0.5 * (u * u).sum(-1)
-
-    def terminal_cost(self, x, x_ref):
-        return self.reference_terminal_cost(x)
-
-
-class DiagonalPendulum(Pendulum):
-    """σ(x) = 0.3 x elementwise: state-dependent diagonal noise; f and g stay the base ones."""
-
-    noise_type = "diagonal"
-    running_cost = System.running_cost
-    terminal_cost = System.terminal_cost
-
-    def diffusion(self, t, x):
-        return 0.3 * x
-
-
-class GeneralPendulum(Pendulum):
-    """σ(x) of shape (N, 2, 3), mixing both coordinates: general noise, d ≠ n."""
-
-    noise_dim, noise_type = 3, "general"
-
-    def diffusion(self, t, x):
-        a, b = x[..., 0], x[..., 1]
-        one = torch.ones_like(a)
-        return 0.1 * torch.stack([torch.stack([one, a, b * a], -1), torch.stack([b, one, torch.cos(a)], -1)], -2)
-
-
 def _user_problem(system, seed=0, n_paths=32):
     gen = torch.Generator().manual_seed(seed)
     steps = system.steps
@@ -300,7 +227,7 @@ def test_stale_fast_methods_are_ignored():
         def terminal_cost(self, x, x_ref):
             return self.reference_terminal_cost(x)
 
-    _, policy = _preset_problem("unicycle", F64)
+    _, policy = preset_problem("unicycle", F64)
     system = UnicycleWithControlCost(steps=STEPS, horizon=4.0, x0=(0.0, 0.45, 0.0)).to(F64)
     for name in ("running_cost_terms", "running_cost_grad", "terminal_cost_grad"):
         assert fast_method(system, name) is None

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from risk_control.algorithms.constraint import ChanceConstraint
-from risk_control.engines import ENGINES, weighted_gradient
+from risk_control.engines import EAGER_ENGINES, weighted_gradient
 from risk_control.feedback import TimeVaryingFeedback
 from risk_control.policy import Policy
 from risk_control.risk import CVaR
@@ -129,7 +129,7 @@ def test_every_engine_gives_the_margins_gradient(name, feedback):
     with torch.no_grad():
         costs = fast_rollout(margin, policy, noise).costs
     grads = {}
-    for engine in ENGINES:
+    for engine in EAGER_ENGINES:
         for p in policy.params():
             p.grad = None
         weighted_gradient(margin, policy, noise, weights * TAU / costs, engine=engine)

@@ -12,7 +12,7 @@ beta_scale: spread    # absolute: ζ + β J (the paper's rule) | spread: ζ + β
 gamma: 0.0            # γ; >= 0
 initial_gain: linearised   # the gain Λ₀ at the start: linearised | zero (the minimiser of the expected cost of the problem linearised along the reference; docs/method.md §5)
 iterations: 3000      # the iteration budget: the stopping rule ends a settled run sooner (unicycle: ~350)
-engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest) | reverse (autograd through the scheme) | pathwise (the paper's formula)
+engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest from N ~ 2000) | compiled (torch.compile'd blocks of steps: fastest at small N, after a one-off compile) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once
 schedule:             # every step size × a factor of the iteration: constant | cosine (1 → 0) | tail (1, then linear to 0 over the last fraction)
   name: cosine

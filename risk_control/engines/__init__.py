@@ -5,7 +5,9 @@ Three engines compute the same gradient of the descent step, and agree to roundi
 * ``adjoint`` (:mod:`.adjoint`): the hand-derived discrete adjoint, the fast default (no
   autograd tape; the forward sweep keeps the states, O(S N n) memory);
 * ``reverse`` (:mod:`.reverse`): autograd through the Euler–Maruyama scheme;
-* ``pathwise`` (:mod:`.pathwise`): the paper's fundamental-matrix formula.
+* ``pathwise`` (:mod:`.pathwise`): the paper's fundamental-matrix formula;
+* ``compiled`` (:mod:`.compiled`): the Euler scheme compiled in blocks of steps by
+  ``torch.compile``, differentiated by autograd: the fastest at small N, once compiled.
 
 :data:`ENGINE_REGISTRY` maps the config's ``algorithm.engine`` to one of them;
 :func:`weighted_gradient` runs it chunk by chunk (the objective is a mean over paths, so chunk
@@ -23,10 +25,11 @@ from ..policy import Policy
 from ..simulation import Rollout, chunk_bounds
 from ..systems.base import System
 from .adjoint import adjoint_gradient
+from .compiled import compiled_gradient
 from .pathwise import pathwise_gradient
 from .reverse import reverse_gradient
 
-__all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "weighted_gradient"]
+__all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "EAGER_ENGINES", "weighted_gradient"]
 
 # f(system, policy, noise chunk (S, n, d), weights (n,) already divided by N, scheme)
 #   -> (rollout, (∂/∂v, ∂/∂λ...)), shaped like policy.params()
@@ -34,8 +37,10 @@ Engine = Callable[[System, Policy, Tensor, Tensor, str], "tuple[Rollout, tuple[T
 
 # The engine registry: the config's algorithm.engine names one of these.
 ENGINE_REGISTRY: dict[str, Engine] = {"adjoint": adjoint_gradient, "reverse": reverse_gradient,
-                                      "pathwise": pathwise_gradient}
+                                      "pathwise": pathwise_gradient, "compiled": compiled_gradient}
 ENGINES = tuple(ENGINE_REGISTRY)
+# the engines that run op by op, with no compile: the references the compiled one is tested against
+EAGER_ENGINES = ("adjoint", "reverse", "pathwise")
 
 
 def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
@@ -45,7 +50,7 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
 
     noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
     (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
-    fastest (the trainer's default too); the three agree to rounding.
+    fastest at large N (the trainer's default too); the four agree to rounding.
     """
     if engine not in ENGINE_REGISTRY:
         raise ValueError(f"engine={engine!r}; expected one of {', '.join(ENGINE_REGISTRY)}")

@@ -70,6 +70,7 @@ from ..algorithms.methods import make_method
 from ..algorithms.schedule import scale_steps
 from ..config.builders import Parts, build_parts
 from ..config.compose import validate
+from ..engines.compiled import take_compile_notes
 from ..errors import WriteError
 from ..io.checkpoint import restore_rng_state
 from ..io.record import Checkpoint
@@ -291,8 +292,12 @@ def _set_step_sizes(problem: TrainingProblem, state: TrainingState, base_lrs: li
 def _oracles(problem: TrainingProblem, state: TrainingState):
     """The gradient and cost oracles of one step: the gradient oracle's iterate is checked by the
     safeguard (:class:`Rejected`) and observed by its tracker before the step may use it."""
+    say = _say(bool(problem.cfg.logging.progress) and problem.comm.is_main)
+
     def gradient(weights: Tensor):
         rollout = problem.gradient(state.policy, weights)
+        for line in take_compile_notes():   # algorithm.engine=compiled: each graph's one-off compile, timed
+            say(line)
         n_total, constraint, term = state.method.n_total, state.method.constraint, None
         if constraint is not None:  # G_n, its gradient with the weights μ̂_n ξ_n, and the merit's term
             term = problem.constraint_gradient(state.policy, rollout, constraint, state.method.risk, n_total)

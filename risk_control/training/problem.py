@@ -12,14 +12,16 @@ import copy
 import math
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
 from ..algorithms.constraint import ChanceConstraint
 from ..algorithms.schedule import lr_factor, problem_scales
 from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
+from ..engines.compiled import cache_compiled_code
 from ..io.record import Checkpoint
+from ..io.reference_cache import cache_dir
 from ..policy import Policy
 from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
@@ -49,6 +51,9 @@ class TrainingProblem:
         # a chance constraint's margin system (systems/margin.py): the dynamics with Δt e^{G/τ} as the cost
         self.margin_system = None if c is None else margin_system(
             self.system, check_temperature(self.system, float(c.temperature), parts.dtype))
+        if str(cfg.algorithm.engine) == "compiled":   # its compiled code is cached beside the references
+            folder = cache_dir() if bool(OmegaConf.select(cfg, "reference.cache", default=True)) else None
+            cache_compiled_code(None if folder is None else folder / "inductor")
 
     def initial_policy(self, start: Checkpoint | None, resumed: bool) -> Policy:
         """(v_ref, Λ₀) with the config's feedback, Λ₀ = 0 or (``algorithm.initial_gain=linearised``,
