@@ -19,10 +19,11 @@ S = 200, a tracking policy with a nonzero gain, non-uniform weights):
   evaluate_policy's chunk_rollouts, with its worker threads), against its ceiling, the
   noise alone drawn as one stream, and the noise alone drawn by the same workers;
 - memory: peak RSS per sample-step of one training step, each in a fresh process (3 of them);
-- small_n: the adjoint engine's gradient against a JAX peer, ``jax.jit(jax.value_and_grad(loss))``
-  over ``jax.lax.scan`` of the same problem (benchmarks/jax_peer.py), at N = 256 to 32768,
-  interleaved: per-gradient seconds (min, median, max), the JAX compile time apart, and the
-  peer's costs and gradients checked against the engine's on the same increments.
+- small_n: the adjoint and the compiled engine's gradients against a JAX peer,
+  ``jax.jit(jax.value_and_grad(loss))`` over ``jax.lax.scan`` of the same problem
+  (benchmarks/jax_peer.py), at N = 256 to 32768, interleaved: per-gradient seconds (min, median,
+  max), the compile times apart, and the peer's and the compiled engine's costs checked against
+  the adjoint's on the same increments.
 
 The baselines (b) and (c) call the system's own public methods (``drift``, ``diffusion``,
 ``running_cost``, ``terminal_cost``, ``collides``), as a user who writes the loop by hand does, so
@@ -209,9 +210,10 @@ def train_step(method: str, system: Astrobee, policy: Policy, noise, weights):
             return weighted_gradient(system, policy, noise, weights, engine="adjoint").costs
         rollout, _ = adjoint_gradient(system, policy, noise, weights / n_paths)
         return rollout.costs
-    if method == "autograd":
+    if method in ("autograd", "compiled"):
         policy.zero_grad(set_to_none=False)
-        return weighted_gradient(system, policy, noise, weights, engine="reverse").costs
+        return weighted_gradient(system, policy, noise, weights,
+                                 engine="reverse" if method == "autograd" else "compiled").costs
     if method == "torchsde":
         costs, _ = torchsde_rollout(system, policy, noise)
     elif method == "plain":
@@ -312,8 +314,9 @@ def peer_agreement(peer, system: Astrobee, policy: Policy, noise, weights) -> di
 
 
 def small_n(system: Astrobee, policy: Policy, sizes, repeats: int) -> dict:
-    """At each N: the agreement check, the JAX compile time (lower + compile, outside the rounds), then
-    the adjoint gradient and the compiled JAX one interleaved, repeats × max(1, 4096 // N) rounds."""
+    """At each N: the agreement check, the JAX and the compiled engine's compile times (their first
+    calls, outside the rounds), then the adjoint gradient, the compiled engine's and the compiled
+    JAX one interleaved, repeats × max(1, 4096 // N) rounds."""
     import jax_peer  # benchmarks/, the script's folder, is on sys.path
 
     out = {}
@@ -321,17 +324,25 @@ def small_n(system: Astrobee, policy: Policy, sizes, repeats: int) -> dict:
         noise = NoiseSource.for_system(system, TRAIN_SEED).increments(0, n_paths, dtype=DTYPE)
         weights = make_weights(n_paths)
         peer = jax_peer.Peer(system, policy, noise, weights)
-        compile_seconds = peer.compile()
-        agreement = peer_agreement(peer, system, policy, noise, weights)
+        compile_seconds = {"jax": peer.compile()}
+        began = time.perf_counter()
+        compiled_costs = train_step("compiled", system, policy, noise, weights)
+        compile_seconds["compiled"] = time.perf_counter() - began
+        agreement = peer_agreement(peer, system, policy, noise, weights)   # the adjoint's costs, then the peer's
+        adjoint_costs = train_step("adjoint", system, policy, noise, weights)
+        agreement["compiled_costs"] = _relative(compiled_costs.numpy(), adjoint_costs.numpy())
         rounds = repeats * max(1, 4096 // n_paths)
         times = interleaved({"adjoint": lambda: train_step("adjoint", system, policy, noise, weights),
+                             "compiled": lambda: train_step("compiled", system, policy, noise, weights),
                              "jax": peer}, rounds)
         rows = {m: {**_summary(t, n_paths * system.steps), "seconds_min": min(t["wall"]),
                     "seconds_max": max(t["wall"])} for m, t in times.items()}
         out[n_paths] = {"rounds": rounds, "compile_seconds": compile_seconds, "agreement": agreement,
-                        "methods": rows, "ratio": rows["adjoint"]["rate"] / rows["jax"]["rate"]}
-        print(f"small_n N={n_paths}: adjoint {rows['adjoint']['seconds'] * 1e3:.1f} ms, jax "
-              f"{rows['jax']['seconds'] * 1e3:.1f} ms (compile {compile_seconds:.2f} s), agreement "
+                        "methods": rows, "ratio": {m: rows[m]["rate"] / rows["jax"]["rate"]
+                                                   for m in ("adjoint", "compiled")}}
+        print(f"small_n N={n_paths}: adjoint {rows['adjoint']['seconds'] * 1e3:.1f} ms, compiled "
+              f"{rows['compiled']['seconds'] * 1e3:.1f} ms (compile {compile_seconds['compiled']:.1f} s), jax "
+              f"{rows['jax']['seconds'] * 1e3:.1f} ms (compile {compile_seconds['jax']:.2f} s), agreement "
               + ", ".join(f"{k} {v:.1e}" for k, v in agreement.items()), flush=True)
         noise = peer = None
     return out
@@ -339,18 +350,19 @@ def small_n(system: Astrobee, policy: Policy, sizes, repeats: int) -> dict:
 
 def _small_n_lines(small: dict) -> list[str]:
     """The small_n rows: per-gradient milliseconds, the rate, project/JAX (the ratio of the rates:
-    above 1, the project is faster) and the JAX compile time."""
-    names = {"adjoint": "project: adjoint engine", "jax": "JAX jit(value_and_grad), lax.scan"}
+    above 1, the project is faster) and each compiled row's first call (its compile)."""
+    names = {"adjoint": "project: adjoint engine", "compiled": "project: compiled engine",
+             "jax": "JAX jit(value_and_grad), lax.scan"}
     lines = [f"small N, forward + backward per gradient ({small['threads']}), JAX {small['jax']}",
              f"  {'N':>6}  {'method':<36}{'min ms':>9}{'median ms':>11}{'max ms':>9}{'M/s':>8}"
              f"{'project/JAX':>13}{'compile s':>11}"]
     for n_paths, entry in small["sizes"].items():
         for method, row in entry["methods"].items():
-            project = method == "adjoint"
+            ratio, compile_s = entry["ratio"].get(method), entry["compile_seconds"].get(method)
             lines.append(f"  {n_paths:>6}  {names[method]:<36}{row['seconds_min'] * 1e3:>9.1f}"
                          f"{row['seconds'] * 1e3:>11.1f}{row['seconds_max'] * 1e3:>9.1f}{row['rate'] / 1e6:>8.2f}"
-                         f"{(format(entry['ratio'], '.2f') + '×') if project else '':>13}"
-                         f"{'' if project else format(entry['compile_seconds'], '.2f'):>11}")
+                         f"{'' if ratio is None else format(ratio, '.2f') + '×':>13}"
+                         f"{'' if compile_s is None else format(compile_s, '.2f'):>11}")
     return lines
 
 

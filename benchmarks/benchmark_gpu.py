@@ -8,10 +8,11 @@ nonzero gain, non-uniform weights), moved to the device. Each figure is timed af
 with CUDA events on a GPU (the wall clock elsewhere), over ``--repeats`` rounds, and reported as
 min / median / max:
 
-- training: one forward + backward gradient of the weighted mean cost for N = 10^5 and 10^6
-  paths: the adjoint engine, simulate + autograd, torchsde.sdeint (when installed) and the plain
-  autograd loop, each with its peak device memory; a method that runs out of memory is
-  reported as such and the run goes on;
+- training: one forward + backward gradient of the weighted mean cost for N = 10^3, 10^5 and
+  10^6 paths: the adjoint engine, the compiled engine (torch.compile'd blocks of steps: Triton
+  kernels on a GPU; its compile is the warm-up call, reported apart), simulate + autograd,
+  torchsde.sdeint (when installed) and the plain autograd loop, each with its peak device
+  memory; a method that runs out of memory is reported as such and the run goes on;
 - evaluation: ``evaluate_policy`` on 10^7 fresh paths (noise, costs, collisions and the
   statistics), the plain loop without autograd on the same paths, and the noise alone.
 
@@ -36,7 +37,7 @@ from risk_control.io.atomic import atomic_write_text
 from risk_control.evaluation import evaluate_policy
 from risk_control.simulation import NoiseSource
 
-TRAINING = ("adjoint", "autograd", "torchsde", "plain")
+TRAINING = ("adjoint", "compiled", "autograd", "torchsde", "plain")
 
 
 def synchronize(device: torch.device) -> None:
@@ -98,10 +99,15 @@ def training_rows(system, policy, n_paths: int, methods: list[str], device: torc
         step = lambda method=method: train_step(method, system, policy, noise, weights)  # noqa: E731
 
         def measure(step=step, method=method):
+            first = None
             if method != "adjoint":
-                costs = step()
+                began = time.perf_counter()
+                costs = step()   # the compiled engine's compile, for this N
+                synchronize(device)
+                first = time.perf_counter() - began
                 agreement[f"{method}@{n_paths}"] = float(((costs - reference).abs() / reference.abs()).max())
-            return {"seconds": timed(step, device, repeats), "peak_bytes": peak_memory(step, device)}
+            return {"seconds": timed(step, device, repeats), "peak_bytes": peak_memory(step, device),
+                    "first_call_s": first}
 
         rows[method] = guarded(measure, device)
         print(f"training N={n_paths} {method}: {_brief(rows[method])}", flush=True)
@@ -109,14 +115,14 @@ def training_rows(system, policy, n_paths: int, methods: list[str], device: torc
 
 
 def run(device: torch.device, sizes: tuple[int, ...], eval_paths: int, eval_chunk: int, steps: int,
-        repeats: int) -> dict:
+        repeats: int, chosen: tuple[str, ...] = TRAINING) -> dict:
     system, policy = make_problem(steps)
     system, policy = system.to(device), policy.to(device)
-    methods = [m for m in TRAINING if m != "torchsde" or importlib.util.find_spec("torchsde") is not None]
+    methods = [m for m in chosen if m != "torchsde" or importlib.util.find_spec("torchsde") is not None]
     results = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
                "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
                "torch": torch.__version__, "steps": steps, "repeats": repeats, "training": {},
-               "agreement": {}, "skipped": [m for m in TRAINING if m not in methods]}
+               "agreement": {}, "skipped": [m for m in chosen if m not in methods]}
     for n_paths in sizes:
         results["training"][str(n_paths)] = training_rows(system, policy, n_paths, methods, device, repeats,
                                                           results["agreement"])
@@ -140,7 +146,8 @@ def _brief(row: dict) -> str:
         return row["error"]
     s = row["seconds"]
     memory = "" if row["peak_bytes"] is None else f", peak {row['peak_bytes'] / 2**30:.2f} GiB"
-    return f"{s['min']:.4f} / {s['median']:.4f} / {s['max']:.4f} s (min / median / max){memory}"
+    first = "" if row.get("first_call_s") is None else f", first call {row['first_call_s']:.1f} s"
+    return f"{s['min']:.4f} / {s['median']:.4f} / {s['max']:.4f} s (min / median / max){memory}{first}"
 
 
 def table(results: dict) -> str:
@@ -180,17 +187,23 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=None, help="timed rounds per training figure (default 5)")
     parser.add_argument("--steps", type=int, default=None, help="time steps (default 200; quick 50)")
     parser.add_argument("--out", default=None, help="write the results and the table as JSON here")
+    parser.add_argument("--methods", default=",".join(TRAINING),
+                        help=f"the training rows, comma-separated (default: all of {', '.join(TRAINING)})")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: this torch ({torch.__version__}) sees no CUDA device; "
                      "use --device cpu for a smoke run")
+    chosen = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if "adjoint" not in chosen or any(m not in TRAINING for m in chosen):
+        parser.error(f"--methods {args.methods}: expected a comma-separated subset of {', '.join(TRAINING)} "
+                     "that includes adjoint (the reference every row is checked against)")
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats {args.repeats}: expected a positive integer")
     sizes, eval_paths, eval_chunk = ((2000, 8000), 40_000, 16_384) if args.quick else \
-        ((10**5, 10**6), 10**7, 2**20)
+        ((10**3, 10**5, 10**6), 10**7, 2**20)
     steps = args.steps or (50 if args.quick else 200)
-    results = run(device, sizes, eval_paths, eval_chunk, steps, args.repeats or (2 if args.quick else 5))
+    results = run(device, sizes, eval_paths, eval_chunk, steps, args.repeats or (2 if args.quick else 5), chosen)
     results["table"] = table(results)
     print(results["table"])
     print("cost agreement with the adjoint engine (max relative):",

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The device check for a machine with a CUDA GPU: the CUDA tests, then benchmarks/benchmark_gpu.py
-# (training fwd+bwd at N = 10^5 and 10^6, evaluation of 10^7 paths, against the plain loop and
-# torchsde on the same GPU), with the log and the JSON results under $OUT (default outputs/gpu).
+# (training fwd+bwd at N = 10^3, 10^5 and 10^6 by the eager adjoint engine and the compiled one
+# beside it, evaluation of 10^7 paths, against the plain loop and torchsde on the same GPU), with
+# the log and the JSON results under $OUT (default outputs/gpu).
 #
 #   benchmarks/gpu_check.sh wheels   # on a machine with the package index: the pure-Python wheels
 #                                 # that a GPU image without internet lacks, into .whl/

@@ -39,8 +39,10 @@ def _check(results: dict, device: str) -> None:
 
 
 def test_smoke_run_on_the_cpu(tmp_path):
+    """Every row but the compiled engine's (its two compiles take minutes here: the slow test runs it)."""
     out = tmp_path / "sub" / "bench.json"
-    proc = _run("--device", "cpu", "--quick", "--steps", "20", "--out", str(out))
+    proc = _run("--device", "cpu", "--quick", "--steps", "20", "--methods", "adjoint,autograd,torchsde,plain",
+                "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     results = json.loads(out.read_text())
     _check(results, "cpu")
@@ -61,3 +63,21 @@ def test_smoke_run_on_the_gpu(tmp_path):
     proc = _run("--quick", "--steps", "20", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     _check(json.loads(out.read_text()), "cuda")
+
+
+@pytest.mark.slow
+def test_smoke_run_with_the_compiled_engine(tmp_path):
+    """The compiled engine's rows (its first call, the compile, reported apart) run through the same
+    path and compute the adjoint engine's costs."""
+    out = tmp_path / "bench.json"
+    proc = _run("--device", "cpu", "--quick", "--steps", "20", "--methods", "adjoint,compiled", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(out.read_text())
+    for rows in results["training"].values():
+        assert rows["compiled"]["first_call_s"] > 0
+    assert max(v for k, v in results["agreement"].items() if k.startswith("compiled")) < 1e-5
+
+
+def test_methods_outside_the_rows_are_refused():
+    proc = _run("--device", "cpu", "--quick", "--methods", "adjoint,tpu")
+    assert proc.returncode == 2 and "--methods adjoint,tpu" in proc.stderr

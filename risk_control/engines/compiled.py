@@ -12,9 +12,11 @@ Inductor fuses a block into a few C++ kernels, and AOTAutograd derives their fus
 so the rollout and its reverse pass make one call per block instead of ~50 launches per step.
 The block is written with the system's own ``drift``, ``running_cost``, ``diffusion``,
 ``collides`` and ``saturate`` and the policy's feedback: a user's ``System`` needs no extra
-method. A feedback with a gain schedule enters as Λ(t_k) (its map to λ is one eager autograd
-step, as in the adjoint engine), written as a sum of products, which inductor fuses; any other
-feedback module is traced as it is.
+method. Where a system's ``drift_columns`` is valid (:func:`~risk_control.simulation.sweep.fast_method`)
+the drift comes from it: a control-affine ``drift`` multiplies an (N, n, m) batch of fields, and
+inductor leaves a batched product unfused. A feedback with a gain schedule enters as Λ(t_k)
+(its map to λ is one eager autograd step, as in the adjoint engine), written as a sum of
+products, which inductor fuses; any other feedback module is traced as it is.
 
 The compile is paid once per process for each (system class, N, dtype, feedback kind, block
 length) and logged (:func:`take_compile_notes`); inductor caches the compiled code on disk (the
@@ -39,7 +41,8 @@ from ..feedback import grads_or_zeros
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs
 from ..simulation.scheme import additive_diffusions, diffusion_term, euler_step
-from ..systems.base import System
+from ..simulation.sweep import fast_method
+from ..systems.base import System, stack_components
 
 __all__ = ["BLOCK", "cache_compiled_code", "compiled_gradient", "take_compile_notes"]
 
@@ -59,12 +62,13 @@ def _gain_term(gain: Tensor, deviation: Tensor) -> Tensor:
 
 
 def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforward: Tensor, gains: Tensor | None,
-           increments: Tensor | None, noise: Tensor | None, references: Tensor, t0: Tensor, scheme: str
-           ) -> tuple[Tensor, Tensor, Tensor]:
+           increments: Tensor | None, noise: Tensor | None, references: Tensor, t0: Tensor, scheme: str,
+           columns: bool) -> tuple[Tensor, Tensor, Tensor]:
     """``len(feedforward)`` steps from x (N, n) at time t0 (a 0-dim tensor): (x at the end, Σ f over the steps, a
     collision at any of the states after the first). ``gains``: Λ(t_k) per step (K, m, n) or one
     Λ (m, n); without them the policy's ``feedback`` module is called. ``increments``: σ ΔW per step (K, N, n) for
-    additive noise, else ``noise`` (K, N, d) and the scheme's diffusion term."""
+    additive noise, else ``noise`` (K, N, d) and the scheme's diffusion term. ``columns``: the drift
+    from the system's ``drift_columns`` (no batched matrix product, which inductor cannot fuse)."""
     dt = system.dt
     running = x.new_zeros(x.shape[0])
     hit = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
@@ -78,7 +82,8 @@ def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforw
         u = system.saturate(feedforward[j] + term)
         running = running + system.running_cost(t, x, u, references[j])
         noise_term = increments[j] if increments is not None else diffusion_term(system, t, x, noise[j], scheme, dt)
-        x = euler_step(x, system.drift(t, x, u), dt, noise_term)
+        drift = stack_components(*system.drift_columns(t, x, u)) if columns else system.drift(t, x, u)
+        x = euler_step(x, drift, dt, noise_term)
         hit = hit | system.collides(x)
     return x, running, hit
 
@@ -121,6 +126,7 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     if system.noise_type == "additive":     # σ(t_k) ΔW_k for every step in one batched matmul
         increments = noise @ additive_diffusions(system, x.detach()).transpose(-1, -2)
     run = _compiled_steps()
+    columns = fast_method(system, "drift_columns") is not None   # where valid: not overridden below it
     running = x.new_zeros(n_paths)
     collided = system.collides(x.detach())
     began, new = time.perf_counter(), set()
@@ -137,7 +143,7 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
                 None if gains is None else (gains if gains.dim() == 2 else gains[block]),
                 None if increments is None else increments[block],
                 None if increments is not None else noise[block], policy.reference[block],
-                torch.tensor(k0 * system.dt, dtype=x.dtype, device=x.device), scheme)
+                torch.tensor(k0 * system.dt, dtype=x.dtype, device=x.device), scheme, columns)
             running = running + block_running
             collided = collided | hit
     running = running * system.dt
