@@ -62,12 +62,13 @@ def _gain_term(gain: Tensor, deviation: Tensor) -> Tensor:
 
 
 def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforward: Tensor, gains: Tensor | None,
-           increments: Tensor | None, noise: Tensor | None, references: Tensor, t0: Tensor, scheme: str,
+           sigmas: Tensor | None, noise: Tensor, references: Tensor, t0: Tensor, scheme: str,
            columns: bool) -> tuple[Tensor, Tensor, Tensor]:
     """``len(feedforward)`` steps from x (N, n) at time t0 (a 0-dim tensor): (x at the end, Σ f over the steps, a
     collision at any of the states after the first). ``gains``: Λ(t_k) per step (K, m, n) or one
-    Λ (m, n); without them the policy's ``feedback`` module is called. ``increments``: σ ΔW per step (K, N, n) for
-    additive noise, else ``noise`` (K, N, d) and the scheme's diffusion term. ``columns``: the drift
+    Λ (m, n); without them the policy's ``feedback`` module is called. ``noise``: ΔW (K, N, d);
+    ``sigmas``: σ(t_k) (K, n, d) for additive noise (σ ΔW is then fused into the step), else None
+    and the scheme's diffusion term. ``columns``: the drift
     from the system's ``drift_columns`` (no batched matrix product, which inductor cannot fuse)."""
     dt = system.dt
     running = x.new_zeros(x.shape[0])
@@ -81,7 +82,8 @@ def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforw
             term = _gain_term(gains if gains.dim() == 2 else gains[j], deviation)
         u = system.saturate(feedforward[j] + term)
         running = running + system.running_cost(t, x, u, references[j])
-        noise_term = increments[j] if increments is not None else diffusion_term(system, t, x, noise[j], scheme, dt)
+        noise_term = (_gain_term(sigmas[j], noise[j]) if sigmas is not None
+                      else diffusion_term(system, t, x, noise[j], scheme, dt))
         drift = stack_components(*system.drift_columns(t, x, u)) if columns else system.drift(t, x, u)
         x = euler_step(x, drift, dt, noise_term)
         hit = hit | system.collides(x)
@@ -122,9 +124,8 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     gains = policy.gain_schedule()          # Λ(t_k) as a function of λ (autograd maps it back)
     x = system.x0.expand(n_paths, system.state_dim).clone()
     x.requires_grad_(True)                  # every block then has the same signature: one graph
-    increments = None
-    if system.noise_type == "additive":     # σ(t_k) ΔW_k for every step in one batched matmul
-        increments = noise @ additive_diffusions(system, x.detach()).transpose(-1, -2)
+    # σ(t_k) for additive noise, evaluated once per step, never per path
+    sigmas = additive_diffusions(system, x.detach()) if system.noise_type == "additive" else None
     run = _compiled_steps()
     columns = fast_method(system, "drift_columns") is not None   # where valid: not overridden below it
     running = x.new_zeros(n_paths)
@@ -141,8 +142,7 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
             x, block_running, hit = run(
                 system, None if gains is not None else policy.feedback, x, policy.feedforward[block],
                 None if gains is None else (gains if gains.dim() == 2 else gains[block]),
-                None if increments is None else increments[block],
-                None if increments is not None else noise[block], policy.reference[block],
+                None if sigmas is None else sigmas[block], noise[block], policy.reference[block],
                 torch.tensor(k0 * system.dt, dtype=x.dtype, device=x.device), scheme, columns)
             running = running + block_running
             collided = collided | hit
