@@ -19,12 +19,11 @@ inductor leaves a batched product unfused. A feedback with a gain schedule enter
 products, which inductor fuses; any other feedback module is traced as it is.
 
 The compile is paid once per process for each (system class, N, dtype, feedback kind, block
-length) and logged (:func:`take_compile_notes`); inductor caches the compiled code on disk (the
+length) and logged (:func:`take_compile_notes`). Inductor caches the compiled code on disk (the
 trainer puts it in the reference cache's folder, ``inductor/``: :func:`cache_compiled_code`), so
-a later process loads it in seconds. The time
-``t`` reaches the system's methods as a 0-dim tensor, a graph input rather than a constant, so one
-graph serves every block; a method that needs a Python float (``math.sin(t)``) still works, through
-a graph break, only slower. The eager
+a later process loads it in seconds. The time ``t`` reaches the system's methods as a 0-dim
+tensor, a graph input rather than a constant, so one graph serves every block; a method that
+needs a Python float (``math.sin(t)``) still works, through a graph break, only slower. The eager
 engines stay the reference: this one agrees with them to rounding (tests/test_compiled_engine.py).
 May import the simulation and the foundations.
 """
@@ -117,28 +116,40 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     """The rollout of ``noise`` (S, N, d) and ∂/∂(v, λ) of Σ_i weights_i J_i (shaped like
     ``policy.params()``), from the compiled blocks (module docstring)."""
     check_inputs(system, policy, noise, scheme)
-    steps, n_paths, _ = noise.shape
+    n_paths = noise.shape[1]
     if weights.shape != (n_paths,):
         raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
-    params = policy.params()
+    began = time.perf_counter()
+    with torch.enable_grad():   # also when called under no_grad: the gradient is the point
+        x, running, collided, new = _blocks(system, policy, noise, scheme)
+        running = running * system.dt
+        terminal = system.terminal_cost(x, policy.reference[-1])
+        costs = running + terminal + policy.regularization(system.feedforward_weight, system.gain_weight)
+        grads = grads_or_zeros((weights.detach().to(costs) * costs).sum(), policy.params(), None)
+    if new:   # the forward graphs compile at their first call, their backward ones in grads_or_zeros
+        _seen.update(new)
+        _notes.append(f"compiled engine: {len(new)} graph(s) for {type(system).__qualname__} (N={n_paths}, "
+                      f"{x.dtype}), compiled and run in {time.perf_counter() - began:.1f} s")
+    return Rollout(costs.detach(), running.detach(), terminal.detach(), collided), tuple(grads)
+
+
+def _blocks(system: System, policy: Policy, noise: Tensor, scheme: str) -> tuple[Tensor, Tensor, Tensor, set]:
+    """The compiled blocks over the grid: x_S (N, n), Σ_k f_k (N,) and the collisions (N,), with
+    autograd's graph back to the policy, and the keys of the graphs this process had not run yet."""
+    steps, n_paths, _ = noise.shape
     gains = policy.gain_schedule()          # Λ(t_k) as a function of λ (autograd maps it back)
     x = system.x0.expand(n_paths, system.state_dim).clone()
     x.requires_grad_(True)                  # every block then has the same signature: one graph
     # σ(t_k) for additive noise, evaluated once per step, never per path
     sigmas = additive_diffusions(system, x.detach()) if system.noise_type == "additive" else None
-    run = _compiled_steps()
     columns = fast_method(system, "drift_columns") is not None   # where valid: not overridden below it
-    running = x.new_zeros(n_paths)
-    collided = system.collides(x.detach())
-    began, new = time.perf_counter(), set()
-    block_length = BLOCK
+    run, block_length = _compiled_steps(), BLOCK
+    running, collided, new = x.new_zeros(n_paths), system.collides(x.detach()), set()
     with torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT):
         for k0 in range(0, steps, block_length):
             block = slice(k0, min(k0 + block_length, steps))
-            key = (type(system).__qualname__, n_paths, str(x.dtype), str(x.device), block.stop - block.start,
-                   None if gains is None else gains.dim(), type(policy.feedback).__qualname__, scheme)
-            if key not in _seen:
-                new.add(key)
+            new.add((type(system).__qualname__, n_paths, x.dtype, x.device, block.stop - block.start,
+                     None if gains is None else gains.dim(), type(policy.feedback).__qualname__, scheme))
             x, block_running, hit = run(
                 system, None if gains is not None else policy.feedback, x, policy.feedforward[block],
                 None if gains is None else (gains if gains.dim() == 2 else gains[block]),
@@ -146,13 +157,4 @@ def compiled_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
                 torch.tensor(k0 * system.dt, dtype=x.dtype, device=x.device), scheme, columns)
             running = running + block_running
             collided = collided | hit
-    running = running * system.dt
-    terminal = system.terminal_cost(x, policy.reference[-1])
-    costs = running + terminal + policy.regularization(system.feedforward_weight, system.gain_weight)
-    grads = grads_or_zeros((weights.detach().to(costs) * costs).sum(), params, None)
-    if new:   # the forward graphs compile at their first call, their backward ones in grads_or_zeros
-        _seen.update(new)
-        _notes.append(f"compiled engine: {len(new)} graph(s) for {key[0]} (N={n_paths}, {key[2]}), "
-                      f"compiled and run in {time.perf_counter() - began:.1f} s")
-    rollout = Rollout(costs.detach(), running.detach(), terminal.detach(), collided)
-    return rollout, tuple(grads)
+    return x, running, collided, new - _seen
