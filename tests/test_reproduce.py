@@ -456,3 +456,15 @@ def test_the_report_reads_the_commit_of_a_checkout_or_a_linked_worktree(tmp_path
     (checkout / "risk_control").mkdir()
     expected = B if "detached" in layout else A
     assert environment(checkout / "risk_control")["commit"] == expected
+
+
+def test_the_published_command_names_no_folder_of_the_machine(tmp_path):
+    """results.md's command line: a path inside the working folder becomes relative, any other
+    absolute path a placeholder; the other words are kept as they were."""
+    from risk_control.study.results_page import portable_command
+
+    command = (f"python scripts/reproduce.py publish=true resume={tmp_path}/outputs/reproduce/full "
+               "output_dir=/elsewhere/study seeds=[11,12] 'name=a b'")
+    assert portable_command(command, here=tmp_path) == (
+        "python scripts/reproduce.py publish=true resume=outputs/reproduce/full "
+        "'output_dir=<the output_dir folder>' 'seeds=[11,12]' 'name=a b'")
