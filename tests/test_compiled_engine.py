@@ -184,3 +184,13 @@ def test_training_with_it_gives_the_adjoint_run(tmp_path, capsys):
     assert "compiled engine: 1 graph(s) for Unicycle (N=64, torch.float64), compiled and run in" in said, said
     if compiled._USER_CACHE is None:   # unless the user chose inductor's folder themselves
         assert any((Path(os.environ[CACHE_ENV]) / "inductor").rglob("*.py"))
+
+
+@SLOW
+def test_the_chance_constraints_margin_cost_through_it():
+    """The margin system of ``constraint=collision`` (its cost Δt e^{G/τ}) reads the discs as Python
+    numbers, so its blocks break into several graphs: its gradient is still the adjoint's (1e-12)."""
+    from risk_control.systems.margin import margin_system
+
+    system, policy, noise = _preset("unicycle", F64, seed=10)
+    _assert_agrees(margin_system(system, 0.02), policy, noise, 1e-12)
