@@ -3,7 +3,7 @@ engines' rollout and gradient, to 1e-12 in float64 and 1e-6 in float32, on both 
 systems with no fast method (state-dependent noise included), with a gain schedule, a network
 feedback and control limits; one graph serves every block; the compile is logged and cached.
 
-The block is shortened to two steps here (the module's ``BLOCK``): a graph's compile time grows
+The block is shortened to one step here (the module's ``BLOCK``): a graph's compile time grows
 with its length, and the code path is the same. Each configuration is a fresh compile (8–25 s
 here), so the default suite runs one of each kind (a preset in float64, the other in float32, a
 user system with state-dependent noise); ``-m slow`` runs the rest.
@@ -29,7 +29,7 @@ from risk_control.training.loop import train
 from problems import DiagonalPendulum, GeneralPendulum, preset_problem
 
 F64, F32 = torch.float64, torch.float32
-STEPS, N_PATHS, BLOCK = 40, 32, 2   # 20 blocks of 2: one graph per configuration
+STEPS, N_PATHS, BLOCK = 40, 32, 1   # 40 blocks of one step: one graph per configuration
 
 
 @pytest.fixture(autouse=True)
@@ -68,12 +68,14 @@ def _preset(name, dtype, seed=0):
 SLOW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name, dtype, rtol", [("astrobee", F64, 1e-12), ("unicycle", F32, 1e-6),
-                                               pytest.param("unicycle", F64, 1e-12, marks=SLOW),
-                                               pytest.param("astrobee", F32, 1e-6, marks=SLOW)])
-def test_compiled_equals_the_eager_engines_on_presets(name, dtype, rtol):
+@pytest.mark.parametrize("name, dtype, rtol, block", [("astrobee", F64, 1e-12, 1), ("unicycle", F32, 1e-6, 3),
+                                                      pytest.param("unicycle", F64, 1e-12, 1, marks=SLOW),
+                                                      pytest.param("astrobee", F32, 1e-6, 1, marks=SLOW)])
+def test_compiled_equals_the_eager_engines_on_presets(name, dtype, rtol, block, monkeypatch):
     """Costs, collisions and ∂/∂(v, Λ) of both presets, a constant gain, paths that do and do not
-    collide: the compiled blocks give the eager engines' numbers."""
+    collide: the compiled blocks give the eager engines' numbers. Blocks of 3 steps over 40 (13
+    of them and a last one of 1, two graphs) exercise the steps inside a block and the remainder."""
+    monkeypatch.setattr(compiled, "BLOCK", block)
     system, policy, noise = _preset(name, dtype)
     rollout = _assert_agrees(system, policy, noise, rtol)
     assert 0 < int(rollout.collided.sum()) < N_PATHS   # both kinds of path are exercised
@@ -125,8 +127,8 @@ def test_compiled_through_control_limits():
 
 
 def test_one_graph_per_block_length_and_a_note_per_compile():
-    """The time enters as a tensor, so all the full blocks share one graph (the shorter last block
-    has its own): a second gradient compiles nothing; each first compile leaves one log line."""
+    """The time enters as a tensor, so every block of one length shares one graph: a second
+    gradient compiles nothing; each first compile leaves one log line."""
     system, policy, noise = _preset("astrobee", F64, seed=8)   # the graph of the preset test, if it ran
     weights = _weights(F64)
     compiled.compiled_gradient(system, policy, noise, weights)
