@@ -81,17 +81,20 @@ def test_compiled_equals_the_eager_engines_on_presets(name, dtype, rtol, block, 
     assert 0 < int(rollout.collided.sum()) < N_PATHS   # both kinds of path are exercised
 
 
-@pytest.mark.parametrize("system_class", [DiagonalPendulum, pytest.param(GeneralPendulum, marks=SLOW)])
-def test_compiled_on_user_systems_with_state_dependent_noise(system_class):
+@pytest.mark.parametrize("system_class, scheme", [(DiagonalPendulum, "euler"),
+                                                   pytest.param(DiagonalPendulum, "milstein", marks=SLOW),
+                                                   pytest.param(GeneralPendulum, "euler", marks=SLOW)])
+def test_compiled_on_user_systems_with_state_dependent_noise(system_class, scheme):
     """A user system with drift and diffusion only, and σ(x) diagonal or general: the diffusion
-    term is traced into the block, and its derivative reaches the gradient (1e-12, float64)."""
+    term (Milstein's correction, a forward-mode derivative, included) is traced into the block,
+    and its derivative reaches the gradient (1e-12, float64)."""
     system = system_class(steps=STEPS)
     gen = torch.Generator().manual_seed(1)
     policy = Policy(0.5 * torch.randn(STEPS, 1, generator=gen, dtype=F64),
                     0.1 * torch.randn(STEPS + 1, 2, generator=gen, dtype=F64), system.horizon,
                     gain=torch.tensor([[-0.8, -0.4]], dtype=F64))
     noise = NoiseSource.for_system(system, 1).increments(0, N_PATHS, dtype=F64)
-    _assert_agrees(system, policy, noise, 1e-12)
+    _assert_agrees(system, policy, noise, 1e-12, scheme)
 
 
 @SLOW
