@@ -145,8 +145,10 @@ def _blocks(system: System, policy: Policy, noise: Tensor, scheme: str) -> tuple
     columns = fast_method(system, "drift_columns") is not None   # where valid: not overridden below it
     run, block_length = _compiled_steps(), BLOCK
     running, collided, new = x.new_zeros(n_paths), system.collides(x.detach()), set()
+    # each block's first time, made on the device once (a tensor per block would copy one number per block)
+    starts = torch.arange(0, steps, block_length, dtype=x.dtype, device=x.device) * system.dt
     with torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT):
-        for k0 in range(0, steps, block_length):
+        for i, k0 in enumerate(range(0, steps, block_length)):
             block = slice(k0, min(k0 + block_length, steps))
             new.add((type(system).__qualname__, n_paths, x.dtype, x.device, block.stop - block.start,
                      None if gains is None else gains.dim(), type(policy.feedback).__qualname__, scheme))
@@ -154,7 +156,7 @@ def _blocks(system: System, policy: Policy, noise: Tensor, scheme: str) -> tuple
                 system, None if gains is not None else policy.feedback, x, policy.feedforward[block],
                 None if gains is None else (gains if gains.dim() == 2 else gains[block]),
                 None if sigmas is None else sigmas[block], noise[block], policy.reference[block],
-                torch.tensor(k0 * system.dt, dtype=x.dtype, device=x.device), scheme, columns)
+                starts[i], scheme, columns)
             running = running + block_running
             collided = collided | hit
     return x, running, collided, new - _seen
