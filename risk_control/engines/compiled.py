@@ -55,20 +55,22 @@ _notes: list[str] = []     # one line per compile, for the trainer's log
 _USER_CACHE = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
 
 
-def _gain_term(gain: Tensor, deviation: Tensor) -> Tensor:
-    """Λ δ for Λ (m, n) and δ (N, n), as Σ_j Λ_ij δ_j: elementwise, so that inductor fuses it."""
-    return (deviation.unsqueeze(-2) * gain).sum(-1)
+def _matvec(matrix: Tensor, vectors: Tensor) -> Tensor:
+    """A v for A (a, b) and each row v of ``vectors`` (N, b), as Σ_j A_ij v_j: elementwise, so that
+    inductor fuses it into the step (a matrix product would be a separate call)."""
+    return (vectors.unsqueeze(-2) * matrix).sum(-1)
 
 
 def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforward: Tensor, gains: Tensor | None,
            sigmas: Tensor | None, noise: Tensor, references: Tensor, t0: Tensor, scheme: str,
            columns: bool) -> tuple[Tensor, Tensor, Tensor]:
-    """``len(feedforward)`` steps from x (N, n) at time t0 (a 0-dim tensor): (x at the end, Σ f over the steps, a
-    collision at any of the states after the first). ``gains``: Λ(t_k) per step (K, m, n) or one
-    Λ (m, n); without them the policy's ``feedback`` module is called. ``noise``: ΔW (K, N, d);
-    ``sigmas``: σ(t_k) (K, n, d) for additive noise (σ ΔW is then fused into the step), else None
-    and the scheme's diffusion term. ``columns``: the drift
-    from the system's ``drift_columns`` (no batched matrix product, which inductor cannot fuse)."""
+    """K = ``len(feedforward)`` steps from x (N, n) at time t0 (a 0-dim tensor): x at the end, Σ f
+    over the steps, and a collision at any of the states after the first.
+
+    ``gains``: Λ(t_k) per step (K, m, n) or one Λ (m, n); without them the policy's ``feedback``
+    module is called. ``noise``: ΔW (K, N, d). ``sigmas``: σ(t_k) (K, n, d) for additive noise (σ ΔW
+    is then fused into the step), else None and the scheme's diffusion term. ``columns``: the drift
+    from the system's ``drift_columns`` (no batched matrix product, which inductor leaves unfused)."""
     dt = system.dt
     running = x.new_zeros(x.shape[0])
     hit = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
@@ -78,10 +80,10 @@ def _steps(system: System, feedback: torch.nn.Module | None, x: Tensor, feedforw
         if gains is None:
             term = feedback(t, deviation)
         else:
-            term = _gain_term(gains if gains.dim() == 2 else gains[j], deviation)
+            term = _matvec(gains if gains.dim() == 2 else gains[j], deviation)
         u = system.saturate(feedforward[j] + term)
         running = running + system.running_cost(t, x, u, references[j])
-        noise_term = (_gain_term(sigmas[j], noise[j]) if sigmas is not None
+        noise_term = (_matvec(sigmas[j], noise[j]) if sigmas is not None
                       else diffusion_term(system, t, x, noise[j], scheme, dt))
         drift = stack_components(*system.drift_columns(t, x, u)) if columns else system.drift(t, x, u)
         x = euler_step(x, drift, dt, noise_term)
