@@ -1,6 +1,6 @@
 """Gradient engines: E[w ∇J] over a fixed scenario set, chunk by chunk, by a registered method.
 
-Three engines compute the same gradient of the descent step, and agree to rounding:
+Four engines compute the same gradient of the descent step, and agree to rounding:
 
 * ``adjoint`` (:mod:`.adjoint`): the hand-derived discrete adjoint, the fast default (no
   autograd tape; the forward sweep keeps the states, O(S N n) memory);
