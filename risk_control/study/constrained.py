@@ -33,7 +33,7 @@ from ..config.compose import compose_train
 from ..evaluation import certify
 from ..io.atomic import atomic_write_text
 from .feedback_comparison import EVALUATION_SEED, train_and_evaluate
-from .results_page import with_section
+from .results_page import command_line, with_section
 from .tables import spread
 
 CONSTRAINT_HEADING = "## Safety as a requirement: the collision constraint against the α knob"
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None, invoked_as: str = "python -m risk_contro
     print(markdown)
     print("\n".join(answer(records, table1)))
     if args.publish is not None:
-        command = f"{invoked_as} {' '.join(sys.argv[1:] if argv is None else argv)}".rstrip()
+        command = command_line(invoked_as, argv)
         results = args.publish / "results.md"
         atomic_write_text(results, with_section(results.read_text() if results.is_file() else "",
                                                 CONSTRAINT_HEADING, results_section(records, table1, command)))

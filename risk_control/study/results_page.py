@@ -7,9 +7,10 @@ reads the machine and ``.git``: nothing here writes files.
 from __future__ import annotations
 
 import importlib.metadata
-import shlex
 import os
 import platform
+import shlex
+import sys
 from pathlib import Path
 
 import torch
@@ -113,6 +114,11 @@ def portable_command(command: str, here: Path | None = None) -> str:
             value = str(path.relative_to(here)) if path.is_relative_to(here) else f"<the {key} folder>"
         words.append(shlex.quote(f"{key}{sep}{value}") if sep else shlex.quote(word))
     return " ".join(words)
+
+
+def command_line(invoked_as: str, argv: list[str] | None) -> str:
+    """The command a comparison page names: ``invoked_as`` and ``argv`` (default: this process's arguments)."""
+    return f"{invoked_as} {' '.join(sys.argv[1:] if argv is None else argv)}".rstrip()
 
 
 def results_markdown(outcomes: dict[str, list[SystemOutcome]], all_checks: list[Check], env: dict, command: str,
