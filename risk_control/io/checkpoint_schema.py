@@ -275,8 +275,8 @@ def _constraint(state: Any, key: str, sizes: _Sizes) -> None:
     """A chance constraint's state: ξ (N,) >= 0, μ >= 0 and the penalty scale c > 0 (None before
     the first iterate)."""
     of_type(state, key, dict)
-    for name in (n for n in ("xi", "mu", "scale") if n not in state):
-        raise Bad(f"{key}.{name}", "is missing")
+    if missing := [name for name in ("xi", "mu", "scale") if name not in state]:
+        raise Bad(f"{key}.{missing[0]}", "is missing")
     tensor_value(state["xi"], f"{key}.xi", (sizes.paths,) if sizes.paths else None, nonnegative=True,
                  why=sizes.why_paths)
     number(state["mu"], f"{key}.mu", nonnegative=True)

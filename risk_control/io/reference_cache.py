@@ -48,7 +48,8 @@ from ..simulation.reference import RECORD_KEYS, reference_figures
 from ..systems.base import System
 from .atomic import atomic_write
 
-__all__ = ["CACHE_ENV", "CacheEntryError", "cache_dir", "check_record", "reference_digest", "reference_for"]
+__all__ = ["CACHE_ENV", "CacheEntryError", "cache_dir", "check_record", "config_cache_dir", "reference_digest",
+           "reference_for"]
 
 
 CACHE_ENV = "RISK_CONTROL_CACHE"
@@ -61,6 +62,11 @@ def cache_dir() -> Path | None:
         return None if chosen.strip().lower() in ("off", "0", "false", "") else Path(chosen).expanduser()
     root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(root) / "risk_control"
+
+
+def config_cache_dir(cfg: DictConfig) -> Path | None:
+    """The cache folder a run uses: :func:`cache_dir`, or None when its ``reference.cache`` is false."""
+    return cache_dir() if bool(OmegaConf.select(cfg, "reference.cache", default=True)) else None
 
 
 def _sources(system: System) -> list[Path]:
@@ -203,7 +209,7 @@ def reference_for(cfg: DictConfig, system: System, solve: Callable[[], dict],
                   say: Callable[[str], None] = lambda line: None) -> dict:
     """The reference record of the config's solve of ``system``: from the cache when there, else
     ``solve()`` (and cached). ``say`` gets one line saying which."""
-    folder = cache_dir() if bool(OmegaConf.select(cfg, "reference.cache", default=True)) else None
+    folder = config_cache_dir(cfg)
     if folder is None:
         return solve()
     path = folder / "reference" / f"{system.name}-{reference_digest(cfg, system)}.pt"

@@ -12,7 +12,7 @@ import copy
 import math
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch import Tensor
 
 from ..algorithms.constraint import ChanceConstraint
@@ -21,7 +21,7 @@ from ..config.builders import Parts, build_feedback
 from ..engines import weighted_gradient
 from ..engines.compiled import cache_compiled_code
 from ..io.record import Checkpoint
-from ..io.reference_cache import cache_dir
+from ..io.reference_cache import config_cache_dir
 from ..policy import Policy
 from ..risk import Communicator, CVaR, RiskMeasure
 from ..simulation import NoiseSource, Rollout, chunk_bounds, fast_rollout, simulate
@@ -52,7 +52,7 @@ class TrainingProblem:
         self.margin_system = None if c is None else margin_system(
             self.system, check_temperature(self.system, float(c.temperature), parts.dtype))
         if str(cfg.algorithm.engine) == "compiled":   # its compiled code is cached beside the references
-            folder = cache_dir() if bool(OmegaConf.select(cfg, "reference.cache", default=True)) else None
+            folder = config_cache_dir(cfg)
             cache_compiled_code(None if folder is None else folder / "inductor")
 
     def initial_policy(self, start: Checkpoint | None, resumed: bool) -> Policy:

@@ -10,7 +10,6 @@ warning when it did not converge.
 from __future__ import annotations
 
 import math
-
 import warnings
 
 from omegaconf import DictConfig, OmegaConf
@@ -122,12 +121,14 @@ def constraint_line(cfg) -> str | None:
     """A warning when a chance constraint's tail holds fewer than 10 training paths (ε N < 10): the
     constraint then holds on the training paths more often than on fresh ones (docs/method.md §7)."""
     c = cfg.get("constraint")
-    if c is None or float(c.probability) * int(cfg.scenarios.n_paths) >= 10:
+    if c is None:
         return None
-    tail = float(c.probability) * int(cfg.scenarios.n_paths)
-    return (f"constraint.probability={float(c.probability):g} puts {tail:.3g} of the {int(cfg.scenarios.n_paths)} "
+    probability, n_paths = float(c.probability), int(cfg.scenarios.n_paths)
+    if probability * n_paths >= 10:
+        return None
+    return (f"constraint.probability={probability:g} puts {probability * n_paths:.3g} of the {n_paths} "
             f"training paths in the constraint's tail; on fresh paths the collision rate can exceed it: "
-            f"scenarios.n_paths >= {math.ceil(10 / float(c.probability))} gives it 10")
+            f"scenarios.n_paths >= {math.ceil(10 / probability)} gives it 10")
 
 
 def reference_verdict(record: dict) -> str | None:
