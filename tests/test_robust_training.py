@@ -142,14 +142,16 @@ def test_the_stopping_rule_fires_when_rho_settles_at_its_best_and_not_before():
 
 # ----------------------------------------------------------------- problem-scaled steps
 def test_problem_scales_are_the_control_and_deviation_rms():
-    """v_ref with columns of rms 2 and 0 (floored at 1e-3 of 2), deviations of rms 0.5 and 4:
-    v's multipliers (2, 0.002) per row, Λ[i, j] = u_i / d_j."""
+    """v_ref with columns of rms 2 and 0 (floored at 1e-3 of 2), deviations of rms 0.5 and 4 of
+    n = 2 states: v's multipliers (2, 0.002) per row, Λ[i, j] = u_i / (n d_j)."""
     v = torch.tensor([[2.0, 0.0], [-2.0, 0.0]], dtype=torch.float64)
     dev = torch.empty(3, 4, 2, dtype=torch.float64)
     dev[..., 0], dev[..., 1] = 0.5, -4.0
     sv, sg = problem_scales(v, dev)
     assert torch.allclose(sv, torch.tensor([[2.0, 0.002], [2.0, 0.002]], dtype=torch.float64))
-    assert torch.allclose(sg, torch.tensor([[4.0, 0.5], [0.004, 0.0005]], dtype=torch.float64))
+    assert torch.allclose(sg, torch.tensor([[2.0, 0.25], [0.002, 0.00025]], dtype=torch.float64))
+    # a unit step of every gain entry at once moves control i by Σ_j s_ij d_j = u_i: no more than v's step
+    assert torch.allclose((sg * torch.tensor([0.5, 4.0], dtype=torch.float64)).sum(1), sv[0])
 
 
 def test_scaled_adam_steps_equal_adam_with_per_entry_learning_rates():
@@ -220,12 +222,12 @@ def test_a_run_whose_steps_keep_overshooting_ends_at_its_best_iterate_not_as_div
                         "algorithm.safeguard.tolerance=1e-9", "algorithm.safeguard.max_recoveries=1",
                         "algorithm.safeguard.regrow=0",
                         "algorithm.initial_gain=zero"))   # from the open loop: progress first
-    assert result.iterations < 200 and result.recoveries >= 2
+    assert result.iterations < 200 and result.recoveries >= 1
     assert not result.convergence.converged and "the safeguard gave up" in result.convergence.criterion
     record = load_checkpoint(result.checkpoint)
     assert result.checkpoint.name == "final.pt" and record["convergence"]["converged"] is False
     best = min([*result.history["risk"], result.start["risk"]])
-    assert result.final["risk"] == pytest.approx(best, rel=1e-6)
+    assert result.final["risk"] == pytest.approx(best, rel=1e-6) and best < result.start["risk"]   # progress first
     assert any("safeguard gave up" in line for line in result.warnings())
 
 

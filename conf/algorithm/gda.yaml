@@ -4,7 +4,7 @@
 #   python scripts/train.py algorithm.method=exact   # exact inner maximisation (ζ = argmax)
 method: gda           # gda | ru | exact
 eta: 0.1              # η, descent step (the optimizer's lr, in step_scale's units); >= 0
-step_scale: problem   # problem: a step η moves each control by about η of its own scale, through v (η·rms v_ref_i) or Λ (η·rms v_ref_i / rms dev_j) | control: Λ's columns share one deviation scale | absolute: η in the units of v and Λ
+step_scale: problem   # problem: a step η moves each control by about η of its own scale, through v (η·rms v_ref_i) or Λ (η·rms v_ref_i / (n·rms dev_j)): all n gain terms together move u_i by about η | control: Λ's columns share one deviation scale | absolute: η in the units of v and Λ
 eta_feedforward: null # the step of v alone (its own optimizer group); null: eta. 0 freezes v at v_ref
 eta_gain: null        # the step of the gain λ alone; null: eta
 beta: 0.1             # β, ascent step on ζ (in beta_scale's units); >= 0

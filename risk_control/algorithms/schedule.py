@@ -205,8 +205,10 @@ def problem_scales(feedforward: Tensor, deviations: Tensor, per_state: bool = Tr
     ``feedforward`` v_ref (S, m) gives each control's scale u_i = rms_k v_ref[k, i] (floored at
     1e-3 of the largest, and 1 when v_ref is zero); ``deviations`` (S+1, N, n), the open loop's
     x − x_ref on some training paths, gives each state's scale d_j = rms over time and paths.
-    v[:, i] steps by η·u_i and Λ[i, j] by η·u_i / d_j: a step of η moves the control by about η
-    of its own size, through v or through the feedback, whatever the units of u and x.
+    v[:, i] steps by η·u_i and Λ[i, j] by η·u_i / (n·d_j): a step of η moves the control by about
+    η of its own size through v, and by at most about η through the feedback's n terms together
+    (Adam moves every entry by about its step, so the n terms of Λ δ can add up), whatever the
+    units of u and x.
     """
     u = feedforward.detach().double().square().mean(0).sqrt()
     top = float(u.max()) if u.numel() else 0.0
@@ -217,7 +219,7 @@ def problem_scales(feedforward: Tensor, deviations: Tensor, per_state: bool = Tr
     d_top = float(d.max()) if d.numel() else 0.0
     d = torch.ones_like(d) if d_top == 0.0 else d.clamp_min(1e-3 * d_top)
     like = feedforward
-    return (u.expand(feedforward.shape[0], -1).to(like).clone(), (u[:, None] / d[None, :]).to(like))
+    return (u.expand(feedforward.shape[0], -1).to(like).clone(), (u[:, None] / (d.numel() * d[None, :])).to(like))
 
 
 def scale_steps(optimizer: torch.optim.Optimizer, params: list[Tensor], scales: list[Tensor]) -> None:

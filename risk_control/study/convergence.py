@@ -20,7 +20,8 @@ Every returned policy is also evaluated on ``--eval-paths`` fresh paths (evaluat
 1000003, as the study's): its out-of-sample CVaR_0.05 and collision rate.
 
 The best known training ρ of a (system, seed) is the lowest ρ(J(u_n)) any run of either
-recipe reached on it. A run's count is the number of gradient evaluations (rejected steps
+recipe reached on it, or a lower one given with ``--best-known`` (from longer runs made apart).
+A run's count is the number of gradient evaluations (rejected steps
 included) until its training ρ first comes within 1 % of that; a run that never does counts
 as its whole budget and is marked. The table gives the median and the worst case over seeds.
 Nothing runs at import: the default N is read from the config when :func:`main` runs.
@@ -121,11 +122,27 @@ def to_within(run: dict, best: float, tolerance: float) -> tuple[int, bool]:
     return (run["evaluations"][-1] if run["evaluations"] else 0), False
 
 
-def table(runs: list[dict], tolerance: float) -> tuple[str, list[dict]]:
+def parse_best_known(items: list[str]) -> dict[tuple[str, int], float]:
+    """``system:seed=value`` items (a lower ρ from longer runs made apart) as {(system, seed): value}."""
+    known = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        system, _, seed = key.partition(":")
+        try:
+            known[(system, int(seed))] = float(value)
+        except ValueError:
+            raise ValueError(f"--best-known {item!r}: expected system:seed=value, e.g. astrobee:0=5.648") from None
+        if system not in PRESETS or not math.isfinite(known[(system, int(seed))]):
+            raise ValueError(f"--best-known {item!r}: expected a system of {', '.join(PRESETS)} and a finite value")
+    return known
+
+
+def table(runs: list[dict], tolerance: float, known: dict | None = None) -> tuple[str, list[dict]]:
+    """The markdown table and its rows; ``known``: best known ρ per (system, seed) from runs made apart."""
     rows, lines = [], ["| system | recipe | gradient evaluations to 1 %: median | worst | seeds that reach it | "
                        "training ρ (median) | out-of-sample CVaR₀.₀₅: median | worst | collisions (median) | "
                        "wall s (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
-    best = {}
+    best = dict(known or {})
     for r in runs:
         key = (r["system"], r["seed"])
         candidates = [x for x in r["risk"] if math.isfinite(x)] + ([r["final"]] if r.get("final") is not None else [])
@@ -166,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance", type=float, default=0.01, help="relative distance to the best known ρ")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="training overrides for every run and the reference solve (e.g. reference.solver=newton)")
+    parser.add_argument("--best-known", nargs="*", default=[], metavar="SYSTEM:SEED=RHO",
+                        help="a lower training ρ of a (system, seed) from longer runs made apart: astrobee:0=5.648")
     parser.add_argument("--quick", action="store_true", help="N = 256, 60 iterations, one seed: a smoke run")
     parser.add_argument("--out", default=None, help="write the runs and the table as JSON here")
     parser.add_argument("--work-dir", default="outputs/convergence", help="the training runs' folders")
@@ -175,6 +194,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--tolerance={args.tolerance} must be in (0, 1)")
     if args.eval_paths < 20:
         parser.error(f"--eval-paths={args.eval_paths} must be at least 20")
+    try:
+        known = parse_best_known(args.best_known)
+    except ValueError as error:
+        parser.error(str(error))
     seeds = args.seeds[:1] if args.quick else args.seeds
     extra = [*args.set, *(["algorithm.iterations=60", "scenarios.n_paths=256"] if args.quick else [])]
     eval_paths = min(args.eval_paths, 20000) if args.quick else args.eval_paths
@@ -200,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"training ρ {r['final']:.4g}, out-of-sample CVaR_0.05 {r['oos_cvar_05']:.4g}"
             print(f"[{time.perf_counter() - began:6.0f} s] {r['system']} {r['recipe']} seed {r['seed']}: {state}, "
                   f"{len(r['risk'])} iterations in {r['wall_s']:.0f} s", file=sys.stderr, flush=True)
-    markdown, rows = table(runs, args.tolerance)
+    markdown, rows = table(runs, args.tolerance, known)
     print(markdown)
     if args.out:
         atomic_write_text(Path(args.out), json.dumps({"tolerance": args.tolerance, "seeds": seeds, "table": rows,
