@@ -241,6 +241,23 @@ def test_inflation_scales_radii():
     assert bigger.obstacles.y_max == system.obstacles.y_max and bigger.x0 is system.x0
 
 
+def test_the_per_step_disc_list_follows_every_change_of_the_buffers():
+    """discs() is read once and kept, but reflects an in-place change of a buffer, a new dtype
+    (float64 → float32 → float64 rounds the centres) and a changed inflation, as a fresh read would."""
+    def fresh(o):
+        return list(zip(o.centers[:, 0].tolist(), o.centers[:, 1].tolist(), (o.effective_radii ** 2).tolist()))
+    obstacles = Obstacles([(0.1, 0.2, 0.5), (3.0, -0.3, 0.4)], y_max=1.5)
+    assert obstacles.discs() == fresh(obstacles) and obstacles.discs() is obstacles.discs()
+    with torch.no_grad():
+        obstacles.centers.add_(0.25)
+        obstacles.radii.mul_(2.0)
+    assert obstacles.discs() == fresh(obstacles) and obstacles.discs()[0][:2] == pytest.approx((0.35, 0.45))
+    obstacles.to(torch.float32).to(torch.float64)
+    assert obstacles.discs() == fresh(obstacles) and obstacles.discs()[0][0] != 0.35
+    obstacles.inflation = 0.1
+    assert obstacles.discs() == fresh(obstacles) and obstacles.discs()[0][2] == pytest.approx((1.1 * 1.0) ** 2)
+
+
 def test_bad_obstacles_raise():
     """Non-positive radius, margin ≤ 1 and inflation ≤ −1 raise ValueError naming the value."""
     with pytest.raises(ValueError, match="-0.1"):

@@ -11,7 +11,7 @@ beta: 0.1             # β, ascent step on ζ (in beta_scale's units); >= 0
 beta_scale: spread    # absolute: ζ + β J (the paper's rule) | spread: ζ + β J / sd(J_n), β in units of the costs' spread
 gamma: 0.0            # γ; >= 0
 initial_gain: linearised   # the gain Λ₀ at the start: linearised | zero (the minimiser of the expected cost of the problem linearised along the reference; docs/method.md §5)
-iterations: 3000      # the iteration budget: the stopping rule ends a settled run sooner (unicycle: ~350)
+iterations: 3000      # the iteration budget: the stopping rule ends a settled run sooner (unicycle: ~160, Astrobee: ~400)
 engine: adjoint       # gradient of J: adjoint (hand-derived discrete adjoint, fastest from N ~ 2000) | compiled (torch.compile'd blocks of steps: fastest at small N, after a one-off compile) | reverse (autograd through the scheme) | pathwise (the paper's formula)
 chunk_size: null      # paths per backward pass (bounds memory); null: all at once
 schedule:             # every step size × a factor of the iteration: constant | cosine (1 → 0) | tail (1, then linear to 0 over the last fraction)
@@ -19,8 +19,8 @@ schedule:             # every step size × a factor of the iteration: constant |
   fraction: 0.2
 selection: best       # the returned policy: best (lowest training ρ, the start included) | last
 stopping:             # converged when the training ρ varied by < rtol (relative) over the last window iterations, at its best; window 0: run the whole budget
-  window: 100
-  rtol: 1.0e-3
+  window: 50          # progress slower than rtol / window = 1e-5 (relative) per iteration counts as settled
+  rtol: 5.0e-4
 safeguard:            # a step whose iterate has ρ > (1 + tolerance) × the best, or non-finite numbers, is undone: back to the best, steps × shrink
   tolerance: 0.5
   shrink: 0.5

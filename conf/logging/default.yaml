@@ -1,5 +1,5 @@
 interval: 10          # histograms of costs and ζ every this many iterations (scalars: every one)
-figure_every: 50      # trajectory and cost figures every K iterations and at the end; 0: only at the end;
+figure_every: 100     # trajectory and cost figures every K iterations and at the end; 0: only at the end;
                       # null: no figures (scalars and histograms only; a study or a sweep that draws its own)
 checkpoint_every: 25  # checkpoints/last.pt every K iterations; 0: only final.pt at the end
 n_trajectories: 100   # training paths drawn in the trajectory figure

@@ -83,8 +83,21 @@ class Obstacles(nn.Module):
     # point nears, adds exactly 0 and is skipped: a bundle of paths is near one
     # disc at a time.
     def discs(self) -> list[tuple[float, float, float]]:
-        """Every disc as (c_x, c_y, r²), with the inflated radii: the Python numbers the per-disc loops use."""
-        return list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(), (self.effective_radii**2).tolist()))
+        """Every disc as (c_x, c_y, r²), with the inflated radii: the Python numbers the per-disc loops use.
+
+        Read from the buffers once per (buffer objects, their in-place versions, inflation): the
+        per-step loops call this at every time step, and three ``.tolist()`` cost more than the
+        loops' arithmetic at a few thousand paths. The key holds the buffers themselves, so an
+        id cannot be reused by a new tensor while it is kept.
+        """
+        key = (self.centers, self.centers._version, self.radii, self.radii._version, self.inflation)
+        cached = self.__dict__.get("_discs_cache")
+        if cached is None or len(cached[0]) != len(key) or any(a is not b if isinstance(a, Tensor) else a != b
+                                                               for a, b in zip(cached[0], key)):
+            cached = (key, list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(),
+                                    (self.effective_radii**2).tolist())))
+            self.__dict__["_discs_cache"] = cached
+        return cached[1]
 
     @staticmethod
     def bounding_box(px: Tensor, py: Tensor) -> tuple[float, float, float, float] | None:
