@@ -370,7 +370,8 @@ def test_torchrun_training_under_the_chance_constraint_equals_one_process(tmp_pa
 
 def test_torchrun_evaluation_counts_equal_one_process(trained):
     """``torchrun --nproc_per_node=2 scripts/evaluate.py``: the collision counts (400 paths, and
-    200 per inflation level) equal one process's exactly, the mean cost to float32 rounding."""
+    200 per inflation level) equal one process's exactly, the mean cost to float32 rounding. The
+    discs +10 % make some paths collide, so equal counts are not two zeros."""
     tmp, checkpoint = trained["tmp"], trained["one"]
     (one,) = evaluation_run.evaluate(_compose("evaluate", [*TINY_EVAL, f"checkpoint={checkpoint}",
                                                    f"output_dir={tmp / 'eval_one'}"]))["results"].values()
@@ -378,7 +379,7 @@ def test_torchrun_evaluation_counts_equal_one_process(trained):
                    f"output_dir={tmp / 'eval_two'}", f"hydra.run.dir={tmp / 'eval_two'}", cwd=tmp)
     assert done.returncode == 0, done.stderr[-3000:]
     (two,) = json.loads((tmp / "eval_two" / "results.json").read_text())["results"].values()
-    assert 0 < one["evaluation"]["collisions"] < 400
+    assert 0 < one["inflation"][-1]["collisions"] < 200   # seen: 17 of 200 at +10 %
     assert two["evaluation"]["collisions"] == one["evaluation"]["collisions"]
     assert [r["collisions"] for r in two["inflation"]] == [r["collisions"] for r in one["inflation"]]
     # the gathered costs are float32 copies of float64 costs: relative rounding 6e-8

@@ -48,7 +48,7 @@ def test_the_progress_bar_shows_the_budget_as_a_bound(tmp_path, capsys):
     train(cfg)
     bar = capsys.readouterr().err.replace("\r", "\n").splitlines()
     last = [line for line in bar if line.startswith("GDA:")][-1]
-    assert last.startswith("GDA: 3 it (≤ 3) [") and "stop: window 3/100 it" in last, last
+    assert last.startswith("GDA: 3 it (≤ 3) [") and "stop: window 3/50 it" in last, last
     assert "/3 [" not in last and "<" not in last.split("]")[0]  # no n/total, no ETA
 
 
