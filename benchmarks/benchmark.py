@@ -5,6 +5,7 @@
     python benchmarks/benchmark.py --sections evaluation       # the evaluation alone
     python benchmarks/benchmark.py --sections reference        # the reference solvers alone
     python benchmarks/benchmark.py --sections small_n --threads 1  # the project against JAX at small N
+    python benchmarks/benchmark.py --sections runs             # whole runs, as a user starts them
 
 One run measures, interleaved on the same machine and the same work (the package's Astrobee,
 S = 200, a tracking policy with a nonzero gain, non-uniform weights):
@@ -69,7 +70,7 @@ from risk_control.systems import Astrobee  # noqa: E402
 
 DTYPE = torch.float32
 TRAIN_SEED, EVAL_SEED = 0, 1
-SECTIONS = ("training", "evaluation", "memory", "reference", "small_n")
+SECTIONS = ("training", "evaluation", "memory", "reference", "small_n", "runs")
 SMALL_SIZES = (256, 1024, 4096, 32768)  # the small_n section's path counts
 
 
@@ -577,6 +578,11 @@ def main(argv=None) -> int:
                                                              for m in methods}}
     if "reference" in args.sections:
         results["reference"] = reference_solves(args.quick)
+    if "runs" in args.sections:  # whole runs in fresh processes (benchmarks/whole_runs.py)
+        import whole_runs
+
+        results["runs"] = whole_runs.whole_runs(args.quick)
+        print(whole_runs.table(results["runs"]))
     results["load_average_end"] = os.getloadavg()
     results["table"] = table(results)
     print(results["table"])

@@ -116,3 +116,33 @@ def test_the_jax_peer_computes_the_projects_costs_and_gradients():
         assert str(costs.dtype) == str(dtype).removeprefix("torch.") and len(grads) == 2
         assert max(agreement.values()) < tolerance, (dtype, agreement)
         assert float(policy.gain.grad.abs().sum()) > 0  # the engine's gradient is there to compare
+
+
+def test_the_whole_run_rows_read_the_trainers_own_summary(tmp_path):
+    """benchmarks/whole_runs.py reads the iterations and the trainer's seconds from the closing
+    summary a run prints: its pattern matches a real summary, with the run's own numbers."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import whole_runs
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    from risk_control import compose_train, train
+
+    result = train(compose_train(["scenarios.n_paths=32", "algorithm.iterations=3", "system.steps=20",
+                                  "logging.progress=false", "logging.figure_every=null", f"output_dir={tmp_path}"]))
+    found = whole_runs.SUMMARY.search(result.summary())
+    assert found is not None, result.summary()
+    assert int(found[1]) == result.iterations == 3 and float(found[2]) == pytest.approx(result.wall_time_s, abs=0.05)
+
+
+@pytest.mark.slow
+def test_the_runs_section_times_the_three_user_runs(tmp_path):
+    """--sections runs --quick: the three runs (the unicycle and Astrobee commands on 256 paths and
+    20 iterations, the README snippet's 40) each in a fresh process, with their iterations read back."""
+    out = tmp_path / "runs.json"
+    proc = _run("--sections", "runs", "--quick", "--threads", "1", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    section = json.loads(out.read_text())["runs"]
+    assert [r["iterations"] for r in section["rows"]] == [20, 20, 40]
+    assert section["startup_s"] > 0 and all(r["wall_s"] > r["training_s"] > 0 for r in section["rows"])
+    assert "| README Python snippet |" in proc.stdout
