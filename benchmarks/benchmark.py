@@ -430,8 +430,9 @@ def table(results: dict) -> str:
                   "noise_workers": "the increments alone, by the same workers"}
     lines = [f"{results['machine']['cpu']}, {results['machine']['cores']} cores, {results['threads']} threads, "
              f"OMP_WAIT_POLICY {results['omp_wait_policy']}, torch {results['torch']}, {results['date']}, "
-             f"load average {results['load_average_start'][0]:.1f} at start",
-             f"{'figure':<48}{'median':>10}{'min–max':>14}{'vs (b)':>9}{'vs (c)':>9}"]
+             f"load average {results['load_average_start'][0]:.1f} at start"]
+    if results["training"] or results.get("evaluation") or results.get("memory"):   # the columns of those rows
+        lines.append(f"{'figure':<48}{'median':>10}{'min–max':>14}{'vs (b)':>9}{'vs (c)':>9}")
     for n_paths, rows in results["training"].items():
         lines.append(f"training, N = {n_paths} (M sample-steps/s, forward + backward)")
         for method, row in rows.items():
@@ -586,8 +587,9 @@ def main(argv=None) -> int:
     results["load_average_end"] = os.getloadavg()
     results["table"] = table(results)
     print(results["table"])
-    print("cost agreement with the adjoint engine (max relative):",
-          ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()))
+    if results["agreement"]:
+        print("cost agreement with the adjoint engine (max relative):",
+              ", ".join(f"{k} {v:.1e}" for k, v in results["agreement"].items()))
     if args.out:  # atomically: an interrupted write leaves no half file
         atomic_write_text(args.out, json.dumps(results, indent=2))
     return 0
