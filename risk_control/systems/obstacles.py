@@ -90,14 +90,13 @@ class Obstacles(nn.Module):
         loops' arithmetic at a few thousand paths. The key holds the buffers themselves, so an
         id cannot be reused by a new tensor while it is kept.
         """
-        key = (self.centers, self.centers._version, self.radii, self.radii._version, self.inflation)
-        cached = self.__dict__.get("_discs_cache")
-        if cached is None or len(cached[0]) != len(key) or any(a is not b if isinstance(a, Tensor) else a != b
-                                                               for a, b in zip(cached[0], key)):
-            cached = (key, list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(),
-                                    (self.effective_radii**2).tolist())))
-            self.__dict__["_discs_cache"] = cached
-        return cached[1]
+        versions = (self.centers._version, self.radii._version, self.inflation)
+        cached = self.__dict__.get("_discs_cache")   # (centers, radii, versions, discs)
+        if cached is None or cached[0] is not self.centers or cached[1] is not self.radii or cached[2] != versions:
+            discs = list(zip(self.centers[:, 0].tolist(), self.centers[:, 1].tolist(),
+                             (self.effective_radii**2).tolist()))
+            cached = self.__dict__["_discs_cache"] = (self.centers, self.radii, versions, discs)
+        return cached[3]
 
     @staticmethod
     def bounding_box(px: Tensor, py: Tensor) -> tuple[float, float, float, float] | None:
