@@ -29,11 +29,19 @@ def readme_snippet() -> str:
     return re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)[0]
 
 
-# (name, the command's arguments after the interpreter, the target wall time in seconds)
-RUNS = (("risk-control train", ["-m", "risk_control", "train"], 30.0),
-        ("risk-control train system=astrobee", ["-m", "risk_control", "train", "system=astrobee"], 180.0),
-        ("README Python snippet", ["-c", None], 15.0))   # the snippet is read when the run starts
 QUICK = ["scenarios.n_paths=256", "algorithm.iterations=20"]
+
+
+def commands(quick: bool, out: Path) -> list[tuple[str, list[str], float]]:
+    """(name, the arguments after the interpreter, the target wall time in s) of each run; the
+    commands write into ``out``, and ``quick`` shortens them (not the README's snippet)."""
+    train = ["-m", "risk_control", "train", *(QUICK if quick else [])]
+    return [("risk-control train", [*train, f"output_dir={out / 'unicycle'}"], 30.0),
+            ("risk-control train system=astrobee",
+             [*train, "system=astrobee", f"output_dir={out / 'astrobee'}"], 180.0),
+            ("README Python snippet", ["-c", readme_snippet()], 15.0)]
+
+
 SUMMARY = re.compile(r"for (\d+) GDA iterations .*? in ([0-9.]+) s\.")
 
 
@@ -52,12 +60,7 @@ def whole_runs(quick: bool = False) -> dict:
         cwd = Path(folder)
         startup, _ = _timed(["-c", "import risk_control.cli.commands"], cwd)
         rows = []
-        for name, args, target in RUNS:
-            args = [a if a is not None else readme_snippet() for a in args]
-            if quick and args[0] == "-m":
-                args = [*args, *QUICK]
-            if args[0] == "-m":
-                args = [*args, f"output_dir={cwd / str(len(rows))}"]
+        for name, args, target in commands(quick, cwd):
             wall, out = _timed(args, cwd)
             found = SUMMARY.search(out)
             iterations, training = (int(found[1]), float(found[2])) if found else (None, None)
