@@ -129,11 +129,12 @@ def parse_best_known(items: list[str]) -> dict[tuple[str, int], float]:
         key, _, value = item.partition("=")
         system, _, seed = key.partition(":")
         try:
-            known[(system, int(seed))] = float(value)
+            key, rho = (system, int(seed)), float(value)
         except ValueError:
             raise ValueError(f"--best-known {item!r}: expected system:seed=value, e.g. astrobee:0=5.648") from None
-        if system not in PRESETS or not math.isfinite(known[(system, int(seed))]):
+        if system not in PRESETS or not math.isfinite(rho):
             raise ValueError(f"--best-known {item!r}: expected a system of {', '.join(PRESETS)} and a finite value")
+        known[key] = rho
     return known
 
 
