@@ -8,6 +8,8 @@ a closed-form Milstein recursion and central finite differences.
 import pytest
 import torch
 
+from risk_control.engines import weighted_gradient
+from risk_control.engines import adjoint
 from risk_control.engines.adjoint import adjoint_gradient
 from risk_control.policy import Policy
 from risk_control.simulation import NoiseSource, simulate
@@ -120,6 +122,61 @@ def test_blocks_of_paths_add_up():
     assert _relative(block_v, whole_v) < 1e-12 and _relative(block_gain, whole_gain) < 1e-12
     torch.testing.assert_close(fast_rollout(system, policy, noise, chunk_size=50).costs, whole.costs,
                                rtol=1e-12, atol=0)
+
+
+def _tail_of(costs: torch.Tensor) -> torch.Tensor:
+    """A weights function that depends on J itself, as a baseline's: 2 on the costs above their median."""
+    return 2.0 * (costs > costs.median()).to(costs.dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_weights_of_the_costs_take_one_sweep_and_give_the_gradient_of_those_weights(dtype, monkeypatch):
+    """A weights function is called once, with the costs of the very rollout the adjoint returns
+    (every path's, over several path blocks), after one forward sweep per block, and the gradient
+    is bit for bit that of its weights passed as a tensor: the same sweep and the same reverse pass."""
+    system, policy = preset_problem("astrobee", dtype, seed=6)
+    noise = NoiseSource.for_system(system, 3).increments(0, N_PATHS, dtype=dtype)
+    calls, sweeps = [], []
+    sweep = adjoint.forward_sweep
+    monkeypatch.setattr(adjoint, "forward_sweep", lambda *args, **kw: sweeps.append(1) or sweep(*args, **kw))
+
+    def weigh(costs):
+        calls.append(costs.clone())
+        return _tail_of(costs)
+
+    rollout, grads = adjoint_gradient(system, policy, noise, weigh, chunk_size=50)
+    assert len(sweeps) == 3    # 128 paths in blocks of 50: one sweep each, none repeated
+    assert len(calls) == 1 and torch.equal(calls[0], rollout.costs)   # all N costs, from its own sweep
+    again, want = adjoint_gradient(system, policy, noise, _tail_of(rollout.costs), chunk_size=50)
+    assert torch.equal(again.costs, rollout.costs)
+    assert all(torch.equal(g, w) for g, w in zip(grads, want))
+
+
+@pytest.mark.parametrize("engine, chunk_size", [("adjoint", None), ("adjoint", 50), ("reverse", None)])
+def test_weighted_gradient_weighs_by_the_costs_of_the_iterate_on_every_engine(engine, chunk_size):
+    """Through weighted_gradient a weights function gives the gradient of mean(w(J) · J) at the
+    iterate's own J: the adjoint over all paths reads J from its sweep, a chunked or another engine
+    from a forward pass first; all agree with the tensor weights to rounding (float64)."""
+    system, policy = preset_problem("unicycle", F64, seed=2)
+    noise = NoiseSource.for_system(system, 5).increments(0, N_PATHS, dtype=F64)
+    costs = fast_rollout(system, policy, noise).costs
+    want = [g / N_PATHS for g in adjoint_gradient(system, policy, noise, _tail_of(costs))[1]]
+    for p in policy.params():
+        p.grad = None
+    weighted_gradient(system, policy, noise, _tail_of, engine=engine, chunk_size=chunk_size)
+    for p, w in zip(policy.params(), want):
+        assert _relative(p.grad, w) < 1e-10
+
+
+def test_a_weights_function_must_return_n_weights():
+    """A weights function that returns the wrong shape or no tensor is refused in one line."""
+    system = Unicycle(steps=STEPS)
+    policy = Policy.zeros(STEPS, 1, 3, system.horizon)
+    noise = NoiseSource.for_system(system, 0).increments(0, 4)
+    with pytest.raises(ValueError, match=r"the weights function must have shape \(4,\), got \(3,\)"):
+        adjoint_gradient(system, policy, noise, lambda costs: costs[:3])
+    with pytest.raises(ValueError, match=r"the weights function must give a tensor of shape \(4,\), got float"):
+        weighted_gradient(system, policy, noise, lambda costs: 1.0)
 
 
 def test_inflated_obstacles_are_seen():

@@ -197,3 +197,48 @@ def test_the_baselines_refuse_a_sharded_run(problem):
                         communicator=Communicator(0, 2), cost_oracle=lambda: None)
     with pytest.raises(ValueError, match="method='sgd'; expected one of gda, ru, exact"):
         make_method("sgd", policy, torch.optim.SGD, policy.parameter_groups(), CVaR(ALPHA), N, beta=0.5)
+
+
+@pytest.mark.parametrize("name", ["ru", "exact"])
+def test_a_baseline_step_weighs_the_gradient_by_its_own_simulation(problem, name):
+    """One iteration simulates the N paths once: the gradient oracle gets a function of the costs,
+    not a tensor, and calls it with J(u_n) of its own rollout; the step's ζ is the tail of exactly
+    those costs (exact: CVaR's maximiser, RU: 1{J > t}/α), and no cost oracle is needed."""
+    system, ref, noise = problem
+    policy = _policy(system, ref)
+    gradient, costs = _oracles(system, policy, noise)
+    method = make_method(name, policy, lambda groups: torch.optim.SGD(groups, lr=1e-6), policy.parameter_groups(),
+                         CVaR(ALPHA), N, beta=0.5, cost_oracle=costs)
+    handed = []
+
+    def recording(weights):
+        handed.append(weights)
+        return gradient(weights)
+
+    t = float(method.threshold.detach()) if name == "ru" else None
+    step = method.step(recording, cost_oracle=None)
+    assert len(handed) == 1 and callable(handed[0])
+    J = simulate(system, _policy(system, ref), noise).costs.detach()
+    torch.testing.assert_close(step.costs, J, rtol=1e-10, atol=0)
+    want = CVaR(ALPHA).argmax(step.costs) if name == "exact" else (step.costs > t).double() / ALPHA
+    assert torch.equal(step.zeta, want)
+
+
+@pytest.mark.parametrize("name", ["ru", "exact"])
+def test_a_baseline_refuses_non_finite_costs_before_it_steps(problem, name):
+    """Costs that are not finite stop the step in one line before the optimizer moves the policy."""
+    system, ref, noise = problem
+    policy = _policy(system, ref)
+    gradient, costs = _oracles(system, policy, noise)
+    method = make_method(name, policy, lambda groups: torch.optim.SGD(groups, lr=1e-3), policy.parameter_groups(),
+                         CVaR(ALPHA), N, beta=0.5, cost_oracle=costs)
+
+    def poisoned(weights):
+        rollout = gradient(weights)
+        rollout.costs[3] = math.nan
+        return rollout
+
+    before = [p.detach().clone() for p in policy.params()]
+    with pytest.raises(ValueError, match="1 of 100 path costs are not finite"):
+        method.step(poisoned)
+    assert all(torch.equal(p.detach(), b) for p, b in zip(policy.params(), before))

@@ -468,3 +468,16 @@ def test_the_published_command_names_no_folder_of_the_machine(tmp_path):
     assert portable_command(command, here=tmp_path) == (
         "python scripts/reproduce.py publish=true resume=outputs/reproduce/full "
         "'output_dir=<the output_dir folder>' 'seeds=[11,12]' 'name=a b'")
+
+
+@pytest.mark.parametrize("method, engine, chunk, want", [
+    ("gda", "adjoint", None, 0), ("exact", "adjoint", None, 0), ("ru", "adjoint", None, 1),
+    ("ru", "adjoint", 4000, 1), ("exact", "reverse", None, 40), ("ru", "adjoint", 1000, 41)])
+def test_the_record_counts_the_simulations_beside_the_gradients(method, engine, chunk, want):
+    """A baseline's extra forward passes (baselines.md's column): none where the adjoint weighs its
+    reverse pass by its own sweep's costs (RU's one placing t₀ aside), one per iteration where the
+    engine or a chunk below N cannot (40 iterations, N = 4000)."""
+    from risk_control.study.stages import extra_forward_passes
+
+    cfg = OmegaConf.create({"algorithm": {"engine": engine, "chunk_size": chunk}, "scenarios": {"n_paths": 4000}})
+    assert extra_forward_passes(method, cfg, 40) == want

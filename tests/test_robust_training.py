@@ -259,9 +259,11 @@ def test_the_stopping_rule_ends_a_converged_run_early_and_says_so(tmp_path):
 @pytest.mark.parametrize("method", ["ru", "exact"])
 def test_the_baselines_train_through_the_same_trainer(tmp_path, method):
     """algorithm.method=ru|exact: a run of 4 iterations writes final.pt with the method in its
-    config, the threshold t for Rockafellar–Uryasev, and a finite history."""
+    config, the threshold t for Rockafellar–Uryasev, and a finite history; its summary names the method."""
     result = train(_cfg(tmp_path, f"algorithm.method={method}", "algorithm.iterations=4",
                         "algorithm.stopping.window=0"))
+    name = {"ru": "Rockafellar–Uryasev", "exact": "exact-max"}[method]
+    assert f"for 4 {name} iterations" in result.summary()
     record = load_checkpoint(result.checkpoint)
     assert OmegaConf.create(record["config"]).algorithm.method == method
     assert len(record["history"]["risk"]) == 4 and all(math.isfinite(r) for r in record["history"]["risk"])

@@ -12,10 +12,12 @@ Exact inner maximisation takes ``ζ_n = argmax_{ζ ∈ ∂ρ(0)} E[ζ J(u_n)]`` 
 sorted top-αN subgradient) and ``u_{n+1} = u_n − η E[ζ_n ∇J(u_n)]``: a subgradient step
 on ρ(J(u)).
 
-Both need the costs J(u_n) before the weighted gradient at u_n, so each iteration
-makes two passes: a forward pass without gradient (a :data:`CostOracle`), then the
-gradient oracle of :mod:`risk_control.algorithms.gda` with those weights. GDA needs one: its
-ζ_n comes from J_{n−1}. ``forward_passes`` in each step records this.
+Both weigh ∇J(u_n) by a function of J(u_n) itself. Each step hands the gradient oracle that
+function (:data:`~risk_control.engines.weights.WeightsOf`) rather than a weights tensor: the
+adjoint engine reads J(u_n) from its own forward sweep and weighs the reverse pass by it, so an
+iteration costs one simulation, as GDA's does (whose ζ_n comes from J_{n−1}). Another engine,
+or a chunked gradient, runs a forward pass without gradient first; ``forward_passes`` in each
+step counts the simulations the adjoint makes.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ class BaselineStep(GDAStep):
     ``threshold`` t_n (Rockafellar–Uryasev; NaN for exact max) and the passes it cost."""
 
     threshold: float = math.nan
-    forward_passes: int = 2   # simulations of the N paths this iteration (gradient passes included)
+    forward_passes: int = 1   # simulations of the N paths this iteration by the adjoint engine (its gradient pass)
 
     def scalars(self) -> dict[str, float]:
         return {**super().scalars(), "threshold": float(self.threshold)}
@@ -69,18 +71,46 @@ def _check_oracle_costs(rollout: Rollout, n_paths: int, where: str) -> Tensor:
     return costs
 
 
-def _costs_of(cost_oracle: CostOracle | None, where: str) -> Rollout:
-    """The cost oracle's rollout; a baseline needs J(u_n) before its gradient at u_n."""
-    if cost_oracle is None:
-        raise ValueError(f"{where}.step needs a cost oracle: the costs J(u_n) set its weights")
-    return cost_oracle()
+class _Tail:
+    """The weights function of one baseline step: ``weigh(J(u_n))`` for the gradient oracle, which
+    keeps the costs and weights it was called with (the step reports them), and
+    :meth:`check`, which refuses non-finite costs before the optimizer steps."""
+
+    def __init__(self, weigh: Callable[[Tensor], Tensor], n_paths: int, where: str):
+        self.weigh, self.n_paths, self.where = weigh, n_paths, where
+        self.costs: Tensor | None = None
+        self.weights: Tensor | None = None
+
+    def __call__(self, costs: Tensor) -> Tensor:
+        self.costs = costs.detach()
+        self.weights = self.weigh(self.costs)
+        return self.weights
+
+    def check(self, rollout: Rollout) -> Tensor:
+        """The oracle's costs J(u_n) (N,), checked: the same the weights were computed from."""
+        if self.costs is None:
+            raise ValueError(f"{self.where}: the gradient oracle did not call the weights function with the costs")
+        return _check_oracle_costs(rollout, self.n_paths, self.where)
 
 
-def _descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor,
-             gradient_oracle: GradientOracle, before_step: Callable[[], None] | None = None) -> tuple[float, float]:
-    """GDA's descent step (:func:`risk_control.algorithms.gda.descend`); returns (gradient norm, step norm) in U."""
-    _, grad_norm, step_norm = descend(policy, optimizer, weights, gradient_oracle, before_step=before_step)
-    return float(grad_norm), float(step_norm)
+def _descend(policy: Policy, optimizer: torch.optim.Optimizer, tail: _Tail, gradient_oracle: GradientOracle,
+             before_step: Callable[[Rollout], None] | None = None) -> tuple[Rollout, Tensor, float, float]:
+    """GDA's descent step (:func:`risk_control.algorithms.gda.descend`) weighted by ``tail`` of the
+    oracle's own costs; returns the rollout, its checked costs and the gradient and step norms in U.
+    ``before_step(rollout)`` runs after the costs are checked, before the optimizer steps."""
+    seen: dict[str, Rollout] = {}
+
+    def gradient(weights) -> Rollout:
+        seen["rollout"] = gradient_oracle(weights)
+        return seen["rollout"]
+
+    def check_then(before: Callable[[Rollout], None] | None = before_step) -> None:
+        tail.check(seen["rollout"])
+        if before is not None:
+            before(seen["rollout"])
+
+    rollout, grad_norm, step_norm = descend(policy, optimizer, tail, gradient, before_step=check_then)
+    return rollout, rollout.costs.detach(), float(grad_norm), float(step_norm)
 
 
 class RockafellarUryasev(TrainingMethod):
@@ -153,26 +183,25 @@ class RockafellarUryasev(TrainingMethod):
         return t + float(torch.relu(costs.detach().double() - t).mean()) / self.alpha
 
     def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle | None = None) -> BaselineStep:
-        """One joint descent step from (u_n, t_n); returns the quantities at (u_n, t_n)."""
+        """One joint descent step from (u_n, t_n); returns the quantities at (u_n, t_n). The weights
+        1{J(u_n) > t_n}/α come from the gradient oracle's own costs (``cost_oracle`` is not needed)."""
         if self.threshold_lr is not None:
             self._threshold_group["lr"] = self.threshold_lr * max(abs(float(self.threshold.detach())), 1e-12)
-        roll = _costs_of(cost_oracle, "RockafellarUryasev")
-        costs = _check_oracle_costs(roll, self.n_paths, "RockafellarUryasev.step")
         t = self.threshold.detach().clone()
-        above = costs > t
-        weights = above.to(costs.dtype) / self.alpha
-        objective = self.objective(costs)
-        d_threshold = 1.0 - float(above.double().mean()) / self.alpha
+        tail = _Tail(lambda costs: (costs > t).to(costs.dtype) / self.alpha, self.n_paths, "RockafellarUryasev.step")
 
-        def set_threshold_grad() -> None:
-            self.threshold.grad = torch.full_like(self.threshold, d_threshold)
+        def set_threshold_grad(rollout: Rollout) -> None:   # ∂_t F = 1 − P(J > t)/α
+            above = float((tail.weights > 0).double().mean())
+            self.threshold.grad = torch.full_like(self.threshold, 1.0 - above / self.alpha)
 
-        grad_norm, step_norm = _descend(self.policy, self.optimizer, weights, gradient_oracle, set_threshold_grad)
+        roll, costs, grad_norm, step_norm = _descend(self.policy, self.optimizer, tail, gradient_oracle,
+                                                     set_threshold_grad)
+        weights = tail.weights
         record = BaselineStep(
             iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
-            risk=float(self.risk.value(costs)), objective=objective, mean_cost=float(costs.mean()),
+            risk=float(self.risk.value(costs)), objective=self.objective(costs), mean_cost=float(costs.mean()),
             collision_rate=float(roll.collided.double().mean()), zeta_max=float(weights.max()),
-            zeta_at_upper=int(above.sum()), costs=costs, zeta=weights, threshold=float(t))
+            zeta_at_upper=int((weights > 0).sum()), costs=costs, zeta=weights, threshold=float(t))
         self.iteration, self.zeta = self.iteration + 1, weights
         return record
 
@@ -204,11 +233,11 @@ class ExactMax(TrainingMethod):
         return method
 
     def step(self, gradient_oracle: GradientOracle, cost_oracle: CostOracle | None = None) -> BaselineStep:
-        """One step from u_n; returns the quantities at u_n (``objective`` = E[ζ_n J_n] = ρ(J_n))."""
-        roll = _costs_of(cost_oracle, "ExactMax")
-        costs = _check_oracle_costs(roll, self.n_paths, "ExactMax.step")
-        zeta = self.risk.argmax(costs)
-        grad_norm, step_norm = _descend(self.policy, self.optimizer, zeta, gradient_oracle)
+        """One step from u_n; returns the quantities at u_n (``objective`` = E[ζ_n J_n] = ρ(J_n)). The
+        maximiser ζ_n of J(u_n) comes from the gradient oracle's own costs (``cost_oracle`` is not needed)."""
+        tail = _Tail(self.risk.argmax, self.n_paths, "ExactMax.step")
+        roll, costs, grad_norm, step_norm = _descend(self.policy, self.optimizer, tail, gradient_oracle)
+        zeta = tail.weights
         record = BaselineStep(
             iteration=self.iteration, grad_norm=grad_norm, step_norm=step_norm,
             risk=float(self.risk.value(costs)), objective=float((zeta * costs).mean()),

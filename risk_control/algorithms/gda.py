@@ -24,6 +24,7 @@ from torch import Tensor
 from ..checks import is_int, is_real
 from ..policy import Policy
 from ..risk import Communicator, DistributedRisk, RiskMeasure
+from ..engines.weights import WeightsOf
 from ..simulation import Rollout
 from .protocol import CostOracle, GradientOracle, TrainingMethod
 
@@ -31,7 +32,8 @@ from .protocol import CostOracle, GradientOracle, TrainingMethod
 BETA_SCALES = ("absolute", "spread")
 
 
-def descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor, gradient_oracle: GradientOracle, *,
+def descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor | WeightsOf,
+            gradient_oracle: GradientOracle, *,
             reduce: Callable[[tuple[Tensor, ...]], None] | None = None,
             before_step: Callable[[], None] | None = None) -> tuple[Rollout, Tensor, Tensor]:
     """One descent step of (v, λ) on E[weights · J] in U, the paper's rule: the gradient's Riesz
@@ -39,6 +41,7 @@ def descend(policy: Policy, optimizer: torch.optim.Optimizer, weights: Tensor, g
 
     ``reduce`` sums the raw gradients across processes first (sharded training); ``before_step``
     sets the gradients of any other parameters the optimizer holds (Rockafellar–Uryasev's t).
+    ``weights`` goes to the oracle as it is: (N,), or a function of the oracle's costs (the baselines').
     Returns the oracle's rollout and the gradient's and the step's norms in U (0-dim tensors).
     """
     optimizer.zero_grad(set_to_none=False)

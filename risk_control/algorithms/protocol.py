@@ -29,13 +29,16 @@ from ..risk import Communicator, RiskMeasure
 from ..simulation import Rollout
 
 if TYPE_CHECKING:
+    from ..engines.weights import WeightsOf
     from .constraint import ChanceConstraint
     from .gda import GDAStep
 
 __all__ = ["TrainingMethod", "GradientOracle", "CostOracle", "single_process"]
 
-# weights (N,) -> Rollout; fills policy .grad with ∂/∂(v, λ) of mean(weights * J) (Euclidean).
-GradientOracle = Callable[[Tensor], Rollout]
+# weights (N,), or a function of the iterate's costs J (N,) giving them (WeightsOf, called once
+# with the costs of the same simulation) -> Rollout; fills policy .grad with ∂/∂(v, λ) of
+# mean(weights * J) (Euclidean). risk_control.engines.weighted_gradient is one.
+GradientOracle = Callable[["Tensor | WeightsOf"], Rollout]
 # () -> Rollout of the current policy on the training paths, without gradient (costs (N,), collided (N,)).
 CostOracle = Callable[[], Rollout]
 

@@ -22,14 +22,15 @@ import torch
 from torch import Tensor
 
 from ..policy import Policy
-from ..simulation import Rollout, chunk_bounds
+from ..simulation import Rollout, chunk_bounds, fast_rollout
 from ..systems.base import System
 from .adjoint import adjoint_gradient
 from .compiled import compiled_gradient
 from .pathwise import pathwise_gradient
 from .reverse import reverse_gradient
+from .weights import WeightsOf, checked_weights
 
-__all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "EAGER_ENGINES", "weighted_gradient"]
+__all__ = ["Engine", "ENGINE_REGISTRY", "ENGINES", "EAGER_ENGINES", "WeightsOf", "weighted_gradient"]
 
 # f(system, policy, noise chunk (S, n, d), weights (n,) already divided by N, scheme)
 #   -> (rollout, (∂/∂v, ∂/∂λ...)), shaped like policy.params()
@@ -43,21 +44,22 @@ ENGINES = tuple(ENGINE_REGISTRY)
 EAGER_ENGINES = ("adjoint", "reverse", "pathwise")
 
 
-def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor, *,
+def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor | WeightsOf, *,
                       scheme: str = "euler", chunk_size: int | None = None,
                       engine: str = "adjoint") -> Rollout:
     """Accumulate ∂/∂(v, λ) of ``mean(weights * J)`` into the ``.grad`` of ``policy.params()``.
 
-    noise: (S, N, d); weights: (N,). Returns the detached rollout of all N paths
-    (costs and collision flags; states are not kept). ``engine`` defaults to the adjoint, the
-    fastest at large N (the trainer's default too); the four agree to rounding.
+    noise: (S, N, d); weights: (N,), or a function of the N costs J(u) that returns them
+    (:data:`~risk_control.engines.weights.WeightsOf`, called once). The adjoint engine over all N
+    paths at once (no ``chunk_size`` below N) reads J(u) from its own forward sweep; any other
+    engine, or a chunked gradient, takes the costs from a forward pass first. Returns the detached
+    rollout of all N paths (costs and collision flags; states are not kept). ``engine`` defaults
+    to the adjoint, the fastest at large N (the trainer's default too); the four agree to rounding.
     """
     if engine not in ENGINE_REGISTRY:
         raise ValueError(f"engine={engine!r}; expected one of {', '.join(ENGINE_REGISTRY)}")
     run_engine = ENGINE_REGISTRY[engine]
     n_paths = noise.shape[1]
-    if weights.shape != (n_paths,):
-        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
     chunk = n_paths if chunk_size is None else int(chunk_size)
     if chunk <= 0:
         raise ValueError(f"chunk_size={chunk_size} must be > 0")
@@ -65,6 +67,19 @@ def weighted_gradient(system: System, policy: Policy, noise: Tensor, weights: Te
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
+    if callable(weights):
+        weigh = weights
+        if engine == "adjoint" and chunk >= n_paths:   # one simulation: the weights between its two sweeps
+            rollout, grads = adjoint_gradient(
+                system, policy, noise, lambda costs: checked_weights(weigh(costs), n_paths, noise,
+                                                                     "the weights function") / n_paths, scheme)
+            for p, g in zip(params, grads):
+                p.grad.add_(g)
+            return rollout.detach()
+        weights = checked_weights(weigh(fast_rollout(system, policy, noise, scheme).costs), n_paths, noise,
+                                  "the weights function")
+    if weights.shape != (n_paths,):
+        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
     parts = []
     for lo, hi in chunk_bounds(n_paths, chunk):
         sl = slice(lo, hi)

@@ -43,8 +43,9 @@ from ..feedback import grads_or_zeros, penalty_scale
 from ..policy import Policy
 from ..simulation import Rollout, check_inputs
 from ..simulation.scheme import diffusion_term
-from ..simulation.sweep import Methods, finish, forward_sweep, path_blocks
+from ..simulation.sweep import Methods, Sweep, finish, forward_sweep, path_blocks
 from ..systems.base import System
+from .weights import WeightsOf, checked_weights
 
 __all__ = ["adjoint_gradient"]
 
@@ -81,22 +82,26 @@ def _terminal_adjoint(system: System, policy: Policy, methods: Methods, x_final:
     return x_final.new_zeros(x_final.shape) if grad is None else grad.T.contiguous()
 
 
-def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor,
+def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Tensor | WeightsOf,
                      scheme: str = "euler", *, chunk_size: int | None = None
                      ) -> tuple[Rollout, tuple[Tensor, ...]]:
     """∂/∂(v, λ) of ``sum(weights * J)`` by the discrete adjoint (module docstring).
 
-    noise: (S, N, d) Brownian increments; weights: (N,). Returns the detached rollout
+    noise: (S, N, d) Brownian increments; weights: (N,), or a function of the N costs J (detached)
+    that returns them (:data:`WeightsOf`): it is called once, between the forward sweep of every
+    path and the first reverse step, so weights that depend on J(u) (the baselines' tail of J)
+    cost no second simulation. Returns the detached rollout
     (costs, running, terminal, collided; no states) and the Euclidean derivatives
     shaped like ``policy.params()`` (feedforward (S, m), then the feedback's parameters: the
     gain (m, n) by default). Policy ``.grad`` is not touched. ``chunk_size`` paths go through
-    at once (default: a cache-sized block), which also bounds the memory: O(S · chunk · (2n + m)).
+    at once (default: a cache-sized block), which also bounds the memory: O(S · chunk · (2n + m)),
+    or O(S · N · (2n + m)) with a weights function (every block's sweep waits for the weights).
     """
     check_inputs(system, policy, noise, scheme)
     n_paths = noise.shape[1]
-    if weights.shape != (n_paths,):
-        raise ValueError(f"weights must have shape ({n_paths},), got {tuple(weights.shape)}")
-    weights = weights.detach().to(noise)
+    weigh = weights if callable(weights) else None
+    if weigh is None:
+        weights = checked_weights(weights, n_paths, noise)
     methods = Methods.of(system)
     feedback_params = policy.feedback_params()
     with torch.enable_grad():  # Λ(t_k) as a function of λ, for the one autograd call at the end
@@ -104,15 +109,27 @@ def adjoint_gradient(system: System, policy: Policy, noise: Tensor, weights: Ten
     gains = None if schedule is None else schedule.detach()
     grad_v = noise.new_zeros(policy.feedforward.shape)
     grad_k = _feedback_accumulators(policy, gains)
-    parts = []
+    blocks = path_blocks(system, n_paths, chunk_size)
+
+    def sweep_of(block: slice):
+        return forward_sweep(system, policy, noise[:, block], scheme, methods, keep=True, gains=gains)
+
     with torch.no_grad():
-        for block in path_blocks(system, n_paths, chunk_size):
-            rollout, (block_v, *block_k) = _adjoint_block(system, policy, noise[:, block], weights[block],
-                                                          scheme, methods, gains)
+        sweeps, parts = [None] * len(blocks), []
+        if weigh is not None:  # J(u) of every path first, then the weights that depend on it
+            sweeps = [sweep_of(block) for block in blocks]
+            parts = [finish(system, policy, sweep) for sweep in sweeps]
+            weights = checked_weights(weigh(Rollout.concatenate(parts).costs), n_paths, noise, "the weights function")
+        for i, block in enumerate(blocks):
+            sweep, sweeps[i] = sweeps[i], None   # a kept sweep is freed once its block is done
+            if sweep is None:
+                sweep = sweep_of(block)
+                parts.append(finish(system, policy, sweep))
+            block_v, *block_k = _reverse_block(system, policy, sweep, noise[:, block], weights[block], scheme,
+                                                     methods, gains)
             grad_v += block_v
             for total, part in zip(grad_k, block_k):
                 total += part
-            parts.append(rollout)
     # ∂L/∂Λ(t_k) to ∂L/∂λ (for the constant gain, the identity)
     grad_feedback = grad_k if schedule is None else grads_or_zeros(schedule, feedback_params, grad_k[0])
     with torch.no_grad():
@@ -137,14 +154,13 @@ def _feedback_vjp(policy: Policy, t: float, deviation: Tensor, cotangent: Tensor
         return grads_or_zeros(policy.feedback(t, leaf), (leaf, *policy.feedback_params()), cotangent)
 
 
-def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tensor, scheme: str,
-                   methods: Methods, gains: Tensor | None) -> tuple[Rollout, tuple[Tensor, ...]]:
-    """One block of paths: its rollout, Σ_paths of ∂(Σ w J)/∂v (penalty excluded), and the same of
-    ∂/∂Λ(t_k) (shaped like ``gains``) or, without a schedule, of ∂/∂λ per feedback parameter."""
+def _reverse_block(system: System, policy: Policy, sweep: Sweep, noise: Tensor, weights: Tensor, scheme: str,
+                   methods: Methods, gains: Tensor | None) -> tuple[Tensor, ...]:
+    """The reverse recursion over one block of paths, from its kept forward ``sweep``: Σ_paths of
+    ∂(Σ w J)/∂v (penalty excluded), and the same of ∂/∂Λ(t_k) (shaped like ``gains``) or, without
+    a schedule, of ∂/∂λ per feedback parameter."""
     steps, n_paths, _ = noise.shape
     dt = system.dt
-    sweep = forward_sweep(system, policy, noise, scheme, methods, keep=True, gains=gains)
-    rollout = finish(system, policy, sweep)
     states, controls, cost_grads = sweep.states, sweep.controls, sweep.cost_grads
     reference = policy.reference
     additive = system.noise_type == "additive"
@@ -202,7 +218,7 @@ def _adjoint_block(system: System, policy: Policy, noise: Tensor, weights: Tenso
                 total += part
             adjoint, spare = _combine([(adjoint, 1.0)] + a_x + [(through_state.T, 1.0)], adjoint.shape, adjoint,
                                       out=spare), adjoint
-    return rollout, (grad_v, *grad_feedback)
+    return (grad_v, *grad_feedback)
 
 
 def _accumulate(out: Tensor, term: Tensor, scale: float | Tensor) -> Tensor:

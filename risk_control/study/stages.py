@@ -97,6 +97,17 @@ class Settings:
         return compose_train([*self.overrides(seed), "output_dir=unused", *extra])
 
 
+def extra_forward_passes(method: str, cfg: DictConfig, iterations: int) -> int:
+    """The simulations without gradient a run made beside its gradient evaluations: RU's one
+    placing t_0, and, where the engine cannot weigh by the costs of its own sweep (any but the
+    adjoint over all paths at once), a baseline's forward pass before each gradient."""
+    if method == "gda":
+        return 0
+    chunk = cfg.algorithm.get("chunk_size")
+    one_sweep = cfg.algorithm.engine == "adjoint" and (chunk is None or chunk >= cfg.scenarios.n_paths)
+    return int(method == "ru") + (0 if one_sweep else iterations)
+
+
 def gamma_values(values: list, dtype: torch.dtype) -> list[float]:
     """γ list with ``eps`` read as the machine epsilon of ``dtype``."""
     return [float(torch.finfo(dtype).eps) if v == "eps" else float(v) for v in values]
@@ -208,7 +219,7 @@ class SystemRun:
         iterations = result.iterations
         record = {"key": key, "method": method, "alpha": alpha, "gamma": gamma, "seed": self.seed,
                   "iterations": iterations, "gradient_evaluations": result.gradient_evaluations,
-                  "forward_passes": 0 if method == "gda" else iterations + (method == "ru"),
+                  "forward_passes": extra_forward_passes(method, cfg, iterations),
                   "history": {**result.history, "time_s": result.times}, "final": result.final,
                   "start": result.start, "wall_time_s": result.wall_time_s, "recoveries": result.recoveries,
                   "returned_iteration": result.best_iteration,

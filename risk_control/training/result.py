@@ -12,6 +12,10 @@ from .state import TrainingState
 __all__ = ["TrainResult", "train_result"]
 
 
+# how the summary names each algorithm.method
+METHOD_NAMES = {"gda": "GDA", "ru": "Rockafellar–Uryasev", "exact": "exact-max"}
+
+
 @dataclass
 class TrainResult:
     """What a run produced. ``final`` holds the final policy's figures on the training paths."""
@@ -86,7 +90,7 @@ class TrainResult:
             + (f", after {self.recoveries} {'recovery' if self.recoveries == 1 else 'recoveries'} from "
                "too-large steps" if self.recoveries else "") + ".")
         return (f"{head} {lab.get('system')} under {lab.get('risk')}{self._constraint_text()} for {self.iterations} "
-                f"GDA iterations "
+                f"{METHOD_NAMES.get(lab.get('method', 'gda'), lab.get('method'))} iterations "
                 f"(N={lab.get('n_paths')} paths, {lab.get('dtype')}, {lab.get('device')}"
                 f"{' x %d processes' % lab['world_size'] if lab.get('world_size', 1) > 1 else ''}) in "
                 f"{self.wall_time_s:.1f} s. Final policy on the training paths: ρ(J) = {f['risk']:.4g}, "
