@@ -61,6 +61,14 @@ def test_verdict_names_the_winner_its_seeds_and_the_ratios():
     assert "mlp, c_λ·0.01·|λ|² on the network's weights (which does not price the gain the network makes)" in lines[-1]
 
 
+def test_the_table_marks_a_run_that_did_not_converge():
+    """A run that ended at its budget (or stalled) shows "(not converged)" beside its iteration
+    count; a converged run, or a record from before the flag, shows the bare count."""
+    records = [dict(RECORDS[0], converged=True), dict(RECORDS[1], converged=False), RECORDS[2]]
+    text = feedback_comparison.table(records)
+    assert "| 100 / 100 (not converged) / 100 |" in text
+
+
 def test_verdict_without_a_linear_row_names_the_winner_only():
     lines = feedback_comparison.verdict([r for r in RECORDS if r["feedback"] != "linear"])
     assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]
@@ -129,7 +137,7 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     assert f"`python scripts/compare_feedback.py {' '.join(args)}`" in section
     assert "**time_varying**'s, 0.9" in section and "| time_varying | 0.15 ± 0 |" in section
     assert "equal tables/table1.json's at 3 of 3 (system, seed) pairs" in section
-    assert "(unicycle: `algorithm.iterations=600`; astrobee mlp: `policy.scale=[0.2,0.2,0.002]`)" in section
+    assert "(astrobee mlp: `policy.scale=[0.2,0.2,0.002]`)" in section
     assert "**time_varying**'s, 0.9" in (docs / "feedback_comparison.md").read_text()
     assert json.loads((out / "results.json").read_text()) == [lookup[(s, f, k)] for k in (1, 2, 3)
                                                               for s in ("unicycle",)

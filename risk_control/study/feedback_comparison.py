@@ -56,9 +56,9 @@ FEEDBACKS = ("linear", "time_varying", "mlp")
 SETTINGS = {
     ("astrobee", "mlp"): ["policy.scale=[0.2,0.2,0.002]"],
 }
-# The same iteration budget for every feedback of a system: the unicycle preset's linear gain
-# stops by its rule after ~300 iterations (its budget is 3000); Astrobee's preset runs 1000.
-BUDGET = {"unicycle": ["algorithm.iterations=600"], "astrobee": []}
+# What each system's runs add for every feedback: nothing, so every run has the trainer's budget
+# and stopping rule (conf/algorithm/gda.yaml) and reports whether it converged.
+BUDGET: dict[str, list[str]] = {"unicycle": [], "astrobee": []}
 EVALUATION_SEED = 1000003  # the study's (conf/reproduce.yaml)
 
 
@@ -102,12 +102,18 @@ def _run(system: str, feedback: str, seed: int, root: Path, n_paths: int) -> dic
     result, train_s, evaluation = train_and_evaluate(overrides, n_paths)
     record = {"system": system, "feedback": feedback, "seed": seed, "overrides": overrides,
               "train_wall_s": train_s, "iterations": len(result.history["risk"]),
+              "converged": bool(result.convergence is not None and result.convergence.converged),
               "evaluation": evaluation.to_dict(), **_feedback_figures(result.checkpoint)}
     atomic_write_text(done, json.dumps(record, indent=1))
     rate = evaluation.collision_rate
     print(f"  trained in {train_s:.0f} s; collisions {100 * rate.estimate:.3f} % "
           f"[{100 * rate.low:.3f}, {100 * rate.high:.3f}], CVaR_0.05 {evaluation.cvar_05.estimate:.4g}", flush=True)
     return record
+
+
+def _iterations(record: dict) -> str:
+    """A run's iteration count, marked where it ended without its stopping rule converging."""
+    return f"{record['iterations']}{'' if record.get('converged', True) else ' (not converged)'}"
 
 
 def table(records: list[dict]) -> str:
@@ -131,7 +137,7 @@ def table(records: list[dict]) -> str:
             lines.append(f"| {feedback} | {spread([100 * v for v in pick('collision_rate')])} | "
                          f"{spread(pick('mean_cost'), 4)} | {spread(pick('cvar_05'), 4)} | "
                          f"{spread([r['train_wall_s'] for r in rows])} | "
-                         f"{' / '.join(str(r['iterations']) for r in rows)} | "
+                         f"{' / '.join(_iterations(r) for r in rows)} | "
                          f"{spread([r['gain_norm_mean'] for r in rows])} / "
                          f"{spread([r['gain_norm_max'] for r in rows])} | "
                          f"{spread([r['gain_penalty'] for r in rows])} |")
