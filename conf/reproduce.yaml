@@ -31,7 +31,7 @@ evaluation:
   n_trajectories: 100        # Fig. 2
 
 num_threads: 1               # torch CPU threads per worker: jobs workers then keep jobs cores busy; null: torch's default
-jobs: 2                      # worker processes, one (system, seed) at a time each; 1: all in this process
+jobs: 2                      # worker processes, each running one share of a (system, seed) at a time (its α policies, or its γ variants and baselines); 1: all in this process
 progress: true               # tqdm bars per evaluation (in this process only)
 resume: false                # false | true (latest run of the same size) | a run directory
 publish: false               # copy results.md and figures to docs_dir

@@ -481,3 +481,17 @@ def test_the_record_counts_the_simulations_beside_the_gradients(method, engine, 
 
     cfg = OmegaConf.create({"algorithm": {"engine": engine, "chunk_size": chunk}, "scenarios": {"n_paths": 4000}})
     assert extra_forward_passes(method, cfg, 40) == want
+
+
+def test_each_stage_runs_once_in_one_process(study):
+    """jobs=1 runs both shares of every (system, seed) and then reads them back for the report:
+    each policy is trained once and each evaluation made once (the log says so per stage), and
+    the two shares together train every policy the report lists, with no key in both."""
+    run_dir, _, proc = study
+    lines = [line.split("] ", 1)[1] for line in proc.stderr.splitlines()
+             if ": trained " in line or ": evaluated " in line]
+    stages = [re.match(r"(\w+ seed \d+: (?:trained|evaluated) \S+)", line)[1] for line in lines]
+    assert stages and len(stages) == len(set(stages)), sorted(s for s in stages if stages.count(s) > 1)
+    records = {p.stem for p in run_dir.glob("unicycle/seed11/trainings/*.json")}
+    trained = {s.split("trained ")[1] for s in stages if s.startswith("unicycle seed 11: trained")}
+    assert trained == records

@@ -183,8 +183,39 @@ def _size_of(run: Path) -> object:
     return raw.get("size") if isinstance(raw, dict) else None
 
 
+# A (system, seed)'s stages in two shares that need nothing of each other, so that two workers
+# can run them at once: the α policies with their inflation sweeps and retrainings (Table 1-2),
+# and the rest (Fig. 1's γ variants, the baselines).
+SHARES = ("alphas", "others")
+
+
+def _trainings(run: SystemRun, share: str) -> list[tuple[str, float, float]]:
+    """(method, α, γ) of the policies one share trains, in order of importance."""
+    c = run.c
+    if share == "alphas":
+        return [("gda", a, 0.0) for a in c.alphas]
+    with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]  # Fig. 1's γ variants: the first seeds only
+    return [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0 and with_gammas] + \
+           [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
+
+
+def study_stages(run: SystemRun, share: str) -> None:
+    """One share's stages (:data:`SHARES`), each trained or evaluated once and left on disk: what a
+    worker runs; :func:`study_system` then reads them."""
+    for method, alpha, gamma in _trainings(run, share):
+        key = key_of(method, alpha, gamma)
+        policy, _ = run.train(method, alpha, gamma)
+        run.evaluate(key, policy, alpha, keep_costs=method == "gda" and gamma == 0)
+        if share == "alphas":
+            run.sweep(key, policy, alpha)
+            for p in run.c.inflations:
+                rkey = key_of("gda", alpha, inflation=p)
+                retrained, _ = run.train("gda", alpha, inflation=p, warm=key)
+                run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=run.s.inflation_n_eval)
+
+
 def study_system(run: SystemRun) -> SystemOutcome:
-    """Every stage of one system at one training seed, in order of importance (Table 1 first)."""
+    """Every stage of one system at one training seed (Table 1 first), run or read from disk, as one outcome."""
     c, s = run.c, run.s
     o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
                       reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
@@ -195,17 +226,16 @@ def study_system(run: SystemRun) -> SystemOutcome:
                                 "beta": float(run.cfg.algorithm.beta)})
     o.labels["open_loop"] = "open loop"
     o.evaluations["open_loop"] = run.evaluate_open_loop()
+    for share in SHARES:   # each stage once: in this process (jobs = 1), or read back from a worker's files
+        study_stages(run, share)
     policies = {}
-    with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]  # Fig. 1's γ variants: the first seeds only
-    jobs = [("gda", a, 0.0) for a in c.alphas] + \
-           [("gda", c.gamma_alpha, g) for g in run.gammas if g != 0 and with_gammas] + \
-           [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
-    for method, alpha, gamma in jobs:
+    for method, alpha, gamma in [job for share in SHARES for job in _trainings(run, share)]:
         key = key_of(method, alpha, gamma)
         policies[key], o.trainings[key] = run.train(method, alpha, gamma)
         o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
             (f" γ={gamma:.3g}" if gamma else "")
         o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
+    with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]
     o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas if with_gammas or g == 0}
     for alpha in c.alphas:
         key, label = key_of("gda", alpha), alpha_label(alpha)
@@ -245,9 +275,10 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool, began: float) -> None:
-    """One system's reference and its open loop's evaluation (``seed`` None), or its stages at
-    one seed, in a worker process (``jobs`` > 1); everything it makes goes to disk."""
+def _job(config_yaml: str, name: str, seed: int | None, share: str | None, root: str, resumed: bool,
+         began: float) -> None:
+    """One system's reference and its open loop's evaluation (``seed`` None), or one share of its
+    stages at one seed (:data:`SHARES`), in a worker process (``jobs`` > 1); everything it makes goes to disk."""
     cfg = OmegaConf.create(config_yaml)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
@@ -257,7 +288,7 @@ def _job(config_yaml: str, name: str, seed: int | None, root: str, resumed: bool
     if seed is None:  # before the seeds' wave, so that no two workers evaluate the shared open loop
         SystemRun(_settings(cfg, name), common, stages, common.training_seeds[0]).evaluate_open_loop()
     else:
-        study_system(SystemRun(_settings(cfg, name), common, stages, seed))
+        study_stages(SystemRun(_settings(cfg, name), common, stages, seed), share)
 
 
 def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, settings: list[Settings],
@@ -269,11 +300,13 @@ def _run_in_workers(cfg: DictConfig, root: Path, resumed: bool, began: float, se
     pool = ProcessPoolExecutor(max_workers=int(cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
                                initializer=_exit_with_parent, initargs=(os.getpid(),))
     try:
-        for wave in ([(s.name, None) for s in settings],
-                     # the longest first, so that the last wave is short (Astrobee's are the longest)
-                     sorted([(s.name, seed) for s in settings for seed in seeds],
-                            key=lambda job: job[0] != "astrobee")):
-            futures = [pool.submit(_job, config_yaml, name, seed, str(root), resumed, began) for name, seed in wave]
+        for wave in ([(s.name, None, None) for s in settings],
+                     # the longest first, so that the last ones are short: Astrobee's α share, then its
+                     # other share, then the unicycle's two
+                     sorted([(s.name, seed, share) for s in settings for share in SHARES for seed in seeds],
+                            key=lambda job: (job[0] != "astrobee", job[2] != "alphas"))):
+            futures = [pool.submit(_job, config_yaml, name, seed, share, str(root), resumed, began)
+                       for name, seed, share in wave]
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)  # a worker's error ends the wave at once
             for future in futures:
                 if future in done:
@@ -311,9 +344,9 @@ def _finished_stages(root: Path) -> int:
 def run_study(cfg: DictConfig) -> dict:
     """Run (or resume) the study the config describes and write its outputs; returns a summary.
 
-    With ``jobs`` > 1 the (system, seed) pairs run in that many worker processes (spawned, one
-    torch thread each by default), the references first; this process then reads their stage
-    files and writes the report.
+    With ``jobs`` > 1 the two shares of every (system, seed) (:data:`SHARES`) run in that many
+    worker processes (spawned, one torch thread each by default), the references first; this
+    process then reads their stage files and writes the report.
     """
     _validate(cfg)
     began = time.time()
