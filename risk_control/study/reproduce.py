@@ -199,23 +199,35 @@ def _trainings(run: SystemRun, share: str) -> list[tuple[str, float, float]]:
            [(m, c.baseline_alpha, 0.0) for m in ("ru", "exact")]
 
 
-def study_stages(run: SystemRun, share: str) -> None:
-    """One share's stages (:data:`SHARES`), each trained or evaluated once and left on disk: what a
-    worker runs; :func:`study_system` then reads them."""
+def study_stages(run: SystemRun, share: str, o: SystemOutcome | None = None) -> None:
+    """One share's stages (:data:`SHARES`), each trained or evaluated once and left on disk (or,
+    finished before, read back), what a worker runs; with an outcome ``o``, also recorded in it."""
+    c, s = run.c, run.s
     for method, alpha, gamma in _trainings(run, share):
         key = key_of(method, alpha, gamma)
-        policy, _ = run.train(method, alpha, gamma)
-        run.evaluate(key, policy, alpha, keep_costs=method == "gda" and gamma == 0)
-        if share == "alphas":
-            run.sweep(key, policy, alpha)
-            for p in run.c.inflations:
-                rkey = key_of("gda", alpha, inflation=p)
-                retrained, _ = run.train("gda", alpha, inflation=p, warm=key)
-                run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=run.s.inflation_n_eval)
+        policy, record = run.train(method, alpha, gamma)
+        evaluation = run.evaluate(key, policy, alpha, keep_costs=method == "gda" and gamma == 0)
+        if o is not None:
+            o.trainings[key], o.evaluations[key] = record, evaluation
+            o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
+                (f" γ={gamma:.3g}" if gamma else "")
+        if share != "alphas":
+            continue
+        label = alpha_label(alpha)
+        fixed, retrained = run.sweep(key, policy, alpha), []
+        for p in c.inflations:
+            rkey = key_of("gda", alpha, inflation=p)
+            again, record = run.train("gda", alpha, inflation=p, warm=key)
+            retrained.append(run.evaluate(rkey, again, alpha, inflation=p, n_paths=s.inflation_n_eval))
+            if o is not None:
+                o.trainings[rkey] = record
+        if o is not None:
+            o.policies[label], o.fixed[label], o.retrained[label] = policy, fixed, retrained
 
 
 def study_system(run: SystemRun) -> SystemOutcome:
-    """Every stage of one system at one training seed (Table 1 first), run or read from disk, as one outcome."""
+    """Every stage of one system at one training seed (Table 1 first), run here or read back from
+    a worker's files, as one outcome."""
     c, s = run.c, run.s
     o = SystemOutcome(name=s.name, plot_system=run.plot_system, alphas=c.alphas, baseline_alpha=c.baseline_alpha,
                       reference={k: v for k, v in run.reference.items() if not isinstance(v, torch.Tensor)},
@@ -226,31 +238,14 @@ def study_system(run: SystemRun) -> SystemOutcome:
                                 "beta": float(run.cfg.algorithm.beta)})
     o.labels["open_loop"] = "open loop"
     o.evaluations["open_loop"] = run.evaluate_open_loop()
-    for share in SHARES:   # each stage once: in this process (jobs = 1), or read back from a worker's files
-        study_stages(run, share)
-    policies = {}
-    for method, alpha, gamma in [job for share in SHARES for job in _trainings(run, share)]:
-        key = key_of(method, alpha, gamma)
-        policies[key], o.trainings[key] = run.train(method, alpha, gamma)
-        o.labels[key] = f"{method.upper() if method != 'exact' else 'exact max'} {alpha_label(alpha)}" + \
-            (f" γ={gamma:.3g}" if gamma else "")
-        o.evaluations[key] = run.evaluate(key, policies[key], alpha, keep_costs=method == "gda" and gamma == 0)
+    for share in SHARES:
+        study_stages(run, share, o)
     with_gammas = run.seed in c.training_seeds[:c.gamma_seeds]
     o.gamma_keys = {g: key_of("gda", c.gamma_alpha, g) for g in run.gammas if with_gammas or g == 0}
-    for alpha in c.alphas:
-        key, label = key_of("gda", alpha), alpha_label(alpha)
-        o.fixed[label] = run.sweep(key, policies[key], alpha)
-        o.retrained[label] = []
-        for p in c.inflations:
-            rkey = key_of("gda", alpha, inflation=p)
-            retrained, o.trainings[rkey] = run.train("gda", alpha, inflation=p, warm=key)
-            o.retrained[label].append(run.evaluate(rkey, retrained, alpha, inflation=p, n_paths=s.inflation_n_eval))
-    smallest = key_of("gda", c.alphas[-1])
-    o.trajectories = sample_trajectories(run.system, policies[smallest], n=c.n_trajectories,
-                                         seed=c.eval_seed, scheme=run.scheme)
-    o.tail, o.tail_label = tail_trajectories(run.system, policies[smallest], o.evaluations[smallest].costs,
+    smallest, policy = key_of("gda", c.alphas[-1]), o.policies[alpha_label(c.alphas[-1])]
+    o.trajectories = sample_trajectories(run.system, policy, n=c.n_trajectories, seed=c.eval_seed, scheme=run.scheme)
+    o.tail, o.tail_label = tail_trajectories(run.system, policy, o.evaluations[smallest].costs,
                                              seed=c.eval_seed, scheme=run.scheme)
-    o.policies = {alpha_label(a): policies[key_of("gda", a)] for a in c.alphas}
     o.reference_feedforward = run.reference["feedforward"]
     return o
 

@@ -126,18 +126,15 @@ class Stages:
     def __init__(self, root: Path, resume: bool, began: float | None = None):
         """``began``: the study's start, ``time.time()`` (wall clock: worker processes share it)."""
         self.root, self.resume, self.began = Path(root), resume, time.time() if began is None else began
-        self.written: set[str] = set()   # the stage files this object wrote: done, resumed or not
 
     def log(self, text: str) -> None:
         tqdm.write(f"[{time.time() - self.began:7.1f} s] {text}", file=sys.stderr)
 
     def done(self, rel: str) -> bool:
-        """Whether stage ``rel`` is finished: written by this run, or found on disk by a resumed one."""
-        return (self.resume or rel in self.written) and (self.root / rel).is_file()
+        return self.resume and (self.root / rel).is_file()
 
     def write_json(self, rel: str, payload: Any) -> None:
         atomic_write_text(self.root / rel, json.dumps(payload, indent=1) + "\n")
-        self.written.add(rel)
 
     def read_json(self, rel: str) -> Any:
         return json.loads((self.root / rel).read_text())
@@ -146,7 +143,6 @@ class Stages:
         buffer = io.BytesIO()
         torch.save(payload, buffer)
         atomic_write(self.root / rel, lambda handle: handle.write(buffer.getvalue()))
-        self.written.add(rel)
 
     def read_tensors(self, rel: str) -> Any:
         return torch.load(self.root / rel, weights_only=True)
