@@ -14,6 +14,7 @@ validation:            # a broken link or anchor fails mkdocs build --strict
   anchors: warn
 not_in_nav: |
   /tables/*.md
+  /tables/held_out/*.md
 markdown_extensions:
   - toc:
       permalink: true
@@ -47,6 +48,7 @@ nav:
   - The study:
       - Overview and results: study.md
       - The study's report: results.md
+      - Held-out seeds' report: held_out.md
       - Feedback comparison: feedback_comparison.md
   - Reference:
       - What is guaranteed: guarantees.md
