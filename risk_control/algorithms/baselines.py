@@ -86,31 +86,31 @@ class _Tail:
         self.weights = self.weigh(self.costs)
         return self.weights
 
-    def check(self, rollout: Rollout) -> Tensor:
-        """The oracle's costs J(u_n) (N,), checked: the same the weights were computed from."""
+    def check(self, rollout: Rollout) -> None:
+        """Refuse (one line) an oracle that did not call this function, or non-finite costs J(u_n)."""
         if self.costs is None:
             raise ValueError(f"{self.where}: the gradient oracle did not call the weights function with the costs")
-        return _check_oracle_costs(rollout, self.n_paths, self.where)
+        _check_oracle_costs(rollout, self.n_paths, self.where)
 
 
 def _descend(policy: Policy, optimizer: torch.optim.Optimizer, tail: _Tail, gradient_oracle: GradientOracle,
-             before_step: Callable[[Rollout], None] | None = None) -> tuple[Rollout, Tensor, float, float]:
+             before_step: Callable[[], None] | None = None) -> tuple[Rollout, Tensor, float, float]:
     """GDA's descent step (:func:`risk_control.algorithms.gda.descend`) weighted by ``tail`` of the
-    oracle's own costs; returns the rollout, its checked costs and the gradient and step norms in U.
-    ``before_step(rollout)`` runs after the costs are checked, before the optimizer steps."""
+    oracle's own costs; returns the rollout, those costs and the gradient and step norms in U.
+    ``before_step`` runs after the costs are checked, before the optimizer steps."""
     seen: dict[str, Rollout] = {}
 
     def gradient(weights) -> Rollout:
         seen["rollout"] = gradient_oracle(weights)
         return seen["rollout"]
 
-    def check_then(before: Callable[[Rollout], None] | None = before_step) -> None:
+    def check_then() -> None:
         tail.check(seen["rollout"])
-        if before is not None:
-            before(seen["rollout"])
+        if before_step is not None:
+            before_step()
 
     rollout, grad_norm, step_norm = descend(policy, optimizer, tail, gradient, before_step=check_then)
-    return rollout, rollout.costs.detach(), float(grad_norm), float(step_norm)
+    return rollout, tail.costs, float(grad_norm), float(step_norm)
 
 
 class RockafellarUryasev(TrainingMethod):
@@ -190,7 +190,7 @@ class RockafellarUryasev(TrainingMethod):
         t = self.threshold.detach().clone()
         tail = _Tail(lambda costs: (costs > t).to(costs.dtype) / self.alpha, self.n_paths, "RockafellarUryasev.step")
 
-        def set_threshold_grad(rollout: Rollout) -> None:   # ∂_t F = 1 − P(J > t)/α
+        def set_threshold_grad() -> None:   # ∂_t F = 1 − P(J > t)/α
             above = float((tail.weights > 0).double().mean())
             self.threshold.grad = torch.full_like(self.threshold, 1.0 - above / self.alpha)
 
