@@ -69,6 +69,16 @@ def test_the_table_marks_a_run_that_did_not_converge():
     assert "| 100 / 100 (not converged) / 100 |" in text
 
 
+def test_verdict_compares_on_the_seeds_every_feedback_ran():
+    """A feedback with fewer seeds (a run still going) is compared on the seeds all share: the
+    means and the per-seed wins read those seeds only, and the line names them."""
+    records = RECORDS[:6] + [_record("unicycle", "mlp", 2, 0.5, 0.001)]   # the MLP at seed 2 only
+    head = feedback_comparison.verdict(records)[0]
+    assert head.startswith("- **unicycle** (1 seed, 2: those every feedback ran): the lowest out-of-sample "
+                           "CVaR₀.₀₅ is **mlp**'s, 0.5 ")
+    assert "(linear 1, lower at 1 of 1 seed; time_varying 0.8, lower at 1 of 1 seed)" in head
+
+
 def test_verdict_without_a_linear_row_names_the_winner_only():
     lines = feedback_comparison.verdict([r for r in RECORDS if r["feedback"] != "linear"])
     assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]

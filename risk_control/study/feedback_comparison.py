@@ -210,13 +210,20 @@ def verdict(records: list[dict]) -> list[str]:
         by = {f: rows for f, rows in by.items() if rows}
         if not by:
             continue
+        # compared on the seeds every feedback ran (a feedback still running has fewer; the table has all)
+        common = set.intersection(*({r["seed"] for r in rows} for rows in by.values()))
+        partial = any(len(rows) > len(common) for rows in by.values())
+        by = {f: [r for r in rows if r["seed"] in common] for f, rows in by.items()}
+        mine = [r for rows in by.values() for r in rows]
         mean = lambda f, get: statistics.fmean(get(r) for r in by[f])  # noqa: E731
         cvar = lambda r: r["evaluation"]["cvar_05"]["estimate"]  # noqa: E731
         collisions = lambda r: 100 * r["evaluation"]["collision_rate"]["estimate"]  # noqa: E731
         best = min(by, key=lambda f: mean(f, cvar))
         fewest = min(by, key=lambda f: mean(f, collisions))
         n_seeds = len({r["seed"] for r in mine})
-        text = (f"- **{system}** ({n_seeds} seed{'s' * (n_seeds > 1)}): the lowest out-of-sample CVaR₀.₀₅ is "
+        seeds = f"{n_seeds} seed{'s' * (n_seeds > 1)}" + (
+            f", {', '.join(map(str, sorted(common)))}: those every feedback ran" if partial else "")
+        text = (f"- **{system}** ({seeds}): the lowest out-of-sample CVaR₀.₀₅ is "
                 f"**{best}**'s, {mean(best, cvar):.4g}")
         others = [f for f in by if f != best]
         if others:
