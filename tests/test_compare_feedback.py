@@ -156,6 +156,31 @@ def test_publish_writes_the_results_section_in_place(tmp_path, monkeypatch):
     assert (docs / "results.md").read_text() == results
 
 
+def test_finished_only_trains_nothing_and_names_what_is_missing(tmp_path, monkeypatch):
+    """--finished-only reads the runs whose result.json exists, trains none of the others, and the
+    tables and the published section name the unfinished ones."""
+    module = feedback_comparison
+    out, docs = tmp_path / "out", tmp_path / "docs"
+    docs.mkdir()
+    for r in RECORDS:
+        if not (r["feedback"] == "mlp" and r["seed"] > 1):   # the MLP finished at seed 1 only
+            folder = out / r["system"] / r["feedback"] / f"seed{r['seed']}"
+            folder.mkdir(parents=True)
+            (folder / "result.json").write_text(json.dumps(r))
+
+    def no_training(overrides, n_paths):
+        raise AssertionError(f"trained {overrides}")
+
+    monkeypatch.setattr(module, "train_and_evaluate", no_training)
+    args = ["--systems", "unicycle", "--seeds", "1", "2", "3", "--out", str(out), "--finished-only",
+            "--publish", str(docs)]
+    assert module.main(args) == 0
+    note = "Not finished when these tables were written (their cells read —): unicycle mlp at seeds 2, 3."
+    assert note in (out / "table.md").read_text()
+    assert note in markdown_section((docs / "results.md").read_text(), FEEDBACK_HEADING)
+    assert len(json.loads((out / "results.json").read_text())) == 7
+
+
 def test_the_script_is_the_modules_main():
     """scripts/compare_feedback.py and ``python -m risk_control.study.feedback_comparison`` run the
     same command line (here refusing too few paths before any training)."""

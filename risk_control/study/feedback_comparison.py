@@ -116,6 +116,18 @@ def _iterations(record: dict) -> str:
     return f"{record['iterations']}{'' if record.get('converged', True) else ' (not converged)'}"
 
 
+def unfinished(missing: list[tuple[str, str, int]]) -> str:
+    """The line under the tables that names the runs not finished (``--finished-only``), or ""."""
+    if not missing:
+        return ""
+    groups: dict[tuple[str, str], list[int]] = {}
+    for system, feedback, seed in missing:
+        groups.setdefault((system, feedback), []).append(seed)
+    named = "; ".join(f"{system} {feedback} at seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}"
+                      for (system, feedback), seeds in groups.items())
+    return f"\nNot finished when these tables were written (their cells read —): {named}.\n"
+
+
 def table(records: list[dict]) -> str:
     """Markdown: per system, one row per feedback (mean ± sd over seeds), then every seed's intervals."""
     lines = []
@@ -256,9 +268,11 @@ def _own_overrides() -> str:
     return "; ".join(every + [f"{system} {feedback}: `{' '.join(o)}`" for (system, feedback), o in SETTINGS.items()])
 
 
-def results_section(records: list[dict], command: str, table1: list[dict]) -> str:
+def results_section(records: list[dict], command: str, table1: list[dict],
+                    missing: list[tuple[str, str, int]] = ()) -> str:
     """docs/results.md's feedback section (:data:`FEEDBACK_HEADING`): the verdict, the check
-    against the study's table 1 (``table1``: its rows, or [] without one), then the table."""
+    against the study's table 1 (``table1``: its rows, or [] without one), then the table (and
+    the runs not finished, ``missing``)."""
     agreement = study_agreement(records, table1)
     return "\n".join([
         FEEDBACK_HEADING, "",
@@ -267,7 +281,8 @@ def results_section(records: list[dict], command: str, table1: list[dict]) -> st
         f"the evaluation paths are the study's (seed {EVALUATION_SEED}). The comparison's own overrides "
         f"({_own_overrides()}) were tried on training seed 0, which no row uses. The gain figures are in "
         "[feedback_comparison.md](feedback_comparison.md).", "",
-        *verdict(records), *(["", agreement] if agreement else []), "", table(records)]).rstrip() + "\n"
+        *verdict(records), *(["", agreement] if agreement else []), "",
+        table(records) + unfinished(list(missing))]).rstrip() + "\n"
 
 
 def main(argv: list[str] | None = None, invoked_as: str = "python -m risk_control.study.feedback_comparison") -> int:
@@ -281,18 +296,23 @@ def main(argv: list[str] | None = None, invoked_as: str = "python -m risk_contro
     parser.add_argument("--out", type=Path, default=Path("outputs/feedback_comparison"))
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--publish", type=Path, default=None, help="also write <dir>/feedback_comparison.md")
+    parser.add_argument("--finished-only", action="store_true",
+                        help="train nothing: write the tables (and pages) from the finished runs, naming the others")
     args = parser.parse_args(argv)
     if args.paths < 20:
         parser.error(f"--paths={args.paths}; expected at least 20 (the risk interval's 20 sections)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    records = []
+    records, missing = [], []
     for seed in args.seeds:  # seed-major: an early stop still compares every feedback
         for system in args.systems:
             for feedback in args.feedbacks:
+                if args.finished_only and not (args.out / system / feedback / f"seed{seed}" / "result.json").exists():
+                    missing.append((system, feedback, seed))
+                    continue
                 records.append(_run(system, feedback, seed, args.out, args.paths))
     atomic_write_text(args.out / "results.json", json.dumps(records, indent=1))
-    markdown = table(records)
+    markdown = table(records) + unfinished(missing)
     atomic_write_text(args.out / "table.md", markdown)
     print(markdown)
     if args.publish is not None:
@@ -310,7 +330,7 @@ def main(argv: list[str] | None = None, invoked_as: str = "python -m risk_contro
         results, study_table = args.publish / "results.md", args.publish / "tables" / "table1.json"
         table1 = json.loads(study_table.read_text()) if study_table.is_file() else []
         atomic_write_text(results, with_section(results.read_text() if results.is_file() else "", FEEDBACK_HEADING,
-                                                results_section(records, command, table1)))
+                                                results_section(records, command, table1, missing)))
     return 0
 
 
