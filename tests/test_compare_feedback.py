@@ -79,6 +79,14 @@ def test_verdict_compares_on_the_seeds_every_feedback_ran():
     assert "(linear 1, lower at 1 of 1 seed; time_varying 0.8, lower at 1 of 1 seed)" in head
 
 
+def test_verdict_names_a_tie_in_collisions_as_a_tie():
+    """Two feedbacks with the same (here no) collisions are named together, not the first alone."""
+    records = [_record("astrobee", "linear", s, 5.7, 0.0) for s in (1, 2)] + \
+              [_record("astrobee", "time_varying", s, 2.8, 0.0) for s in (1, 2)]
+    head = feedback_comparison.verdict(records)[0]
+    assert "the fewest collisions: **linear**, **time_varying** alike, 0 % (0 of 2,000 paths each)." in head
+
+
 def test_verdict_without_a_linear_row_names_the_winner_only():
     lines = feedback_comparison.verdict([r for r in RECORDS if r["feedback"] != "linear"])
     assert "(mlp 0.95, lower at 2 of 3 seeds)" in lines[0]

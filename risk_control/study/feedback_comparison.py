@@ -243,9 +243,14 @@ def verdict(records: list[dict]) -> list[str]:
             text += (" (" + "; ".join(f"{other} {mean(other, cvar):.4g}, lower at {lower(other)}" for other in others)
                      + ")")
         hits, paths = (sum(r["evaluation"][key] for r in by[fewest]) for key in ("collisions", "n_paths"))
-        text += (f"; the fewest collisions, **{fewest}**'s: {mean(fewest, collisions):.3g} % "
-                 f"({hits:,} of {paths:,} paths")
-        text += f"; linear {mean('linear', collisions):.3g} %)." if "linear" in by and fewest != "linear" else ")."
+        tied = [f for f in by if mean(f, collisions) == mean(fewest, collisions)]
+        if len(tied) > 1:   # no one fewer: say so rather than name the first of the tie
+            text += (f"; the fewest collisions: {', '.join(f'**{f}**' for f in tied)} alike, "
+                     f"{mean(fewest, collisions):.3g} % ({hits:,} of {paths:,} paths each).")
+        else:
+            text += (f"; the fewest collisions, **{fewest}**'s: {mean(fewest, collisions):.3g} % "
+                     f"({hits:,} of {paths:,} paths")
+            text += f"; linear {mean('linear', collisions):.3g} %)." if "linear" in by and fewest != "linear" else ")."
         lines.append(text)
         if "linear" not in by:
             continue
