@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 # Pages written by a script, not by hand: the study's report and the feedback comparison
 # (risk-control reproduce publish=true, scripts/compare_feedback.py --publish docs).
-GENERATED = {"results.md", "feedback_comparison.md"}
+GENERATED = {"results.md", "held_out.md", "feedback_comparison.md"}
 PAGES = sorted(p for p in DOCS.glob("*.md"))
 BLOCKS = [(page.name, i, code) for page in PAGES
           for i, code in enumerate(re.findall(r"^```python\n(.*?)^```", page.read_text(), flags=re.S | re.M))]
